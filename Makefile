@@ -1,0 +1,42 @@
+# hairlook: the few verbs people type. `make demo` and `make test` do all set-up on a fresh Debian 12 machine.
+SHELL := /bin/bash
+ROOT := $(abspath .)
+VENV := $(ROOT)/.venv
+PY := $(VENV)/bin/python
+BUILD := $(ROOT)/build
+HAIRPT := $(BUILD)/hairpt
+PYTHON_BOOT ?= python3
+
+.PHONY: all setup system venv build demo test test-all bench clean
+
+all: build
+
+system:
+	./scripts/setup_system.sh
+
+$(VENV)/.stamp: pyproject.toml
+	test -x $(PY) || $(PYTHON_BOOT) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $@
+
+venv: $(VENV)/.stamp
+
+setup: system venv
+
+build: setup
+	cmake -S renderer_cpp -B $(BUILD) -G Ninja -DCMAKE_BUILD_TYPE=Release -DHAIRLOOK_PYTHON=$(PY)
+	cmake --build $(BUILD)
+
+demo: build
+	HAIRLOOK_HAIRPT=$(HAIRPT) $(VENV)/bin/hairlook render examples/demo_job.json --out out/demo
+	@echo "demo: EXR at out/demo/render.exr, preview out/demo/render.png, metrics out/demo/metrics.json"
+
+test: build
+	HAIRLOOK_HAIRPT=$(HAIRPT) $(PY) -m pytest -q -m "not slow" tests
+
+test-all: build
+	HAIRLOOK_HAIRPT=$(HAIRPT) $(PY) -m pytest -q tests
+
+clean:
+	rm -rf $(BUILD) out

@@ -1,0 +1,42 @@
+cmake_minimum_required(VERSION 3.22)
+project(hairlook_renderer CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+
+set(HAIRLOOK_PYTHON "python3" CACHE STRING "Python interpreter with the hairlook package (job preparation)")
+set(SHADER_SRC ${CMAKE_CURRENT_SOURCE_DIR}/../shaders)
+
+find_package(Vulkan REQUIRED)
+find_package(nlohmann_json 3 REQUIRED)
+# Debian 12's OpenImageIOConfig.cmake names include paths its package does not ship (opencv4): use pkg-config.
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(OIIO REQUIRED IMPORTED_TARGET OpenImageIO)
+find_program(GLSLANG glslangValidator REQUIRED)
+
+# Shaders: one entry point per file, compiled to SPIR-V at build time; every include is a dependency.
+set(SHADERS opaque_primary.rgen hair_primary.rgen pathtrace.rgen sky.rmiss shadow.rmiss mesh.rchit hair.rchit
+            round_cone.rint lss_probe.comp)
+file(GLOB SHADER_INCLUDES ${SHADER_SRC}/*.glsl ${SHADER_SRC}/*.h)
+set(SPV_FILES)
+foreach(s ${SHADERS})
+  set(spv ${CMAKE_CURRENT_BINARY_DIR}/shaders/${s}.spv)
+  add_custom_command(
+    OUTPUT ${spv}
+    COMMAND ${CMAKE_COMMAND} -E make_directory ${CMAKE_CURRENT_BINARY_DIR}/shaders
+    COMMAND ${GLSLANG} --target-env vulkan1.2 -I${SHADER_SRC} -o ${spv} ${SHADER_SRC}/${s}
+    DEPENDS ${SHADER_SRC}/${s} ${SHADER_INCLUDES}
+    COMMENT "glslang ${s}"
+    VERBATIM)
+  list(APPEND SPV_FILES ${spv})
+endforeach()
+add_custom_target(shaders ALL DEPENDS ${SPV_FILES})
+
+add_executable(hairpt src/main.cpp src/vk_context.cpp src/scene.cpp src/accel.cpp src/renderer.cpp src/output.cpp)
+target_compile_definitions(hairpt PRIVATE HAIRLOOK_PYTHON="${HAIRLOOK_PYTHON}")
+target_compile_options(hairpt PRIVATE -Wall -Wextra -Wno-missing-field-initializers)
+target_link_libraries(hairpt PRIVATE Vulkan::Vulkan nlohmann_json::nlohmann_json PkgConfig::OIIO)
+add_dependencies(hairpt shaders)

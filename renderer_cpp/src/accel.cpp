@@ -1,0 +1,301 @@
+#include "accel.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+
+namespace hl {
+
+static constexpr VkBufferUsageFlags kAsInput =
+    VK_BUFFER_USAGE_ACCELERATION_STRUCTURE_BUILD_INPUT_READ_ONLY_BIT_KHR | VK_BUFFER_USAGE_STORAGE_BUFFER_BIT;
+
+template <class T>
+static Buffer make_buffer(Context& ctx, const std::vector<T>& data, VkBufferUsageFlags usage, const char* name) {
+  Buffer b = ctx.create_buffer(data.size() * sizeof(T), usage, MemUse::Upload, name);
+  ctx.upload(b, data.data(), data.size() * sizeof(T));
+  return b;
+}
+
+void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene& gpu) {
+  std::vector<vec4> verts, tangents;
+  std::vector<SegmentRef> segs;
+  std::vector<HairMaterialGpu> mats;
+  for (uint32_t g = 0; g < scene.grooms.size(); ++g) {
+    const GroomData& d = scene.grooms[g];
+    GroomGpu gg{};
+    gg.offsets = {static_cast<uint32_t>(verts.size()), static_cast<uint32_t>(segs.size()), d.segments, g};
+    gg.info = {geometry, d.strands, 0, 0};
+    for (SegmentRef s : d.segs) {
+      s.first_vertex += gg.offsets.x;
+      s.groom = g;
+      segs.push_back(s);
+    }
+    verts.insert(verts.end(), d.vertices.begin(), d.vertices.end());
+    tangents.insert(tangents.end(), d.tangents.begin(), d.tangents.end());
+    mats.push_back(d.material);
+    gpu.groom_table.push_back(gg);
+    gpu.groom_geometry.push_back(geometry);
+  }
+  if (verts.size() >= (1u << 31)) throw Error("too many hair vertices for one vertex buffer");
+  gpu.hair_verts = make_buffer(ctx, verts, kAsInput, "hair vertices");
+  gpu.hair_tangents = make_buffer(ctx, tangents, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair tangents");
+  gpu.hair_segments = make_buffer(ctx, segs, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair segments");
+  gpu.grooms = make_buffer(ctx, gpu.groom_table, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "grooms");
+  gpu.materials = make_buffer(ctx, mats, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair materials");
+
+  std::vector<vec4> mv, mn;
+  std::vector<uint32_t> mi;
+  std::vector<MeshGpu> mt;
+  for (const MeshData& m : scene.meshes) {
+    MeshGpu g{};
+    g.offsets = {static_cast<uint32_t>(mi.size()), static_cast<uint32_t>(mv.size()),
+                 static_cast<uint32_t>(m.indices.size() / 3), 0};
+    g.albedo = m.albedo;
+    mi.insert(mi.end(), m.indices.begin(), m.indices.end());
+    mv.insert(mv.end(), m.positions.begin(), m.positions.end());
+    mn.insert(mn.end(), m.normals.begin(), m.normals.end());
+    mt.push_back(g);
+  }
+  gpu.mesh_verts = make_buffer(ctx, mv, kAsInput, "mesh vertices");
+  gpu.mesh_normals = make_buffer(ctx, mn, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "mesh normals");
+  gpu.mesh_indices = make_buffer(ctx, mi, kAsInput, "mesh indices");
+  gpu.meshes = make_buffer(ctx, mt, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "meshes");
+  std::vector<LightGpu> lights = scene.lights;
+  gpu.lights = make_buffer(ctx, lights, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "lights");
+}
+
+// Creates the AS object for a geometry description, sized by the build-size query, and records its build.
+static AccelStruct build_as(Context& ctx, VkCommandBuffer cmd, VkAccelerationStructureTypeKHR type,
+                            const VkAccelerationStructureGeometryKHR& geom, uint32_t primitives, const char* kind,
+                            GpuScene& gpu, BlasInputs& keep) {
+  AccelStruct as;
+  as.kind = kind;
+  as.primitives = primitives;
+  VkAccelerationStructureBuildGeometryInfoKHR bi{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_BUILD_GEOMETRY_INFO_KHR};
+  bi.type = type;
+  bi.flags = VK_BUILD_ACCELERATION_STRUCTURE_PREFER_FAST_TRACE_BIT_KHR;
+  bi.mode = VK_BUILD_ACCELERATION_STRUCTURE_MODE_BUILD_KHR;
+  bi.geometryCount = 1;
+  bi.pGeometries = &geom;
+  VkAccelerationStructureBuildSizesInfoKHR sz{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_BUILD_SIZES_INFO_KHR};
+  ctx.vkGetAccelerationStructureBuildSizesKHR(ctx.device, VK_ACCELERATION_STRUCTURE_BUILD_TYPE_DEVICE_KHR, &bi,
+                                              &primitives, &sz);
+  as.size = sz.accelerationStructureSize;
+  as.scratch = sz.buildScratchSize;
+  as.storage = ctx.create_buffer(as.size, VK_BUFFER_USAGE_ACCELERATION_STRUCTURE_STORAGE_BIT_KHR, MemUse::GpuOnly, kind);
+  VkAccelerationStructureCreateInfoKHR ci{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_CREATE_INFO_KHR};
+  ci.buffer = as.storage.buffer;
+  ci.size = as.size;
+  ci.type = type;
+  VK_CHECK(ctx.vkCreateAccelerationStructureKHR(ctx.device, &ci, nullptr, &as.handle));
+  ctx.name_object(reinterpret_cast<uint64_t>(as.handle), VK_OBJECT_TYPE_ACCELERATION_STRUCTURE_KHR, kind);
+  VkAccelerationStructureDeviceAddressInfoKHR ai{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_DEVICE_ADDRESS_INFO_KHR};
+  ai.accelerationStructure = as.handle;
+  as.address = ctx.vkGetAccelerationStructureDeviceAddressKHR(ctx.device, &ai);
+
+  const VkDeviceSize align = std::max<VkDeviceSize>(ctx.info().min_as_scratch_alignment, 1);
+  Buffer scratch = ctx.create_buffer(as.scratch + align, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "AS scratch");
+  gpu.scratch_peak = std::max(gpu.scratch_peak, as.scratch);
+  bi.dstAccelerationStructure = as.handle;
+  bi.scratchData.deviceAddress = (scratch.address + align - 1) / align * align;
+  VkAccelerationStructureBuildRangeInfoKHR range{primitives, 0, 0, 0};
+  const VkAccelerationStructureBuildRangeInfoKHR* pr = &range;
+  ctx.vkCmdBuildAccelerationStructuresKHR(cmd, 1, &bi, &pr);
+  keep.buffers.push_back(scratch);
+  // Builds in one command buffer may share nothing but must be ordered against the TLAS build.
+  VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+  mb.srcAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
+  mb.dstAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR | VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
+  vkCmdPipelineBarrier(cmd, VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
+                       VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR, 0, 1, &mb, 0, nullptr, 0, nullptr);
+  return as;
+}
+
+static void normalize3(float v[3]) {
+  float l = std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+  if (l > 0) v[0] /= l, v[1] /= l, v[2] /= l;
+}
+
+// DOTS: per segment two orthogonal quads through the segment axis (8 vertices, 4 triangles). The quads'
+// half-widths are the vertex radii, so a quad seen face-on covers what the round cone covers.
+static void build_dots_geometry(const GroomData& d, std::vector<float>& pos, std::vector<uint32_t>& idx) {
+  pos.resize(d.segs.size() * 8 * 3);
+  idx.resize(d.segs.size() * 12);
+  for (size_t s = 0; s < d.segs.size(); ++s) {
+    const vec4& a = d.vertices[d.segs[s].first_vertex];
+    const vec4& b = d.vertices[d.segs[s].first_vertex + 1];
+    float t[3] = {b.x - a.x, b.y - a.y, b.z - a.z};
+    if (t[0] == 0 && t[1] == 0 && t[2] == 0) t[2] = 1;
+    normalize3(t);
+    // side vectors: any unit vector orthogonal to t, and t x side
+    float s1[3];
+    if (std::fabs(t[0]) < 0.9f)
+      s1[0] = 0, s1[1] = -t[2], s1[2] = t[1];  // (1,0,0) x t
+    else
+      s1[0] = t[2], s1[1] = 0, s1[2] = -t[0];  // (0,1,0) x t
+    normalize3(s1);
+    float s2[3] = {t[1] * s1[2] - t[2] * s1[1], t[2] * s1[0] - t[0] * s1[2], t[0] * s1[1] - t[1] * s1[0]};
+    const float* sides[2] = {s1, s2};
+    float* p = &pos[s * 24];
+    for (int q = 0; q < 2; ++q)
+      for (int e = 0; e < 2; ++e) {
+        const vec4& c = e == 0 ? a : b;
+        for (int sgn = -1; sgn <= 1; sgn += 2) {
+          for (int k = 0; k < 3; ++k) p[k] = (&c.x)[k] + sgn * c.w * sides[q][k];
+          p += 3;
+        }
+      }
+    uint32_t base = static_cast<uint32_t>(s * 8);
+    uint32_t* ix = &idx[s * 12];
+    for (uint32_t q = 0; q < 2; ++q) {
+      uint32_t v = base + q * 4;  // a-, a+, b-, b+
+      const uint32_t tri[6] = {v, v + 1, v + 3, v, v + 3, v + 2};
+      std::memcpy(ix + q * 6, tri, sizeof(tri));
+    }
+  }
+}
+
+void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep) {
+  for (uint32_t g = 0; g < scene.grooms.size() && !gpu.groom_geometry.empty() && gpu.groom_geometry[g] != UINT32_MAX; ++g) {
+    const GroomData& d = scene.grooms[g];
+    const uint32_t geometry = gpu.groom_geometry[g];
+    const GroomGpu& gg = gpu.groom_table[g];
+    VkAccelerationStructureGeometryKHR geom{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_KHR};
+    geom.flags = VK_GEOMETRY_OPAQUE_BIT_KHR;
+    const uint32_t nseg = static_cast<uint32_t>(d.segs.size());
+    if (nseg == 0) {
+      gpu.hair_blas.push_back(AccelStruct{});
+      continue;
+    }
+    VkAccelerationStructureGeometryLinearSweptSpheresDataNV lss{
+        VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_LINEAR_SWEPT_SPHERES_DATA_NV};
+    if (geometry == GEOM_DOTS) {
+      std::vector<float> pos;
+      std::vector<uint32_t> idx;
+      build_dots_geometry(d, pos, idx);
+      Buffer vb = make_buffer(ctx, pos, kAsInput, "dots vertices");
+      Buffer ib = make_buffer(ctx, idx, kAsInput, "dots indices");
+      gpu.input_bytes_hair += vb.size + ib.size;
+      geom.geometryType = VK_GEOMETRY_TYPE_TRIANGLES_KHR;
+      auto& tri = geom.geometry.triangles;
+      tri.sType = VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_TRIANGLES_DATA_KHR;
+      tri.vertexFormat = VK_FORMAT_R32G32B32_SFLOAT;
+      tri.vertexData.deviceAddress = vb.address;
+      tri.vertexStride = 12;
+      tri.maxVertex = nseg * 8 - 1;
+      tri.indexType = VK_INDEX_TYPE_UINT32;
+      tri.indexData.deviceAddress = ib.address;
+      keep.buffers.push_back(vb);
+      keep.buffers.push_back(ib);
+      gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, nseg * 4,
+                                       "dots", gpu, keep));
+    } else if (geometry == GEOM_AABB) {
+      std::vector<VkAabbPositionsKHR> boxes(nseg);
+      for (uint32_t s = 0; s < nseg; ++s) {
+        const vec4& a = d.vertices[d.segs[s].first_vertex];
+        const vec4& b = d.vertices[d.segs[s].first_vertex + 1];
+        boxes[s] = {std::min(a.x - a.w, b.x - b.w), std::min(a.y - a.w, b.y - b.w), std::min(a.z - a.w, b.z - b.w),
+                    std::max(a.x + a.w, b.x + b.w), std::max(a.y + a.w, b.y + b.w), std::max(a.z + a.w, b.z + b.w)};
+      }
+      Buffer bb = make_buffer(ctx, boxes, kAsInput, "lss_emulated boxes");
+      gpu.input_bytes_hair += bb.size;
+      geom.geometryType = VK_GEOMETRY_TYPE_AABBS_KHR;
+      geom.geometry.aabbs.sType = VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_AABBS_DATA_KHR;
+      geom.geometry.aabbs.data.deviceAddress = bb.address;
+      geom.geometry.aabbs.stride = sizeof(VkAabbPositionsKHR);
+      keep.buffers.push_back(bb);
+      gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, nseg,
+                                       "lss_emulated", gpu, keep));
+    } else {  // native LSS: float4 (position, radius) per vertex, SUCCESSIVE indexing, no end caps
+      std::vector<uint32_t> idx(nseg);
+      for (uint32_t s = 0; s < nseg; ++s) idx[s] = d.segs[s].first_vertex;
+      Buffer ib = make_buffer(ctx, idx, kAsInput, "lss indices");
+      gpu.input_bytes_hair += ib.size + d.vertices.size() * sizeof(vec4);
+      const VkDeviceAddress vaddr = gpu.hair_verts.address + VkDeviceAddress(gg.offsets.x) * sizeof(vec4);
+      lss.vertexFormat = VK_FORMAT_R32G32B32_SFLOAT;
+      lss.vertexData.deviceAddress = vaddr;
+      lss.vertexStride = sizeof(vec4);
+      lss.radiusFormat = VK_FORMAT_R32_SFLOAT;
+      lss.radiusData.deviceAddress = vaddr + 12;
+      lss.radiusStride = sizeof(vec4);
+      lss.indexType = VK_INDEX_TYPE_UINT32;
+      lss.indexData.deviceAddress = ib.address;
+      lss.indexStride = sizeof(uint32_t);
+      lss.indexingMode = VK_RAY_TRACING_LSS_INDEXING_MODE_SUCCESSIVE_NV;
+      lss.endCapsMode = VK_RAY_TRACING_LSS_PRIMITIVE_END_CAPS_MODE_NONE_NV;
+      geom.geometryType = VK_GEOMETRY_TYPE_LINEAR_SWEPT_SPHERES_NV;
+      geom.pNext = &lss;
+      keep.buffers.push_back(ib);
+      gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, nseg, "lss",
+                                       gpu, keep));
+    }
+  }
+  uint32_t first_index = 0, first_vertex = 0;
+  for (const MeshData& m : scene.meshes) {
+    VkAccelerationStructureGeometryKHR geom{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_KHR};
+    geom.flags = VK_GEOMETRY_OPAQUE_BIT_KHR;
+    geom.geometryType = VK_GEOMETRY_TYPE_TRIANGLES_KHR;
+    auto& tri = geom.geometry.triangles;
+    tri.sType = VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_TRIANGLES_DATA_KHR;
+    tri.vertexFormat = VK_FORMAT_R32G32B32_SFLOAT;
+    tri.vertexData.deviceAddress = gpu.mesh_verts.address + VkDeviceAddress(first_vertex) * sizeof(vec4);
+    tri.vertexStride = sizeof(vec4);
+    tri.maxVertex = static_cast<uint32_t>(m.positions.size()) - 1;
+    tri.indexType = VK_INDEX_TYPE_UINT32;
+    tri.indexData.deviceAddress = gpu.mesh_indices.address + VkDeviceAddress(first_index) * sizeof(uint32_t);
+    const uint32_t ntri = static_cast<uint32_t>(m.indices.size() / 3);
+    gpu.mesh_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, ntri, "mesh", gpu, keep));
+    first_index += static_cast<uint32_t>(m.indices.size());
+    first_vertex += static_cast<uint32_t>(m.positions.size());
+  }
+}
+
+void createTopLevelAS(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep) {
+  std::vector<VkAccelerationStructureInstanceKHR> inst;
+  const VkTransformMatrixKHR identity = {{{1, 0, 0, 0}, {0, 1, 0, 0}, {0, 0, 1, 0}}};
+  for (uint32_t g = 0; g < gpu.hair_blas.size(); ++g) {
+    if (!gpu.hair_blas[g].handle) continue;
+    VkAccelerationStructureInstanceKHR i{};
+    i.transform = identity;
+    i.instanceCustomIndex = g;
+    i.mask = MASK_HAIR;
+    const uint32_t geom = gpu.groom_geometry[g];
+    i.instanceShaderBindingTableRecordOffset = geom == GEOM_DOTS ? HG_HAIR_DOTS : geom == GEOM_AABB ? HG_HAIR_AABB : HG_HAIR_LSS;
+    i.flags = VK_GEOMETRY_INSTANCE_TRIANGLE_FACING_CULL_DISABLE_BIT_KHR;
+    i.accelerationStructureReference = gpu.hair_blas[g].address;
+    inst.push_back(i);
+  }
+  for (uint32_t m = 0; m < gpu.mesh_blas.size(); ++m) {
+    VkAccelerationStructureInstanceKHR i{};
+    i.transform = identity;
+    i.instanceCustomIndex = HL_MESH_INDEX_BASE + m;
+    i.mask = MASK_OPAQUE;
+    i.instanceShaderBindingTableRecordOffset = HG_MESH;
+    i.flags = VK_GEOMETRY_INSTANCE_TRIANGLE_FACING_CULL_DISABLE_BIT_KHR;
+    i.accelerationStructureReference = gpu.mesh_blas[m].address;
+    inst.push_back(i);
+  }
+  gpu.instances = make_buffer(ctx, inst, kAsInput, "TLAS instances");
+  VkAccelerationStructureGeometryKHR geom{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_KHR};
+  geom.geometryType = VK_GEOMETRY_TYPE_INSTANCES_KHR;
+  geom.geometry.instances.sType = VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_INSTANCES_DATA_KHR;
+  geom.geometry.instances.data.deviceAddress = gpu.instances.address;
+  gpu.tlas = build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_TOP_LEVEL_KHR, geom, static_cast<uint32_t>(inst.size()),
+                      "tlas", gpu, keep);
+}
+
+void destroy_gpu_scene(Context& ctx, GpuScene& gpu) {
+  auto kill = [&](AccelStruct& a) {
+    if (a.handle) ctx.vkDestroyAccelerationStructureKHR(ctx.device, a.handle, nullptr);
+    ctx.destroy(a.storage);
+    a = AccelStruct{};
+  };
+  for (auto& a : gpu.hair_blas) kill(a);
+  for (auto& a : gpu.mesh_blas) kill(a);
+  kill(gpu.tlas);
+  for (Buffer* b : {&gpu.hair_verts, &gpu.hair_tangents, &gpu.hair_segments, &gpu.grooms, &gpu.materials, &gpu.mesh_verts,
+                    &gpu.mesh_normals, &gpu.mesh_indices, &gpu.meshes, &gpu.lights, &gpu.instances})
+    ctx.destroy(*b);
+}
+
+}  // namespace hl

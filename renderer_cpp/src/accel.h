@@ -1,0 +1,47 @@
+// Acceleration structures: one BLAS per groom and geometry type, one triangle BLAS per mesh, one TLAS.
+#pragma once
+#include <string>
+#include <vector>
+
+#include "scene.h"
+#include "vk_context.h"
+
+namespace hl {
+
+struct AccelStruct {
+  VkAccelerationStructureKHR handle = VK_NULL_HANDLE;
+  Buffer storage;
+  VkDeviceAddress address = 0;
+  VkDeviceSize size = 0;          // accelerationStructureSize from the build-size query
+  VkDeviceSize scratch = 0;       // buildScratchSize
+  std::string kind;               // "dots", "aabb", "lss", "mesh", "tlas"
+  uint32_t primitives = 0;
+};
+
+// The geometry that a BLAS build reads; kept alive until the build has run.
+struct BlasInputs {
+  std::vector<Buffer> buffers;
+};
+
+struct GpuScene {
+  // Global hair buffers (all grooms concatenated) read by hair.rchit and round_cone.rint.
+  Buffer hair_verts, hair_tangents, hair_segments, grooms, materials;
+  Buffer mesh_verts, mesh_normals, mesh_indices, meshes, lights;
+  std::vector<GroomGpu> groom_table;
+  std::vector<uint32_t> groom_geometry;  // GEOM_* per groom
+  std::vector<AccelStruct> hair_blas, mesh_blas;
+  AccelStruct tlas;
+  Buffer instances;
+  uint64_t input_bytes_hair = 0;  // build-input bytes (vertices/indices/boxes) of the hair BLAS
+  VkDeviceSize scratch_peak = 0;
+};
+
+// Uploads the scene's buffers; `geometry` is GEOM_* for hair, or UINT32_MAX for hair not in the BVH.
+void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene& gpu);
+
+// Records BLAS builds for every groom and mesh into `cmd` (between the caller's timestamps).
+void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep);
+void createTopLevelAS(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep);
+void destroy_gpu_scene(Context& ctx, GpuScene& gpu);
+
+}  // namespace hl

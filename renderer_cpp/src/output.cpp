@@ -1,0 +1,111 @@
+#include "output.h"
+
+#include <OpenImageIO/imageio.h>
+
+#include <fstream>
+#include <nlohmann/json.hpp>
+
+namespace hl {
+
+// Depth written where a pixel sees nothing (finite, as compositors expect; documented in the README).
+static constexpr float kBackgroundDepth = 1e10f;
+
+void write_exr(const std::string& path, const Scene& scene, const RenderResult& r, const DeviceInfo& dev) {
+  struct Channel {
+    std::string name;
+    OIIO::TypeDesc type;
+  };
+  std::vector<Channel> ch = {{"R", OIIO::TypeDesc::HALF}, {"G", OIIO::TypeDesc::HALF}, {"B", OIIO::TypeDesc::HALF},
+                             {"A", OIIO::TypeDesc::HALF}};
+  const bool albedo = scene.wants_aov("albedo"), spec = scene.wants_aov("specular_albedo"),
+             normal = scene.wants_aov("N"), rough = scene.wants_aov("roughness"), depth = scene.wants_aov("Z"),
+             prim = scene.wants_aov("hair.primitive_id"), model = scene.wants_aov("hair.model_id");
+  if (albedo) for (const char* c : {"albedo.R", "albedo.G", "albedo.B"}) ch.push_back({c, OIIO::TypeDesc::HALF});
+  if (spec) for (const char* c : {"specular_albedo.R", "specular_albedo.G", "specular_albedo.B"}) ch.push_back({c, OIIO::TypeDesc::HALF});
+  if (normal) for (const char* c : {"N.X", "N.Y", "N.Z"}) ch.push_back({c, OIIO::TypeDesc::FLOAT});
+  if (rough) ch.push_back({"roughness.Y", OIIO::TypeDesc::HALF});
+  if (depth) ch.push_back({"Z", OIIO::TypeDesc::FLOAT});
+  // Ids are float-exact below 2^24; -1 where the pixel's first hit is not hair.
+  if (prim) ch.push_back({"hair.primitive_id", OIIO::TypeDesc::FLOAT});
+  if (model) ch.push_back({"hair.model_id", OIIO::TypeDesc::FLOAT});
+
+  const size_t npix = size_t(r.width) * r.height, nc = ch.size();
+  std::vector<float> px(npix * nc);
+  for (size_t i = 0; i < npix; ++i) {
+    float* p = &px[i * nc];
+    size_t k = 0;
+    const vec4& b = r.beauty[i];
+    p[k++] = b.x, p[k++] = b.y, p[k++] = b.z, p[k++] = b.w;
+    const Visibility& v = r.vis[i];
+    const bool is_hair = v.ids.x == HIT_HAIR, any = v.ids.x != HIT_NONE;
+    if (albedo) {
+      const vec4& a = r.aov[i].albedo_rough;
+      p[k++] = a.x, p[k++] = a.y, p[k++] = a.z;
+    }
+    if (spec) {
+      const vec4& s = r.aov[i].spec_count;
+      p[k++] = s.x, p[k++] = s.y, p[k++] = s.z;
+    }
+    if (normal) p[k++] = v.normal_depth.x, p[k++] = v.normal_depth.y, p[k++] = v.normal_depth.z;
+    if (rough) p[k++] = r.aov[i].albedo_rough.w;
+    if (depth) p[k++] = any ? v.normal_depth.w : kBackgroundDepth;
+    if (prim) p[k++] = is_hair ? float(v.ids.y) : -1.f;
+    if (model) p[k++] = is_hair ? float(v.ids.z) : -1.f;
+  }
+  OIIO::ImageSpec spec_out(static_cast<int>(r.width), static_cast<int>(r.height), static_cast<int>(nc), OIIO::TypeDesc::FLOAT);
+  spec_out.channelnames.clear();
+  for (auto& c : ch) {
+    spec_out.channelnames.push_back(c.name);
+    spec_out.channelformats.push_back(c.type);
+  }
+  spec_out.alpha_channel = 3;
+  spec_out.z_channel = depth ? static_cast<int>(std::find_if(ch.begin(), ch.end(), [](const Channel& c) { return c.name == "Z"; }) - ch.begin()) : -1;
+  spec_out.attribute("compression", "zip");
+  spec_out.attribute("hairlook:geometry_mode", r.geometry_mode);
+  spec_out.attribute("hairlook:requested_geometry_mode", scene.geometry_mode);
+  spec_out.attribute("hairlook:spp", static_cast<int>(r.spp));
+  spec_out.attribute("hairlook:max_bounces", static_cast<int>(scene.max_bounces));
+  spec_out.attribute("hairlook:max_opaque_bounces", static_cast<int>(scene.max_opaque_bounces));
+  spec_out.attribute("hairlook:seed", static_cast<int>(scene.seed));
+  spec_out.attribute("hairlook:device", dev.name);
+  spec_out.attribute("hairlook:driver", dev.driver_name + " " + dev.driver_info);
+  spec_out.attribute("hairlook:backend", dev.backend);
+  spec_out.attribute("hairlook:native_lss", static_cast<int>(dev.native_lss));
+  spec_out.attribute("hairlook:job", scene.job.dump());
+  for (auto& [k, v] : r.timings_ms) spec_out.attribute("hairlook:timings_ms:" + k, static_cast<float>(v));
+  for (auto& [k, v] : r.memory_bytes) spec_out.attribute("hairlook:memory_bytes:" + k, static_cast<float>(v));
+  spec_out.attribute("renderTimeSeconds", static_cast<float>(r.timings_ms.at("total") * 1e-3));
+  spec_out.attribute("samplesPerPixel", static_cast<int>(r.spp));
+  spec_out.attribute("Software", "hairlook hairpt");
+
+  auto out = OIIO::ImageOutput::create(path);
+  if (!out) throw Error("cannot create EXR writer for " + path + ": " + OIIO::geterror());
+  if (!out->open(path, spec_out)) throw Error("cannot open " + path + " for writing: " + out->geterror());
+  if (!out->write_image(OIIO::TypeDesc::FLOAT, px.data())) throw Error("writing " + path + " failed: " + out->geterror());
+  out->close();
+}
+
+void write_metrics(const std::string& path, const Scene& scene, const RenderResult& r, const Context& ctx) {
+  const DeviceInfo& d = ctx.info();
+  nlohmann::json j;
+  j["device"] = {{"name", d.name}, {"driver", d.driver_name + " " + d.driver_info}, {"backend", d.backend},
+                 {"native_lss", d.native_lss}, {"index", d.index}, {"type", d.type}};
+  j["geometry_mode"] = r.geometry_mode;
+  j["requested_geometry_mode"] = scene.geometry_mode;
+  j["counts"] = r.counts;
+  j["timings_ms"] = r.timings_ms;
+  j["timings_ms"]["path_tracing_batches"] = r.batch_ms;
+  j["memory_bytes"] = r.memory_bytes;
+  j["render"] = {{"width", r.width}, {"height", r.height}, {"spp", r.spp}, {"max_bounces", scene.max_bounces},
+                 {"max_opaque_bounces", scene.max_opaque_bounces}, {"seed", scene.seed},
+                 {"spp_per_batch", scene.spp_per_batch}, {"aovs", scene.aovs}};
+  j["skipped"] = r.skipped;
+  std::vector<std::string> models;
+  for (auto& g : scene.grooms) models.push_back(g.model);
+  j["materials"] = models;
+  std::ofstream f(path);
+  if (!f) throw Error("cannot write " + path);
+  f << j.dump(2) << "\n";
+}
+
+}  // namespace hl

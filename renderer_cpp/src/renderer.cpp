@@ -1,0 +1,554 @@
+#include "renderer.h"
+
+#include <OpenImageIO/imageio.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstring>
+#include <fstream>
+
+namespace hl {
+
+using Clock = std::chrono::steady_clock;
+static double ms_since(Clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+}
+
+static VkShaderModule load_shader(Context& ctx, const std::string& dir, const std::string& name) {
+  const std::string path = dir + "/" + name + ".spv";
+  std::ifstream f(path, std::ios::binary | std::ios::ate);
+  if (!f) throw Error("shader " + path + " not found (was the renderer built? set HAIRLOOK_SHADER_DIR)");
+  std::vector<char> code(static_cast<size_t>(f.tellg()));
+  f.seekg(0);
+  f.read(code.data(), static_cast<std::streamsize>(code.size()));
+  VkShaderModuleCreateInfo ci{VK_STRUCTURE_TYPE_SHADER_MODULE_CREATE_INFO};
+  ci.codeSize = code.size();
+  ci.pCode = reinterpret_cast<const uint32_t*>(code.data());
+  VkShaderModule m;
+  VK_CHECK(vkCreateShaderModule(ctx.device, &ci, nullptr, &m));
+  ctx.name_object(reinterpret_cast<uint64_t>(m), VK_OBJECT_TYPE_SHADER_MODULE, name.c_str());
+  return m;
+}
+
+std::string resolve_geometry_mode(const std::string& requested, const Context& ctx) {
+  if (requested == "auto") return ctx.lss_enabled() ? "lss" : "lss_emulated";
+  if (requested == "lss" && !ctx.lss_enabled())
+    throw Error("geometry.mode 'lss' needs native linear swept spheres (VK_NV_ray_tracing_linear_swept_spheres); device '" +
+                ctx.info().name + "' does not expose them: use 'auto' or 'lss_emulated'");
+  if (requested != "lss" && requested != "lss_emulated" && requested != "dots" && requested != "off")
+    throw Error("geometry.mode '" + requested + "' is not one of auto, dots, lss, lss_emulated, off");
+  return requested;
+}
+
+static uint32_t geometry_of(const std::string& mode) {
+  if (mode == "dots") return GEOM_DOTS;
+  if (mode == "lss_emulated") return GEOM_AABB;
+  if (mode == "lss") return GEOM_LSS;
+  return UINT32_MAX;  // off
+}
+
+static inline VkDeviceSize align_up(VkDeviceSize v, VkDeviceSize a) { return (v + a - 1) / a * a; }
+
+namespace {
+
+// Timestamp queries, two per pass instance, resolved after the submit that wrote them.
+struct Timer {
+  Context& ctx;
+  VkQueryPool pool = VK_NULL_HANDLE;
+  uint32_t next = 0;
+  explicit Timer(Context& c, uint32_t capacity) : ctx(c) {
+    VkQueryPoolCreateInfo qi{VK_STRUCTURE_TYPE_QUERY_POOL_CREATE_INFO};
+    qi.queryType = VK_QUERY_TYPE_TIMESTAMP;
+    qi.queryCount = capacity;
+    VK_CHECK(vkCreateQueryPool(ctx.device, &qi, nullptr, &pool));
+  }
+  ~Timer() { vkDestroyQueryPool(ctx.device, pool, nullptr); }
+  uint32_t begin(VkCommandBuffer cmd) {
+    const uint32_t q = next;
+    next += 2;
+    vkCmdResetQueryPool(cmd, pool, q, 2);
+    vkCmdWriteTimestamp(cmd, VK_PIPELINE_STAGE_TOP_OF_PIPE_BIT, pool, q);
+    return q;
+  }
+  void end(VkCommandBuffer cmd, uint32_t q) { vkCmdWriteTimestamp(cmd, VK_PIPELINE_STAGE_BOTTOM_OF_PIPE_BIT, pool, q + 1); }
+  double ms(uint32_t q) {
+    uint64_t t[2] = {0, 0};
+    VK_CHECK(vkGetQueryPoolResults(ctx.device, pool, q, 2, sizeof(t), t, sizeof(uint64_t),
+                                   VK_QUERY_RESULT_64_BIT | VK_QUERY_RESULT_WAIT_BIT));
+    return double(t[1] - t[0]) * ctx.info().timestamp_period_ns * 1e-6;
+  }
+};
+
+void barrier_rt(VkCommandBuffer cmd) {
+  VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+  mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_WRITE_BIT | VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
+  mb.dstAccessMask = VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR;
+  vkCmdPipelineBarrier(cmd,
+                       VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR | VK_PIPELINE_STAGE_TRANSFER_BIT |
+                           VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
+                       VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR, 0, 1, &mb, 0, nullptr, 0, nullptr);
+}
+
+struct RtPipeline {
+  VkDescriptorSetLayout set_layout = VK_NULL_HANDLE;
+  VkPipelineLayout layout = VK_NULL_HANDLE;
+  VkPipeline pipeline = VK_NULL_HANDLE;
+  VkDescriptorPool desc_pool = VK_NULL_HANDLE;
+  VkDescriptorSet set = VK_NULL_HANDLE;
+  Buffer sbt;
+  VkStridedDeviceAddressRegionKHR raygen[3]{}, miss{}, hit{}, callable{};
+};
+
+enum RaygenIndex : uint32_t { RG_OPAQUE_PRIMARY = 0, RG_HAIR_PRIMARY = 1, RG_PATHTRACE = 2 };
+
+RtPipeline createRtPipeline(Context& ctx, const std::string& dir, bool allow_lss) {
+  RtPipeline p;
+  std::vector<VkDescriptorSetLayoutBinding> b(B_COUNT);
+  const VkShaderStageFlags all = VK_SHADER_STAGE_RAYGEN_BIT_KHR | VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR |
+                                 VK_SHADER_STAGE_MISS_BIT_KHR | VK_SHADER_STAGE_INTERSECTION_BIT_KHR;
+  for (uint32_t i = 0; i < B_COUNT; ++i) {
+    b[i].binding = i;
+    b[i].descriptorCount = 1;
+    b[i].stageFlags = all;
+    b[i].descriptorType = VK_DESCRIPTOR_TYPE_STORAGE_BUFFER;
+  }
+  b[B_TLAS].descriptorType = VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR;
+  b[B_FRAME].descriptorType = VK_DESCRIPTOR_TYPE_UNIFORM_BUFFER;
+  VkDescriptorSetLayoutCreateInfo li{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_LAYOUT_CREATE_INFO};
+  li.bindingCount = B_COUNT;
+  li.pBindings = b.data();
+  VK_CHECK(vkCreateDescriptorSetLayout(ctx.device, &li, nullptr, &p.set_layout));
+  VkPushConstantRange pcr{all, 0, sizeof(PushConstants)};
+  VkPipelineLayoutCreateInfo pli{VK_STRUCTURE_TYPE_PIPELINE_LAYOUT_CREATE_INFO};
+  pli.setLayoutCount = 1;
+  pli.pSetLayouts = &p.set_layout;
+  pli.pushConstantRangeCount = 1;
+  pli.pPushConstantRanges = &pcr;
+  VK_CHECK(vkCreatePipelineLayout(ctx.device, &pli, nullptr, &p.layout));
+
+  // Stages, in the order the shader groups below refer to them.
+  enum { S_RG_OPAQUE, S_RG_HAIR, S_RG_PT, S_MISS_SKY, S_MISS_SHADOW, S_CH_MESH, S_CH_HAIR, S_INT_CONE, S_COUNT };
+  const char* names[S_COUNT] = {"opaque_primary.rgen", "hair_primary.rgen", "pathtrace.rgen", "sky.rmiss",
+                                "shadow.rmiss",        "mesh.rchit",        "hair.rchit",     "round_cone.rint"};
+  const VkShaderStageFlagBits stages[S_COUNT] = {
+      VK_SHADER_STAGE_RAYGEN_BIT_KHR,      VK_SHADER_STAGE_RAYGEN_BIT_KHR,      VK_SHADER_STAGE_RAYGEN_BIT_KHR,
+      VK_SHADER_STAGE_MISS_BIT_KHR,        VK_SHADER_STAGE_MISS_BIT_KHR,        VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR,
+      VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR, VK_SHADER_STAGE_INTERSECTION_BIT_KHR};
+  std::vector<VkPipelineShaderStageCreateInfo> st(S_COUNT);
+  for (int i = 0; i < S_COUNT; ++i) {
+    st[i] = {VK_STRUCTURE_TYPE_PIPELINE_SHADER_STAGE_CREATE_INFO};
+    st[i].stage = stages[i];
+    st[i].module = load_shader(ctx, dir, names[i]);
+    st[i].pName = "main";
+  }
+  auto general = [](uint32_t s) {
+    VkRayTracingShaderGroupCreateInfoKHR g{VK_STRUCTURE_TYPE_RAY_TRACING_SHADER_GROUP_CREATE_INFO_KHR};
+    g.type = VK_RAY_TRACING_SHADER_GROUP_TYPE_GENERAL_KHR;
+    g.generalShader = s;
+    g.closestHitShader = g.anyHitShader = g.intersectionShader = VK_SHADER_UNUSED_KHR;
+    return g;
+  };
+  auto hitgroup = [](VkRayTracingShaderGroupTypeKHR type, uint32_t chit, uint32_t isect) {
+    VkRayTracingShaderGroupCreateInfoKHR g{VK_STRUCTURE_TYPE_RAY_TRACING_SHADER_GROUP_CREATE_INFO_KHR};
+    g.type = type;
+    g.generalShader = g.anyHitShader = VK_SHADER_UNUSED_KHR;
+    g.closestHitShader = chit;
+    g.intersectionShader = isect;
+    return g;
+  };
+  std::vector<VkRayTracingShaderGroupCreateInfoKHR> groups = {
+      general(S_RG_OPAQUE), general(S_RG_HAIR), general(S_RG_PT), general(S_MISS_SKY), general(S_MISS_SHADOW),
+      // hit groups, in HG_* order
+      hitgroup(VK_RAY_TRACING_SHADER_GROUP_TYPE_TRIANGLES_HIT_GROUP_KHR, S_CH_MESH, VK_SHADER_UNUSED_KHR),
+      hitgroup(VK_RAY_TRACING_SHADER_GROUP_TYPE_TRIANGLES_HIT_GROUP_KHR, S_CH_HAIR, VK_SHADER_UNUSED_KHR),
+      hitgroup(VK_RAY_TRACING_SHADER_GROUP_TYPE_PROCEDURAL_HIT_GROUP_KHR, S_CH_HAIR, S_INT_CONE),
+      // LSS hit groups are triangle hit groups with no intersection shader
+      hitgroup(VK_RAY_TRACING_SHADER_GROUP_TYPE_TRIANGLES_HIT_GROUP_KHR, S_CH_HAIR, VK_SHADER_UNUSED_KHR)};
+  VkRayTracingPipelineCreateInfoKHR pi{VK_STRUCTURE_TYPE_RAY_TRACING_PIPELINE_CREATE_INFO_KHR};
+  pi.stageCount = S_COUNT;
+  pi.pStages = st.data();
+  pi.groupCount = static_cast<uint32_t>(groups.size());
+  pi.pGroups = groups.data();
+  pi.maxPipelineRayRecursionDepth = 1;
+  pi.layout = p.layout;
+  VkPipelineCreateFlags2CreateInfoKHR flags2{VK_STRUCTURE_TYPE_PIPELINE_CREATE_FLAGS_2_CREATE_INFO_KHR};
+  if (allow_lss) {
+    flags2.flags = HL_PIPELINE_CREATE_2_ALLOW_SPHERES_AND_LSS_BIT_NV;
+    pi.pNext = &flags2;
+  }
+  VK_CHECK(ctx.vkCreateRayTracingPipelinesKHR(ctx.device, VK_NULL_HANDLE, VK_NULL_HANDLE, 1, &pi, nullptr, &p.pipeline));
+  for (auto& s : st) vkDestroyShaderModule(ctx.device, s.module, nullptr);
+
+  // Shader binding table. One buffer, three regions, each starting at shaderGroupBaseAlignment:
+  //   raygen: three records (opaque_primary, hair_primary, pathtrace); each trace call points its raygen region at one
+  //           record (size == stride, as the spec requires);
+  //   miss:   MISS_SKY, MISS_SHADOW; traceRayEXT's missIndex picks one;
+  //   hit:    HG_MESH, HG_HAIR_DOTS, HG_HAIR_AABB, HG_HAIR_LSS; the instance's sbtRecordOffset picks one (one ray
+  //           type: shadow rays skip closest-hit shaders but still run the round-cone intersection shader).
+  // Records hold only the group handle (no inline data), so stride = handle size rounded to its alignment.
+  const DeviceInfo& di = ctx.info();
+  const uint32_t hsize = di.shader_group_handle_size;
+  const VkDeviceSize stride = align_up(hsize, di.shader_group_handle_alignment);
+  const VkDeviceSize base = di.shader_group_base_alignment;
+  const uint32_t ngroups = static_cast<uint32_t>(groups.size());
+  std::vector<uint8_t> handles(size_t(ngroups) * hsize);
+  VK_CHECK(ctx.vkGetRayTracingShaderGroupHandlesKHR(ctx.device, p.pipeline, 0, ngroups, handles.size(), handles.data()));
+  const VkDeviceSize rg_off[3] = {0, align_up(stride, base), 2 * align_up(stride, base)};
+  const VkDeviceSize miss_off = 3 * align_up(stride, base);
+  const VkDeviceSize hit_off = miss_off + align_up(2 * stride, base);
+  const VkDeviceSize total = hit_off + align_up(HG_COUNT * stride, base);
+  std::vector<uint8_t> table(total, 0);
+  for (int i = 0; i < 3; ++i) std::memcpy(&table[rg_off[i]], &handles[size_t(i) * hsize], hsize);
+  for (int i = 0; i < 2; ++i) std::memcpy(&table[miss_off + i * stride], &handles[size_t(3 + i) * hsize], hsize);
+  for (uint32_t i = 0; i < HG_COUNT; ++i) std::memcpy(&table[hit_off + i * stride], &handles[size_t(5 + i) * hsize], hsize);
+  p.sbt = ctx.create_buffer(total + base, VK_BUFFER_USAGE_SHADER_BINDING_TABLE_BIT_KHR, MemUse::Upload, "SBT");
+  const VkDeviceAddress sbt_base = align_up(p.sbt.address, base);
+  ctx.upload(p.sbt, table.data(), table.size(), sbt_base - p.sbt.address);
+  for (int i = 0; i < 3; ++i) p.raygen[i] = {sbt_base + rg_off[i], stride, stride};
+  p.miss = {sbt_base + miss_off, stride, 2 * stride};
+  p.hit = {sbt_base + hit_off, stride, HG_COUNT * stride};
+  return p;
+}
+
+void destroy_pipeline(Context& ctx, RtPipeline& p) {
+  ctx.destroy(p.sbt);
+  if (p.desc_pool) vkDestroyDescriptorPool(ctx.device, p.desc_pool, nullptr);
+  vkDestroyPipeline(ctx.device, p.pipeline, nullptr);
+  vkDestroyPipelineLayout(ctx.device, p.layout, nullptr);
+  vkDestroyDescriptorSetLayout(ctx.device, p.set_layout, nullptr);
+}
+
+std::vector<vec4> load_latlong(const std::string& path, uint32_t& w, uint32_t& h) {
+  auto in = OIIO::ImageInput::open(path);
+  if (!in) throw Error("scene.environment.file: cannot read " + path + ": " + OIIO::geterror());
+  const OIIO::ImageSpec& spec = in->spec();
+  w = static_cast<uint32_t>(spec.width);
+  h = static_cast<uint32_t>(spec.height);
+  const int nc = spec.nchannels;
+  std::vector<float> px(size_t(w) * h * nc);
+  if (!in->read_image(0, 0, 0, nc, OIIO::TypeDesc::FLOAT, px.data()))
+    throw Error("scene.environment.file: cannot decode " + path + ": " + in->geterror());
+  std::vector<vec4> out(size_t(w) * h);
+  for (size_t i = 0; i < out.size(); ++i) {
+    const float* p = &px[i * nc];
+    out[i] = {p[0], nc > 1 ? p[1] : p[0], nc > 2 ? p[2] : p[0], 0.f};
+  }
+  return out;
+}
+
+}  // namespace
+
+RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_dir, const ProgressFn& progress) {
+  const auto t_total = Clock::now();
+  RenderResult res;
+  res.width = scene.width;
+  res.height = scene.height;
+  res.spp = scene.spp;
+  res.geometry_mode = resolve_geometry_mode(scene.geometry_mode, ctx);
+  const uint32_t geometry = geometry_of(res.geometry_mode);
+  const bool hair_in_bvh = geometry != UINT32_MAX && !scene.grooms.empty();
+  const bool has_meshes = !scene.meshes.empty();
+  const size_t npix = size_t(scene.width) * scene.height;
+
+  GpuScene gpu;
+  auto t0 = Clock::now();
+  upload_scene(ctx, scene, hair_in_bvh ? geometry : UINT32_MAX, gpu);
+  res.timings_ms["upload"] = ms_since(t0);
+
+  const uint32_t batches = (scene.spp + scene.spp_per_batch - 1) / scene.spp_per_batch;
+  Timer timer(ctx, 16 + 2 * batches);
+
+  // ---- acceleration structures -------------------------------------------------------------------------
+  BlasInputs keep;
+  VkCommandBuffer cmd = ctx.begin_commands();
+  uint32_t q_blas = timer.begin(cmd);
+  createBottomLevelAS(ctx, scene, gpu, cmd, keep);
+  timer.end(cmd, q_blas);
+  uint32_t q_tlas = timer.begin(cmd);
+  createTopLevelAS(ctx, gpu, cmd, keep);
+  timer.end(cmd, q_tlas);
+  t0 = Clock::now();
+  ctx.submit_and_wait(cmd);
+  res.timings_ms["as_build_wall"] = ms_since(t0);
+  res.timings_ms["blas_build"] = timer.ms(q_blas);
+  res.timings_ms["tlas_build"] = timer.ms(q_tlas);
+  for (auto& b : keep.buffers) ctx.destroy(b);
+
+  double hair_blas = 0, mesh_blas = 0;
+  for (auto& a : gpu.hair_blas) hair_blas += double(a.size);
+  for (auto& a : gpu.mesh_blas) mesh_blas += double(a.size);
+  res.memory_bytes["hair_blas"] = hair_blas;
+  res.memory_bytes["mesh_blas"] = mesh_blas;
+  res.memory_bytes["tlas"] = double(gpu.tlas.size);
+  res.memory_bytes["scratch_peak"] = double(gpu.scratch_peak);
+  res.memory_bytes["hair_build_input"] = double(gpu.input_bytes_hair);
+  double strands = 0, segments = 0, strands_in = 0, segments_in = 0;
+  for (auto& g : scene.grooms) {
+    strands_in += g.strands_in, segments_in += g.segments_in;
+    if (hair_in_bvh) strands += g.strands, segments += g.segments;
+  }
+  res.counts["strands"] = strands;
+  res.counts["segments"] = segments;
+  res.counts["strands_in"] = strands_in;
+  res.counts["segments_in"] = segments_in;
+  res.counts["grooms"] = double(scene.grooms.size());
+  res.counts["meshes"] = double(scene.meshes.size());
+  res.counts["hair_blas"] = double(gpu.hair_blas.size());
+  res.memory_bytes["hair_blas_per_segment"] = segments > 0 ? hair_blas / segments : 0;
+  if (!hair_in_bvh) res.skipped.push_back("hair BLAS (geometry.mode off or no grooms)");
+  if (!has_meshes) res.skipped.push_back("mesh BLAS and opaque_primary (no meshes)");
+
+  // ---- frame buffers ----------------------------------------------------------------------------------
+  Buffer accum = ctx.create_buffer(npix * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::Readback, "accum");
+  const bool want_aov_accum = scene.wants_aov("albedo") || scene.wants_aov("specular_albedo") || scene.wants_aov("roughness");
+  Buffer aov = ctx.create_buffer(want_aov_accum ? npix * sizeof(AovAccum) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                 MemUse::Readback, "aov accum");
+  Buffer vis = ctx.create_buffer(npix * sizeof(Visibility), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::Readback, "visibility");
+  if (!want_aov_accum) res.skipped.push_back("first-hit AOV accumulation (no albedo/specular_albedo/roughness asked)");
+
+  uint32_t env_w = 0, env_h = 0;
+  std::vector<vec4> env_px;
+  if (scene.env_type == "latlong") env_px = load_latlong(scene.env_file, env_w, env_h);
+  Buffer envmap = ctx.create_buffer(std::max<size_t>(env_px.size(), 1) * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                    MemUse::Upload, "environment");
+  ctx.upload(envmap, env_px.data(), env_px.size() * sizeof(vec4));
+
+  FrameParams fp{};
+  fp.cam_pos = {scene.cam_pos[0], scene.cam_pos[1], scene.cam_pos[2], 0};
+  fp.cam_right = {scene.cam_right[0], scene.cam_right[1], scene.cam_right[2], 0};
+  fp.cam_up = {scene.cam_up[0], scene.cam_up[1], scene.cam_up[2], 0};
+  fp.cam_forward = {scene.cam_forward[0], scene.cam_forward[1], scene.cam_forward[2], 0};
+  fp.size = {scene.width, scene.height, scene.spp, 0};
+  uint32_t flags = 0;
+  if (scene.smooth_tangents) flags |= FLAG_SMOOTH_TANGENTS;
+  if (hair_in_bvh) flags |= FLAG_HAIR_IN_BVH;
+  if (has_meshes) flags |= FLAG_HAS_MESHES;
+  if (want_aov_accum) flags |= FLAG_WRITE_AOVS;
+  fp.config = {scene.spp_per_batch, scene.max_bounces, scene.max_opaque_bounces, flags};
+  fp.counts = {static_cast<uint32_t>(scene.lights.size()), static_cast<uint32_t>(scene.grooms.size()),
+               static_cast<uint32_t>(scene.meshes.size()), scene.seed};
+  fp.env_radiance = {scene.env_radiance[0], scene.env_radiance[1], scene.env_radiance[2], 0};
+  fp.env_info = {scene.env_type == "latlong" ? ENV_LATLONG : ENV_UNIFORM, env_w, env_h, 0};
+  // Tiny ray offset: relative to the scene's extent so that offsets survive float rounding far from the origin.
+  const float extent = std::max(1.f, scene.scene_extent());
+  fp.misc = {0.1f, 1e-5f * extent, scene.clamp, scene.env_rotation};
+  Buffer frame = ctx.create_buffer(sizeof(FrameParams), VK_BUFFER_USAGE_UNIFORM_BUFFER_BIT, MemUse::Upload, "frame");
+  ctx.upload(frame, &fp, sizeof(fp));
+
+  // ---- pipeline and descriptors ----------------------------------------------------------------------------
+  t0 = Clock::now();
+  RtPipeline pl = createRtPipeline(ctx, shader_dir, ctx.lss_enabled());
+  res.timings_ms["pipeline_create"] = ms_since(t0);
+  VkDescriptorPoolSize sizes[] = {{VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR, 1},
+                                  {VK_DESCRIPTOR_TYPE_UNIFORM_BUFFER, 1},
+                                  {VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, B_COUNT}};
+  VkDescriptorPoolCreateInfo dpi{VK_STRUCTURE_TYPE_DESCRIPTOR_POOL_CREATE_INFO};
+  dpi.maxSets = 1;
+  dpi.poolSizeCount = 3;
+  dpi.pPoolSizes = sizes;
+  VK_CHECK(vkCreateDescriptorPool(ctx.device, &dpi, nullptr, &pl.desc_pool));
+  VkDescriptorSetAllocateInfo dai{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_ALLOCATE_INFO};
+  dai.descriptorPool = pl.desc_pool;
+  dai.descriptorSetCount = 1;
+  dai.pSetLayouts = &pl.set_layout;
+  VK_CHECK(vkAllocateDescriptorSets(ctx.device, &dai, &pl.set));
+  const Buffer* bufs[B_COUNT] = {};
+  bufs[B_FRAME] = &frame;
+  bufs[B_ACCUM] = &accum;
+  bufs[B_AOV_ACCUM] = &aov;
+  bufs[B_VIS] = &vis;
+  bufs[B_HAIR_VERTS] = &gpu.hair_verts;
+  bufs[B_HAIR_TANGENTS] = &gpu.hair_tangents;
+  bufs[B_HAIR_SEGMENTS] = &gpu.hair_segments;
+  bufs[B_GROOMS] = &gpu.grooms;
+  bufs[B_HAIR_MATERIALS] = &gpu.materials;
+  bufs[B_MESH_VERTS] = &gpu.mesh_verts;
+  bufs[B_MESH_NORMALS] = &gpu.mesh_normals;
+  bufs[B_MESH_INDICES] = &gpu.mesh_indices;
+  bufs[B_MESHES] = &gpu.meshes;
+  bufs[B_LIGHTS] = &gpu.lights;
+  bufs[B_ENVMAP] = &envmap;
+  std::vector<VkDescriptorBufferInfo> infos(B_COUNT);
+  std::vector<VkWriteDescriptorSet> writes;
+  VkWriteDescriptorSetAccelerationStructureKHR asw{VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET_ACCELERATION_STRUCTURE_KHR};
+  asw.accelerationStructureCount = 1;
+  asw.pAccelerationStructures = &gpu.tlas.handle;
+  for (uint32_t i = 0; i < B_COUNT; ++i) {
+    VkWriteDescriptorSet w{VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET};
+    w.dstSet = pl.set;
+    w.dstBinding = i;
+    w.descriptorCount = 1;
+    if (i == B_TLAS) {
+      w.descriptorType = VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR;
+      w.pNext = &asw;
+    } else {
+      infos[i] = {bufs[i]->buffer, 0, VK_WHOLE_SIZE};
+      w.descriptorType = i == B_FRAME ? VK_DESCRIPTOR_TYPE_UNIFORM_BUFFER : VK_DESCRIPTOR_TYPE_STORAGE_BUFFER;
+      w.pBufferInfo = &infos[i];
+    }
+    writes.push_back(w);
+  }
+  vkUpdateDescriptorSets(ctx.device, static_cast<uint32_t>(writes.size()), writes.data(), 0, nullptr);
+
+  auto bind = [&](VkCommandBuffer c) {
+    vkCmdBindPipeline(c, VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR, pl.pipeline);
+    vkCmdBindDescriptorSets(c, VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR, pl.layout, 0, 1, &pl.set, 0, nullptr);
+  };
+  auto trace = [&](VkCommandBuffer c, uint32_t raygen, const PushConstants& pc) {
+    vkCmdPushConstants(c, pl.layout, VK_SHADER_STAGE_RAYGEN_BIT_KHR | VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR |
+                                         VK_SHADER_STAGE_MISS_BIT_KHR | VK_SHADER_STAGE_INTERSECTION_BIT_KHR,
+                       0, sizeof(pc), &pc);
+    ctx.vkCmdTraceRaysKHR(c, &pl.raygen[raygen], &pl.miss, &pl.hit, &pl.callable, scene.width, scene.height, 1);
+  };
+
+  // ---- visibility passes (opaque_primary, then hair_primary culled against the opaque depth) ---------
+  // Poison every output first so that a pixel a pass forgot shows up as NaN in the tests.
+  cmd = ctx.begin_commands();
+  vkCmdFillBuffer(cmd, accum.buffer, 0, VK_WHOLE_SIZE, 0x7fc00000u);
+  vkCmdFillBuffer(cmd, aov.buffer, 0, VK_WHOLE_SIZE, 0x7fc00000u);
+  if (has_meshes || hair_in_bvh)
+    vkCmdFillBuffer(cmd, vis.buffer, 0, VK_WHOLE_SIZE, 0x7fc00000u);
+  else
+    vkCmdFillBuffer(cmd, vis.buffer, 0, VK_WHOLE_SIZE, 0u);  // nothing to see: every pixel is a miss
+  barrier_rt(cmd);
+  bind(cmd);
+  uint32_t q_opaque = UINT32_MAX, q_hair = UINT32_MAX;
+  if (has_meshes) {
+    q_opaque = timer.begin(cmd);
+    trace(cmd, RG_OPAQUE_PRIMARY, PushConstants{});
+    timer.end(cmd, q_opaque);
+    barrier_rt(cmd);
+  }
+  if (hair_in_bvh) {
+    q_hair = timer.begin(cmd);
+    trace(cmd, RG_HAIR_PRIMARY, PushConstants{});
+    timer.end(cmd, q_hair);
+    barrier_rt(cmd);
+  } else {
+    res.skipped.push_back("hair_primary (no hair in the BVH)");
+  }
+  ctx.submit_and_wait(cmd);
+  res.timings_ms["opaque_primary"] = q_opaque != UINT32_MAX ? timer.ms(q_opaque) : 0.0;
+  res.timings_ms["hair_primary"] = q_hair != UINT32_MAX ? timer.ms(q_hair) : 0.0;
+
+  // ---- path tracing, one submit per batch so progress can be reported ------------------------------------
+  const auto t_pt = Clock::now();
+  double pt_ms = 0;
+  for (uint32_t b = 0; b < batches; ++b) {
+    const uint32_t first = b * scene.spp_per_batch;
+    const uint32_t count = std::min(scene.spp_per_batch, scene.spp - first);
+    cmd = ctx.begin_commands();
+    bind(cmd);
+    const uint32_t q = timer.begin(cmd);
+    trace(cmd, RG_PATHTRACE, PushConstants{{first, count, 0, 0}});
+    timer.end(cmd, q);
+    ctx.submit_and_wait(cmd);
+    const double ms = timer.ms(q);
+    res.batch_ms.push_back(ms);
+    pt_ms += ms;
+    if (progress) progress(b + 1, batches, first + count, ms_since(t_pt) * 1e-3);
+  }
+  res.timings_ms["path_tracing"] = pt_ms;
+  res.timings_ms["path_tracing_per_spp"] = pt_ms / scene.spp;
+  res.timings_ms["path_tracing_wall"] = ms_since(t_pt);
+
+  // ---- read back ------------------------------------------------------------------------------------
+  res.beauty.resize(npix);
+  res.vis.resize(npix);
+  const vec4* a = static_cast<const vec4*>(accum.mapped);
+  const float inv = 1.f / float(scene.spp);
+  for (size_t i = 0; i < npix; ++i) res.beauty[i] = {a[i].x * inv, a[i].y * inv, a[i].z * inv, a[i].w * inv};
+  std::memcpy(res.vis.data(), vis.mapped, npix * sizeof(Visibility));
+  if (want_aov_accum) {
+    res.aov.resize(npix);
+    const AovAccum* s = static_cast<const AovAccum*>(aov.mapped);
+    for (size_t i = 0; i < npix; ++i) {
+      const AovAccum& v = s[i];
+      res.aov[i].albedo_rough = {v.albedo_rough.x * inv, v.albedo_rough.y * inv, v.albedo_rough.z * inv, v.albedo_rough.w * inv};
+      res.aov[i].spec_count = {v.spec_count.x * inv, v.spec_count.y * inv, v.spec_count.z * inv, v.spec_count.w * inv};
+    }
+  }
+  res.memory_bytes["frame_buffers"] = double(accum.size + aov.size + vis.size);
+  res.memory_bytes["device_peak"] = double(ctx.device_bytes_peak());
+  destroy_pipeline(ctx, pl);
+  for (Buffer* b : {&accum, &aov, &vis, &envmap, &frame}) ctx.destroy(*b);
+  destroy_gpu_scene(ctx, gpu);
+  res.timings_ms["total"] = ms_since(t_total);
+  return res;
+}
+
+std::vector<ProbeHit> probe_lss(Context& ctx, const std::vector<ProbeRay>& rays, const std::string& dir) {
+  std::vector<ProbeHit> out(rays.size());
+  if (rays.empty()) return out;
+  Buffer in = ctx.create_buffer(rays.size() * sizeof(ProbeRay), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::Upload, "probe in");
+  ctx.upload(in, rays.data(), rays.size() * sizeof(ProbeRay));
+  Buffer res = ctx.create_buffer(out.size() * sizeof(ProbeHit), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::Readback, "probe out");
+  VkDescriptorSetLayoutBinding b[2] = {};
+  for (uint32_t i = 0; i < 2; ++i) b[i] = {i, VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, 1, VK_SHADER_STAGE_COMPUTE_BIT, nullptr};
+  b[0].binding = B_PROBE_IN;
+  b[1].binding = B_PROBE_OUT;
+  VkDescriptorSetLayoutCreateInfo li{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_LAYOUT_CREATE_INFO};
+  li.bindingCount = 2;
+  li.pBindings = b;
+  VkDescriptorSetLayout sl;
+  VK_CHECK(vkCreateDescriptorSetLayout(ctx.device, &li, nullptr, &sl));
+  VkPushConstantRange pcr{VK_SHADER_STAGE_COMPUTE_BIT, 0, sizeof(uint32_t)};
+  VkPipelineLayoutCreateInfo pli{VK_STRUCTURE_TYPE_PIPELINE_LAYOUT_CREATE_INFO};
+  pli.setLayoutCount = 1;
+  pli.pSetLayouts = &sl;
+  pli.pushConstantRangeCount = 1;
+  pli.pPushConstantRanges = &pcr;
+  VkPipelineLayout layout;
+  VK_CHECK(vkCreatePipelineLayout(ctx.device, &pli, nullptr, &layout));
+  VkComputePipelineCreateInfo ci{VK_STRUCTURE_TYPE_COMPUTE_PIPELINE_CREATE_INFO};
+  ci.stage = {VK_STRUCTURE_TYPE_PIPELINE_SHADER_STAGE_CREATE_INFO};
+  ci.stage.stage = VK_SHADER_STAGE_COMPUTE_BIT;
+  ci.stage.module = load_shader(ctx, dir, "lss_probe.comp");
+  ci.stage.pName = "main";
+  ci.layout = layout;
+  VkPipeline pipe;
+  VK_CHECK(vkCreateComputePipelines(ctx.device, VK_NULL_HANDLE, 1, &ci, nullptr, &pipe));
+  vkDestroyShaderModule(ctx.device, ci.stage.module, nullptr);
+  VkDescriptorPoolSize ps{VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, 2};
+  VkDescriptorPoolCreateInfo dpi{VK_STRUCTURE_TYPE_DESCRIPTOR_POOL_CREATE_INFO};
+  dpi.maxSets = 1;
+  dpi.poolSizeCount = 1;
+  dpi.pPoolSizes = &ps;
+  VkDescriptorPool dp;
+  VK_CHECK(vkCreateDescriptorPool(ctx.device, &dpi, nullptr, &dp));
+  VkDescriptorSetAllocateInfo dai{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_ALLOCATE_INFO};
+  dai.descriptorPool = dp;
+  dai.descriptorSetCount = 1;
+  dai.pSetLayouts = &sl;
+  VkDescriptorSet set;
+  VK_CHECK(vkAllocateDescriptorSets(ctx.device, &dai, &set));
+  VkDescriptorBufferInfo bi[2] = {{in.buffer, 0, VK_WHOLE_SIZE}, {res.buffer, 0, VK_WHOLE_SIZE}};
+  VkWriteDescriptorSet w[2] = {};
+  for (uint32_t i = 0; i < 2; ++i) {
+    w[i] = {VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET};
+    w[i].dstSet = set;
+    w[i].dstBinding = b[i].binding;
+    w[i].descriptorCount = 1;
+    w[i].descriptorType = VK_DESCRIPTOR_TYPE_STORAGE_BUFFER;
+    w[i].pBufferInfo = &bi[i];
+  }
+  vkUpdateDescriptorSets(ctx.device, 2, w, 0, nullptr);
+  VkCommandBuffer cmd = ctx.begin_commands();
+  vkCmdBindPipeline(cmd, VK_PIPELINE_BIND_POINT_COMPUTE, pipe);
+  vkCmdBindDescriptorSets(cmd, VK_PIPELINE_BIND_POINT_COMPUTE, layout, 0, 1, &set, 0, nullptr);
+  const uint32_t n = static_cast<uint32_t>(rays.size());
+  vkCmdPushConstants(cmd, layout, VK_SHADER_STAGE_COMPUTE_BIT, 0, sizeof(n), &n);
+  vkCmdDispatch(cmd, (n + 63) / 64, 1, 1);
+  ctx.submit_and_wait(cmd);
+  std::memcpy(out.data(), res.mapped, out.size() * sizeof(ProbeHit));
+  vkDestroyPipeline(ctx.device, pipe, nullptr);
+  vkDestroyPipelineLayout(ctx.device, layout, nullptr);
+  vkDestroyDescriptorPool(ctx.device, dp, nullptr);
+  vkDestroyDescriptorSetLayout(ctx.device, sl, nullptr);
+  ctx.destroy(in);
+  ctx.destroy(res);
+  return out;
+}
+
+}  // namespace hl

@@ -1,0 +1,37 @@
+// The render: device buffers, the ray-tracing pipeline and SBT, the passes, and the results they read back.
+#pragma once
+#include <functional>
+#include <map>
+#include <string>
+#include <vector>
+
+#include "accel.h"
+#include "scene.h"
+#include "vk_context.h"
+
+namespace hl {
+
+struct RenderResult {
+  uint32_t width = 0, height = 0, spp = 0;
+  std::vector<vec4> beauty;       // rgb, alpha (averaged)
+  std::vector<AovAccum> aov;      // averaged: albedo rgb + roughness, specular albedo rgb + first-hit fraction
+  std::vector<Visibility> vis;
+  std::map<std::string, double> timings_ms;   // GPU timestamps per pass, plus wall-clock figures
+  std::map<std::string, double> memory_bytes;
+  std::map<std::string, double> counts;
+  std::vector<std::string> skipped;           // passes or resources the scene did not need
+  std::string geometry_mode;                  // resolved mode
+  std::vector<double> batch_ms;               // GPU time of each path-tracing batch
+};
+
+using ProgressFn = std::function<void(uint32_t batch, uint32_t batches, uint32_t samples, double elapsed_s)>;
+
+// Resolves geometry.mode ("auto" -> "lss" when native, else "lss_emulated"); throws when "lss" is not native.
+std::string resolve_geometry_mode(const std::string& requested, const Context& ctx);
+
+RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_dir, const ProgressFn& progress);
+
+// Runs the shipped round-cone intersection (lss_probe.comp) on `rays`.
+std::vector<ProbeHit> probe_lss(Context& ctx, const std::vector<ProbeRay>& rays, const std::string& shader_dir);
+
+}  // namespace hl

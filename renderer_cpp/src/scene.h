@@ -1,0 +1,54 @@
+// The prepared scene (scene.json + raw arrays) that `hairlook prepare` writes from a validated job.
+#pragma once
+#include <array>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "../../shaders/host_device.h"
+
+namespace hl {
+
+struct GroomData {
+  std::string name, source;
+  uint32_t strands = 0, strands_in = 0, segments = 0, segments_in = 0;
+  std::vector<vec4> vertices;     // xyz, radius
+  std::vector<vec4> tangents;     // unit tangent, w = parameter along the strand
+  std::vector<SegmentRef> segs;   // BVH order; first_vertex is local to this groom
+  HairMaterialGpu material{};
+  std::string model;
+  float max_radius = 0.f;
+};
+
+struct MeshData {
+  std::string name;
+  std::vector<vec4> positions, normals;
+  std::vector<uint32_t> indices;
+  vec4 albedo{};
+};
+
+struct Scene {
+  nlohmann::json job;        // the validated job, every default filled
+  std::string job_path, dir;
+  std::vector<GroomData> grooms;
+  std::vector<MeshData> meshes;
+  std::array<float, 3> cam_pos{}, cam_forward{}, cam_right{}, cam_up{};
+  std::vector<LightGpu> lights;
+  std::string env_type = "uniform", env_file;
+  std::array<float, 3> env_radiance{};
+  float env_rotation = 0.f;
+  uint32_t width = 0, height = 0, spp = 0, spp_per_batch = 1, max_bounces = 0, max_opaque_bounces = 0, seed = 0;
+  float clamp = 0.f;
+  std::vector<std::string> aovs;
+  std::string geometry_mode;
+  bool smooth_tangents = true;
+
+  bool wants_aov(const std::string& name) const;
+  float scene_extent() const;  // largest |coordinate| of any vertex or the camera (for ray offsets)
+};
+
+// Reads scene.json and the arrays it names; throws hl::Error with the file and what is wrong.
+Scene load_scene(const std::string& scene_json_path);
+
+}  // namespace hl

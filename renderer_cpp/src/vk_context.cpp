@@ -1,0 +1,441 @@
+#include "vk_context.h"
+
+#include <algorithm>
+#include <cstring>
+#include <nlohmann/json.hpp>
+
+namespace hl {
+
+std::string vk_result_name(VkResult r) {
+  switch (r) {
+#define HL_CASE(x) \
+  case x:          \
+    return #x;
+    HL_CASE(VK_SUCCESS)
+    HL_CASE(VK_NOT_READY)
+    HL_CASE(VK_TIMEOUT)
+    HL_CASE(VK_INCOMPLETE)
+    HL_CASE(VK_ERROR_OUT_OF_HOST_MEMORY)
+    HL_CASE(VK_ERROR_OUT_OF_DEVICE_MEMORY)
+    HL_CASE(VK_ERROR_INITIALIZATION_FAILED)
+    HL_CASE(VK_ERROR_DEVICE_LOST)
+    HL_CASE(VK_ERROR_MEMORY_MAP_FAILED)
+    HL_CASE(VK_ERROR_LAYER_NOT_PRESENT)
+    HL_CASE(VK_ERROR_EXTENSION_NOT_PRESENT)
+    HL_CASE(VK_ERROR_FEATURE_NOT_PRESENT)
+    HL_CASE(VK_ERROR_INCOMPATIBLE_DRIVER)
+    HL_CASE(VK_ERROR_TOO_MANY_OBJECTS)
+    HL_CASE(VK_ERROR_FORMAT_NOT_SUPPORTED)
+    HL_CASE(VK_ERROR_UNKNOWN)
+#undef HL_CASE
+    default:
+      return "VkResult(" + std::to_string(static_cast<int>(r)) + ")";
+  }
+}
+
+static bool has_ext(const std::vector<VkExtensionProperties>& exts, const char* name) {
+  for (auto& e : exts)
+    if (std::strcmp(e.extensionName, name) == 0) return true;
+  return false;
+}
+
+Context::Context() {
+  VkApplicationInfo app{VK_STRUCTURE_TYPE_APPLICATION_INFO};
+  app.pApplicationName = "hairpt";
+  app.pEngineName = "hairlook";
+  app.apiVersion = VK_API_VERSION_1_3;
+
+  uint32_t n = 0;
+  vkEnumerateInstanceExtensionProperties(nullptr, &n, nullptr);
+  std::vector<VkExtensionProperties> exts(n);
+  vkEnumerateInstanceExtensionProperties(nullptr, &n, exts.data());
+  std::vector<const char*> enabled;
+  if (has_ext(exts, VK_EXT_DEBUG_UTILS_EXTENSION_NAME)) {
+    enabled.push_back(VK_EXT_DEBUG_UTILS_EXTENSION_NAME);
+    debug_utils_ = true;
+  }
+  VkInstanceCreateInfo ci{VK_STRUCTURE_TYPE_INSTANCE_CREATE_INFO};
+  ci.pApplicationInfo = &app;
+  ci.enabledExtensionCount = static_cast<uint32_t>(enabled.size());
+  ci.ppEnabledExtensionNames = enabled.data();
+  VkResult r = vkCreateInstance(&ci, nullptr, &instance);
+  if (r != VK_SUCCESS)
+    throw Error("no Vulkan instance could be created (" + vk_result_name(r) +
+                "): is a Vulkan driver installed (mesa-vulkan-drivers from bookworm-backports)?");
+  enumerate();
+}
+
+Context::~Context() {
+  if (device) {
+    vkDeviceWaitIdle(device);
+    if (pool) vkDestroyCommandPool(device, pool, nullptr);
+    vkDestroyDevice(device, nullptr);
+  }
+  if (instance) vkDestroyInstance(instance, nullptr);
+}
+
+void Context::enumerate() {
+  uint32_t n = 0;
+  vkEnumeratePhysicalDevices(instance, &n, nullptr);
+  physicals_.resize(n);
+  if (n) vkEnumeratePhysicalDevices(instance, &n, physicals_.data());
+  for (uint32_t i = 0; i < n; ++i) {
+    VkPhysicalDevice pd = physicals_[i];
+    DeviceInfo d;
+    d.index = i;
+    uint32_t ne = 0;
+    vkEnumerateDeviceExtensionProperties(pd, nullptr, &ne, nullptr);
+    std::vector<VkExtensionProperties> exts(ne);
+    vkEnumerateDeviceExtensionProperties(pd, nullptr, &ne, exts.data());
+    bool rt_ext = has_ext(exts, VK_KHR_RAY_TRACING_PIPELINE_EXTENSION_NAME) &&
+                  has_ext(exts, VK_KHR_ACCELERATION_STRUCTURE_EXTENSION_NAME) &&
+                  has_ext(exts, VK_KHR_DEFERRED_HOST_OPERATIONS_EXTENSION_NAME);
+    d.lss_extension = has_ext(exts, VK_NV_RAY_TRACING_LINEAR_SWEPT_SPHERES_EXTENSION_NAME);
+    d.maintenance5 = has_ext(exts, VK_KHR_MAINTENANCE_5_EXTENSION_NAME);
+    bool rq_ext = has_ext(exts, VK_KHR_RAY_QUERY_EXTENSION_NAME);
+
+    VkPhysicalDeviceRayTracingLinearSweptSpheresFeaturesNV lss{
+        VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_TRACING_LINEAR_SWEPT_SPHERES_FEATURES_NV};
+    VkPhysicalDeviceRayQueryFeaturesKHR rq{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_QUERY_FEATURES_KHR};
+    VkPhysicalDeviceRayTracingPipelineFeaturesKHR rtp{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_TRACING_PIPELINE_FEATURES_KHR};
+    VkPhysicalDeviceAccelerationStructureFeaturesKHR asf{
+        VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_ACCELERATION_STRUCTURE_FEATURES_KHR};
+    VkPhysicalDeviceVulkan12Features v12{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_VULKAN_1_2_FEATURES};
+    VkPhysicalDeviceFeatures2 f2{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_FEATURES_2};
+    f2.pNext = &v12;
+    v12.pNext = rt_ext ? static_cast<void*>(&rtp) : nullptr;
+    rtp.pNext = &asf;
+    asf.pNext = rq_ext ? static_cast<void*>(&rq) : nullptr;
+    if (d.lss_extension) {
+      lss.pNext = f2.pNext;
+      f2.pNext = &lss;
+    }
+    vkGetPhysicalDeviceFeatures2(pd, &f2);
+
+    VkPhysicalDeviceRayTracingPipelinePropertiesKHR rtprops{
+        VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_TRACING_PIPELINE_PROPERTIES_KHR};
+    VkPhysicalDeviceAccelerationStructurePropertiesKHR asprops{
+        VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_ACCELERATION_STRUCTURE_PROPERTIES_KHR};
+    VkPhysicalDeviceDriverProperties drv{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_DRIVER_PROPERTIES};
+    VkPhysicalDeviceProperties2 p2{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_PROPERTIES_2};
+    p2.pNext = &drv;
+    if (rt_ext) {
+      drv.pNext = &rtprops;
+      rtprops.pNext = &asprops;
+    }
+    vkGetPhysicalDeviceProperties2(pd, &p2);
+    const auto& p = p2.properties;
+    d.name = p.deviceName;
+    d.driver_name = drv.driverName;
+    d.driver_info = drv.driverInfo;
+    d.driver_id = drv.driverID;
+    d.api_version = p.apiVersion;
+    d.vendor_id = p.vendorID;
+    d.device_id = p.deviceID;
+    switch (p.deviceType) {
+      case VK_PHYSICAL_DEVICE_TYPE_DISCRETE_GPU: d.type = "discrete_gpu"; break;
+      case VK_PHYSICAL_DEVICE_TYPE_INTEGRATED_GPU: d.type = "integrated_gpu"; break;
+      case VK_PHYSICAL_DEVICE_TYPE_VIRTUAL_GPU: d.type = "virtual_gpu"; break;
+      case VK_PHYSICAL_DEVICE_TYPE_CPU: d.type = "cpu"; break;
+      default: d.type = "other";
+    }
+    if (drv.driverID == VK_DRIVER_ID_MESA_LLVMPIPE)
+      d.backend = "lavapipe";
+    else if (drv.driverID == VK_DRIVER_ID_NVIDIA_PROPRIETARY)
+      d.backend = "nvidia";
+    else
+      d.backend = "vulkan";
+    d.timestamp_period_ns = p.limits.timestampPeriod;
+    d.timestamps = p.limits.timestampComputeAndGraphics;
+    d.max_compute_wg_count_x = p.limits.maxComputeWorkGroupCount[0];
+    d.ray_query = rq_ext && rq.rayQuery;
+    d.ray_tracing_pipeline = rt_ext && rtp.rayTracingPipeline && asf.accelerationStructure &&
+                             v12.bufferDeviceAddress && v12.scalarBlockLayout && d.api_version >= VK_API_VERSION_1_2;
+    if (!rt_ext)
+      d.reason = "no VK_KHR_ray_tracing_pipeline/VK_KHR_acceleration_structure (Mesa lavapipe needs >= 24.3)";
+    else if (!d.ray_tracing_pipeline)
+      d.reason = "ray-tracing features, buffer device address or scalar block layout not supported";
+    d.native_lss = d.ray_tracing_pipeline && d.lss_extension && lss.linearSweptSpheres && d.maintenance5;
+    if (rt_ext) {
+      d.max_ray_hit_attribute_size = rtprops.maxRayHitAttributeSize;
+      d.max_ray_recursion_depth = rtprops.maxRayRecursionDepth;
+      d.shader_group_handle_size = rtprops.shaderGroupHandleSize;
+      d.shader_group_base_alignment = rtprops.shaderGroupBaseAlignment;
+      d.shader_group_handle_alignment = rtprops.shaderGroupHandleAlignment;
+      d.min_as_scratch_alignment = asprops.minAccelerationStructureScratchOffsetAlignment;
+    }
+    VkPhysicalDeviceMemoryProperties mp;
+    vkGetPhysicalDeviceMemoryProperties(pd, &mp);
+    for (uint32_t h = 0; h < mp.memoryHeapCount; ++h)
+      if (mp.memoryHeaps[h].flags & VK_MEMORY_HEAP_DEVICE_LOCAL_BIT) d.device_local_bytes += mp.memoryHeaps[h].size;
+    for (uint32_t t = 0; t < mp.memoryTypeCount; ++t)
+      if (mp.memoryTypes[t].propertyFlags & VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT)
+        d.host_visible_bytes = std::max<uint64_t>(d.host_visible_bytes, mp.memoryHeaps[mp.memoryTypes[t].heapIndex].size);
+    infos_.push_back(d);
+  }
+}
+
+static int device_rank(const DeviceInfo& d) {
+  if (!d.can_trace()) return -1;
+  if (d.native_lss) return 3;
+  if (d.backend != "lavapipe" && d.type != "cpu") return 2;
+  return 1;
+}
+
+void Context::open_device(int requested, bool want_lss) {
+  if (infos_.empty()) throw Error("no Vulkan device found (check VK_DRIVER_FILES / VK_ICD_FILENAMES and the driver install)");
+  if (requested >= 0) {
+    if (requested >= static_cast<int>(infos_.size()))
+      throw Error("--device " + std::to_string(requested) + " out of range: " + std::to_string(infos_.size()) +
+                  " device(s) present (see `hairpt devices`)");
+    if (!infos_[requested].can_trace())
+      throw Error("device " + std::to_string(requested) + " (" + infos_[requested].name +
+                  ") cannot trace rays: " + infos_[requested].reason);
+    chosen_ = static_cast<uint32_t>(requested);
+  } else {
+    int best = -1, best_rank = -1;
+    for (auto& d : infos_) {
+      int r = device_rank(d);
+      if (r > best_rank) best_rank = r, best = static_cast<int>(d.index);
+    }
+    if (best_rank < 0) {
+      std::string msg = "no Vulkan device can trace rays:";
+      for (auto& d : infos_) msg += " [" + std::to_string(d.index) + "] " + d.name + ": " + d.reason + ";";
+      throw Error(msg);
+    }
+    chosen_ = static_cast<uint32_t>(best);
+  }
+  const DeviceInfo& d = infos_[chosen_];
+  physical = physicals_[chosen_];
+  vkGetPhysicalDeviceMemoryProperties(physical, &mem_props_);
+
+  uint32_t nq = 0;
+  vkGetPhysicalDeviceQueueFamilyProperties(physical, &nq, nullptr);
+  std::vector<VkQueueFamilyProperties> qf(nq);
+  vkGetPhysicalDeviceQueueFamilyProperties(physical, &nq, qf.data());
+  queue_family = UINT32_MAX;
+  for (uint32_t i = 0; i < nq; ++i)
+    if ((qf[i].queueFlags & VK_QUEUE_COMPUTE_BIT) && qf[i].timestampValidBits > 0) {
+      queue_family = i;
+      break;
+    }
+  if (queue_family == UINT32_MAX) throw Error("device " + d.name + " has no compute queue with timestamps");
+
+  std::vector<const char*> exts = {VK_KHR_RAY_TRACING_PIPELINE_EXTENSION_NAME,
+                                   VK_KHR_ACCELERATION_STRUCTURE_EXTENSION_NAME,
+                                   VK_KHR_DEFERRED_HOST_OPERATIONS_EXTENSION_NAME};
+  lss_enabled_ = want_lss && d.native_lss;
+  if (lss_enabled_) {
+    exts.push_back(VK_NV_RAY_TRACING_LINEAR_SWEPT_SPHERES_EXTENSION_NAME);
+    exts.push_back(VK_KHR_MAINTENANCE_5_EXTENSION_NAME);
+  }
+  VkPhysicalDeviceRayTracingLinearSweptSpheresFeaturesNV lss{
+      VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_TRACING_LINEAR_SWEPT_SPHERES_FEATURES_NV};
+  lss.linearSweptSpheres = VK_TRUE;
+  VkPhysicalDeviceMaintenance5FeaturesKHR m5{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_MAINTENANCE_5_FEATURES_KHR};
+  m5.maintenance5 = VK_TRUE;
+  VkPhysicalDeviceRayTracingPipelineFeaturesKHR rtp{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_TRACING_PIPELINE_FEATURES_KHR};
+  rtp.rayTracingPipeline = VK_TRUE;
+  VkPhysicalDeviceAccelerationStructureFeaturesKHR asf{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_ACCELERATION_STRUCTURE_FEATURES_KHR};
+  asf.accelerationStructure = VK_TRUE;
+  VkPhysicalDeviceVulkan12Features v12{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_VULKAN_1_2_FEATURES};
+  v12.bufferDeviceAddress = VK_TRUE;
+  v12.scalarBlockLayout = VK_TRUE;
+  v12.hostQueryReset = VK_TRUE;
+  VkPhysicalDeviceFeatures2 f2{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_FEATURES_2};
+  VkPhysicalDeviceFeatures supported{};
+  vkGetPhysicalDeviceFeatures(physical, &supported);
+  f2.features.shaderInt64 = supported.shaderInt64;
+  f2.pNext = &v12;
+  v12.pNext = &rtp;
+  rtp.pNext = &asf;
+  if (lss_enabled_) {
+    asf.pNext = &lss;
+    lss.pNext = &m5;
+  }
+  float prio = 1.f;
+  VkDeviceQueueCreateInfo qci{VK_STRUCTURE_TYPE_DEVICE_QUEUE_CREATE_INFO};
+  qci.queueFamilyIndex = queue_family;
+  qci.queueCount = 1;
+  qci.pQueuePriorities = &prio;
+  VkDeviceCreateInfo dci{VK_STRUCTURE_TYPE_DEVICE_CREATE_INFO};
+  dci.pNext = &f2;
+  dci.queueCreateInfoCount = 1;
+  dci.pQueueCreateInfos = &qci;
+  dci.enabledExtensionCount = static_cast<uint32_t>(exts.size());
+  dci.ppEnabledExtensionNames = exts.data();
+  VK_CHECK(vkCreateDevice(physical, &dci, nullptr, &device));
+  vkGetDeviceQueue(device, queue_family, 0, &queue);
+  VkCommandPoolCreateInfo pci{VK_STRUCTURE_TYPE_COMMAND_POOL_CREATE_INFO};
+  pci.queueFamilyIndex = queue_family;
+  pci.flags = VK_COMMAND_POOL_CREATE_RESET_COMMAND_BUFFER_BIT;
+  VK_CHECK(vkCreateCommandPool(device, &pci, nullptr, &pool));
+
+#define HL_LOAD(fn)                                                             \
+  fn = reinterpret_cast<PFN_##fn>(vkGetDeviceProcAddr(device, #fn));          \
+  if (!fn) throw Error("device " + d.name + " lacks entry point " #fn);
+  HL_LOAD(vkCreateAccelerationStructureKHR)
+  HL_LOAD(vkDestroyAccelerationStructureKHR)
+  HL_LOAD(vkGetAccelerationStructureBuildSizesKHR)
+  HL_LOAD(vkCmdBuildAccelerationStructuresKHR)
+  HL_LOAD(vkGetAccelerationStructureDeviceAddressKHR)
+  HL_LOAD(vkCreateRayTracingPipelinesKHR)
+  HL_LOAD(vkGetRayTracingShaderGroupHandlesKHR)
+  HL_LOAD(vkCmdTraceRaysKHR)
+#undef HL_LOAD
+  if (debug_utils_)
+    vkSetDebugUtilsObjectNameEXT =
+        reinterpret_cast<PFN_vkSetDebugUtilsObjectNameEXT>(vkGetInstanceProcAddr(instance, "vkSetDebugUtilsObjectNameEXT"));
+}
+
+void Context::name_object(uint64_t handle, VkObjectType type, const char* name) {
+  if (!vkSetDebugUtilsObjectNameEXT || !name) return;
+  VkDebugUtilsObjectNameInfoEXT ni{VK_STRUCTURE_TYPE_DEBUG_UTILS_OBJECT_NAME_INFO_EXT};
+  ni.objectType = type;
+  ni.objectHandle = handle;
+  ni.pObjectName = name;
+  vkSetDebugUtilsObjectNameEXT(device, &ni);
+}
+
+uint32_t Context::find_memory_type(uint32_t bits, VkMemoryPropertyFlags want, VkMemoryPropertyFlags fallback) {
+  for (VkMemoryPropertyFlags flags : {want, fallback})
+    for (uint32_t i = 0; i < mem_props_.memoryTypeCount; ++i)
+      if ((bits & (1u << i)) && (mem_props_.memoryTypes[i].propertyFlags & flags) == flags) return i;
+  throw Error("no suitable Vulkan memory type");
+}
+
+Buffer Context::create_buffer(VkDeviceSize size, VkBufferUsageFlags usage, MemUse use, const char* name) {
+  Buffer b;
+  b.size = std::max<VkDeviceSize>(size, 16);
+  VkBufferCreateInfo bci{VK_STRUCTURE_TYPE_BUFFER_CREATE_INFO};
+  bci.size = b.size;
+  bci.usage = usage | VK_BUFFER_USAGE_SHADER_DEVICE_ADDRESS_BIT | VK_BUFFER_USAGE_TRANSFER_DST_BIT |
+              VK_BUFFER_USAGE_TRANSFER_SRC_BIT;
+  VK_CHECK(vkCreateBuffer(device, &bci, nullptr, &b.buffer));
+  VkMemoryRequirements req;
+  vkGetBufferMemoryRequirements(device, b.buffer, &req);
+  const VkMemoryPropertyFlags host = VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
+  uint32_t type = 0;
+  switch (use) {
+    case MemUse::GpuOnly:
+      type = find_memory_type(req.memoryTypeBits, VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT, 0);
+      break;
+    case MemUse::Upload:
+      type = find_memory_type(req.memoryTypeBits, host | VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT, host);
+      break;
+    case MemUse::Readback:
+      type = find_memory_type(req.memoryTypeBits, host | VK_MEMORY_PROPERTY_HOST_CACHED_BIT, host);
+      break;
+  }
+  VkMemoryAllocateFlagsInfo fi{VK_STRUCTURE_TYPE_MEMORY_ALLOCATE_FLAGS_INFO};
+  fi.flags = VK_MEMORY_ALLOCATE_DEVICE_ADDRESS_BIT;
+  VkMemoryAllocateInfo ai{VK_STRUCTURE_TYPE_MEMORY_ALLOCATE_INFO};
+  ai.pNext = &fi;
+  ai.allocationSize = req.size;
+  ai.memoryTypeIndex = type;
+  VkResult r = vkAllocateMemory(device, &ai, nullptr, &b.memory);
+  if (r == VK_ERROR_OUT_OF_DEVICE_MEMORY && use == MemUse::Upload) {
+    ai.memoryTypeIndex = find_memory_type(req.memoryTypeBits, host, host);
+    r = vkAllocateMemory(device, &ai, nullptr, &b.memory);
+  }
+  if (r != VK_SUCCESS)
+    throw Error(std::string("allocating ") + std::to_string(req.size) + " bytes for " + (name ? name : "buffer") +
+                " failed: " + vk_result_name(r));
+  VK_CHECK(vkBindBufferMemory(device, b.buffer, b.memory, 0));
+  if (mem_props_.memoryTypes[ai.memoryTypeIndex].propertyFlags & VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT)
+    VK_CHECK(vkMapMemory(device, b.memory, 0, VK_WHOLE_SIZE, 0, &b.mapped));
+  VkBufferDeviceAddressInfo dai{VK_STRUCTURE_TYPE_BUFFER_DEVICE_ADDRESS_INFO};
+  dai.buffer = b.buffer;
+  b.address = vkGetBufferDeviceAddress(device, &dai);
+  bytes_now_ += req.size;
+  bytes_peak_ = std::max(bytes_peak_, bytes_now_);
+  name_object(reinterpret_cast<uint64_t>(b.buffer), VK_OBJECT_TYPE_BUFFER, name);
+  return b;
+}
+
+void Context::destroy(Buffer& b) {
+  if (!b.buffer) return;
+  VkMemoryRequirements req;
+  vkGetBufferMemoryRequirements(device, b.buffer, &req);
+  bytes_now_ -= std::min<uint64_t>(bytes_now_, req.size);
+  vkDestroyBuffer(device, b.buffer, nullptr);
+  vkFreeMemory(device, b.memory, nullptr);
+  b = Buffer{};
+}
+
+void Context::upload(Buffer& b, const void* data, VkDeviceSize size, VkDeviceSize offset) {
+  if (size == 0) return;
+  if (offset + size > b.size) throw Error("upload past the end of a buffer");
+  if (b.mapped) {
+    std::memcpy(static_cast<char*>(b.mapped) + offset, data, size);
+    return;
+  }
+  Buffer staging = create_buffer(size, VK_BUFFER_USAGE_TRANSFER_SRC_BIT, MemUse::Readback, "staging");
+  std::memcpy(staging.mapped, data, size);
+  VkCommandBuffer cmd = begin_commands();
+  VkBufferCopy region{0, offset, size};
+  vkCmdCopyBuffer(cmd, staging.buffer, b.buffer, 1, &region);
+  submit_and_wait(cmd);
+  destroy(staging);
+}
+
+VkCommandBuffer Context::begin_commands() {
+  VkCommandBufferAllocateInfo ai{VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO};
+  ai.commandPool = pool;
+  ai.level = VK_COMMAND_BUFFER_LEVEL_PRIMARY;
+  ai.commandBufferCount = 1;
+  VkCommandBuffer cmd;
+  VK_CHECK(vkAllocateCommandBuffers(device, &ai, &cmd));
+  VkCommandBufferBeginInfo bi{VK_STRUCTURE_TYPE_COMMAND_BUFFER_BEGIN_INFO};
+  bi.flags = VK_COMMAND_BUFFER_USAGE_ONE_TIME_SUBMIT_BIT;
+  VK_CHECK(vkBeginCommandBuffer(cmd, &bi));
+  return cmd;
+}
+
+void Context::submit_and_wait(VkCommandBuffer cmd) {
+  VK_CHECK(vkEndCommandBuffer(cmd));
+  VkFenceCreateInfo fci{VK_STRUCTURE_TYPE_FENCE_CREATE_INFO};
+  VkFence fence;
+  VK_CHECK(vkCreateFence(device, &fci, nullptr, &fence));
+  VkSubmitInfo si{VK_STRUCTURE_TYPE_SUBMIT_INFO};
+  si.commandBufferCount = 1;
+  si.pCommandBuffers = &cmd;
+  VK_CHECK(vkQueueSubmit(queue, 1, &si, fence));
+  VK_CHECK(vkWaitForFences(device, 1, &fence, VK_TRUE, UINT64_MAX));
+  vkDestroyFence(device, fence, nullptr);
+  vkFreeCommandBuffers(device, pool, 1, &cmd);
+}
+
+std::string devices_json(const std::vector<DeviceInfo>& infos, int chosen) {
+  nlohmann::json arr = nlohmann::json::array();
+  for (auto& d : infos) {
+    nlohmann::json j;
+    j["index"] = d.index;
+    j["name"] = d.name;
+    j["type"] = d.type;
+    j["backend"] = d.backend;
+    j["driver"] = {{"name", d.driver_name}, {"info", d.driver_info}, {"id", d.driver_id}};
+    j["api_version"] = std::to_string(VK_API_VERSION_MAJOR(d.api_version)) + "." +
+                       std::to_string(VK_API_VERSION_MINOR(d.api_version)) + "." +
+                       std::to_string(VK_API_VERSION_PATCH(d.api_version));
+    j["vendor_id"] = d.vendor_id;
+    j["device_id"] = d.device_id;
+    j["ray_tracing_pipeline"] = d.ray_tracing_pipeline;
+    j["ray_query"] = d.ray_query;
+    j["native_lss"] = d.native_lss;
+    j["lss_extension"] = d.lss_extension;
+    j["maintenance5"] = d.maintenance5;
+    j["memory"] = {{"device_local_bytes", d.device_local_bytes}, {"host_visible_bytes", d.host_visible_bytes}};
+    j["limits"] = {{"max_ray_hit_attribute_size", d.max_ray_hit_attribute_size},
+                   {"max_ray_recursion_depth", d.max_ray_recursion_depth},
+                   {"shader_group_handle_size", d.shader_group_handle_size},
+                   {"timestamp_period_ns", d.timestamp_period_ns}};
+    j["can_trace"] = d.can_trace();
+    if (!d.reason.empty()) j["reason"] = d.reason;
+    j["selected"] = static_cast<int>(d.index) == chosen;
+    arr.push_back(j);
+  }
+  return arr.dump(2);
+}
+
+}  // namespace hl

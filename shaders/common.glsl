@@ -1,0 +1,36 @@
+// Resources of the ray-tracing pipeline (set 0) and the payloads passed between stages.
+#ifndef HAIRLOOK_COMMON_GLSL
+#define HAIRLOOK_COMMON_GLSL
+
+#include "host_device.h"
+
+layout(set = 0, binding = B_TLAS) uniform accelerationStructureEXT tlas;
+layout(set = 0, binding = B_FRAME, std140) uniform FrameBlock { FrameParams frame; };
+layout(set = 0, binding = B_ACCUM, std430) buffer AccumBlock { vec4 accum[]; };
+layout(set = 0, binding = B_AOV_ACCUM, std430) buffer AovBlock { AovAccum aov_accum[]; };
+layout(set = 0, binding = B_VIS, std430) buffer VisBlock { Visibility vis[]; };
+layout(set = 0, binding = B_HAIR_VERTS, std430) readonly buffer HairVertBlock { vec4 hair_verts[]; };
+layout(set = 0, binding = B_HAIR_TANGENTS, std430) readonly buffer HairTanBlock { vec4 hair_tangents[]; };
+layout(set = 0, binding = B_HAIR_SEGMENTS, std430) readonly buffer SegBlock { SegmentRef hair_segments[]; };
+layout(set = 0, binding = B_GROOMS, std430) readonly buffer GroomBlock { GroomGpu grooms[]; };
+layout(set = 0, binding = B_HAIR_MATERIALS, std430) readonly buffer HairMatBlock { HairMaterialGpu hair_materials[]; };
+layout(set = 0, binding = B_MESH_VERTS, std430) readonly buffer MeshVertBlock { vec4 mesh_verts[]; };
+layout(set = 0, binding = B_MESH_NORMALS, std430) readonly buffer MeshNrmBlock { vec4 mesh_normals[]; };
+layout(set = 0, binding = B_MESH_INDICES, std430) readonly buffer MeshIdxBlock { uint mesh_indices[]; };
+layout(set = 0, binding = B_MESHES, std430) readonly buffer MeshBlock { MeshGpu meshes[]; };
+layout(set = 0, binding = B_LIGHTS, std430) readonly buffer LightBlock { LightGpu lights[]; };
+layout(set = 0, binding = B_ENVMAP, std430) readonly buffer EnvBlock { vec4 env_texels[]; };
+
+layout(push_constant) uniform PushBlock { PushConstants pc; };
+
+// Radiance-ray payload: what the closest-hit shaders found; shading happens in the ray-generation shader.
+struct HitPayload {
+  vec4 normal_t;    // world shading normal (hair: outward surface normal), hit distance t
+  vec4 tangent_u;   // hair: world tangent (smooth or per segment), u along the segment; mesh: geometric normal
+  uvec4 ids;        // kind (HIT_*), hair: index into hair_segments / mesh: triangle, groom or mesh index, geometry
+};
+
+#define PAYLOAD_RADIANCE 0
+#define PAYLOAD_SHADOW 1
+
+#endif

@@ -1,0 +1,47 @@
+#version 460
+#extension GL_EXT_ray_tracing : require
+#extension GL_GOOGLE_include_directive : require
+#include "common.glsl"
+#include "round_cone.glsl"
+
+// One closest-hit for every hair geometry: DOTS triangles, emulated LSS boxes and native LSS. Segment data comes
+// from our own buffers, so no GLSL LSS built-ins are needed (the shader runs on devices without the extension).
+layout(location = PAYLOAD_RADIANCE) rayPayloadInEXT HitPayload payload;
+hitAttributeEXT vec2 attribs;  // LSS and emulated LSS: x = u along the segment; DOTS: triangle barycentrics
+
+void main() {
+  const uint g = gl_InstanceCustomIndexEXT;
+  GroomGpu groom = grooms[g];
+  const uint geometry = groom.info.x;
+  const uint local = geometry == GEOM_DOTS ? uint(gl_PrimitiveID) / 4u : uint(gl_PrimitiveID);
+  const uint si = groom.offsets.y + local;
+  SegmentRef seg = hair_segments[si];
+  vec4 p0 = hair_verts[seg.first_vertex];
+  vec4 p1 = hair_verts[seg.first_vertex + 1u];
+  vec3 rd = gl_ObjectRayDirectionEXT;
+  vec3 hit = gl_ObjectRayOriginEXT + rd * gl_HitTEXT;
+  vec3 axis = p1.xyz - p0.xyz;
+  float len2 = dot(axis, axis);
+  vec3 t_seg = len2 > 0.0 ? axis * inversesqrt(len2) : vec3(0.0, 0.0, 1.0);
+
+  float u;
+  vec3 n;
+  if (geometry == GEOM_DOTS) {
+    // The quads pass through the axis: u is the projection on it, the normal faces the ray across the fibre.
+    u = len2 > 0.0 ? clamp(dot(hit - p0.xyz, axis) / len2, 0.0, 1.0) : 0.0;
+    vec3 v = -rd - dot(-rd, t_seg) * t_seg;
+    n = dot(v, v) > 1e-20 ? normalize(v) : normalize(cross(t_seg, abs(t_seg.x) < 0.9 ? vec3(1, 0, 0) : vec3(0, 1, 0)));
+  } else {
+    u = clamp(attribs.x, 0.0, 1.0);
+    n = round_cone_normal(hit, p0, p1, u);
+  }
+  vec3 tangent = t_seg;
+  if ((frame.config.w & FLAG_SMOOTH_TANGENTS) != 0u) {
+    vec3 ts = mix(hair_tangents[seg.first_vertex].xyz, hair_tangents[seg.first_vertex + 1u].xyz, u);
+    if (dot(ts, ts) > 1e-12) tangent = normalize(ts);
+  }
+  mat3 o2w = mat3(gl_ObjectToWorldEXT);
+  payload.normal_t = vec4(normalize(o2w * n), gl_HitTEXT);
+  payload.tangent_u = vec4(normalize(o2w * tangent), u);
+  payload.ids = uvec4(HIT_HAIR, si, g, geometry);
+}

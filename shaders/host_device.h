@@ -1,0 +1,170 @@
+// hairlook: every GPU-visible struct and binding number, shared by C++ (renderer_cpp) and GLSL (shaders).
+// C++ includes this with __cplusplus defined and static_asserts the sizes; GLSL includes it directly.
+// All structs are made of 16-byte vec4/uvec4 members (or 4-byte scalars packed to 16), so std140, std430,
+// scalar layout and C++ agree without padding rules.
+#ifndef HAIRLOOK_HOST_DEVICE_H
+#define HAIRLOOK_HOST_DEVICE_H
+
+#ifdef __cplusplus
+#include <cstdint>
+namespace hl {
+using uint = uint32_t;
+struct vec4 { float x, y, z, w; };
+struct uvec4 { uint32_t x, y, z, w; };
+#define HL_CONST static constexpr uint32_t
+#else
+#define HL_CONST const uint
+#endif
+
+// ---- descriptor set 0, ray-tracing pipeline -------------------------------------------------------------
+#define B_TLAS            0   // accelerationStructureEXT
+#define B_FRAME           1   // uniform FrameParams
+#define B_ACCUM           2   // vec4 per pixel: sum of beauty rgb, sum of alpha (coverage)
+#define B_AOV_ACCUM       3   // AovAccum per pixel (first-hit albedo, specular albedo, roughness; sums)
+#define B_VIS             4   // Visibility per pixel, written by opaque_primary and hair_primary
+#define B_HAIR_VERTS      5   // vec4 per strand vertex: model-space position xyz, radius w (global buffer)
+#define B_HAIR_TANGENTS   6   // vec4 per strand vertex: unit tangent xyz, w = parameter along strand [0,1]
+#define B_HAIR_SEGMENTS   7   // SegmentRef per segment in BVH (primitive) order, all grooms concatenated
+#define B_GROOMS          8   // GroomGpu per groom (instance custom index = groom index)
+#define B_HAIR_MATERIALS  9   // HairMaterialGpu per groom material
+#define B_MESH_VERTS     10   // vec4 per mesh vertex: position xyz
+#define B_MESH_NORMALS   11   // vec4 per mesh vertex: normal xyz
+#define B_MESH_INDICES   12   // uint, three per triangle (global buffer)
+#define B_MESHES         13   // MeshGpu per mesh (instance custom index = HL_MESH_INDEX_BASE + mesh index)
+#define B_LIGHTS         14   // LightGpu per light
+#define B_ENVMAP         15   // vec4 per texel of the lat-long environment (w unused)
+#define B_COUNT          16   // number of bindings in the ray-tracing set
+
+// ---- descriptor set 0, probe compute pipelines (issue tests run the shipped shader code through these) ----
+#define B_PROBE_IN        0   // ProbeRay[]
+#define B_PROBE_OUT       1   // ProbeHit[]
+
+// ---- TLAS instance masks ---------------------------------------------------------------------------------
+HL_CONST MASK_HAIR   = 0x01u;
+HL_CONST MASK_OPAQUE = 0x02u;
+HL_CONST MASK_ALL    = 0xFFu;
+
+// ---- instance custom index: grooms use [0, HL_MESH_INDEX_BASE), meshes HL_MESH_INDEX_BASE + mesh ---------
+HL_CONST HL_MESH_INDEX_BASE = 0x800000u;
+
+// ---- hit-group records in the SBT (instance sbtRecordOffset) -------------------------------------------
+HL_CONST HG_MESH       = 0u;  // triangles, mesh.rchit
+HL_CONST HG_HAIR_DOTS  = 1u;  // triangles, hair.rchit (DOTS: 4 triangles per segment)
+HL_CONST HG_HAIR_AABB  = 2u;  // procedural, round_cone.rint + hair.rchit (emulated LSS)
+HL_CONST HG_HAIR_LSS   = 3u;  // native linear swept spheres, hair.rchit, no intersection shader
+HL_CONST HG_COUNT      = 4u;
+
+// ---- miss shaders ------------------------------------------------------------------------------------------
+HL_CONST MISS_SKY    = 0u;
+HL_CONST MISS_SHADOW = 1u;
+
+// ---- GroomGpu.geometry -------------------------------------------------------------------------------------
+HL_CONST GEOM_DOTS = 0u;
+HL_CONST GEOM_AABB = 1u;     // lss_emulated
+HL_CONST GEOM_LSS  = 2u;     // native lss
+
+// ---- HairMaterialGpu.model.x ---------------------------------------------------------------------------------
+HL_CONST HAIR_MODEL_CHIANG    = 0u;
+HL_CONST HAIR_MODEL_FAR_FIELD = 1u;
+
+// ---- FrameParams.config.w flags ----------------------------------------------------------------------------
+HL_CONST FLAG_SMOOTH_TANGENTS = 1u;
+HL_CONST FLAG_HAIR_IN_BVH     = 2u;
+HL_CONST FLAG_HAS_MESHES      = 4u;
+HL_CONST FLAG_WRITE_AOVS      = 8u;
+
+// ---- environment types (FrameParams.env_info.x) --------------------------------------------------------
+HL_CONST ENV_UNIFORM = 0u;
+HL_CONST ENV_LATLONG = 1u;
+
+// ---- Visibility.kind / payload kind --------------------------------------------------------------------
+HL_CONST HIT_NONE = 0u;
+HL_CONST HIT_HAIR = 1u;
+HL_CONST HIT_MESH = 2u;
+
+struct FrameParams {
+  vec4 cam_pos;      // xyz camera position
+  vec4 cam_right;    // xyz: right vector scaled to half the sensor width at unit distance
+  vec4 cam_up;       // xyz: up vector scaled to half the sensor height at unit distance
+  vec4 cam_forward;  // xyz: unit view direction
+  uvec4 size;        // width, height, spp_total, sample_offset (first sample index of this batch)
+  uvec4 config;      // spp_in_batch, max_bounces (hair paths), max_opaque_bounces, flags
+  uvec4 counts;      // num_lights, num_grooms, num_meshes, seed
+  vec4 env_radiance; // uniform environment radiance rgb (also a multiplier of the lat-long map), w unused
+  uvec4 env_info;    // type, width, height, unused
+  vec4 misc;         // x: hair ray-offset fraction of thickness (0.1), y: tiny offset (1e-5 scaled), z: radiance clamp (0 = off), w: env rotation (radians about +z)
+};
+
+// Push constants of every pass.
+struct PushConstants {
+  uvec4 batch;       // x: index of the first sample of this batch, y: samples in this batch, z: pass-specific, w: unused
+};
+
+struct Visibility {
+  vec4 normal_depth; // world-space normal xyz, depth (distance along the camera ray; 0 when no hit)
+  uvec4 ids;         // kind (HIT_*), primitive id (segment id within its groom / triangle id), model id, unused
+};
+
+struct AovAccum {
+  vec4 albedo_rough; // sum over samples: first-hit albedo rgb, roughness
+  vec4 spec_count;   // sum over samples: first-hit specular albedo rgb, number of first hits
+};
+
+struct SegmentRef {
+  uint first_vertex; // global index of the segment's first vertex in B_HAIR_VERTS (second is +1)
+  uint strand;       // strand index within its groom
+  uint groom;        // groom index
+  uint segment;      // segment index within its groom in asset order (what hair.primitive_id reports)
+};
+
+struct GroomGpu {
+  uvec4 offsets;     // vertex_offset, segment_offset (into B_HAIR_SEGMENTS), segment_count, material index
+  uvec4 info;        // geometry (GEOM_*), strand_count, unused, unused
+};
+
+struct HairMaterialGpu {
+  vec4 sigma_a;      // absorption coefficient rgb (per unit of fibre radius, as in Chiang 2016), w unused
+  vec4 rough;        // beta_m, beta_n (longitudinal/azimuthal roughness), alpha (cuticle tilt, radians), eta
+  vec4 lobe_mult;    // R, TT, TRT multipliers (1 = physical), w unused
+  uvec4 model;       // x: HAIR_MODEL_*, yzw unused
+};
+
+struct MeshGpu {
+  uvec4 offsets;     // first index (into B_MESH_INDICES), vertex offset, triangle count, unused
+  vec4 albedo;       // Lambert albedo rgb, w unused
+};
+
+struct LightGpu {
+  vec4 direction;    // unit direction to the light xyz, w = cos(angular radius) (1 = delta)
+  vec4 irradiance;   // rgb irradiance at normal incidence, w unused
+};
+
+// Probe of the round-cone (emulated LSS) intersection: the same GLSL function the intersection shader runs.
+struct ProbeRay {
+  vec4 origin;       // xyz, w = tmin
+  vec4 direction;    // xyz (need not be unit), w = tmax
+  vec4 p0;           // first sphere centre xyz, radius w
+  vec4 p1;           // second sphere centre xyz, radius w
+};
+
+struct ProbeHit {
+  vec4 result;       // x: t, y: u, z: 1 if hit else 0, w unused
+  vec4 normal;       // unit surface normal at the hit xyz, w unused
+};
+
+#ifdef __cplusplus
+static_assert(sizeof(FrameParams) == 160, "FrameParams layout");
+static_assert(sizeof(PushConstants) == 16, "PushConstants layout");
+static_assert(sizeof(Visibility) == 32, "Visibility layout");
+static_assert(sizeof(AovAccum) == 32, "AovAccum layout");
+static_assert(sizeof(SegmentRef) == 16, "SegmentRef layout");
+static_assert(sizeof(GroomGpu) == 32, "GroomGpu layout");
+static_assert(sizeof(HairMaterialGpu) == 64, "HairMaterialGpu layout");
+static_assert(sizeof(MeshGpu) == 32, "MeshGpu layout");
+static_assert(sizeof(LightGpu) == 32, "LightGpu layout");
+static_assert(sizeof(ProbeRay) == 64, "ProbeRay layout");
+static_assert(sizeof(ProbeHit) == 32, "ProbeHit layout");
+}  // namespace hl
+#endif
+
+#endif  // HAIRLOOK_HOST_DEVICE_H
