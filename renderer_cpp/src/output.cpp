@@ -1,6 +1,8 @@
 #include "output.h"
 
+#ifdef HAIRLOOK_WITH_OIIO
 #include <OpenImageIO/imageio.h>
+#endif
 
 #include <fstream>
 #include <nlohmann/json.hpp>
@@ -11,23 +13,28 @@ namespace hl {
 static constexpr float kBackgroundDepth = 1e10f;
 
 void write_exr(const std::string& path, const Scene& scene, const RenderResult& r, const DeviceInfo& dev) {
+#ifdef HAIRLOOK_WITH_OIIO
+  using Type = OIIO::TypeDesc;
+#else
+  struct Type { enum { HALF, FLOAT }; };
+#endif
   struct Channel {
     std::string name;
-    OIIO::TypeDesc type;
+    int type;
   };
-  std::vector<Channel> ch = {{"R", OIIO::TypeDesc::HALF}, {"G", OIIO::TypeDesc::HALF}, {"B", OIIO::TypeDesc::HALF},
-                             {"A", OIIO::TypeDesc::HALF}};
+  std::vector<Channel> ch = {{"R", Type::HALF}, {"G", Type::HALF}, {"B", Type::HALF},
+                             {"A", Type::HALF}};
   const bool albedo = scene.wants_aov("albedo"), spec = scene.wants_aov("specular_albedo"),
              normal = scene.wants_aov("N"), rough = scene.wants_aov("roughness"), depth = scene.wants_aov("Z"),
              prim = scene.wants_aov("hair.primitive_id"), model = scene.wants_aov("hair.model_id");
-  if (albedo) for (const char* c : {"albedo.R", "albedo.G", "albedo.B"}) ch.push_back({c, OIIO::TypeDesc::HALF});
-  if (spec) for (const char* c : {"specular_albedo.R", "specular_albedo.G", "specular_albedo.B"}) ch.push_back({c, OIIO::TypeDesc::HALF});
-  if (normal) for (const char* c : {"N.X", "N.Y", "N.Z"}) ch.push_back({c, OIIO::TypeDesc::FLOAT});
-  if (rough) ch.push_back({"roughness.Y", OIIO::TypeDesc::HALF});
-  if (depth) ch.push_back({"Z", OIIO::TypeDesc::FLOAT});
+  if (albedo) for (const char* c : {"albedo.R", "albedo.G", "albedo.B"}) ch.push_back({c, Type::HALF});
+  if (spec) for (const char* c : {"specular_albedo.R", "specular_albedo.G", "specular_albedo.B"}) ch.push_back({c, Type::HALF});
+  if (normal) for (const char* c : {"N.X", "N.Y", "N.Z"}) ch.push_back({c, Type::FLOAT});
+  if (rough) ch.push_back({"roughness.Y", Type::HALF});
+  if (depth) ch.push_back({"Z", Type::FLOAT});
   // Ids are float-exact below 2^24; -1 where the pixel's first hit is not hair.
-  if (prim) ch.push_back({"hair.primitive_id", OIIO::TypeDesc::FLOAT});
-  if (model) ch.push_back({"hair.model_id", OIIO::TypeDesc::FLOAT});
+  if (prim) ch.push_back({"hair.primitive_id", Type::FLOAT});
+  if (model) ch.push_back({"hair.model_id", Type::FLOAT});
 
   const size_t npix = size_t(r.width) * r.height, nc = ch.size();
   std::vector<float> px(npix * nc);
@@ -52,11 +59,24 @@ void write_exr(const std::string& path, const Scene& scene, const RenderResult& 
     if (prim) p[k++] = is_hair ? float(v.ids.y) : -1.f;
     if (model) p[k++] = is_hair ? float(v.ids.z) : -1.f;
   }
+#ifndef HAIRLOOK_WITH_OIIO
+  // Built without OpenImageIO (the portable build carried to machines that lack it): raw interleaved float32
+  // channels plus a JSON sidecar naming them; `hairlook exr-from-raw` turns them into the EXR.
+  (void)dev;
+  {
+    std::ofstream raw(path + ".f32", std::ios::binary);
+    raw.write(reinterpret_cast<const char*>(px.data()), static_cast<std::streamsize>(px.size() * sizeof(float)));
+    nlohmann::json side = {{"width", r.width}, {"height", r.height}, {"channels", nlohmann::json::array()}};
+    for (auto& c : ch) side["channels"].push_back(c.name);
+    std::ofstream(path + ".json") << side.dump(2) << "\n";
+    if (!raw) throw Error("cannot write " + path + ".f32");
+  }
+#else
   OIIO::ImageSpec spec_out(static_cast<int>(r.width), static_cast<int>(r.height), static_cast<int>(nc), OIIO::TypeDesc::FLOAT);
   spec_out.channelnames.clear();
   for (auto& c : ch) {
     spec_out.channelnames.push_back(c.name);
-    spec_out.channelformats.push_back(c.type);
+    spec_out.channelformats.push_back(OIIO::TypeDesc(OIIO::TypeDesc::BASETYPE(c.type)));
   }
   spec_out.alpha_channel = 3;
   spec_out.z_channel = depth ? static_cast<int>(std::find_if(ch.begin(), ch.end(), [](const Channel& c) { return c.name == "Z"; }) - ch.begin()) : -1;
@@ -83,6 +103,7 @@ void write_exr(const std::string& path, const Scene& scene, const RenderResult& 
   if (!out->open(path, spec_out)) throw Error("cannot open " + path + " for writing: " + out->geterror());
   if (!out->write_image(OIIO::TypeDesc::FLOAT, px.data())) throw Error("writing " + path + " failed: " + out->geterror());
   out->close();
+#endif
 }
 
 void write_metrics(const std::string& path, const Scene& scene, const RenderResult& r, const Context& ctx) {

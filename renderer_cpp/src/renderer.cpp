@@ -1,6 +1,8 @@
 #include "renderer.h"
 
+#ifdef HAIRLOOK_WITH_OIIO
 #include <OpenImageIO/imageio.h>
+#endif
 
 #include <algorithm>
 #include <chrono>
@@ -220,6 +222,10 @@ void destroy_pipeline(Context& ctx, RtPipeline& p) {
 }
 
 std::vector<vec4> load_latlong(const std::string& path, uint32_t& w, uint32_t& h) {
+#ifndef HAIRLOOK_WITH_OIIO
+  (void)w, (void)h;
+  throw Error("scene.environment.file " + path + ": this hairpt was built without OpenImageIO (lat-long maps need it)");
+#else
   auto in = OIIO::ImageInput::open(path);
   if (!in) throw Error("scene.environment.file: cannot read " + path + ": " + OIIO::geterror());
   const OIIO::ImageSpec& spec = in->spec();
@@ -235,6 +241,7 @@ std::vector<vec4> load_latlong(const std::string& path, uint32_t& w, uint32_t& h
     out[i] = {p[0], nc > 1 ? p[1] : p[0], nc > 2 ? p[2] : p[0], 0.f};
   }
   return out;
+#endif
 }
 
 }  // namespace

@@ -1,0 +1,8 @@
+"""Exception types shared by the hairlook Python modules."""
+
+
+class AssetError(ValueError):
+    """An input asset (hair file, OBJ mesh, environment map, builtin spec) cannot be used.
+
+    The message always names the asset (file path or source string) and the problem.
+    """

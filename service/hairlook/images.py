@@ -1,0 +1,82 @@
+"""Image helpers (OpenImageIO): EXR beauty -> sRGB PNG preview."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def read_beauty(exr_path: str | Path) -> np.ndarray:
+    """float32[H,W,3] beauty (channels R, G, B; the first three channels if those are not named so)."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(exr_path))
+    if inp is None:
+        raise OSError(f"{exr_path}: cannot open image: {oiio.geterror()}")
+    try:
+        spec = inp.spec()
+        names = list(spec.channelnames)
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, "float")
+        if pixels is None:
+            raise OSError(f"{exr_path}: cannot read image: {inp.geterror()}")
+    finally:
+        inp.close()
+    pixels = np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    if all(c in names for c in ("R", "G", "B")):
+        idx = [names.index(c) for c in ("R", "G", "B")]
+    else:
+        idx = [min(i, spec.nchannels - 1) for i in range(3)]
+    return pixels[..., idx]
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    x = np.clip(np.nan_to_num(x, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+
+
+def tonemap_preview(rgb: np.ndarray, exposure: float = 0.0) -> np.ndarray:
+    """uint8[H,W,3]: exposure (stops), sRGB transfer, clamp."""
+    v = linear_to_srgb(rgb.astype(np.float32) * np.float32(2.0 ** exposure))
+    return np.round(v * 255.0).astype(np.uint8)
+
+
+def write_png(path: str | Path, img8: np.ndarray) -> None:
+    import OpenImageIO as oiio
+
+    h, w, c = img8.shape
+    out = oiio.ImageOutput.create(str(path))
+    if out is None:
+        raise OSError(f"{path}: cannot create image writer: {oiio.geterror()}")
+    try:
+        if not out.open(str(path), oiio.ImageSpec(w, h, c, "uint8")):
+            raise OSError(f"{path}: cannot open for writing: {out.geterror()}")
+        if not out.write_image(np.ascontiguousarray(img8)):
+            raise OSError(f"{path}: cannot write: {out.geterror()}")
+    finally:
+        out.close()
+
+
+def write_exr(path: str | Path, pixels: np.ndarray, channel_names: list[str] | None = None) -> None:
+    """Write float32[H,W,C] as EXR (used by tests and tools)."""
+    import OpenImageIO as oiio
+
+    h, w, c = pixels.shape
+    spec = oiio.ImageSpec(w, h, c, "float")
+    if channel_names:
+        spec.channelnames = tuple(channel_names)
+    out = oiio.ImageOutput.create(str(path))
+    if out is None:
+        raise OSError(f"{path}: cannot create image writer: {oiio.geterror()}")
+    try:
+        if not out.open(str(path), spec):
+            raise OSError(f"{path}: cannot open for writing: {out.geterror()}")
+        out.write_image(np.ascontiguousarray(pixels, np.float32))
+    finally:
+        out.close()
+
+
+def exr_to_png(exr_path: str | Path, png_path: str | Path, exposure: float = 0.0) -> Path:
+    """Write an 8-bit sRGB PNG preview of the EXR beauty."""
+    write_png(png_path, tonemap_preview(read_beauty(exr_path), exposure))
+    return Path(png_path)
