@@ -402,12 +402,24 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
     vkCmdBindPipeline(c, VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR, pl.pipeline);
     vkCmdBindDescriptorSets(c, VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR, pl.layout, 0, 1, &pl.set, 0, nullptr);
   };
-  auto trace = [&](VkCommandBuffer c, uint32_t raygen, const PushConstants& pc) {
+  auto trace = [&](VkCommandBuffer c, uint32_t raygen, const PushConstants& pc, uint32_t w, uint32_t h) {
     vkCmdPushConstants(c, pl.layout, VK_SHADER_STAGE_RAYGEN_BIT_KHR | VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR |
                                          VK_SHADER_STAGE_MISS_BIT_KHR | VK_SHADER_STAGE_INTERSECTION_BIT_KHR,
                        0, sizeof(pc), &pc);
-    ctx.vkCmdTraceRaysKHR(c, &pl.raygen[raygen], &pl.miss, &pl.hit, &pl.callable, scene.width, scene.height, 1);
+    ctx.vkCmdTraceRaysKHR(c, &pl.raygen[raygen], &pl.miss, &pl.hit, &pl.callable, w, h, 1);
   };
+
+  // ---- warm-up: one ray per ray-generation shader, so that drivers which compile the pipeline at its first use
+  // (lavapipe) do not charge the compile to the first timed pass. Its outputs are overwritten below.
+  t0 = Clock::now();
+  cmd = ctx.begin_commands();
+  bind(cmd);
+  for (uint32_t rg : {RG_OPAQUE_PRIMARY, RG_HAIR_PRIMARY, RG_PATHTRACE}) {
+    trace(cmd, rg, PushConstants{{0, 1, 0, 0}}, 1, 1);
+    barrier_rt(cmd);
+  }
+  ctx.submit_and_wait(cmd);
+  res.timings_ms["pipeline_warmup"] = ms_since(t0);
 
   // ---- visibility passes (opaque_primary, then hair_primary culled against the opaque depth) ---------
   // Poison every output first so that a pixel a pass forgot shows up as NaN in the tests.
@@ -423,13 +435,13 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   uint32_t q_opaque = UINT32_MAX, q_hair = UINT32_MAX;
   if (has_meshes) {
     q_opaque = timer.begin(cmd);
-    trace(cmd, RG_OPAQUE_PRIMARY, PushConstants{});
+    trace(cmd, RG_OPAQUE_PRIMARY, PushConstants{}, scene.width, scene.height);
     timer.end(cmd, q_opaque);
     barrier_rt(cmd);
   }
   if (hair_in_bvh) {
     q_hair = timer.begin(cmd);
-    trace(cmd, RG_HAIR_PRIMARY, PushConstants{});
+    trace(cmd, RG_HAIR_PRIMARY, PushConstants{}, scene.width, scene.height);
     timer.end(cmd, q_hair);
     barrier_rt(cmd);
   } else {
@@ -448,7 +460,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
     cmd = ctx.begin_commands();
     bind(cmd);
     const uint32_t q = timer.begin(cmd);
-    trace(cmd, RG_PATHTRACE, PushConstants{{first, count, 0, 0}});
+    trace(cmd, RG_PATHTRACE, PushConstants{{first, count, 0, 0}}, scene.width, scene.height);
     timer.end(cmd, q);
     ctx.submit_and_wait(cmd);
     const double ms = timer.ms(q);
