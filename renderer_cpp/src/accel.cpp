@@ -20,7 +20,9 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
   std::vector<vec4> verts, tangents;
   std::vector<SegmentRef> segs;
   std::vector<HairMaterialGpu> mats;
-  for (uint32_t g = 0; g < scene.grooms.size(); ++g) {
+  // With hair out of the BVH (geometry.mode off) nothing reads the hair arrays: upload none of them.
+  const bool hair = geometry != UINT32_MAX;
+  for (uint32_t g = 0; hair && g < scene.grooms.size(); ++g) {
     const GroomData& d = scene.grooms[g];
     GroomGpu gg{};
     gg.offsets = {static_cast<uint32_t>(verts.size()), static_cast<uint32_t>(segs.size()), d.segments, g};
@@ -34,7 +36,6 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
     tangents.insert(tangents.end(), d.tangents.begin(), d.tangents.end());
     mats.push_back(d.material);
     gpu.groom_table.push_back(gg);
-    gpu.groom_geometry.push_back(geometry);
   }
   if (verts.size() >= (1u << 31)) throw Error("too many hair vertices for one vertex buffer");
   gpu.hair_verts = make_buffer(ctx, verts, kAsInput, "hair vertices");
@@ -156,9 +157,9 @@ static void build_dots_geometry(const GroomData& d, std::vector<float>& pos, std
 }
 
 void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep) {
-  for (uint32_t g = 0; g < scene.grooms.size() && !gpu.groom_geometry.empty() && gpu.groom_geometry[g] != UINT32_MAX; ++g) {
+  for (uint32_t g = 0; g < gpu.groom_table.size(); ++g) {
     const GroomData& d = scene.grooms[g];
-    const uint32_t geometry = gpu.groom_geometry[g];
+    const uint32_t geometry = gpu.groom_table[g].info.x;
     const GroomGpu& gg = gpu.groom_table[g];
     VkAccelerationStructureGeometryKHR geom{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_KHR};
     geom.flags = VK_GEOMETRY_OPAQUE_BIT_KHR;
@@ -259,7 +260,7 @@ void createTopLevelAS(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, BlasInpu
     i.transform = identity;
     i.instanceCustomIndex = g;
     i.mask = MASK_HAIR;
-    const uint32_t geom = gpu.groom_geometry[g];
+    const uint32_t geom = gpu.groom_table[g].info.x;
     i.instanceShaderBindingTableRecordOffset = geom == GEOM_DOTS ? HG_HAIR_DOTS : geom == GEOM_AABB ? HG_HAIR_AABB : HG_HAIR_LSS;
     i.flags = VK_GEOMETRY_INSTANCE_TRIANGLE_FACING_CULL_DISABLE_BIT_KHR;
     i.accelerationStructureReference = gpu.hair_blas[g].address;

@@ -28,7 +28,6 @@ struct GpuScene {
   Buffer hair_verts, hair_tangents, hair_segments, grooms, materials;
   Buffer mesh_verts, mesh_normals, mesh_indices, meshes, lights;
   std::vector<GroomGpu> groom_table;
-  std::vector<uint32_t> groom_geometry;  // GEOM_* per groom
   std::vector<AccelStruct> hair_blas, mesh_blas;
   AccelStruct tlas;
   Buffer instances;

@@ -2,6 +2,7 @@
 //   hairpt devices [--json]
 //   hairpt render JOB.json|scene.json --out DIR [--device N]
 //   hairpt probe-lss RAYS.bin HITS.bin [--device N]
+//   hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N]
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -13,6 +14,7 @@
 #include <nlohmann/json.hpp>
 
 #include "output.h"
+#include "probe_bsdf.h"
 #include "renderer.h"
 #include "scene.h"
 #include "vk_context.h"
@@ -39,7 +41,7 @@ struct Args {
 
 Args parse_args(int argc, char** argv) {
   Args a;
-  if (argc < 2) throw hl::Error("usage: hairpt devices [--json] | render JOB.json --out DIR [--device N] | probe-lss IN OUT");
+  if (argc < 2) throw hl::Error("usage: hairpt devices [--json] | render JOB.json --out DIR [--device N] | probe-lss IN OUT | probe-bsdf QUERIES MATERIAL RESULTS");
   a.command = argv[1];
   for (int i = 2; i < argc; ++i) {
     std::string s = argv[i];
@@ -164,6 +166,36 @@ int cmd_probe_lss(const Args& a) {
   return 0;
 }
 
+// Queries: BsdfProbeIn[], material: one HairMaterialGpu (or several, picked by mode.y), results: BsdfProbeOut[] (raw little-endian structs).
+int cmd_probe_bsdf(const Args& a) {
+  if (a.positional.size() != 3)
+    throw hl::Error("usage: hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N]");
+  // Reads a file of whole T records straight into a vector (no intermediate copy: the arrays can be large).
+  auto read_records = [](const std::string& path, auto& v, const char* what) {
+    using T = typename std::remove_reference_t<decltype(v)>::value_type;
+    std::ifstream f(path, std::ios::binary | std::ios::ate);
+    if (!f) throw hl::Error("cannot open " + path);
+    const size_t bytes = static_cast<size_t>(f.tellg());
+    if (bytes == 0 || bytes % sizeof(T))
+      throw hl::Error(path + ": size is not a positive multiple of sizeof(" + what + ") = " + std::to_string(sizeof(T)));
+    v.resize(bytes / sizeof(T));
+    f.seekg(0);
+    f.read(reinterpret_cast<char*>(v.data()), static_cast<std::streamsize>(bytes));
+    if (!f) throw hl::Error("cannot read " + path);
+  };
+  std::vector<hl::BsdfProbeIn> queries;
+  std::vector<hl::HairMaterialGpu> materials;
+  read_records(a.positional[0], queries, "BsdfProbeIn");
+  read_records(a.positional[1], materials, "HairMaterialGpu");
+  hl::Context ctx;
+  ctx.open_device(a.device, false);
+  std::vector<hl::BsdfProbeOut> res = hl::probe_bsdf(ctx, queries, materials, shader_dir());
+  std::ofstream o(a.positional[2], std::ios::binary);
+  o.write(reinterpret_cast<const char*>(res.data()), static_cast<std::streamsize>(res.size() * sizeof(hl::BsdfProbeOut)));
+  if (!o) throw hl::Error("cannot write " + a.positional[2]);
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -172,7 +204,8 @@ int main(int argc, char** argv) {
     if (a.command == "devices") return cmd_devices(a);
     if (a.command == "render") return cmd_render(a);
     if (a.command == "probe-lss") return cmd_probe_lss(a);
-    throw hl::Error("unknown command '" + a.command + "' (devices, render, probe-lss)");
+    if (a.command == "probe-bsdf") return cmd_probe_bsdf(a);
+    throw hl::Error("unknown command '" + a.command + "' (devices, render, probe-lss, probe-bsdf)");
   } catch (const ExitCode& e) {
     return e.code;  // the job preparation already printed its message
   } catch (const std::exception& e) {
