@@ -7,38 +7,22 @@
 #include "host_device.h"
 #include "bsdf_hair.glsl"
 
-// Proposed for host_device.h (to be moved there; the guard lets this file keep compiling afterwards).
-#ifndef HL_HAS_BSDF_PROBE
-struct BsdfProbeIn {
-    vec4 wo_h;         // wo xyz (local hair frame, unit), w = h in [-1, 1]
-    vec4 wi;           // wi xyz (mode 0), w unused
-    vec4 u;            // four uniforms in [0, 1) (mode 1)
-    uvec4 mode;        // x: 0 = eval + pdf of the given wi, 1 = sample; yzw unused
-};
-struct BsdfProbeOut {
-    vec4 f_pdf;        // f(wo, wi) rgb (no cosine), pdf (solid angle); mode 1: of the sampled wi, pdf as returned
-    vec4 wi_valid;     // wi xyz (given or sampled), w = 1 if valid (mode 1: hair_sample returned true)
-    vec4 weight_pdf;   // f |cos theta_i| / pdf rgb; w = hair_pdf(wo, wi) re-evaluated (mode 1 consistency check)
-    vec4 albedo;       // hair_albedo_approx rgb, w = hair_specular_albedo_approx().x
-};
-#endif
-#define B_BSDF_PROBE_IN       0
-#define B_BSDF_PROBE_MATERIAL 1
-#define B_BSDF_PROBE_OUT      2
-
 layout(local_size_x = 64) in;
 
 layout(set = 0, binding = B_BSDF_PROBE_IN, scalar) readonly buffer BsdfIn { BsdfProbeIn queries[]; };
-layout(set = 0, binding = B_BSDF_PROBE_MATERIAL, scalar) readonly buffer BsdfMat { HairMaterialGpu material; };
+layout(set = 0, binding = B_BSDF_PROBE_MATERIAL, scalar) readonly buffer BsdfMat { HairMaterialGpu materials[]; };
 layout(set = 0, binding = B_BSDF_PROBE_OUT, scalar) writeonly buffer BsdfOut { BsdfProbeOut results[]; };
-layout(push_constant) uniform Push { uint count; } pc;
+// count: total queries; base: index of the first query of this dispatch (large arrays go in chunks).
+layout(push_constant) uniform Push { uint count; uint base; } pc;
 
 void main()
 {
-    uint i = gl_GlobalInvocationID.x;
+    uint i = pc.base + gl_GlobalInvocationID.x;
     if (i >= pc.count) return;
     BsdfProbeIn q = queries[i];
-    HairParams p = hair_params_from(material);
+    // mode.y selects the material (MATERIAL may hold several records; one record: always 0).
+    uint mi = min(q.mode.y, uint(materials.length()) - 1u);
+    HairParams p = hair_params_from(materials[mi]);
     vec3 wo = q.wo_h.xyz;
     float h = q.wo_h.w;
 

@@ -39,6 +39,12 @@ struct uvec4 { uint32_t x, y, z, w; };
 #define B_PROBE_IN        0   // ProbeRay[]
 #define B_PROBE_OUT       1   // ProbeHit[]
 
+// ---- descriptor set 0, BSDF probe compute pipeline (bsdf_probe.comp) -----------------------------------
+#define HL_HAS_BSDF_PROBE
+#define B_BSDF_PROBE_IN       0   // BsdfProbeIn[]
+#define B_BSDF_PROBE_MATERIAL 1   // HairMaterialGpu[] (usually one; BsdfProbeIn.mode.y picks the record)
+#define B_BSDF_PROBE_OUT      2   // BsdfProbeOut[]
+
 // ---- TLAS instance masks ---------------------------------------------------------------------------------
 HL_CONST MASK_HAIR   = 0x01u;
 HL_CONST MASK_OPAQUE = 0x02u;
@@ -152,6 +158,21 @@ struct ProbeHit {
   vec4 normal;       // unit surface normal at the hit xyz, w unused
 };
 
+// Probe of the hair BSDF (bsdf_hair.glsl, the code hair.rchit uses): one query per element.
+struct BsdfProbeIn {
+  vec4 wo_h;         // wo xyz (local hair frame, x = tangent, unit), w = h in [-1, 1]
+  vec4 wi;           // wi xyz (mode 0), w unused
+  vec4 u;            // four uniforms in [0, 1) (mode 1)
+  uvec4 mode;        // x: 0 = eval + pdf of the given wi, 1 = sample; y: material record (0 with one); zw unused
+};
+
+struct BsdfProbeOut {
+  vec4 f_pdf;        // f(wo, wi) rgb (no cosine), pdf (solid angle); mode 1: of the sampled wi, pdf as returned
+  vec4 wi_valid;     // wi xyz (given or sampled), w = 1 if valid (mode 1: hair_sample returned true)
+  vec4 weight_pdf;   // f |cos theta_i| / pdf rgb; w = hair_pdf(wo, wi) re-evaluated (mode 1 consistency check)
+  vec4 albedo;       // hair_albedo_approx rgb, w = hair_specular_albedo_approx().x
+};
+
 #ifdef __cplusplus
 static_assert(sizeof(FrameParams) == 160, "FrameParams layout");
 static_assert(sizeof(PushConstants) == 16, "PushConstants layout");
@@ -164,6 +185,8 @@ static_assert(sizeof(MeshGpu) == 32, "MeshGpu layout");
 static_assert(sizeof(LightGpu) == 32, "LightGpu layout");
 static_assert(sizeof(ProbeRay) == 64, "ProbeRay layout");
 static_assert(sizeof(ProbeHit) == 32, "ProbeHit layout");
+static_assert(sizeof(BsdfProbeIn) == 64, "BsdfProbeIn layout");
+static_assert(sizeof(BsdfProbeOut) == 64, "BsdfProbeOut layout");
 }  // namespace hl
 #endif
 

@@ -208,6 +208,29 @@ def cmd_devices(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------------------ bsdf
+def cmd_bsdf_furnace(args: argparse.Namespace) -> int:
+    from .bsdf import BsdfProbe, ProbeError, format_furnace_table, furnace_table
+
+    exe = find_hairpt()
+    if exe is None:
+        _err("hairpt renderer not found: set HAIRLOOK_HAIRPT, build build/hairpt, or put hairpt on PATH")
+        return EXIT_NO_RENDERER
+    if args.samples is not None and args.samples < 64:
+        _err("--samples must be at least 64")
+        return EXIT_BAD_INPUT
+    try:
+        table = furnace_table(args.model, probe=BsdfProbe(exe, args.device), samples=args.samples, seed=args.seed)
+    except ProbeError as e:
+        _err(str(e))
+        return 1
+    if args.json:
+        print(json.dumps(table, indent=1))
+    else:
+        print(format_furnace_table(table))
+    return 0
+
+
 # ------------------------------------------------------------------------------------------------ main
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hairlook", description="Headless hair path-tracing render service.")
@@ -239,6 +262,17 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("devices", help="list Vulkan devices (hairpt devices --json)")
     d.add_argument("--json", action="store_true", help="print the raw JSON")
     d.set_defaults(func=cmd_devices)
+
+    b = sub.add_parser("bsdf", help="hair BSDF checks on the shipped shader code (hairpt probe-bsdf)")
+    bsub = b.add_subparsers(dest="bsdf_command", required=True)
+    f = bsub.add_parser("furnace", help="white-furnace table at sigma_a = 0 (uniform and importance-sampled)")
+    f.add_argument("--model", choices=["chiang", "far_field"], default="chiang")
+    f.add_argument("--json", action="store_true", help="print JSON {model, rows: [...]}")
+    f.add_argument("--samples", type=int, default=None,
+                   help="directions per estimate of each row (default: 4 x 128 x 256 uniform, 16384 sampled)")
+    f.add_argument("--seed", type=int, default=1, help="seed of the deterministic sample sequences")
+    f.add_argument("--device", type=int, default=None, help="Vulkan device index")
+    f.set_defaults(func=cmd_bsdf_furnace)
     return ap
 
 
