@@ -22,7 +22,7 @@ find_program(GLSLANG glslangValidator REQUIRED)
 
 # Shaders: one entry point per file, compiled to SPIR-V at build time; every include is a dependency.
 set(SHADERS opaque_primary.rgen hair_primary.rgen pathtrace.rgen sky.rmiss shadow.rmiss mesh.rchit hair.rchit
-            round_cone.rint lss_probe.comp bsdf_probe.comp)
+            round_cone.rint lss_probe.comp hair_geometry.comp skin_hair.comp bsdf_probe.comp)
 file(GLOB SHADER_INCLUDES ${SHADER_SRC}/*.glsl ${SHADER_SRC}/*.h)
 set(SPV_FILES)
 foreach(s ${SHADERS})
@@ -39,7 +39,7 @@ endforeach()
 add_custom_target(shaders ALL DEPENDS ${SPV_FILES})
 
 add_executable(hairpt src/main.cpp src/vk_context.cpp src/scene.cpp src/accel.cpp src/renderer.cpp src/output.cpp
-                      src/probe_bsdf.cpp)
+                      src/probes.cpp src/compute.cpp)
 target_compile_definitions(hairpt PRIVATE HAIRLOOK_PYTHON="${HAIRLOOK_PYTHON}")
 target_compile_options(hairpt PRIVATE -Wall -Wextra -Wno-missing-field-initializers)
 target_link_libraries(hairpt PRIVATE Vulkan::Vulkan nlohmann_json::nlohmann_json)

@@ -45,6 +45,27 @@ struct uvec4 { uint32_t x, y, z, w; };
 #define B_BSDF_PROBE_MATERIAL 1   // HairMaterialGpu[] (usually one; BsdfProbeIn.mode.y picks the record)
 #define B_BSDF_PROBE_OUT      2   // BsdfProbeOut[]
 
+// ---- descriptor set 0, hair compute passes (skin_hair.comp, hair_geometry.comp) ---------------------------
+#define B_CS_HAIR_VERTS     0   // vec4[] hair vertices of all grooms (skinning writes, geometry reads)
+#define B_CS_HAIR_TANGENTS  1   // vec4[] hair tangents (skinning rotates them)
+#define B_CS_REST_VERTS     2   // vec4[] rest-pose vertices of the groom being skinned (local)
+#define B_CS_REST_TANGENTS  3   // vec4[] rest-pose tangents of that groom (local)
+#define B_CS_STRANDS        4   // uint[] first vertex (local) of each strand, strand_count + 1 entries
+#define B_CS_SKIN           5   // uvec4[] HairRootSkin per strand
+#define B_CS_MESH_REST      6   // vec4[] rest positions of the skin mesh
+#define B_CS_MESH_DEFORMED  7   // vec4[] deformed positions of the skin mesh
+#define B_CS_MESH_INDICES   8   // uint[] triangle indices of the skin mesh
+#define B_CS_SEGMENTS       9   // SegmentRef[] (global)
+#define B_CS_AABBS         10   // float[6] per segment (VkAabbPositionsKHR)
+#define B_CS_DOTS_VERTS    11   // float[3] x 8 per segment
+#define B_CS_DOTS_INDICES  12   // uint x 12 per segment
+#define B_CS_COUNT         13
+
+// Push constants of the hair compute passes.
+struct HairComputePush {
+  uvec4 range;       // skin: strand_count, groom vertex offset, unused, unused; geometry: segment offset, count, mode (GEOM_*), unused
+};
+
 // ---- TLAS instance masks ---------------------------------------------------------------------------------
 HL_CONST MASK_HAIR   = 0x01u;
 HL_CONST MASK_OPAQUE = 0x02u;
@@ -72,6 +93,9 @@ HL_CONST GEOM_LSS  = 2u;     // native lss
 // ---- HairMaterialGpu.model.x ---------------------------------------------------------------------------------
 HL_CONST HAIR_MODEL_CHIANG    = 0u;
 HL_CONST HAIR_MODEL_FAR_FIELD = 1u;
+
+// ---- HairMaterialGpu.model.y flags ---------------------------------------------------------------------------
+HL_CONST HAIR_FLAG_VARY_MELANIN = 1u;   // sigma_a from melanin per hit (melanin_randomize > 0 or tip_melanin set)
 
 // ---- FrameParams.config.w flags ----------------------------------------------------------------------------
 HL_CONST FLAG_SMOOTH_TANGENTS = 1u;
@@ -116,6 +140,14 @@ struct AovAccum {
   vec4 spec_count;   // sum over samples: first-hit specular albedo rgb, number of first hits
 };
 
+// Skinning record of one strand root, 16 bytes as the seed's hairRootSkinningInfo_t.
+struct HairRootSkin {
+  uint triangle;     // triangle index in the skin mesh
+  uint barycentrics; // unorm16 x | unorm16 y << 16; z = 1 - x - y
+  uint normal;       // octahedral unit normal of the rest triangle, snorm16 x | snorm16 y << 16
+  uint tangent;      // octahedral unit tangent of the rest triangle, same packing
+};
+
 struct SegmentRef {
   uint first_vertex; // global index of the segment's first vertex in B_HAIR_VERTS (second is +1)
   uint strand;       // strand index within its groom
@@ -128,11 +160,19 @@ struct GroomGpu {
   uvec4 info;        // geometry (GEOM_*), strand_count, unused, unused
 };
 
+// Lookdev controls (hair_material.glsl turns a record into per-strand HairParams at hit time):
+// with HAIR_FLAG_VARY_MELANIN set, sigma_a is recomputed per hit from the melanin fields (root -> tip blend along
+// the strand parameter, per-strand jitter of the pigment amount) plus tint_sigma_a; without it sigma_a is used as
+// it is (it already includes the tint). Roughness jitter applies whenever lookdev.z > 0.
 struct HairMaterialGpu {
-  vec4 sigma_a;      // absorption coefficient rgb (per unit of fibre radius, as in Chiang 2016), w unused
+  vec4 sigma_a;      // absorption coefficient rgb (per unit of fibre radius, as in Chiang 2016; tint included), w unused
   vec4 rough;        // beta_m, beta_n (longitudinal/azimuthal roughness), alpha (cuticle tilt, radians), eta
   vec4 lobe_mult;    // R, TT, TRT multipliers (1 = physical), w unused
-  uvec4 model;       // x: HAIR_MODEL_*, yzw unused
+  uvec4 model;       // x: HAIR_MODEL_*, y: HAIR_FLAG_* bits, zw unused
+  vec4 melanin;      // x: melanin at the root, y: melanin at the tip (= x without a gradient), z: redness, w unused
+  vec4 tint_sigma_a; // xyz: absorption the tint adds (Chiang colour fit of the tint), w unused
+  vec4 lookdev;      // x: coat (R-lobe longitudinal roughness scale 1 - coat), y: melanin_randomize,
+                     // z: roughness_randomize, w unused
 };
 
 struct MeshGpu {
@@ -161,9 +201,11 @@ struct ProbeHit {
 // Probe of the hair BSDF (bsdf_hair.glsl, the code hair.rchit uses): one query per element.
 struct BsdfProbeIn {
   vec4 wo_h;         // wo xyz (local hair frame, x = tangent, unit), w = h in [-1, 1]
-  vec4 wi;           // wi xyz (mode 0), w unused
+  vec4 wi;           // wi xyz (mode 0), w = strand parameter v in [0, 1] when mode.z > 0
   vec4 u;            // four uniforms in [0, 1) (mode 1)
-  uvec4 mode;        // x: 0 = eval + pdf of the given wi, 1 = sample; y: material record (0 with one); zw unused
+  uvec4 mode;        // x: 0 = eval + pdf of the given wi, 1 = sample; y: material record (0 with one);
+                     // z: 0 = hair_params_from(record), g + 1 = hair_params_at(record, strand = w, groom = g,
+                     // v = wi.w) (the per-strand lookdev parameters a render hit would use)
 };
 
 struct BsdfProbeOut {
@@ -179,8 +221,10 @@ static_assert(sizeof(PushConstants) == 16, "PushConstants layout");
 static_assert(sizeof(Visibility) == 32, "Visibility layout");
 static_assert(sizeof(AovAccum) == 32, "AovAccum layout");
 static_assert(sizeof(SegmentRef) == 16, "SegmentRef layout");
+static_assert(sizeof(HairRootSkin) == 16, "HairRootSkin layout");
+static_assert(sizeof(HairComputePush) == 16, "HairComputePush layout");
 static_assert(sizeof(GroomGpu) == 32, "GroomGpu layout");
-static_assert(sizeof(HairMaterialGpu) == 64, "HairMaterialGpu layout");
+static_assert(sizeof(HairMaterialGpu) == 112, "HairMaterialGpu layout");
 static_assert(sizeof(MeshGpu) == 32, "MeshGpu layout");
 static_assert(sizeof(LightGpu) == 32, "LightGpu layout");
 static_assert(sizeof(ProbeRay) == 64, "ProbeRay layout");

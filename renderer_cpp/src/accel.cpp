@@ -112,48 +112,85 @@ static AccelStruct build_as(Context& ctx, VkCommandBuffer cmd, VkAccelerationStr
   return as;
 }
 
-static void normalize3(float v[3]) {
-  float l = std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
-  if (l > 0) v[0] /= l, v[1] /= l, v[2] /= l;
+static constexpr VkDeviceSize kDotsVertexBytes = 8 * 3 * sizeof(float), kDotsIndexBytes = 12 * sizeof(uint32_t);
+
+bool record_skinning(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, const std::string& dir,
+                     BlasInputs& keep) {
+  ComputeKernel* kernel = nullptr;
+  Buffer* mesh_rest = nullptr;
+  for (uint32_t g = 0; g < gpu.groom_table.size(); ++g) {
+    const GroomData& d = scene.grooms[g];
+    if (d.skin_mesh < 0 || d.skin.empty()) continue;
+    if (!kernel) {
+      keep.kernels.push_back(std::make_unique<ComputeKernel>(
+          ctx, dir, "skin_hair.comp",
+          std::vector<uint32_t>{B_CS_HAIR_VERTS, B_CS_HAIR_TANGENTS, B_CS_REST_VERTS, B_CS_REST_TANGENTS, B_CS_STRANDS,
+                                B_CS_SKIN, B_CS_MESH_REST, B_CS_MESH_DEFORMED, B_CS_MESH_INDICES},
+          sizeof(HairComputePush), static_cast<uint32_t>(scene.grooms.size())));
+      kernel = keep.kernels.back().get();
+    }
+    const MeshData& m = scene.meshes[d.skin_mesh];
+    const std::vector<vec4>& rest_pos = m.rest_positions.empty() ? m.positions : m.rest_positions;
+    keep.buffers.push_back(make_buffer(ctx, d.vertices, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "rest hair vertices"));
+    Buffer& rest = keep.buffers.back();
+    keep.buffers.push_back(make_buffer(ctx, d.tangents, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "rest hair tangents"));
+    Buffer& rest_t = keep.buffers.back();
+    keep.buffers.push_back(make_buffer(ctx, d.strand_first, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "strand offsets"));
+    Buffer& strands = keep.buffers.back();
+    keep.buffers.push_back(make_buffer(ctx, d.skin, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "root skinning"));
+    Buffer& skin = keep.buffers.back();
+    keep.buffers.push_back(make_buffer(ctx, rest_pos, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "skin mesh rest"));
+    Buffer& mrest = keep.buffers.back();
+    keep.buffers.push_back(make_buffer(ctx, m.positions, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "skin mesh deformed"));
+    Buffer& mdef = keep.buffers.back();
+    keep.buffers.push_back(make_buffer(ctx, m.indices, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "skin mesh indices"));
+    Buffer& midx = keep.buffers.back();
+    (void)mesh_rest;
+    VkDescriptorSet set = kernel->make_set({{B_CS_HAIR_VERTS, &gpu.hair_verts}, {B_CS_HAIR_TANGENTS, &gpu.hair_tangents},
+                                            {B_CS_REST_VERTS, &rest}, {B_CS_REST_TANGENTS, &rest_t},
+                                            {B_CS_STRANDS, &strands}, {B_CS_SKIN, &skin}, {B_CS_MESH_REST, &mrest},
+                                            {B_CS_MESH_DEFORMED, &mdef}, {B_CS_MESH_INDICES, &midx}});
+    HairComputePush push{{static_cast<uint32_t>(d.skin.size()), gpu.groom_table[g].offsets.x, 0, 0}};
+    kernel->dispatch(cmd, set, &push, push.range.x);
+  }
+  if (kernel) compute_barrier(cmd, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT | VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
+                              VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR);
+  return kernel != nullptr;
 }
 
-// DOTS: per segment two orthogonal quads through the segment axis (8 vertices, 4 triangles). The quads'
-// half-widths are the vertex radii, so a quad seen face-on covers what the round cone covers.
-static void build_dots_geometry(const GroomData& d, std::vector<float>& pos, std::vector<uint32_t>& idx) {
-  pos.resize(d.segs.size() * 8 * 3);
-  idx.resize(d.segs.size() * 12);
-  for (size_t s = 0; s < d.segs.size(); ++s) {
-    const vec4& a = d.vertices[d.segs[s].first_vertex];
-    const vec4& b = d.vertices[d.segs[s].first_vertex + 1];
-    float t[3] = {b.x - a.x, b.y - a.y, b.z - a.z};
-    if (t[0] == 0 && t[1] == 0 && t[2] == 0) t[2] = 1;
-    normalize3(t);
-    // side vectors: any unit vector orthogonal to t, and t x side
-    float s1[3];
-    if (std::fabs(t[0]) < 0.9f)
-      s1[0] = 0, s1[1] = -t[2], s1[2] = t[1];  // (1,0,0) x t
-    else
-      s1[0] = t[2], s1[1] = 0, s1[2] = -t[0];  // (0,1,0) x t
-    normalize3(s1);
-    float s2[3] = {t[1] * s1[2] - t[2] * s1[1], t[2] * s1[0] - t[0] * s1[2], t[0] * s1[1] - t[1] * s1[0]};
-    const float* sides[2] = {s1, s2};
-    float* p = &pos[s * 24];
-    for (int q = 0; q < 2; ++q)
-      for (int e = 0; e < 2; ++e) {
-        const vec4& c = e == 0 ? a : b;
-        for (int sgn = -1; sgn <= 1; sgn += 2) {
-          for (int k = 0; k < 3; ++k) p[k] = (&c.x)[k] + sgn * c.w * sides[q][k];
-          p += 3;
-        }
-      }
-    uint32_t base = static_cast<uint32_t>(s * 8);
-    uint32_t* ix = &idx[s * 12];
-    for (uint32_t q = 0; q < 2; ++q) {
-      uint32_t v = base + q * 4;  // a-, a+, b-, b+
-      const uint32_t tri[6] = {v, v + 1, v + 3, v, v + 3, v + 2};
-      std::memcpy(ix + q * 6, tri, sizeof(tri));
+void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, const std::string& dir,
+                          BlasInputs& keep) {
+  ComputeKernel* kernel = nullptr;
+  gpu.hair_inputs.resize(2 * gpu.groom_table.size());
+  for (uint32_t g = 0; g < gpu.groom_table.size(); ++g) {
+    const GroomGpu& gg = gpu.groom_table[g];
+    const uint32_t geometry = gg.info.x, nseg = gg.offsets.z;
+    if (nseg == 0 || (geometry != GEOM_AABB && geometry != GEOM_DOTS)) continue;
+    if (!kernel) {
+      keep.kernels.push_back(std::make_unique<ComputeKernel>(
+          ctx, dir, "hair_geometry.comp",
+          std::vector<uint32_t>{B_CS_HAIR_VERTS, B_CS_SEGMENTS, B_CS_AABBS, B_CS_DOTS_VERTS, B_CS_DOTS_INDICES},
+          sizeof(HairComputePush), static_cast<uint32_t>(scene.grooms.size())));
+      kernel = keep.kernels.back().get();
     }
+    Buffer& a = gpu.hair_inputs[2 * g];
+    Buffer& b = gpu.hair_inputs[2 * g + 1];
+    if (geometry == GEOM_AABB) {
+      a = ctx.create_buffer(VkDeviceSize(nseg) * sizeof(VkAabbPositionsKHR), kAsInput, MemUse::GpuOnly, "lss_emulated boxes");
+    } else {
+      a = ctx.create_buffer(VkDeviceSize(nseg) * kDotsVertexBytes, kAsInput, MemUse::GpuOnly, "dots vertices");
+      b = ctx.create_buffer(VkDeviceSize(nseg) * kDotsIndexBytes, kAsInput, MemUse::GpuOnly, "dots indices");
+    }
+    gpu.input_bytes_hair += a.size + b.size;
+    VkDescriptorSet set = kernel->make_set({{B_CS_HAIR_VERTS, &gpu.hair_verts}, {B_CS_SEGMENTS, &gpu.hair_segments},
+                                            {B_CS_AABBS, geometry == GEOM_AABB ? &a : nullptr},
+                                            {B_CS_DOTS_VERTS, geometry == GEOM_DOTS ? &a : nullptr},
+                                            {B_CS_DOTS_INDICES, geometry == GEOM_DOTS ? &b : nullptr}});
+    HairComputePush push{{gg.offsets.y, nseg, geometry, 0}};
+    kernel->dispatch(cmd, set, &push, nseg);
   }
+  if (kernel) compute_barrier(cmd, VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
+                              VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR | VK_ACCESS_SHADER_READ_BIT);
 }
 
 void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep) {
@@ -171,12 +208,8 @@ void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkComm
     VkAccelerationStructureGeometryLinearSweptSpheresDataNV lss{
         VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_LINEAR_SWEPT_SPHERES_DATA_NV};
     if (geometry == GEOM_DOTS) {
-      std::vector<float> pos;
-      std::vector<uint32_t> idx;
-      build_dots_geometry(d, pos, idx);
-      Buffer vb = make_buffer(ctx, pos, kAsInput, "dots vertices");
-      Buffer ib = make_buffer(ctx, idx, kAsInput, "dots indices");
-      gpu.input_bytes_hair += vb.size + ib.size;
+      const Buffer& vb = gpu.hair_inputs[2 * g];
+      const Buffer& ib = gpu.hair_inputs[2 * g + 1];
       geom.geometryType = VK_GEOMETRY_TYPE_TRIANGLES_KHR;
       auto& tri = geom.geometry.triangles;
       tri.sType = VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_TRIANGLES_DATA_KHR;
@@ -186,25 +219,14 @@ void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkComm
       tri.maxVertex = nseg * 8 - 1;
       tri.indexType = VK_INDEX_TYPE_UINT32;
       tri.indexData.deviceAddress = ib.address;
-      keep.buffers.push_back(vb);
-      keep.buffers.push_back(ib);
       gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, nseg * 4,
                                        "dots", gpu, keep));
     } else if (geometry == GEOM_AABB) {
-      std::vector<VkAabbPositionsKHR> boxes(nseg);
-      for (uint32_t s = 0; s < nseg; ++s) {
-        const vec4& a = d.vertices[d.segs[s].first_vertex];
-        const vec4& b = d.vertices[d.segs[s].first_vertex + 1];
-        boxes[s] = {std::min(a.x - a.w, b.x - b.w), std::min(a.y - a.w, b.y - b.w), std::min(a.z - a.w, b.z - b.w),
-                    std::max(a.x + a.w, b.x + b.w), std::max(a.y + a.w, b.y + b.w), std::max(a.z + a.w, b.z + b.w)};
-      }
-      Buffer bb = make_buffer(ctx, boxes, kAsInput, "lss_emulated boxes");
-      gpu.input_bytes_hair += bb.size;
+      const Buffer& bb = gpu.hair_inputs[2 * g];
       geom.geometryType = VK_GEOMETRY_TYPE_AABBS_KHR;
       geom.geometry.aabbs.sType = VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_AABBS_DATA_KHR;
       geom.geometry.aabbs.data.deviceAddress = bb.address;
       geom.geometry.aabbs.stride = sizeof(VkAabbPositionsKHR);
-      keep.buffers.push_back(bb);
       gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, nseg,
                                        "lss_emulated", gpu, keep));
     } else {  // native LSS: float4 (position, radius) per vertex, SUCCESSIVE indexing, no end caps
@@ -294,6 +316,7 @@ void destroy_gpu_scene(Context& ctx, GpuScene& gpu) {
   for (auto& a : gpu.hair_blas) kill(a);
   for (auto& a : gpu.mesh_blas) kill(a);
   kill(gpu.tlas);
+  for (auto& b : gpu.hair_inputs) ctx.destroy(b);
   for (Buffer* b : {&gpu.hair_verts, &gpu.hair_tangents, &gpu.hair_segments, &gpu.grooms, &gpu.materials, &gpu.mesh_verts,
                     &gpu.mesh_normals, &gpu.mesh_indices, &gpu.meshes, &gpu.lights, &gpu.instances})
     ctx.destroy(*b);

@@ -3,6 +3,9 @@
 #include <string>
 #include <vector>
 
+#include <memory>
+
+#include "compute.h"
 #include "scene.h"
 #include "vk_context.h"
 
@@ -18,15 +21,18 @@ struct AccelStruct {
   uint32_t primitives = 0;
 };
 
-// The geometry that a BLAS build reads; kept alive until the build has run.
+// What the acceleration-structure command buffer uses (build inputs, scratch, compute kernels); kept alive until
+// that command buffer has run.
 struct BlasInputs {
   std::vector<Buffer> buffers;
+  std::vector<std::unique_ptr<ComputeKernel>> kernels;
 };
 
 struct GpuScene {
   // Global hair buffers (all grooms concatenated) read by hair.rchit and round_cone.rint.
   Buffer hair_verts, hair_tangents, hair_segments, grooms, materials;
   Buffer mesh_verts, mesh_normals, mesh_indices, meshes, lights;
+  std::vector<Buffer> hair_inputs;   // per groom: AABBs (lss_emulated) or DOTS vertices + indices (2 per groom)
   std::vector<GroomGpu> groom_table;
   std::vector<AccelStruct> hair_blas, mesh_blas;
   AccelStruct tlas;
@@ -38,6 +44,12 @@ struct GpuScene {
 // Uploads the scene's buffers; `geometry` is GEOM_* for hair, or UINT32_MAX for hair not in the BVH.
 void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene& gpu);
 
+// Records the skinning compute pass for every skinned groom (rest pose -> vertex cache); false if none is skinned.
+bool record_skinning(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, const std::string& shader_dir,
+                     BlasInputs& keep);
+// Records the compute pass that writes the BLAS inputs of DOTS and emulated-LSS grooms from the vertex cache.
+void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd,
+                          const std::string& shader_dir, BlasInputs& keep);
 // Records BLAS builds for every groom and mesh into `cmd` (between the caller's timestamps).
 void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep);
 void createTopLevelAS(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep);

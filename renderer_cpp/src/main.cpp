@@ -14,7 +14,7 @@
 #include <nlohmann/json.hpp>
 
 #include "output.h"
-#include "probe_bsdf.h"
+#include "probes.h"
 #include "renderer.h"
 #include "scene.h"
 #include "vk_context.h"
@@ -85,7 +85,8 @@ std::string prepare_job(const std::string& job, const std::string& out) {
   pid_t pid = fork();
   if (pid == 0) {
     dup2(STDERR_FILENO, STDOUT_FILENO);  // stdout carries only progress JSON
-    execlp(python.c_str(), python.c_str(), "-m", "hairlook", "prepare", job.c_str(), "--out", dir.c_str(), nullptr);
+    execlp(python.c_str(), python.c_str(), "-m", "hairlook", "prepare", job.c_str(), "--out", dir.c_str(), "--quiet",
+           nullptr);
     std::fprintf(stderr, "hairpt: error: cannot run %s to prepare the job: %s\n", python.c_str(), std::strerror(errno));
     _exit(127);
   }
@@ -136,8 +137,9 @@ int cmd_render(const Args& a) {
   hl::Context ctx;
   const bool want_lss = scene.geometry_mode == "auto" || scene.geometry_mode == "lss";
   ctx.open_device(a.device, want_lss);
-  auto progress = [](uint32_t batch, uint32_t batches, uint32_t samples, double elapsed) {
-    nlohmann::json j = {{"event", "progress"}, {"batch", batch}, {"batches", batches}, {"samples", samples}, {"elapsed_s", elapsed}};
+  auto progress = [&scene](uint32_t batch, uint32_t batches, uint32_t samples, double elapsed) {
+    nlohmann::json j = {{"event", "progress"}, {"batch", batch},     {"batches", batches},
+                        {"samples", samples},  {"spp", scene.spp}, {"elapsed_s", elapsed}};
     std::cout << j.dump() << std::endl;
   };
   hl::RenderResult r = hl::render(ctx, scene, shader_dir(), progress);

@@ -1,5 +1,7 @@
 #include "renderer.h"
 
+#include "compute.h"
+
 #ifdef HAIRLOOK_WITH_OIIO
 #include <OpenImageIO/imageio.h>
 #endif
@@ -15,22 +17,6 @@ namespace hl {
 using Clock = std::chrono::steady_clock;
 static double ms_since(Clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
-}
-
-static VkShaderModule load_shader(Context& ctx, const std::string& dir, const std::string& name) {
-  const std::string path = dir + "/" + name + ".spv";
-  std::ifstream f(path, std::ios::binary | std::ios::ate);
-  if (!f) throw Error("shader " + path + " not found (was the renderer built? set HAIRLOOK_SHADER_DIR)");
-  std::vector<char> code(static_cast<size_t>(f.tellg()));
-  f.seekg(0);
-  f.read(code.data(), static_cast<std::streamsize>(code.size()));
-  VkShaderModuleCreateInfo ci{VK_STRUCTURE_TYPE_SHADER_MODULE_CREATE_INFO};
-  ci.codeSize = code.size();
-  ci.pCode = reinterpret_cast<const uint32_t*>(code.data());
-  VkShaderModule m;
-  VK_CHECK(vkCreateShaderModule(ctx.device, &ci, nullptr, &m));
-  ctx.name_object(reinterpret_cast<uint64_t>(m), VK_OBJECT_TYPE_SHADER_MODULE, name.c_str());
-  return m;
 }
 
 std::string resolve_geometry_mode(const std::string& requested, const Context& ctx) {
@@ -269,7 +255,13 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   // ---- acceleration structures -------------------------------------------------------------------------
   BlasInputs keep;
   VkCommandBuffer cmd = ctx.begin_commands();
-  uint32_t q_blas = timer.begin(cmd);
+  const uint32_t q_skin = timer.begin(cmd);
+  const bool skinned = record_skinning(ctx, scene, gpu, cmd, shader_dir, keep);
+  timer.end(cmd, q_skin);
+  const uint32_t q_geom = timer.begin(cmd);
+  record_hair_geometry(ctx, scene, gpu, cmd, shader_dir, keep);
+  timer.end(cmd, q_geom);
+  const uint32_t q_blas = timer.begin(cmd);
   createBottomLevelAS(ctx, scene, gpu, cmd, keep);
   timer.end(cmd, q_blas);
   uint32_t q_tlas = timer.begin(cmd);
@@ -279,8 +271,12 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   ctx.submit_and_wait(cmd);
   res.timings_ms["as_build_wall"] = ms_since(t0);
   res.timings_ms["blas_build"] = timer.ms(q_blas);
+  res.timings_ms["skinning"] = skinned ? timer.ms(q_skin) : 0.0;
+  res.timings_ms["hair_geometry"] = timer.ms(q_geom);
+  if (!skinned) res.skipped.push_back("skinning (no groom is bound to a mesh)");
   res.timings_ms["tlas_build"] = timer.ms(q_tlas);
   for (auto& b : keep.buffers) ctx.destroy(b);
+  keep.kernels.clear();
 
   double hair_blas = 0, mesh_blas = 0;
   for (auto& a : gpu.hair_blas) hair_blas += double(a.size);
@@ -495,79 +491,6 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   destroy_gpu_scene(ctx, gpu);
   res.timings_ms["total"] = ms_since(t_total);
   return res;
-}
-
-std::vector<ProbeHit> probe_lss(Context& ctx, const std::vector<ProbeRay>& rays, const std::string& dir) {
-  std::vector<ProbeHit> out(rays.size());
-  if (rays.empty()) return out;
-  Buffer in = ctx.create_buffer(rays.size() * sizeof(ProbeRay), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::Upload, "probe in");
-  ctx.upload(in, rays.data(), rays.size() * sizeof(ProbeRay));
-  Buffer res = ctx.create_buffer(out.size() * sizeof(ProbeHit), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::Readback, "probe out");
-  VkDescriptorSetLayoutBinding b[2] = {};
-  for (uint32_t i = 0; i < 2; ++i) b[i] = {i, VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, 1, VK_SHADER_STAGE_COMPUTE_BIT, nullptr};
-  b[0].binding = B_PROBE_IN;
-  b[1].binding = B_PROBE_OUT;
-  VkDescriptorSetLayoutCreateInfo li{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_LAYOUT_CREATE_INFO};
-  li.bindingCount = 2;
-  li.pBindings = b;
-  VkDescriptorSetLayout sl;
-  VK_CHECK(vkCreateDescriptorSetLayout(ctx.device, &li, nullptr, &sl));
-  VkPushConstantRange pcr{VK_SHADER_STAGE_COMPUTE_BIT, 0, sizeof(uint32_t)};
-  VkPipelineLayoutCreateInfo pli{VK_STRUCTURE_TYPE_PIPELINE_LAYOUT_CREATE_INFO};
-  pli.setLayoutCount = 1;
-  pli.pSetLayouts = &sl;
-  pli.pushConstantRangeCount = 1;
-  pli.pPushConstantRanges = &pcr;
-  VkPipelineLayout layout;
-  VK_CHECK(vkCreatePipelineLayout(ctx.device, &pli, nullptr, &layout));
-  VkComputePipelineCreateInfo ci{VK_STRUCTURE_TYPE_COMPUTE_PIPELINE_CREATE_INFO};
-  ci.stage = {VK_STRUCTURE_TYPE_PIPELINE_SHADER_STAGE_CREATE_INFO};
-  ci.stage.stage = VK_SHADER_STAGE_COMPUTE_BIT;
-  ci.stage.module = load_shader(ctx, dir, "lss_probe.comp");
-  ci.stage.pName = "main";
-  ci.layout = layout;
-  VkPipeline pipe;
-  VK_CHECK(vkCreateComputePipelines(ctx.device, VK_NULL_HANDLE, 1, &ci, nullptr, &pipe));
-  vkDestroyShaderModule(ctx.device, ci.stage.module, nullptr);
-  VkDescriptorPoolSize ps{VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, 2};
-  VkDescriptorPoolCreateInfo dpi{VK_STRUCTURE_TYPE_DESCRIPTOR_POOL_CREATE_INFO};
-  dpi.maxSets = 1;
-  dpi.poolSizeCount = 1;
-  dpi.pPoolSizes = &ps;
-  VkDescriptorPool dp;
-  VK_CHECK(vkCreateDescriptorPool(ctx.device, &dpi, nullptr, &dp));
-  VkDescriptorSetAllocateInfo dai{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_ALLOCATE_INFO};
-  dai.descriptorPool = dp;
-  dai.descriptorSetCount = 1;
-  dai.pSetLayouts = &sl;
-  VkDescriptorSet set;
-  VK_CHECK(vkAllocateDescriptorSets(ctx.device, &dai, &set));
-  VkDescriptorBufferInfo bi[2] = {{in.buffer, 0, VK_WHOLE_SIZE}, {res.buffer, 0, VK_WHOLE_SIZE}};
-  VkWriteDescriptorSet w[2] = {};
-  for (uint32_t i = 0; i < 2; ++i) {
-    w[i] = {VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET};
-    w[i].dstSet = set;
-    w[i].dstBinding = b[i].binding;
-    w[i].descriptorCount = 1;
-    w[i].descriptorType = VK_DESCRIPTOR_TYPE_STORAGE_BUFFER;
-    w[i].pBufferInfo = &bi[i];
-  }
-  vkUpdateDescriptorSets(ctx.device, 2, w, 0, nullptr);
-  VkCommandBuffer cmd = ctx.begin_commands();
-  vkCmdBindPipeline(cmd, VK_PIPELINE_BIND_POINT_COMPUTE, pipe);
-  vkCmdBindDescriptorSets(cmd, VK_PIPELINE_BIND_POINT_COMPUTE, layout, 0, 1, &set, 0, nullptr);
-  const uint32_t n = static_cast<uint32_t>(rays.size());
-  vkCmdPushConstants(cmd, layout, VK_SHADER_STAGE_COMPUTE_BIT, 0, sizeof(n), &n);
-  vkCmdDispatch(cmd, (n + 63) / 64, 1, 1);
-  ctx.submit_and_wait(cmd);
-  std::memcpy(out.data(), res.mapped, out.size() * sizeof(ProbeHit));
-  vkDestroyPipeline(ctx.device, pipe, nullptr);
-  vkDestroyPipelineLayout(ctx.device, layout, nullptr);
-  vkDestroyDescriptorPool(ctx.device, dp, nullptr);
-  vkDestroyDescriptorSetLayout(ctx.device, sl, nullptr);
-  ctx.destroy(in);
-  ctx.destroy(res);
-  return out;
 }
 
 }  // namespace hl

@@ -31,7 +31,4 @@ std::string resolve_geometry_mode(const std::string& requested, const Context& c
 
 RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_dir, const ProgressFn& progress);
 
-// Runs the shipped round-cone intersection (lss_probe.comp) on `rays`.
-std::vector<ProbeHit> probe_lss(Context& ctx, const std::vector<ProbeRay>& rays, const std::string& shader_dir);
-
 }  // namespace hl

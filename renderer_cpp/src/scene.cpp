@@ -70,6 +70,13 @@ Scene load_scene(const std::string& path) {
       for (auto& sr : d.segs)
         if (sr.first_vertex + 1 >= nv) throw Error("prepared scene: a segment points past the last vertex of " + d.name);
       d.max_radius = g.at("max_radius");
+      if (g.contains("lod")) d.lod = g.at("lod");
+      if (g.contains("skin_file") && !g.at("skin_file").is_null()) {
+        d.skin_mesh = g.at("skin_mesh");
+        d.skin = read_array<HairRootSkin>(s.dir, g.at("skin_file"), d.strands, "strand root skinning records");
+        d.strand_first = read_array<uint32_t>(s.dir, g.at("strand_offsets_file"), size_t(d.strands) + 1, "strand offsets");
+        if (d.strand_first.back() > nv) throw Error("prepared scene: strand offsets of " + d.name + " pass the last vertex");
+      }
       const json& m = g.at("material");
       d.model = m.at("model").get<std::string>();
       auto sa = vec3_of(m.at("sigma_a"));
@@ -78,7 +85,18 @@ Scene load_scene(const std::string& path) {
       d.material.rough = {m.at("beta_m").get<float>(), m.at("beta_n").get<float>(), m.at("alpha_rad").get<float>(),
                           m.at("eta").get<float>()};
       d.material.lobe_mult = {lm[0], lm[1], lm[2], 0.f};
-      d.material.model = {d.model == "chiang" ? HAIR_MODEL_CHIANG : HAIR_MODEL_FAR_FIELD, 0, 0, 0};
+      // Lookdev fields (absent in scenes prepared before they existed: no variation, no tint, no coat).
+      const bool vary = m.value("vary_melanin", false);
+      const json mel = m.value("melanin", json::array({0.0, 0.0, 0.0}));
+      const json tint_sa = m.value("tint_sigma_a", json::array({0.0, 0.0, 0.0}));
+      auto ml = vec3_of(mel);
+      auto ts = vec3_of(tint_sa);
+      d.material.model = {d.model == "chiang" ? HAIR_MODEL_CHIANG : HAIR_MODEL_FAR_FIELD, vary ? HAIR_FLAG_VARY_MELANIN : 0u,
+                          0, 0};
+      d.material.melanin = {ml[0], ml[1], ml[2], 0.f};
+      d.material.tint_sigma_a = {ts[0], ts[1], ts[2], 0.f};
+      d.material.lookdev = {m.value("coat", 0.f), m.value("melanin_randomize", 0.f), m.value("roughness_randomize", 0.f),
+                            0.f};
       s.grooms.push_back(std::move(d));
     }
     for (auto& m : j.at("meshes")) {
@@ -88,12 +106,22 @@ Scene load_scene(const std::string& path) {
       d.positions = read_array<vec4>(s.dir, m.at("positions_file"), nv, "mesh positions");
       d.normals = read_array<vec4>(s.dir, m.at("normals_file"), nv, "mesh normals");
       d.indices = read_array<uint32_t>(s.dir, m.at("indices_file"), size_t(nt) * 3, "mesh indices");
+      if (m.contains("rest_positions_file") && !m.at("rest_positions_file").is_null())
+        d.rest_positions = read_array<vec4>(s.dir, m.at("rest_positions_file"), nv, "mesh rest positions");
       for (uint32_t i : d.indices)
         if (i >= nv) throw Error("prepared scene: mesh " + d.name + " index " + std::to_string(i) + " out of range");
       auto a = vec3_of(m.at("albedo"));
       d.albedo = {a[0], a[1], a[2], 0.f};
       s.meshes.push_back(std::move(d));
     }
+    for (auto& g : s.grooms)
+      if (g.skin_mesh >= 0) {
+        if (g.skin_mesh >= static_cast<int>(s.meshes.size()))
+          throw Error("prepared scene: groom " + g.name + " is skinned to mesh " + std::to_string(g.skin_mesh) + ", which does not exist");
+        const MeshData& m = s.meshes[g.skin_mesh];
+        for (auto& k : g.skin)
+          if (size_t(k.triangle) * 3 + 2 >= m.indices.size()) throw Error("prepared scene: a strand of " + g.name + " is bound to a missing triangle");
+      }
     const json& c = j.at("camera");
     s.cam_pos = vec3_of(c.at("position"));
     s.cam_forward = vec3_of(c.at("forward"));

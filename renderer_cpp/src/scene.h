@@ -19,12 +19,18 @@ struct GroomData {
   HairMaterialGpu material{};
   std::string model;
   float max_radius = 0.f;
+  // Skinning (optional): vertices/tangents above are the rest pose; the GPU moves them with mesh `skin_mesh`.
+  int skin_mesh = -1;
+  std::vector<HairRootSkin> skin;       // per kept strand
+  std::vector<uint32_t> strand_first;   // strands + 1 entries, local vertex index of each strand's root
+  nlohmann::json lod;                   // what the LOD step chose (copied into metrics)
 };
 
 struct MeshData {
   std::string name;
   std::vector<vec4> positions, normals;
   std::vector<uint32_t> indices;
+  std::vector<vec4> rest_positions;     // only for animated meshes (skinning reads rest and deformed)
   vec4 albedo{};
 };
 

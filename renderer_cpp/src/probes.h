@@ -1,5 +1,5 @@
-// BSDF probe: runs the shipped hair BSDF library (bsdf_hair.glsl, through bsdf_probe.comp) on arrays of queries,
-// so that tests can check eval / pdf / sampling of the code hair.rchit uses on any Vulkan device.
+// Probes: run the shipped shader libraries (round_cone.glsl through lss_probe.comp, bsdf_hair.glsl through
+// bsdf_probe.comp) on arrays of queries, so that tests check the code the renderer uses on any Vulkan device.
 #pragma once
 #include <string>
 #include <vector>
@@ -8,6 +8,9 @@
 #include "vk_context.h"
 
 namespace hl {
+
+// Runs the round-cone (emulated LSS) intersection on `rays`.
+std::vector<ProbeHit> probe_lss(Context& ctx, const std::vector<ProbeRay>& rays, const std::string& shader_dir);
 
 // Runs bsdf_probe.comp on `queries`; query i uses materials[min(queries[i].mode.y, size - 1)] (usually a single
 // material). Dispatches in chunks within maxComputeWorkGroupCount.

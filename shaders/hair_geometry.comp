@@ -1,0 +1,53 @@
+#version 460
+#extension GL_GOOGLE_include_directive : require
+// Build inputs of a hair BLAS from the (possibly skinned) vertex cache, one invocation per segment:
+//   GEOM_AABB: the segment's round-cone bounds (both radii 0 -> an inactive box, NaN min.x, as the spec allows);
+//   GEOM_DOTS: two orthogonal quads through the axis, half-widths = the vertex radii (8 vertices, 4 triangles).
+// Native LSS needs nothing: its BLAS reads the vertex cache directly.
+#include "host_device.h"
+
+layout(local_size_x = 64) in;
+layout(set = 0, binding = B_CS_HAIR_VERTS, std430) readonly buffer Verts { vec4 verts[]; };
+layout(set = 0, binding = B_CS_SEGMENTS, std430) readonly buffer Segs { SegmentRef segs[]; };
+layout(set = 0, binding = B_CS_AABBS, std430) writeonly buffer Aabbs { float aabbs[]; };
+layout(set = 0, binding = B_CS_DOTS_VERTS, std430) writeonly buffer DotsVerts { float dots_verts[]; };
+layout(set = 0, binding = B_CS_DOTS_INDICES, std430) writeonly buffer DotsIdx { uint dots_indices[]; };
+layout(push_constant) uniform Push { HairComputePush pc; };
+
+void main() {
+  const uint i = gl_GlobalInvocationID.x;
+  if (i >= pc.range.y) return;
+  SegmentRef s = segs[pc.range.x + i];
+  const vec4 a = verts[s.first_vertex];
+  const vec4 b = verts[s.first_vertex + 1u];
+  if (pc.range.z == GEOM_AABB) {
+    vec3 lo = min(a.xyz - a.w, b.xyz - b.w);
+    vec3 hi = max(a.xyz + a.w, b.xyz + b.w);
+    if (a.w <= 0.0 && b.w <= 0.0) lo.x = uintBitsToFloat(0x7fc00000u);
+    aabbs[6u * i + 0u] = lo.x; aabbs[6u * i + 1u] = lo.y; aabbs[6u * i + 2u] = lo.z;
+    aabbs[6u * i + 3u] = hi.x; aabbs[6u * i + 4u] = hi.y; aabbs[6u * i + 5u] = hi.z;
+    return;
+  }
+  vec3 t = b.xyz - a.xyz;
+  t = dot(t, t) > 0.0 ? normalize(t) : vec3(0.0, 0.0, 1.0);
+  // Side vectors: a unit vector orthogonal to t and t x side.
+  vec3 s1 = abs(t.x) < 0.9 ? vec3(0.0, -t.z, t.y) : vec3(t.z, 0.0, -t.x);
+  s1 = normalize(s1);
+  vec3 s2 = cross(t, s1);
+  for (uint q = 0u; q < 2u; ++q) {
+    const vec3 side = q == 0u ? s1 : s2;
+    for (uint e = 0u; e < 2u; ++e) {
+      const vec4 c = e == 0u ? a : b;
+      for (uint k = 0u; k < 2u; ++k) {
+        const vec3 p = c.xyz + (k == 0u ? -c.w : c.w) * side;
+        const uint o = 3u * (8u * i + 4u * q + 2u * e + k);
+        dots_verts[o] = p.x; dots_verts[o + 1u] = p.y; dots_verts[o + 2u] = p.z;
+      }
+    }
+    // vertices of quad q: a-, a+, b-, b+
+    const uint v = 8u * i + 4u * q;
+    const uint o = 12u * i + 6u * q;
+    dots_indices[o] = v; dots_indices[o + 1u] = v + 1u; dots_indices[o + 2u] = v + 3u;
+    dots_indices[o + 3u] = v; dots_indices[o + 4u] = v + 3u; dots_indices[o + 5u] = v + 2u;
+  }
+}
