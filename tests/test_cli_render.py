@@ -202,9 +202,6 @@ def test_device_index_out_of_range(tmp_path, make_job, hairpt_path, device_list)
     assert proc.returncode == 1 and "--device expects a device index" in proc.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="BUG cli.py run_renderer sizes its tqdm bar from ev['spp'], but hairpt's "
-                   "progress events (main.cpp cmd_render) carry batch/batches/samples/elapsed_s and no 'spp', "
-                   "so the bar has no total (no percentage, no ETA)")
 def test_progress_bar_has_a_total(make_job, tmp_path, hairpt_path):
     proc = hairlook("render", make_job(render={**TINY, "spp_per_batch": 2}), "--out", tmp_path / "o")
     assert proc.returncode == 0, proc.stderr

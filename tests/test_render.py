@@ -427,9 +427,6 @@ def test_auto_resolves_and_lss_fails_clearly(tmp_path, has_native_lss):
     assert proc.returncode == 1 and proc.stderr.strip() == err, proc.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="BUG main.cpp prepare_job(): `python -m hairlook prepare` runs without "
-                   "--quiet and its stdout is dup'ed to stderr, so a raw job's stderr also carries "
-                   "'prepared .../scene.json in N s' before the one 'hairpt: error:' line")
 def test_raw_job_error_is_the_only_stderr_line(tmp_path, has_native_lss):
     if has_native_lss:
         pytest.skip("needs a device without native LSS to provoke the error")
