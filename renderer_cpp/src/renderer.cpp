@@ -303,11 +303,12 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   if (!has_meshes) res.skipped.push_back("mesh BLAS and opaque_primary (no meshes)");
 
   // ---- frame buffers ----------------------------------------------------------------------------------
-  Buffer accum = ctx.create_buffer(npix * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::Readback, "accum");
+  // Frame buffers live in device memory (written every batch) and are copied back once at the end.
+  Buffer accum = ctx.create_buffer(npix * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "accum");
   const bool want_aov_accum = scene.wants_aov("albedo") || scene.wants_aov("specular_albedo") || scene.wants_aov("roughness");
   Buffer aov = ctx.create_buffer(want_aov_accum ? npix * sizeof(AovAccum) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
-                                 MemUse::Readback, "aov accum");
-  Buffer vis = ctx.create_buffer(npix * sizeof(Visibility), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::Readback, "visibility");
+                                 MemUse::GpuOnly, "aov accum");
+  Buffer vis = ctx.create_buffer(npix * sizeof(Visibility), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "visibility");
   if (!want_aov_accum) res.skipped.push_back("first-hit AOV accumulation (no albedo/specular_albedo/roughness asked)");
 
   uint32_t env_w = 0, env_h = 0;
@@ -471,17 +472,16 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   // ---- read back ------------------------------------------------------------------------------------
   res.beauty.resize(npix);
   res.vis.resize(npix);
-  const vec4* a = static_cast<const vec4*>(accum.mapped);
+  ctx.download(accum, res.beauty.data(), npix * sizeof(vec4));
+  ctx.download(vis, res.vis.data(), npix * sizeof(Visibility));
   const float inv = 1.f / float(scene.spp);
-  for (size_t i = 0; i < npix; ++i) res.beauty[i] = {a[i].x * inv, a[i].y * inv, a[i].z * inv, a[i].w * inv};
-  std::memcpy(res.vis.data(), vis.mapped, npix * sizeof(Visibility));
+  for (vec4& a : res.beauty) a = {a.x * inv, a.y * inv, a.z * inv, a.w * inv};
   if (want_aov_accum) {
     res.aov.resize(npix);
-    const AovAccum* s = static_cast<const AovAccum*>(aov.mapped);
-    for (size_t i = 0; i < npix; ++i) {
-      const AovAccum& v = s[i];
-      res.aov[i].albedo_rough = {v.albedo_rough.x * inv, v.albedo_rough.y * inv, v.albedo_rough.z * inv, v.albedo_rough.w * inv};
-      res.aov[i].spec_count = {v.spec_count.x * inv, v.spec_count.y * inv, v.spec_count.z * inv, v.spec_count.w * inv};
+    ctx.download(aov, res.aov.data(), npix * sizeof(AovAccum));
+    for (AovAccum& v : res.aov) {
+      v.albedo_rough = {v.albedo_rough.x * inv, v.albedo_rough.y * inv, v.albedo_rough.z * inv, v.albedo_rough.w * inv};
+      v.spec_count = {v.spec_count.x * inv, v.spec_count.y * inv, v.spec_count.z * inv, v.spec_count.w * inv};
     }
   }
   res.memory_bytes["frame_buffers"] = double(accum.size + aov.size + vis.size);

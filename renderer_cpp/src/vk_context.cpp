@@ -379,6 +379,22 @@ void Context::upload(Buffer& b, const void* data, VkDeviceSize size, VkDeviceSiz
   destroy(staging);
 }
 
+void Context::download(const Buffer& b, void* data, VkDeviceSize size) {
+  if (size == 0) return;
+  if (size > b.size) throw Error("download past the end of a buffer");
+  if (b.mapped) {
+    std::memcpy(data, b.mapped, size);
+    return;
+  }
+  Buffer staging = create_buffer(size, VK_BUFFER_USAGE_TRANSFER_DST_BIT, MemUse::Readback, "readback");
+  VkCommandBuffer cmd = begin_commands();
+  VkBufferCopy region{0, 0, size};
+  vkCmdCopyBuffer(cmd, b.buffer, staging.buffer, 1, &region);
+  submit_and_wait(cmd);
+  std::memcpy(data, staging.mapped, size);
+  destroy(staging);
+}
+
 VkCommandBuffer Context::begin_commands() {
   VkCommandBufferAllocateInfo ai{VK_STRUCTURE_TYPE_COMMAND_BUFFER_ALLOCATE_INFO};
   ai.commandPool = pool;

@@ -70,6 +70,8 @@ class Context {
   Buffer create_buffer(VkDeviceSize size, VkBufferUsageFlags usage, MemUse use, const char* name);
   void destroy(Buffer& b);
   void upload(Buffer& b, const void* data, VkDeviceSize size, VkDeviceSize offset = 0);
+  // Copies `size` bytes from the start of `b` (mapped, or through a host-cached staging buffer).
+  void download(const Buffer& b, void* data, VkDeviceSize size);
   void name_object(uint64_t handle, VkObjectType type, const char* name);
 
   VkCommandBuffer begin_commands();
