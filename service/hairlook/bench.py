@@ -1,0 +1,243 @@
+"""Benchmarks of the renderer (numbers, not pass/fail): `hairlook bench table|scaling`.
+
+Every figure is a median over `--runs` renders of one prepared scene, with min/max as bounds, measured in one
+process on one device, and written as Bencher Metric Format (BMF) JSON:
+    {"<benchmark>": {"<measure>": {"value": x, "lower_value": lo, "upper_value": hi}}}
+Timings are the renderer's GPU timestamp queries (metrics.json timings_ms).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from .prepare import prepare
+
+MODES_ALL = ("off", "dots", "lss_emulated", "lss")
+# The seed's table rows: (label, where in metrics.json, unit)
+TABLE_ROWS = (
+    ("hair primary ray", ("timings_ms", "hair_primary"), "ms"),
+    ("path tracing main", ("timings_ms", "path_tracing"), "ms"),
+    ("BLAS build", ("timings_ms", "blas_build"), "ms"),
+    ("hair BLAS memory", ("memory_bytes", "hair_blas"), "MB"),
+)
+
+
+def standard_job(strands: int, segments: int, width: int, height: int, spp: int, bounces: int,
+                 radius: float = 0.002) -> dict[str, Any]:
+    """The standard bench scene: straight strands on a sphere head, one directional light, far-field BSDF."""
+    return {
+        "scene": {
+            "grooms": [{"source": f"builtin:straight?strands={strands}&segments={segments}&seed=3&radius={radius}",
+                        "material": {"model": "far_field", "melanin": 0.5}}],
+            "meshes": [{"source": "builtin:sphere", "radius": 1.0}],
+            "lights": [{"type": "directional", "direction_to_light": [1, -1, 2], "irradiance": 3.0}],
+        },
+        "render": {"width": width, "height": height, "spp": spp, "spp_per_batch": spp, "max_bounces": bounces,
+                   "max_opaque_bounces": 2, "seed": 1, "aovs": []},
+    }
+
+
+def _hairpt() -> str:
+    from .cli import find_hairpt
+
+    exe = find_hairpt()
+    if not exe:
+        raise SystemExit("hairlook bench: renderer binary not found (build it with `make build`)")
+    return exe
+
+
+def devices() -> list[dict]:
+    out = subprocess.run([_hairpt(), "devices", "--json"], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)
+
+
+def render_prepared(scene_json: Path, mode: str, out: Path, device: int | None = None) -> dict:
+    """Renders a prepared scene with geometry.mode = `mode`; returns its metrics.json."""
+    scene = json.loads(scene_json.read_text())
+    scene["geometry"]["mode"] = mode
+    variant = scene_json.with_name(f"scene_{mode}.json")
+    variant.write_text(json.dumps(scene))
+    cmd = [_hairpt(), "render", str(variant), "--out", str(out)]
+    if device is not None:
+        cmd += ["--device", str(device)]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"hairpt failed in mode {mode}: {r.stderr.strip()}")
+    return json.loads((out / "metrics.json").read_text())
+
+
+def _get(m: dict, path: tuple[str, str]) -> float:
+    return float(m[path[0]].get(path[1], 0.0))
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    return {"value": statistics.median(values), "lower_value": min(values), "upper_value": max(values)}
+
+
+def run_table(strands: int, segments: int, width: int, height: int, spp: int, bounces: int, runs: int,
+              modes: list[str] | None = None, device: int | None = None, work: Path | None = None) -> dict:
+    """Renders the standard scene in every geometry mode `runs` times; returns rows, ratios and BMF."""
+    native = any(d.get("native_lss") and d.get("can_trace") for d in devices())
+    modes = [m for m in (modes or MODES_ALL) if m != "lss" or native]
+    tmp = tempfile.TemporaryDirectory(prefix="hairlook-bench-") if work is None else None
+    work = Path(tmp.name) if tmp else work
+    job = work / "bench_job.json"
+    job.write_text(json.dumps(standard_job(strands, segments, width, height, spp, bounces)))
+    scene = prepare(job, work / "prepared")
+    per_mode: dict[str, list[dict]] = {}
+    for mode in modes:
+        per_mode[mode] = [render_prepared(scene, mode, work / f"out_{mode}", device) for _ in range(runs)]
+    first = next(iter(per_mode.values()))[0]
+    result: dict[str, Any] = {
+        "device": first["device"], "runs": runs, "modes": modes,
+        "scene": {"strands": strands, "segments_per_strand": segments, "segments": strands * segments,
+                  "width": width, "height": height, "spp": spp, "max_bounces": bounces},
+        "rows": [], "bmf": {},
+    }
+    for mode, ms in per_mode.items():
+        bmf: dict[str, dict] = {}
+        for label, path, unit in TABLE_ROWS:
+            scale = 1e-6 if unit == "MB" else 1.0
+            bmf[f"{path[1]}_{unit.lower()}"] = _stats([_get(m, path) * scale for m in ms])
+        bmf["hair_blas_bytes_per_segment"] = _stats([_get(m, ("memory_bytes", "hair_blas_per_segment")) for m in ms])
+        result["bmf"][f"table/{mode}"] = bmf
+    for label, path, unit in TABLE_ROWS:
+        key = f"{path[1]}_{unit.lower()}"
+        row = {"row": label, "unit": unit}
+        dots = result["bmf"].get("table/dots", {}).get(key, {}).get("value")
+        for mode in modes:
+            v = result["bmf"][f"table/{mode}"][key]
+            row[mode] = v
+            if dots and mode != "dots":
+                row[f"{mode}/dots"] = v["value"] / dots if dots else math.nan
+        result["rows"].append(row)
+    if tmp:
+        tmp.cleanup()
+    return result
+
+
+def format_table(res: dict) -> str:
+    modes = res["modes"]
+    lines = [f"device: {res['device']['name']} ({res['device']['driver']}), runs: {res['runs']}, scene: "
+             f"{res['scene']['segments']} segments, {res['scene']['width']}x{res['scene']['height']}, "
+             f"{res['scene']['spp']} spp, {res['scene']['max_bounces']} hair bounces",
+             f"{'':20s}" + "".join(f"{m:>24s}" for m in modes)]
+    for row in res["rows"]:
+        cells = []
+        for m in modes:
+            v = row[m]
+            ratio = f" ({row[f'{m}/dots']:.2f}x)" if f"{m}/dots" in row else ""
+            cells.append(f"{v['value']:.3f} {row['unit']}{ratio}".rjust(24))
+        lines.append(f"{row['row']:20s}" + "".join(cells))
+    lines.append("median of runs; ratios are to DOTS; min/max in --json (BMF lower_value/upper_value)")
+    return "\n".join(lines)
+
+
+def run_scaling(segment_counts: list[int], segments_per_strand: int, width: int, height: int, runs: int,
+                mode: str = "lss_emulated", device: int | None = None, plot: Path | None = None) -> dict:
+    """BLAS build time, BLAS bytes and hair primary time against segment count; fits log-log exponents."""
+    import numpy as np
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="hairlook-scaling-") as tmp:
+        for n in segment_counts:
+            strands = max(1, n // segments_per_strand)
+            work = Path(tmp) / f"n{n}"
+            work.mkdir()
+            job = work / "job.json"
+            job.write_text(json.dumps(standard_job(strands, segments_per_strand, width, height, 1, 0)))
+            scene = prepare(job, work / "prepared")
+            ms = [render_prepared(scene, mode, work / "out", device) for _ in range(runs)]
+            rows.append({"segments": strands * segments_per_strand,
+                         "blas_build_ms": statistics.median(_get(m, ("timings_ms", "blas_build")) for m in ms),
+                         "hair_blas_bytes": _get(ms[0], ("memory_bytes", "hair_blas")),
+                         "hair_primary_ms": statistics.median(_get(m, ("timings_ms", "hair_primary")) for m in ms)})
+    x = np.log([r["segments"] for r in rows])
+    fits = {}
+    for key in ("blas_build_ms", "hair_blas_bytes", "hair_primary_ms"):
+        y = np.log([max(r[key], 1e-9) for r in rows])
+        fits[key] = float(np.polyfit(x, y, 1)[0]) if len(rows) > 1 else math.nan
+    res = {"mode": mode, "device": ms[0]["device"], "rows": rows, "exponents": fits,
+           "bmf": {f"scaling/{mode}": {f"exponent_{k}": {"value": v} for k, v in fits.items()}}}
+    if plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 4))
+        n = [r["segments"] for r in rows]
+        for key, label in (("blas_build_ms", "BLAS build (ms)"), ("hair_primary_ms", "hair primary (ms)"),
+                           ("hair_blas_bytes", "hair BLAS (MB)")):
+            ys = [r[key] / (1e6 if key == "hair_blas_bytes" else 1) for r in rows]
+            ax.loglog(n, ys, "o-", label=f"{label}, n^{fits[key]:.2f}")
+        ax.set_xlabel("segments")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+        ax.set_title(f"{mode} on {res['device']['name']}")
+        fig.tight_layout()
+        fig.savefig(plot, dpi=120)
+        res["plot"] = str(plot)
+    return res
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def add_bench_parser(sub) -> None:
+    b = sub.add_parser("bench", help="benchmarks (BMF JSON): the seed's table, cost growth")
+    bsub = b.add_subparsers(dest="bench_cmd", required=True)
+    t = bsub.add_parser("table", help="the seed's table (hair primary, PT main, BLAS build, BLAS memory) per mode")
+    t.add_argument("--strands", type=int, default=10000)
+    t.add_argument("--segments", type=int, default=32, help="segments per strand")
+    t.add_argument("--width", type=int, default=512)
+    t.add_argument("--height", type=int, default=512)
+    t.add_argument("--spp", type=int, default=1)
+    t.add_argument("--bounces", type=int, default=6)
+    t.add_argument("--runs", type=int, default=3)
+    t.add_argument("--modes", default=",".join(MODES_ALL), help="comma-separated geometry modes")
+    t.add_argument("--device", type=int, default=None)
+    t.add_argument("--json", action="store_true", help="print BMF JSON instead of the table")
+    t.add_argument("--out", type=Path, default=None, help="also write the full result JSON here")
+    t.set_defaults(func=_cmd_table)
+    s = bsub.add_parser("scaling", help="cost growth with segment count; fitted log-log exponents and a plot")
+    s.add_argument("--counts", default="10000,32000,100000,320000,1000000,3000000")
+    s.add_argument("--segments", type=int, default=32, help="segments per strand")
+    s.add_argument("--width", type=int, default=256)
+    s.add_argument("--height", type=int, default=256)
+    s.add_argument("--runs", type=int, default=3)
+    s.add_argument("--mode", default="lss_emulated")
+    s.add_argument("--device", type=int, default=None)
+    s.add_argument("--plot", type=Path, default=Path("out/bench/scaling.png"))
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_cmd_scaling)
+
+
+def _cmd_table(args) -> int:
+    res = run_table(args.strands, args.segments, args.width, args.height, args.spp, args.bounces, args.runs,
+                    [m for m in args.modes.split(",") if m], args.device)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(res, indent=1))
+    print(json.dumps(res["bmf"], indent=1) if args.json else format_table(res))
+    return 0
+
+
+def _cmd_scaling(args) -> int:
+    args.plot.parent.mkdir(parents=True, exist_ok=True)
+    res = run_scaling([int(c) for c in args.counts.split(",")], args.segments, args.width, args.height, args.runs,
+                      args.mode, args.device, args.plot)
+    if args.json:
+        print(json.dumps(res["bmf"], indent=1))
+    else:
+        for r in res["rows"]:
+            print(f"{r['segments']:>9d} segments  BLAS {r['blas_build_ms']:9.3f} ms  {r['hair_blas_bytes'] / 1e6:9.2f} MB"
+                  f"  hair primary {r['hair_primary_ms']:9.3f} ms")
+        print("exponents: " + ", ".join(f"{k} n^{v:.3f}" for k, v in res["exponents"].items()))
+        print(f"plot: {res['plot']}")
+    return 0
+
