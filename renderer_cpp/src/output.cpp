@@ -122,8 +122,15 @@ void write_metrics(const std::string& path, const Scene& scene, const RenderResu
                  {"spp_per_batch", scene.spp_per_batch}, {"aovs", scene.aovs}};
   j["skipped"] = r.skipped;
   std::vector<std::string> models;
-  for (auto& g : scene.grooms) models.push_back(g.model);
+  nlohmann::json grooms = nlohmann::json::array();
+  for (auto& g : scene.grooms) {
+    models.push_back(g.model);
+    grooms.push_back({{"name", g.name}, {"source", g.source}, {"strands_in", g.strands_in}, {"segments_in", g.segments_in},
+                      {"strands", g.strands}, {"segments", g.segments}, {"skinned", g.skin_mesh >= 0},
+                      {"lod", g.lod.is_null() ? nlohmann::json::object() : g.lod}});
+  }
   j["materials"] = models;
+  j["grooms"] = grooms;
   std::ofstream f(path);
   if (!f) throw Error("cannot write " + path);
   f << j.dump(2) << "\n";
