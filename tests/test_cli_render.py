@@ -36,7 +36,7 @@ def test_hairlook_render_end_to_end(make_job, tmp_path, hairpt_path):
     # progress JSON lines reached the CLI: its progress bar (stderr) shows every batch of 2 samples
     for b in (1, 2, 3):
         assert f"batch {b}/3" in proc.stderr, proc.stderr
-    assert "6spp" in proc.stderr
+    assert "6/6" in proc.stderr  # the bar knows the total number of samples
     assert '{"event"' not in proc.stdout + proc.stderr, "raw progress JSON must be consumed, not echoed"
     # outputs
     ch, attrs = read_exr(out / "render.exr")
