@@ -15,6 +15,10 @@
 // sum_p (a_p / sum a) M_p N_p, which is what hair_pdf evaluates. The far-field model uses the same pieces at
 // fixed Gauss-Legendre nodes h_i, choosing node i with probability w_i / 2; its pdf is the same mixture over
 // nodes, so it equals its sampling density too.
+//
+// Coat (HairParams.coat, fur): the R lobe's longitudinal variance comes from beta_m (1 - coat) (hair_beta_r); the
+// lobe stays normalised and the A_p and lobe-selection weights do not change, so the furnace and the pdf
+// consistency hold for every coat. Per-strand variation (melanin, roughness) is hair_material.glsl's job.
 #ifndef HAIRLOOK_BSDF_HAIR_GLSL
 #define HAIRLOOK_BSDF_HAIR_GLSL
 
@@ -33,6 +37,7 @@ struct HairParams {
     float eta;        // index of refraction of the fibre
     vec3 lobe_mult;   // R, TT, TRT artistic multipliers (eval only)
     uint model;       // HAIR_MODEL_*
+    float coat;       // [0, 1]: the R lobe's longitudinal roughness is beta_m (1 - coat) (see hair_beta_r)
 };
 
 HairParams hair_params_from(HairMaterialGpu m)
@@ -45,7 +50,23 @@ HairParams hair_params_from(HairMaterialGpu m)
     p.eta = m.rough.w;
     p.lobe_mult = m.lobe_mult.xyz;
     p.model = m.model.x;
+    p.coat = clamp(m.lookdev.x, 0.0, 1.0);
     return p;
+}
+
+// Coat (fur's shiny primary reflection): only the R lobe gets the reduced longitudinal roughness
+// beta_m (1 - coat), floored at min(beta_m, 0.01) (the schema's smallest roughness) so the lobe stays resolvable
+// in float; coat = 0 gives beta_m exactly. M_R stays a normalised density and the A_p are untouched, so the
+// energy (furnace) and the eval / pdf / sample consistency are those of the coat-free BSDF.
+float hair_beta_r(HairParams p)
+{
+    return max(p.beta_m * (1.0 - p.coat), min(p.beta_m, 0.01));
+}
+
+float hair_long_variance(float beta_m)
+{
+    float bm = max(beta_m, 1e-3);
+    return max(sqr(0.726 * bm + 0.812 * bm * bm + 3.7 * pow(bm, 20.0)), 1e-7);
 }
 
 // ---- Gauss-Legendre nodes on [-1, 1] for the far-field average over h -----------------------------------------
@@ -174,9 +195,8 @@ HairWo hair_wo_setup(HairParams p, vec3 wo)
     float sin_theta_t = sin_t_o / eta;
     c.cos_theta_t = max(safe_sqrt(1.0 - sin_theta_t * sin_theta_t), 1e-4);
 
-    float bm = max(p.beta_m, 1e-3);
-    float v0 = max(sqr(0.726 * bm + 0.812 * bm * bm + 3.7 * pow(bm, 20.0)), 1e-7);
-    c.v[0] = v0;
+    float v0 = hair_long_variance(p.beta_m);
+    c.v[0] = (p.coat > 0.0) ? hair_long_variance(hair_beta_r(p)) : v0;
     c.v[1] = 0.25 * v0;
     c.v[2] = 4.0 * v0;
     c.v[3] = 4.0 * v0;

@@ -6,6 +6,7 @@
 
 #include "host_device.h"
 #include "bsdf_hair.glsl"
+#include "hair_material.glsl"
 
 layout(local_size_x = 64) in;
 
@@ -22,7 +23,9 @@ void main()
     BsdfProbeIn q = queries[i];
     // mode.y selects the material (MATERIAL may hold several records; one record: always 0).
     uint mi = min(q.mode.y, uint(materials.length()) - 1u);
-    HairParams p = hair_params_from(materials[mi]);
+    // mode.z > 0: the per-strand lookdev parameters of strand mode.w of groom mode.z - 1 at strand parameter wi.w.
+    HairParams p = (q.mode.z == 0u) ? hair_params_from(materials[mi])
+                                    : hair_params_at(materials[mi], q.mode.w, q.mode.z - 1u, q.wi.w);
     vec3 wo = q.wo_h.xyz;
     float h = q.wo_h.w;
 

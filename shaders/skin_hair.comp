@@ -1,9 +1,10 @@
 #version 460
 #extension GL_GOOGLE_include_directive : require
-// Skinning: each strand follows its root's triangle rigidly. The rotation is the one that takes the rest
-// triangle's frame (T = first edge, N = face normal, B = N x T) to the deformed triangle's frame; the root moves
-// with its barycentric point. One invocation per strand; writes the groom's part of the vertex cache, from which
-// the BLAS is then built.
+// Skinning: each strand follows its root's triangle rigidly, in the root's tangent frame. F_rest is decoded from
+// the strand's root record; F_def is the deformed triangle's frame (T = normalize(v1 - v0), N = face normal) passed
+// through the same octahedral encoding, so the rest pose reproduces the input bit for bit. Every vertex moves as
+//   x' = r_def + F_def F_rest^T (x - r_rest),   r = the root's barycentric point on the rest / deformed triangle.
+// One invocation per strand; writes the groom's part of the vertex cache, from which the BLAS is then built.
 #include "host_device.h"
 
 layout(local_size_x = 64) in;
@@ -18,9 +19,24 @@ layout(set = 0, binding = B_CS_MESH_DEFORMED, std430) readonly buffer MeshDef { 
 layout(set = 0, binding = B_CS_MESH_INDICES, std430) readonly buffer MeshIdx { uint mesh_indices[]; };
 layout(push_constant) uniform Push { HairComputePush pc; };
 
-mat3 triangle_frame(vec3 a, vec3 b, vec3 c) {
-  vec3 t = normalize(b - a);
-  vec3 n = normalize(cross(b - a, c - a));
+// Octahedral unit-vector encoding, snorm16 x | snorm16 y << 16 (the root record's normal and tangent).
+vec2 sign_not_zero(vec2 v) { return vec2(v.x >= 0.0 ? 1.0 : -1.0, v.y >= 0.0 ? 1.0 : -1.0); }
+uint oct_encode(vec3 n) {
+  vec2 p = n.xy / max(abs(n.x) + abs(n.y) + abs(n.z), 1e-30);
+  if (n.z < 0.0) p = (1.0 - abs(p.yx)) * sign_not_zero(p);
+  return packSnorm2x16(p);
+}
+vec3 oct_decode(uint u) {
+  vec2 e = unpackSnorm2x16(u);
+  vec3 n = vec3(e, 1.0 - abs(e.x) - abs(e.y));
+  float t = max(-n.z, 0.0);
+  n.x += n.x >= 0.0 ? -t : t;
+  n.y += n.y >= 0.0 ? -t : t;
+  return normalize(n);
+}
+// Columns (T, B, N) with T made orthogonal to N and B = N x T.
+mat3 frame_of(vec3 n, vec3 t) {
+  t = normalize(t - dot(t, n) * n);
   return mat3(t, cross(n, t), n);
 }
 
@@ -34,7 +50,10 @@ void main() {
   const vec3 w = vec3(bxy, 1.0 - bxy.x - bxy.y);
   const vec3 a = mesh_rest[i0].xyz, b = mesh_rest[i1].xyz, c = mesh_rest[i2].xyz;
   const vec3 a2 = mesh_def[i0].xyz, b2 = mesh_def[i1].xyz, c2 = mesh_def[i2].xyz;
-  const mat3 r = triangle_frame(a2, b2, c2) * transpose(triangle_frame(a, b, c));
+  const vec3 n_def = normalize(cross(b2 - a2, c2 - a2)), t_def = normalize(b2 - a2);
+  const mat3 f_rest = frame_of(oct_decode(k.normal), oct_decode(k.tangent));
+  const mat3 f_def = frame_of(oct_decode(oct_encode(n_def)), oct_decode(oct_encode(t_def)));
+  const mat3 r = f_def * transpose(f_rest);
   const vec3 root = w.x * a + w.y * b + w.z * c;
   const vec3 root2 = w.x * a2 + w.y * b2 + w.z * c2;
   for (uint v = strand_first[s]; v < strand_first[s + 1u]; ++v) {

@@ -45,8 +45,8 @@ def rng_for(*key: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(list(key)))
 
 
-def mat(model: str, sigma=(0.0, 0.0, 0.0), bm=0.3, bn=0.3, tilt_deg=0.0, eta=1.55) -> np.ndarray:
-    return hb.material_gpu_raw(sigma, bm, bn, math.radians(tilt_deg), eta, (1, 1, 1), model)
+def mat(model: str, sigma=(0.0, 0.0, 0.0), bm=0.3, bn=0.3, tilt_deg=0.0, eta=1.55, coat=0.0) -> np.ndarray:
+    return hb.material_gpu_raw(sigma, bm, bn, math.radians(tilt_deg), eta, (1, 1, 1), model, coat=coat)
 
 
 # ---------------------------------------------------------------------------------------------------- plumbing
@@ -101,9 +101,12 @@ def test04_sample_weight_is_one(probe, model):
     """sigma_a = 0: every sample's f |cos| / pdf is 1 (within 1%), for a spread of materials and (wo, h)."""
     rng = rng_for(4, MODELS.index(model))
     mats, qs = [], []
-    for k, (bm, bn, tilt, eta) in enumerate([(0.1, 0.1, 0.0, 1.55), (0.3, 0.7, 2.0, 1.55), (0.9, 0.2, -3.0, 1.3),
-                                            (0.5, 0.5, 5.0, 2.0), (0.05, 0.9, 2.0, 1.55), (1.0, 1.0, 0.0, 1.1)]):
-        mats.append(mat(model, bm=bm, bn=bn, tilt_deg=tilt, eta=eta))
+    for k, (bm, bn, tilt, eta, coat) in enumerate([
+            (0.1, 0.1, 0.0, 1.55, 0.0), (0.3, 0.7, 2.0, 1.55, 0.0), (0.9, 0.2, -3.0, 1.3, 0.0),
+            (0.5, 0.5, 5.0, 2.0, 0.0), (0.05, 0.9, 2.0, 1.55, 0.0), (1.0, 1.0, 0.0, 1.1, 0.0),
+            # coat (R-lobe roughness beta_m (1 - coat)), including the floor at 0.01 and coat = 1
+            (0.3, 0.3, 2.0, 1.55, 0.5), (0.6, 0.4, 3.0, 1.55, 0.9), (0.3, 0.5, 0.0, 1.55, 1.0)]):
+        mats.append(mat(model, bm=bm, bn=bn, tilt_deg=tilt, eta=eta, coat=coat))
         q = hb.sample_queries_random(rng, 200, 100)[0]
         q["mode"][:, 1] = k
         qs.append(q)
@@ -121,10 +124,10 @@ def test05_sampled_vs_uniform_consistency(probe, model):
 
     rng = rng_for(5, MODELS.index(model))
     n_wo, nx, nphi, ns = 8, 96, 192, 16384
-    configs = [(0.3, 0.3, 2.0), (0.5, 0.7, 0.0), (0.2, 0.5, 3.0)]
+    configs = [(0.3, 0.3, 2.0, 0.0), (0.5, 0.7, 0.0, 0.0), (0.2, 0.5, 3.0, 0.0), (0.5, 0.3, 2.0, 0.7)]
     mats, qs, meta = [], [], []
-    for k, (bm, bn, tilt) in enumerate(configs):
-        mats.append(mat(model, sigma=(0.25, 0.25, 0.25), bm=bm, bn=bn, tilt_deg=tilt))
+    for k, (bm, bn, tilt, coat) in enumerate(configs):
+        mats.append(mat(model, sigma=(0.25, 0.25, 0.25), bm=bm, bn=bn, tilt_deg=tilt, coat=coat))
         wo, h = hb.random_wo_h(rng, n_wo)
         for j in range(n_wo):
             wi = hb.stratified_sphere(rng, nx, nphi)
@@ -196,12 +199,15 @@ def test06_chi2_sf_reference():
 GL4_X = np.array([-0.8611363115940526, -0.3399810435848563, 0.3399810435848563, 0.8611363115940526])
 GL4_W = np.array([0.3478548451374536, 0.6521451548625464, 0.6521451548625464, 0.3478548451374536])
 
-# (model, beta_m, beta_n, tilt_deg, sigma_a, sin(theta_o), phi_o, h, bins in x, bins in phi, quadrature order)
+# (model, beta_m, beta_n, tilt_deg, sigma_a, sin(theta_o), phi_o, h, bins in x, bins in phi, quadrature order
+#  [, coat])
 CHI2_FAST = [
     ("chiang", 0.3, 0.3, 2.0, (0.25, 0.25, 0.25), 0.5, 0.4, 0.3, 40, 80, 4),
     ("chiang", 0.6, 0.8, 0.0, (0.1, 0.5, 1.5), -0.85, -2.0, -0.85, 40, 80, 4),
     ("far_field", 0.3, 0.3, 2.0, (0.25, 0.25, 0.25), 0.5, 0.4, 0.0, 40, 80, 4),
     ("far_field", 0.6, 0.8, 0.0, (0.1, 0.5, 1.5), -0.85, -2.0, 0.0, 40, 80, 4),
+    ("chiang", 0.4, 0.3, 2.0, (0.25, 0.25, 0.25), 0.3, 0.7, 0.2, 40, 80, 4, 0.6),
+    ("far_field", 0.4, 0.3, 2.0, (0.25, 0.25, 0.25), 0.3, 0.7, 0.0, 40, 80, 4, 0.6),
 ]
 CHI2_SLOW = [
     ("chiang", 0.15, 0.15, 3.0, (0.0, 0.0, 0.0), 0.2, 1.0, 0.6, 100, 200, 4),
@@ -215,8 +221,8 @@ CHI2_SAMPLES = 1_000_000
 
 
 def run_chi2(probe, case, seed: int):
-    model, bm, bn, tilt, sigma, sin_o, phi_o, h, nbx, nbp, order = case
-    m = mat(model, sigma=sigma, bm=bm, bn=bn, tilt_deg=tilt)
+    model, bm, bn, tilt, sigma, sin_o, phi_o, h, nbx, nbp, order, *rest = case
+    m = mat(model, sigma=sigma, bm=bm, bn=bn, tilt_deg=tilt, coat=rest[0] if rest else 0.0)
     wo = hb.direction(sin_o, phi_o)
     rng = rng_for(6, seed)
     # expected counts: hair_pdf integrated over each (x = sin theta, phi) bin by Gauss-Legendre (d omega = dx dphi)
@@ -273,7 +279,8 @@ def chi2_check(probe, case, seed):
     return chi2, dof, p
 
 
-@pytest.mark.parametrize("k", range(len(CHI2_FAST)), ids=[f"{c[0]}-{c[1]}-{c[2]}" for c in CHI2_FAST])
+@pytest.mark.parametrize("k", range(len(CHI2_FAST)),
+                         ids=[f"{c[0]}-{c[1]}-{c[2]}" + (f"-coat{c[11]}" if len(c) > 11 else "") for c in CHI2_FAST])
 def test07_chi2_sampling_matches_pdf(probe, k):
     chi2_check(probe, CHI2_FAST[k], k)
 
@@ -381,3 +388,60 @@ def test12_cli_furnace_json(capsys):
                                     "weight_max"}
     assert {r["tilt_deg"] for r in data["rows"]} == {0.0, 2.0}
     assert all(abs(r["sampled"] - 1.0) < 0.01 for r in data["rows"])
+
+
+# ---------------------------------------------------------------------------------------------------- coat
+@pytest.mark.parametrize("model", MODELS)
+def test13_coat_furnace_and_energy(probe, model):
+    """coat > 0 at sigma_a = 0: still a white furnace (uniform and sampled); with absorption the sampled albedo
+    is <= 1 and does not change with coat (coat moves the R lobe's energy, never adds any); coat = 0 is
+    bit-identical to no coat field at all."""
+    rng = rng_for(13, MODELS.index(model))
+    base = hb.sample_queries_random(rng, 128, 128)[0]
+    uq = hb.uniform_queries(rng, 4, 64, 128)[0]
+    configs = [(0.3, 0.3, 0.0, 0.0), (0.3, 0.3, 0.0, 0.5), (0.3, 0.3, 0.0, 1.0), (0.7, 0.5, 0.0, 0.8),
+               (0.3, 0.3, 0.6, 0.0), (0.3, 0.3, 0.6, 0.9)]
+    mats, qs = [], []
+    for k, (bm, bn, sig, coat) in enumerate(configs):
+        mats.append(mat(model, sigma=(sig, 0.5 * sig, 2.0 * sig), bm=bm, bn=bn, tilt_deg=2.0, coat=coat))
+        for q0 in (base, uq):
+            q = q0.copy()
+            q["mode"][:, 1] = k
+            qs.append(q)
+    r = probe.run(np.concatenate(qs), mats)
+    pos, sampled, uniform = 0, [], []
+    for _ in configs:
+        s = probe.decode_sample(r[pos:pos + base.shape[0]])
+        pos += base.shape[0]
+        e = probe.decode_eval(r[pos:pos + uq.shape[0]])
+        pos += uq.shape[0]
+        sampled.append(s.weight.mean(axis=0))
+        uniform.append(4.0 * np.pi * e.fcos.mean(axis=0))
+    sampled, uniform = np.asarray(sampled), np.asarray(uniform)
+    for k in range(4):   # sigma_a = 0
+        assert np.all(np.abs(sampled[k] - 1.0) < 0.01), (configs[k], sampled[k])
+        assert np.all(np.abs(uniform[k] - 1.0) < 0.05), (configs[k], uniform[k])
+    assert np.all(sampled[4:] <= 1.0) and np.all(uniform[4:] <= 1.02)
+    np.testing.assert_allclose(sampled[5], sampled[4], rtol=0.01)   # same lobe energies with and without coat
+    # coat = 0 is the coat-free code path exactly
+    q = base[:2000]
+    a = probe.run(q, mat(model, bm=0.4, bn=0.3, tilt_deg=2.0, coat=0.0))
+    b = probe.run(q, hb.material_gpu_raw((0, 0, 0), 0.4, 0.3, math.radians(2.0), 1.55, (1, 1, 1), model))
+    np.testing.assert_array_equal(a["f_pdf"], b["f_pdf"])
+
+
+def test14_coat_sharpens_the_primary_highlight(probe):
+    """The R lobe's peak (specular direction, mirror of theta_o about the tilted normal) gets higher with coat
+    while the TT / TRT lobes (far from the peak in phi) stay the same."""
+    wo = hb.direction(0.3, 0.0)
+    # R peak near theta_i = -theta_o (tilt 0), phi near the reflection of h = 0 (phi_i - phi_o = 0)
+    wi_peak = hb.direction(-0.3, 0.0)
+    wi_tt = hb.direction(-0.3, np.pi)
+    f = []
+    for coat in (0.0, 0.5, 0.8):
+        e = probe.eval(mat("chiang", bm=0.3, bn=0.3, coat=coat), np.stack([wo, wo]), np.stack([wi_peak, wi_tt]),
+                       np.array([0.0, 0.0]))
+        f.append(e.f[:, 0])
+    f = np.asarray(f)
+    assert f[1, 0] > 1.5 * f[0, 0] and f[2, 0] > 1.5 * f[1, 0], f[:, 0]
+    np.testing.assert_allclose(f[:, 1], f[0, 1], rtol=0.02)

@@ -96,7 +96,7 @@ def test_segment_ids_map_back_to_original_points(tmp_path, write_job):
     write_groom(tmp_path / "v.hair", g)
     job = write_job({"scene": {"grooms": [{"source": "file:v.hair", "transform": {"translate": [1, 2, 3],
                                                                                     "scale": 2.0}}]},
-                     "lod": {"strand_fraction": 0.5}})
+                     "lod": {"strand_fraction": 0.5, "thickness_compensation": False}})
     d = json.loads(prepare(job, tmp_path / "p").read_text())
     gj = d["grooms"][0]
     assert gj["name"] == "v" and gj["strands"] == 250
@@ -174,7 +174,8 @@ def test_lod_prefix_sizes(tmp_path, write_job):
     src = "builtin:wavy?strands=1000&segments=8&seed=2"
     full = prepare_groom(builtin_groom("wavy", strands=1000, segments=8, seed=2))
     for frac, mx, n in [(0.1, None, 100), (0.5, None, 500), (0.5, 42, 42), (1.0, None, 1000)]:
-        job = write_job({"scene": {"grooms": [{"source": src}]}, "lod": {"strand_fraction": frac, "max_strands": mx}})
+        job = write_job({"scene": {"grooms": [{"source": src}]}, "lod": {"strand_fraction": frac, "max_strands": mx,
+                                                                        "thickness_compensation": False}})
         d = json.loads(prepare(job, tmp_path / f"p{frac}{mx}").read_text())["grooms"][0]
         assert d["strands"] == n and d["strands_in"] == 1000
         assert d["segments"] == 8 * n and d["vertices"] == 9 * n and d["segments_in"] == 8000
@@ -276,7 +277,8 @@ def test_cli_devices(fake_hairpt, capsys):
 
 
 def _time_big(tmp_path, write_job):
-    job = write_job({"scene": {"grooms": [{"source": "builtin:wavy?strands=50000&segments=48&seed=3"}]}})
+    job = write_job({"scene": {"grooms": [{"source": "builtin:wavy?strands=50000&segments=48&seed=3"}]},
+                     "lod": {"segment_budget": None}})
     t0 = time.perf_counter()
     d = json.loads(prepare(job, tmp_path / "big").read_text())["grooms"][0]
     dt = time.perf_counter() - t0

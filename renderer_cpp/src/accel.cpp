@@ -25,7 +25,8 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
   for (uint32_t g = 0; hair && g < scene.grooms.size(); ++g) {
     const GroomData& d = scene.grooms[g];
     GroomGpu gg{};
-    gg.offsets = {static_cast<uint32_t>(verts.size()), static_cast<uint32_t>(segs.size()), d.segments, g};
+    gg.offsets = {static_cast<uint32_t>(verts.size()), static_cast<uint32_t>(segs.size()),
+                  static_cast<uint32_t>(d.segs.size()), g};
     gg.info = {geometry, d.strands, 0, 0};
     for (SegmentRef s : d.segs) {
       s.first_vertex += gg.offsets.x;
@@ -117,7 +118,6 @@ static constexpr VkDeviceSize kDotsVertexBytes = 8 * 3 * sizeof(float), kDotsInd
 bool record_skinning(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, const std::string& dir,
                      BlasInputs& keep) {
   ComputeKernel* kernel = nullptr;
-  Buffer* mesh_rest = nullptr;
   for (uint32_t g = 0; g < gpu.groom_table.size(); ++g) {
     const GroomData& d = scene.grooms[g];
     if (d.skin_mesh < 0 || d.skin.empty()) continue;
@@ -131,21 +131,15 @@ bool record_skinning(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandB
     }
     const MeshData& m = scene.meshes[d.skin_mesh];
     const std::vector<vec4>& rest_pos = m.rest_positions.empty() ? m.positions : m.rest_positions;
-    keep.buffers.push_back(make_buffer(ctx, d.vertices, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "rest hair vertices"));
-    Buffer& rest = keep.buffers.back();
-    keep.buffers.push_back(make_buffer(ctx, d.tangents, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "rest hair tangents"));
-    Buffer& rest_t = keep.buffers.back();
-    keep.buffers.push_back(make_buffer(ctx, d.strand_first, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "strand offsets"));
-    Buffer& strands = keep.buffers.back();
-    keep.buffers.push_back(make_buffer(ctx, d.skin, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "root skinning"));
-    Buffer& skin = keep.buffers.back();
-    keep.buffers.push_back(make_buffer(ctx, rest_pos, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "skin mesh rest"));
-    Buffer& mrest = keep.buffers.back();
-    keep.buffers.push_back(make_buffer(ctx, m.positions, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "skin mesh deformed"));
-    Buffer& mdef = keep.buffers.back();
-    keep.buffers.push_back(make_buffer(ctx, m.indices, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "skin mesh indices"));
-    Buffer& midx = keep.buffers.back();
-    (void)mesh_rest;
+    const VkBufferUsageFlags use = VK_BUFFER_USAGE_STORAGE_BUFFER_BIT;
+    Buffer rest = make_buffer(ctx, d.vertices, use, "rest hair vertices");
+    Buffer rest_t = make_buffer(ctx, d.tangents, use, "rest hair tangents");
+    Buffer strands = make_buffer(ctx, d.strand_first, use, "strand offsets");
+    Buffer skin = make_buffer(ctx, d.skin, use, "root skinning");
+    Buffer mrest = make_buffer(ctx, rest_pos, use, "skin mesh rest");
+    Buffer mdef = make_buffer(ctx, m.positions, use, "skin mesh deformed");
+    Buffer midx = make_buffer(ctx, m.indices, use, "skin mesh indices");
+    keep.buffers.insert(keep.buffers.end(), {rest, rest_t, strands, skin, mrest, mdef, midx});
     VkDescriptorSet set = kernel->make_set({{B_CS_HAIR_VERTS, &gpu.hair_verts}, {B_CS_HAIR_TANGENTS, &gpu.hair_tangents},
                                             {B_CS_REST_VERTS, &rest}, {B_CS_REST_TANGENTS, &rest_t},
                                             {B_CS_STRANDS, &strands}, {B_CS_SKIN, &skin}, {B_CS_MESH_REST, &mrest},

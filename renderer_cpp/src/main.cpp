@@ -3,6 +3,7 @@
 //   hairpt render JOB.json|scene.json --out DIR [--device N]
 //   hairpt probe-lss RAYS.bin HITS.bin [--device N]
 //   hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N]
+//   hairpt probe-skin scene.json VERTICES.f32 [--device N]
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -13,6 +14,7 @@
 #include <iostream>
 #include <nlohmann/json.hpp>
 
+#include "accel.h"
 #include "output.h"
 #include "probes.h"
 #include "renderer.h"
@@ -150,6 +152,33 @@ int cmd_render(const Args& a) {
   return 0;
 }
 
+// Runs only the skinning pass of a prepared scene and writes the vertex cache (all grooms, float4 each) it made:
+// tests compare it with the Python reference of the same rigid root-frame transform.
+int cmd_probe_skin(const Args& a) {
+  if (a.positional.size() != 2) throw hl::Error("usage: hairpt probe-skin scene.json VERTICES.f32 [--device N]");
+  hl::Scene scene = hl::load_scene(a.positional[0]);
+  hl::Context ctx;
+  ctx.open_device(a.device, false);
+  hl::GpuScene gpu;
+  hl::upload_scene(ctx, scene, hl::GEOM_AABB, gpu);
+  hl::BlasInputs keep;
+  VkCommandBuffer cmd = ctx.begin_commands();
+  hl::record_skinning(ctx, scene, gpu, cmd, shader_dir(), keep);
+  ctx.submit_and_wait(cmd);
+  std::vector<hl::vec4> verts(gpu.hair_verts.size / sizeof(hl::vec4));
+  size_t n = 0;
+  for (auto& g : scene.grooms) n += g.vertices.size();
+  verts.resize(n);
+  ctx.download(gpu.hair_verts, verts.data(), n * sizeof(hl::vec4));
+  for (auto& b : keep.buffers) ctx.destroy(b);
+  keep.kernels.clear();
+  hl::destroy_gpu_scene(ctx, gpu);
+  std::ofstream o(a.positional[1], std::ios::binary);
+  o.write(reinterpret_cast<const char*>(verts.data()), static_cast<std::streamsize>(n * sizeof(hl::vec4)));
+  if (!o) throw hl::Error("cannot write " + a.positional[1]);
+  return 0;
+}
+
 int cmd_probe_lss(const Args& a) {
   if (a.positional.size() != 2) throw hl::Error("usage: hairpt probe-lss RAYS.bin HITS.bin [--device N]");
   std::ifstream f(a.positional[0], std::ios::binary | std::ios::ate);
@@ -206,6 +235,7 @@ int main(int argc, char** argv) {
     if (a.command == "devices") return cmd_devices(a);
     if (a.command == "render") return cmd_render(a);
     if (a.command == "probe-lss") return cmd_probe_lss(a);
+    if (a.command == "probe-skin") return cmd_probe_skin(a);
     if (a.command == "probe-bsdf") return cmd_probe_bsdf(a);
     throw hl::Error("unknown command '" + a.command + "' (devices, render, probe-lss, probe-bsdf)");
   } catch (const ExitCode& e) {

@@ -126,7 +126,8 @@ void write_metrics(const std::string& path, const Scene& scene, const RenderResu
   for (auto& g : scene.grooms) {
     models.push_back(g.model);
     grooms.push_back({{"name", g.name}, {"source", g.source}, {"strands_in", g.strands_in}, {"segments_in", g.segments_in},
-                      {"strands", g.strands}, {"segments", g.segments}, {"skinned", g.skin_mesh >= 0},
+                      {"strands", g.strands}, {"segments", g.segments}, {"segments_emitted", g.segments_emitted},
+                      {"skinned", g.skin_mesh >= 0},
                       {"lod", g.lod.is_null() ? nlohmann::json::object() : g.lod}});
   }
   j["materials"] = models;

@@ -66,15 +66,18 @@ Scene load_scene(const std::string& path) {
       const uint32_t nv = g.at("vertices");
       d.vertices = read_array<vec4>(s.dir, g.at("vertices_file"), nv, "vertices");
       d.tangents = read_array<vec4>(s.dir, g.at("tangents_file"), nv, "tangents");
-      d.segs = read_array<SegmentRef>(s.dir, g.at("segments_file"), d.segments, "segments");
+      // degenerate_mode zero_radius emits every segment (dropped ones with radius 0): the file holds them all.
+      d.segments_emitted = g.value("segments_emitted", d.segments);
+      d.segs = read_array<SegmentRef>(s.dir, g.at("segments_file"), d.segments_emitted, "segments");
       for (auto& sr : d.segs)
         if (sr.first_vertex + 1 >= nv) throw Error("prepared scene: a segment points past the last vertex of " + d.name);
       d.max_radius = g.at("max_radius");
       if (g.contains("lod")) d.lod = g.at("lod");
       if (g.contains("skin_file") && !g.at("skin_file").is_null()) {
         d.skin_mesh = g.at("skin_mesh");
-        d.skin = read_array<HairRootSkin>(s.dir, g.at("skin_file"), d.strands, "strand root skinning records");
-        d.strand_first = read_array<uint32_t>(s.dir, g.at("strand_offsets_file"), size_t(d.strands) + 1, "strand offsets");
+        const uint32_t emitted = g.value("strands_emitted", d.strands);
+        d.skin = read_array<HairRootSkin>(s.dir, g.at("skin_file"), emitted, "strand root skinning records");
+        d.strand_first = read_array<uint32_t>(s.dir, g.at("strand_offsets_file"), size_t(emitted) + 1, "strand offsets");
         if (d.strand_first.back() > nv) throw Error("prepared scene: strand offsets of " + d.name + " pass the last vertex");
       }
       const json& m = g.at("material");

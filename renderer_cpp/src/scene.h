@@ -12,7 +12,8 @@ namespace hl {
 
 struct GroomData {
   std::string name, source;
-  uint32_t strands = 0, strands_in = 0, segments = 0, segments_in = 0;
+  uint32_t strands = 0, strands_in = 0, segments = 0, segments_in = 0;  // segments: live (radius > 0)
+  uint32_t segments_emitted = 0;  // rows of segs (more than `segments` when dropped segments keep radius 0)
   std::vector<vec4> vertices;     // xyz, radius
   std::vector<vec4> tangents;     // unit tangent, w = parameter along the strand
   std::vector<SegmentRef> segs;   // BVH order; first_vertex is local to this groom

@@ -3,7 +3,7 @@
 The probe evaluates ``hair_eval`` / ``hair_pdf`` for given directions (mode 0) or runs ``hair_sample`` (mode 1) on
 arrays of queries, in the BSDF's local frame (x = fibre tangent; sin theta = w.x, phi = atan2(w.z, w.y)).
 
-* :func:`material_gpu` turns a job-schema material (dict or :class:`hairlook.job.HairMaterial`) into the 64-byte
+* :func:`material_gpu` turns a job-schema material (dict or :class:`hairlook.job.HairMaterial`) into the 112-byte
   ``HairMaterialGpu`` record, through the same conversion :mod:`hairlook.prepare` uses for renders;
 * :class:`BsdfProbe` builds query arrays, runs hairpt and returns numpy arrays;
 * :func:`furnace_table` estimates the white-furnace integral of f |cos theta_i| over the sphere at sigma_a = 0
@@ -32,11 +32,13 @@ FURNACE_BETAS = (0.1, 0.3, 0.5, 0.7, 0.9)
 
 # Raw layouts of host_device.h (all members 16-byte vec4/uvec4, little endian).
 MATERIAL_DTYPE = np.dtype([("sigma_a", "<f4", 4), ("rough", "<f4", 4), ("lobe_mult", "<f4", 4),
-                           ("model", "<u4", 4)])
+                           ("model", "<u4", 4), ("melanin", "<f4", 4), ("tint_sigma_a", "<f4", 4),
+                           ("lookdev", "<f4", 4)])
+HAIR_FLAG_VARY_MELANIN = 1
 QUERY_DTYPE = np.dtype([("wo_h", "<f4", 4), ("wi", "<f4", 4), ("u", "<f4", 4), ("mode", "<u4", 4)])
 RESULT_DTYPE = np.dtype([("f_pdf", "<f4", 4), ("wi_valid", "<f4", 4), ("weight_pdf", "<f4", 4),
                          ("albedo", "<f4", 4)])
-assert MATERIAL_DTYPE.itemsize == 64 and QUERY_DTYPE.itemsize == 64 and RESULT_DTYPE.itemsize == 64
+assert MATERIAL_DTYPE.itemsize == 112 and QUERY_DTYPE.itemsize == 64 and RESULT_DTYPE.itemsize == 64
 
 
 class ProbeError(RuntimeError):
@@ -53,14 +55,23 @@ def _model_index(model: str | int) -> int:
 
 
 def material_gpu_raw(sigma_a=(0.0, 0.0, 0.0), beta_m: float = 0.3, beta_n: float = 0.3, alpha_rad: float = 0.0,
-                     eta: float = 1.55, lobe_mult=(1.0, 1.0, 1.0), model: str | int = "chiang") -> np.ndarray:
-    """HairMaterialGpu record (structured array of shape ()) from already converted parameters."""
+                     eta: float = 1.55, lobe_mult=(1.0, 1.0, 1.0), model: str | int = "chiang", *,
+                     coat: float = 0.0, vary_melanin: bool = False, melanin=(0.0, 0.0, 0.0),
+                     tint_sigma_a=(0.0, 0.0, 0.0), melanin_randomize: float = 0.0,
+                     roughness_randomize: float = 0.0) -> np.ndarray:
+    """HairMaterialGpu record (structured array of shape ()) from already converted parameters.
+
+    ``melanin`` = (root concentration, tip concentration, redness) is read only with ``vary_melanin``."""
     m = np.zeros((), MATERIAL_DTYPE)
     sa = np.broadcast_to(np.asarray(sigma_a, np.float64), (3,))
     m["sigma_a"][:3] = sa
     m["rough"] = (beta_m, beta_n, alpha_rad, eta)
     m["lobe_mult"][:3] = np.broadcast_to(np.asarray(lobe_mult, np.float64), (3,))
     m["model"][0] = _model_index(model)
+    m["model"][1] = HAIR_FLAG_VARY_MELANIN if vary_melanin else 0
+    m["melanin"][:3] = melanin
+    m["tint_sigma_a"][:3] = tint_sigma_a
+    m["lookdev"][:3] = (coat, melanin_randomize, roughness_randomize)
     return m
 
 
@@ -74,7 +85,9 @@ def material_gpu(material: Mapping[str, Any] | HairMaterial) -> np.ndarray:
     """HairMaterialGpu record of a job-schema material (melanin / absorption / color, roughnesses, tilt, ...)."""
     r = material_record_from(material)
     return material_gpu_raw(r["sigma_a"], r["beta_m"], r["beta_n"], r["alpha_rad"], r["eta"], r["lobe_mult"],
-                            r["model"])
+                            r["model"], coat=r["coat"], vary_melanin=r["vary_melanin"], melanin=r["melanin"],
+                            tint_sigma_a=r["tint_sigma_a"], melanin_randomize=r["melanin_randomize"],
+                            roughness_randomize=r["roughness_randomize"])
 
 
 def as_material_records(material) -> np.ndarray:

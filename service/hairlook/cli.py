@@ -172,6 +172,25 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------------------ wedge
+def cmd_wedge(args: argparse.Namespace) -> int:
+    from .wedge import WedgeError, run_wedge
+
+    try:
+        result = run_wedge(args.job, args.set or [], args.out, device=args.device, exposure=args.exposure,
+                           quiet=args.quiet)
+    except (JobError, AssetError, WedgeError) as e:
+        _err(str(e))
+        return EXIT_BAD_INPUT
+    except RuntimeError as e:
+        _err(str(e))
+        return EXIT_NO_RENDERER if "not found" in str(e) else 1
+    print(f"renders: {len(result['renders'])}")
+    print(f"contact sheet: {result['contact_sheet']}")
+    print(f"wedge: {Path(args.out) / 'wedge.json'}")
+    return 0
+
+
 # ------------------------------------------------------------------------------------------------ devices
 def cmd_devices(args: argparse.Namespace) -> int:
     exe = find_hairpt()
@@ -259,6 +278,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--exposure", type=float, default=0.0, help="preview exposure in stops")
     r.set_defaults(func=cmd_render)
 
+    w = sub.add_parser("wedge", help="render every combination of job settings; contact sheet + wedge.json")
+    w.add_argument("job")
+    w.add_argument("--set", action="append", metavar="PATH=V1,V2,...",
+                   help="dotted job path and its values (JSON where they parse); 'material.X' applies to every "
+                        "groom; repeat for more axes (the last one gives the sheet's columns)")
+    w.add_argument("--out", required=True, help="output directory (one folder per render, contact_sheet.png, "
+                                                "wedge.json)")
+    w.add_argument("--device", type=int, default=None, help="Vulkan device index")
+    w.add_argument("--exposure", type=float, default=0.0, help="preview exposure in stops")
+    w.add_argument("--quiet", action="store_true")
+    w.set_defaults(func=cmd_wedge)
+
+    from .bench import add_bench_parser
+
+    add_bench_parser(sub)
     d = sub.add_parser("devices", help="list Vulkan devices (hairpt devices --json)")
     d.add_argument("--json", action="store_true", help="print the raw JSON")
     d.set_defaults(func=cmd_devices)

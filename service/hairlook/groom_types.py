@@ -38,3 +38,34 @@ class Groom:
         pts = self.points.astype(np.float32) * np.float32(scale) + np.asarray(translate, np.float32)
         return Groom(pts.astype(np.float32), (self.radius * np.float32(scale)).astype(np.float32),
                      self.strand_offsets.copy())
+
+
+def check_groom(groom: Groom, name: str, max_points: int | None = None) -> Groom:
+    """Raise AssetError (naming the asset) unless the groom is usable: >= 1 strand, >= 2 points per strand,
+    finite points, finite non-negative radii, consistent offsets, at most ``max_points`` points. Vectorised."""
+    from .errors import AssetError
+
+    off = np.asarray(groom.strand_offsets)
+    if off.ndim != 1 or off.shape[0] < 2:
+        raise AssetError(f"{name}: groom has zero strands")
+    n = groom.points.shape[0]
+    if max_points is not None and n > max_points:
+        raise AssetError(f"{name}: absurd point count {n} (limit {max_points}; raise it with ?max_points=N)")
+    if off[0] != 0 or off[-1] != n or groom.radius.shape[0] != n or groom.points.ndim != 2 \
+            or groom.points.shape[1] != 3:
+        raise AssetError(f"{name}: inconsistent groom arrays ({n} points, {groom.radius.shape[0]} radii, "
+                         f"offsets ending at {int(off[-1])})")
+    counts = np.diff(off)
+    if np.any(counts < 2):
+        bad = int(np.flatnonzero(counts < 2)[0])
+        raise AssetError(f"{name}: strand {bad} has {int(counts[bad])} point(s); every strand needs at least 2")
+    finite = np.isfinite(groom.points).all(axis=1)
+    if not finite.all():
+        bad = int(np.flatnonzero(~finite)[0])
+        raise AssetError(f"{name}: point {bad} is not finite (NaN/Inf): {groom.points[bad].tolist()}")
+    r = groom.radius
+    okr = np.isfinite(r) & (r >= 0)
+    if not okr.all():
+        bad = int(np.flatnonzero(~okr)[0])
+        raise AssetError(f"{name}: radius of point {bad} is negative or not finite ({float(r[bad])})")
+    return groom

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import AssetError
-from .groom_types import Groom
+from .groom_types import Groom, check_groom
 from .sources import parse_groom_source
 
 __all__ = ["Groom", "builtin_groom", "load_groom"]
@@ -100,16 +100,22 @@ def builtin_groom(style: str, strands: int = 2000, segments: int = 16, length: f
 
 
 def load_groom(source: str, base_dir: str | Path = ".") -> Groom:
-    """Load the groom named by a job source string (``builtin:...`` or ``file:PATH.hair``)."""
+    """Load the groom named by a job source string (``builtin:...``, ``file:PATH.hair`` or ``file:PATH.usd*``).
+
+    Every groom is checked (check_groom): >= 1 strand, >= 2 points per strand, finite points and radii."""
     try:
         src = parse_groom_source(source)
     except ValueError as e:
         raise AssetError(f"{source}: {e}") from None
     if src.kind == "builtin":
         return builtin_groom(src.name, **src.params)
-    from .hairfile import read_hair
-
     path = Path(src.name)
     if not path.is_absolute():
         path = Path(base_dir) / path
-    return read_hair(path).to_groom()
+    if src.format == "usd":
+        from .usd import read_usd_curves
+
+        return read_usd_curves(path, **src.params)
+    from .hairfile import read_hair
+
+    return check_groom(read_hair(path, max_points=int(src.params["max_points"])).to_groom(), str(path))

@@ -9,6 +9,7 @@ A strand has segments+1 points. Thickness is a diameter (radius = thickness / 2)
 
 from __future__ import annotations
 
+import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ import numpy as np
 
 from .errors import AssetError
 from .groom_types import Groom
+from .sources import DEFAULT_MAX_POINTS
 
 HAIR_MAGIC = b"HAIR"
 HEADER_SIZE = 128
@@ -25,7 +27,6 @@ FLAG_POINTS = 2
 FLAG_THICKNESS = 4
 FLAG_TRANSPARENCY = 8
 FLAG_COLORS = 16
-DEFAULT_MAX_POINTS = 10_000_000
 
 _HEADER = struct.Struct("<4sIIIIff3f88s")
 assert _HEADER.size == HEADER_SIZE
@@ -62,17 +63,38 @@ class HairFile:
         return Groom(self.points.astype(np.float32), self.radius(), self.strand_offsets)
 
 
+def _expected_size(n_strands: int, n_points: int, flags: int) -> int:
+    return HEADER_SIZE + (2 * n_strands if flags & FLAG_SEGMENTS else 0) + (12 * n_points if flags & FLAG_POINTS
+                                                                            else 0) + \
+        (4 * n_points if flags & FLAG_THICKNESS else 0) + (4 * n_points if flags & FLAG_TRANSPARENCY else 0) + \
+        (12 * n_points if flags & FLAG_COLORS else 0)
+
+
 def read_hair(path: str | Path, max_points: int = DEFAULT_MAX_POINTS) -> HairFile:
-    """Read a .hair file, raising AssetError (naming the file and the problem) for malformed input."""
+    """Read a .hair file, raising AssetError (naming the file and the problem) for malformed input.
+
+    The header is read and checked against the file size and ``max_points`` before the body is read, so an
+    oversized or absurd file is rejected without reading it into memory."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            head = f.read(HEADER_SIZE)
+            if len(head) == HEADER_SIZE and head[:4] == HAIR_MAGIC:
+                _, n_strands, n_points, flags = struct.unpack_from("<4sIII", head)
+                if n_points > max_points or n_strands > max_points or size != _expected_size(
+                        n_strands, n_points, flags):
+                    parse_hair(head, str(path), max_points, file_size=size)  # raises the error
+            data = head + f.read() if len(head) == HEADER_SIZE else head
     except OSError as e:
         raise AssetError(f"{path}: cannot read hair file: {e.strerror or e}") from None
     return parse_hair(data, str(path), max_points)
 
 
-def parse_hair(data: bytes, name: str = "<hair>", max_points: int = DEFAULT_MAX_POINTS) -> HairFile:
+def parse_hair(data: bytes, name: str = "<hair>", max_points: int = DEFAULT_MAX_POINTS,
+               file_size: int | None = None) -> HairFile:
+    """Parse the bytes of a .hair file (``file_size`` overrides len(data) for the size checks)."""
+
     def fail(msg: str) -> AssetError:
         return AssetError(f"{name}: {msg}")
 
@@ -84,9 +106,9 @@ def parse_hair(data: bytes, name: str = "<hair>", max_points: int = DEFAULT_MAX_
     if n_strands == 0:
         raise fail("file has zero strands")
     if n_points > max_points:
-        raise fail(f"absurd point count {n_points} (limit {max_points})")
+        raise fail(f"absurd point count {n_points} (limit {max_points}); raise the limit with ?max_points=N")
     if n_strands > max_points:
-        raise fail(f"absurd strand count {n_strands} (limit {max_points})")
+        raise fail(f"absurd strand count {n_strands} (limit {max_points}); raise the limit with ?max_points=N")
     if not flags & FLAG_POINTS:
         raise fail("points array missing (flag 2 not set); a hair file without points cannot be rendered")
 
@@ -98,11 +120,12 @@ def parse_hair(data: bytes, name: str = "<hair>", max_points: int = DEFAULT_MAX_
         (FLAG_COLORS, "colors", 12 * n_points),
     ]
     expected = HEADER_SIZE + sum(sz for f, _, sz in sizes if flags & f)
-    if len(data) < expected:
-        raise fail(f"truncated file: {len(data)} bytes but the header ({n_strands} strands, {n_points} points, "
+    nbytes = len(data) if file_size is None else file_size
+    if nbytes < expected:
+        raise fail(f"truncated file: {nbytes} bytes but the header ({n_strands} strands, {n_points} points, "
                    f"flags {flags}) requires {expected}")
-    if len(data) > expected:
-        raise fail(f"file size {len(data)} bytes disagrees with the header ({n_strands} strands, "
+    if nbytes > expected:
+        raise fail(f"file size {nbytes} bytes disagrees with the header ({n_strands} strands, "
                    f"{n_points} points, flags {flags}) which requires {expected} bytes")
 
     arrays: dict[str, np.ndarray] = {}

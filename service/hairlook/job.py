@@ -14,7 +14,15 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import annotated_types
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from .sources import parse_groom_source, parse_mesh_source
 
@@ -65,6 +73,32 @@ class HairMaterial(_Model):
     tt_mult: float = Field(1.0, ge=0.0, le=10.0, description="TT lobe multiplier; values other than 1 are non-physical.")
     trt_mult: float = Field(1.0, ge=0.0, le=10.0,
                             description="TRT lobe multiplier; values other than 1 are non-physical.")
+    # Lookdev controls (evaluated per strand at hit time by shaders/hair_material.glsl).
+    melanin_randomize: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="Per-strand relative jitter of the melanin pigment amount in [0, 1]: each strand's "
+                    "-ln(1 - melanin) is scaled by a factor uniform in [1 - r, 1 + r], seeded by the strand "
+                    "and groom index (reproducible; independent of render.seed). Ignored with 'absorption' or "
+                    "'color' (they replace melanin).")
+    roughness_randomize: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="Per-strand relative jitter of both roughnesses in [0, 1]: beta_m and beta_n are scaled by "
+                    "one factor uniform in [1 - r, 1 + r] per strand, clamped to [0.01, 1].")
+    tip_melanin: float | None = Field(
+        None, ge=0.0, lt=1.0,
+        description="Melanin concentration at the tip in [0, 1): the concentration blends linearly from "
+                    "'melanin' at the root (strand parameter 0) to this at the tip (1). None: uniform. Ignored "
+                    "with 'absorption' or 'color'.")
+    tint: RGB01 = Field(
+        (1.0, 1.0, 1.0),
+        description="Dye colour RGB in [0, 1] (white = none), physical: its absorption from Chiang 2016's colour "
+                    "fit (components clamped to >= 0.001) is added to sigma_a, so it darkens roughly like a "
+                    "multiplier of the multiple-scattering colour. Not randomised; works with every colouring.")
+    coat: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="Shiny fur coat in [0, 1]: the primary reflection (R lobe) uses longitudinal roughness "
+                    "beta_m * (1 - coat) (not below min(beta_m, 0.01)); the other lobes keep beta_m. "
+                    "Energy-neutral.")
 
     @field_validator("color")
     @classmethod
@@ -75,14 +109,26 @@ class HairMaterial(_Model):
         return v
 
 
+class GroomLod(_Model):
+    strand_fraction: float | None = Field(None, gt=0.0, le=1.0,
+                                          description="Overrides lod.strand_fraction for this groom.")
+    max_strands: int | None = Field(None, ge=1, le=2**31 - 1, description="Overrides lod.max_strands for this groom.")
+
+
 class Groom(_Model):
     source: str = Field(
         "builtin:straight", max_length=4096,
         description="'builtin:straight|wavy|curly?strands=..&segments=..&length=..&radius=..&seed=..&"
-                    "head_radius=..&tip_radius_scale=..' or 'file:PATH.hair' (relative to the job file).")
+                    "head_radius=..&tip_radius_scale=..', 'file:PATH.hair[?max_points=N]' (Cem Yuksel) or "
+                    "'file:PATH.usd|usda|usdc|usdz[?prim=/Root/Hair&tolerance=T&max_subdiv=K&width=W&"
+                    "max_points=N]' (USD BasisCurves); paths relative to the job file.")
     name: str | None = Field(None, min_length=1, max_length=128, description="Optional display name.")
     transform: GroomTransform = Field(default_factory=GroomTransform)
     material: HairMaterial = Field(default_factory=HairMaterial)
+    skin_to: int | None = Field(None, ge=0, lt=64,
+                                description="Index into scene.meshes: bind every strand root to the nearest "
+                                            "triangle of that mesh (skinning).")
+    lod: GroomLod | None = Field(None, description="Per-groom overrides of the job's lod settings.")
 
     @field_validator("source")
     @classmethod
@@ -92,13 +138,68 @@ class Groom(_Model):
 
 
 # ---------------------------------------------------------------------------------------------------- meshes
+PosScale = Annotated[float, Field(gt=0.0, le=1.0e6, allow_inf_nan=False)]
+Time = Annotated[float, Field(ge=-1.0e6, le=1.0e6, allow_inf_nan=False)]
+
+
+class Keyframe(_Model):
+    time: Time = Field(description="Time of the key (render.time selects the frame; linear interpolation, "
+                                   "clamped outside the first and last key).")
+    translate: Vec3 = Field((0.0, 0.0, 0.0), description="Translation applied last.")
+    rotate_deg: Vec3 = Field((0.0, 0.0, 0.0),
+                             description="XYZ Euler angles in degrees about the pivot: R = Rz @ Ry @ Rx (x first). "
+                                         "Angles interpolate linearly, so 0 -> 360 is a full turn.")
+    scale: PosScale | tuple[PosScale, PosScale, PosScale] = Field(
+        1.0, description="Scale about the pivot (uniform or per axis), applied before the rotation.")
+
+
+class Bend(_Model):
+    axis: Vec3 = Field((1.0, 0.0, 0.0), description="Rotation axis of the bend (through the pivot).")
+    angle_deg: float = Field(30.0, ge=-360.0, le=360.0, allow_inf_nan=False,
+                             description="Rotation at the far end of the mesh along 'direction'.")
+    direction: Vec3 = Field((0.0, 0.0, 1.0),
+                            description="Spine: a vertex at distance s along it from the pivot rotates by "
+                                        "angle_deg * clamp(s / s_max, 0, 1), s_max the largest such s of the mesh.")
+
+    @field_validator("axis", "direction")
+    @classmethod
+    def _nonzero(cls, v: Any) -> Any:
+        if _norm(v) < 1e-12:
+            raise ValueError("must be a non-zero vector")
+        return v
+
+
+class MeshAnimation(_Model):
+    pivot: Vec3 | None = Field(None, description="Centre of rotation, scale and bend; default the mesh's center.")
+    keyframes: list[Keyframe] | None = Field(None, min_length=1, max_length=10000,
+                                             description="Rigid (plus scale) keys, strictly increasing times.")
+    bend: Bend | None = Field(None, description="A static bend (pose); exclusive with keyframes.")
+
+    @field_validator("keyframes")
+    @classmethod
+    def _increasing(cls, v: Any) -> Any:
+        if v is not None:
+            times = [k.time for k in v]
+            if any(b <= a for a, b in zip(times, times[1:], strict=False)):
+                raise ValueError(f"keyframe times must be strictly increasing (got {times[:20]})")
+        return v
+
+    @model_validator(mode="after")
+    def _exclusive(self) -> MeshAnimation:
+        if (self.keyframes is None) == (self.bend is None):
+            raise ValueError("an animation needs exactly one of 'keyframes' and 'bend'")
+        return self
+
+
 class Mesh(_Model):
     source: str = Field("builtin:sphere", max_length=4096,
-                        description="'builtin:sphere' or 'file:PATH.obj' (relative to the job file).")
+                        description="'builtin:sphere', 'file:PATH.obj' or 'file:PATH.usd|usda|usdc|usdz"
+                                    "[?prim=/Root/Head&max_points=N]' (USD Mesh); relative to the job file.")
     name: str | None = Field(None, min_length=1, max_length=128, description="Optional display name.")
-    radius: float = Field(1.0, gt=0.0, le=1.0e6, description="Radius of the builtin sphere (ignored for OBJ).")
-    center: Vec3 = Field((0.0, 0.0, 0.0), description="Sphere centre; for OBJ meshes a translation.")
+    radius: float = Field(1.0, gt=0.0, le=1.0e6, description="Radius of the builtin sphere (ignored for files).")
+    center: Vec3 = Field((0.0, 0.0, 0.0), description="Sphere centre; for file meshes a translation.")
     albedo: RGB01 = Field((0.18, 0.18, 0.18), description="Lambert albedo RGB in [0, 1].")
+    animation: MeshAnimation | None = Field(None, description="Deformation evaluated at render.time.")
 
     @field_validator("source")
     @classmethod
@@ -177,11 +278,22 @@ class Environment(_Model):
 
 
 class Scene(_Model):
-    grooms: list[Groom] = Field(default_factory=list, max_length=64)
     meshes: list[Mesh] = Field(default_factory=list, max_length=64)
+    grooms: list[Groom] = Field(default_factory=list, max_length=64)
     camera: Camera = Field(default_factory=Camera)
     lights: list[Light] = Field(default_factory=lambda: [DirectionalLight()], max_length=16)
     environment: Environment = Field(default_factory=Environment)
+
+    @field_validator("grooms")
+    @classmethod
+    def _skin_targets(cls, v: Any, info: ValidationInfo) -> Any:
+        meshes = info.data.get("meshes")
+        if meshes is None:
+            return v
+        for i, g in enumerate(v):
+            if g.skin_to is not None and g.skin_to >= len(meshes):
+                raise ValueError(f"grooms[{i}].skin_to = {g.skin_to} but the scene has {len(meshes)} mesh(es)")
+        return v
 
 
 # ---------------------------------------------------------------------------------------------------- options
@@ -196,6 +308,24 @@ class Lod(_Model):
     strand_fraction: float = Field(1.0, gt=0.0, le=1.0,
                                    description="Fraction of strands kept (a prefix of the random strand order).")
     max_strands: int | None = Field(None, ge=1, le=2**31 - 1, description="Upper bound on kept strands per groom.")
+    thickness_compensation: bool = Field(
+        True, description="Scale the radius of kept strands by (strands available / strands kept), at most "
+                          "max_radius_scale, so projected coverage stays about constant.")
+    max_radius_scale: float = Field(8.0, ge=1.0, le=1000.0, description="Upper bound of the compensation scale.")
+    segment_budget: int | None = Field(
+        2_000_000, ge=1, le=2**32 - 1,
+        description="Live segments of all grooms together per frame, split by projected screen area; null = none.")
+    offscreen_strand_divisor: float = Field(
+        4.0, ge=1.0, le=1.0e6, description="Grooms outside the view frustum keep this many times fewer strands.")
+    vertex_skip: bool = Field(False, description="Drop every other vertex of distant grooms (root and tip kept).")
+    vertex_skip_distance: float = Field(
+        10.0, gt=0.0, le=1.0e9,
+        description="A groom is distant when the camera is at least this far from its bounding box.")
+    degenerate_mode: Literal["rebuild", "zero_radius"] = Field(
+        "rebuild", description="rebuild: dropped strands are removed; zero_radius: every strand is emitted and "
+                               "the vertices of dropped strands get radius 0 (same topology for every LOD).")
+    cull_hidden: bool = Field(True, description="Drop strands lying entirely inside an opaque, unanimated "
+                                                "builtin sphere.")
 
 
 class Render(_Model):
@@ -209,6 +339,8 @@ class Render(_Model):
                                       description="Samples per batch; default gives about 16 batches.")
     aovs: list[AovName] = Field(default_factory=lambda: list(AOV_NAMES), max_length=len(AOV_NAMES))
     clamp: float = Field(0.0, ge=0.0, le=1.0e9, description="Radiance clamp per sample; 0 = off.")
+    time: float = Field(0.0, ge=-1.0e6, le=1.0e6, allow_inf_nan=False,
+                        description="Frame time: mesh animations are evaluated here.")
 
     @field_validator("aovs")
     @classmethod

@@ -1,4 +1,4 @@
-"""Opaque meshes: the builtin UV sphere and Wavefront OBJ files."""
+"""Opaque meshes: the builtin UV sphere, Wavefront OBJ files and USD Mesh prims (usd.py)."""
 
 from __future__ import annotations
 
@@ -141,7 +141,8 @@ def read_obj(path: str | Path) -> Mesh:
 
 
 def load_mesh(source: str, base_dir: str | Path = ".", radius: float = 1.0, center=(0.0, 0.0, 0.0)) -> Mesh:
-    """Mesh for a job source: the builtin sphere (radius, center) or an OBJ file translated by ``center``."""
+    """Mesh for a job source: the builtin sphere (radius, center), or an OBJ / USD Mesh file translated by
+    ``center``."""
     try:
         src = parse_mesh_source(source)
     except ValueError as e:
@@ -151,6 +152,23 @@ def load_mesh(source: str, base_dir: str | Path = ".", radius: float = 1.0, cent
     path = Path(src.name)
     if not path.is_absolute():
         path = Path(base_dir) / path
-    m = read_obj(path)
+    if src.format == "usd":
+        from .usd import read_usd_mesh
+
+        m = read_usd_mesh(path, **src.params)
+    else:
+        m = read_obj(path)
     m.positions = (m.positions + np.asarray(center, np.float32)).astype(np.float32)
     return m
+
+
+def inscribed_radius(mesh: Mesh, center) -> float:
+    """Radius of the largest ball around ``center`` inside a convex mesh: min distance from the centre to the
+    triangles' planes (the builtin UV sphere is convex: every vertex lies on the sphere)."""
+    p = mesh.positions.astype(np.float64)
+    i = mesh.indices.astype(np.int64)
+    fn = np.cross(p[i[:, 1]] - p[i[:, 0]], p[i[:, 2]] - p[i[:, 0]])
+    ln = np.linalg.norm(fn, axis=1)
+    ok = ln > 1e-30
+    d = np.einsum("ij,ij->i", fn[ok] / ln[ok, None], p[i[ok, 0]] - np.asarray(center, np.float64))
+    return float(max(d.min(), 0.0)) if d.size else 0.0

@@ -17,10 +17,23 @@ from typing import Any
 
 import numpy as np
 
+from .animation import deform_mesh
 from .errors import AssetError
 from .grooms import Groom, load_groom
 from .job import Job, load_job
-from .meshes import load_mesh
+from .lod import (
+    View,
+    box_distance,
+    hidden_strands,
+    in_frustum,
+    projected_area,
+    skipped_segment_counts,
+    split_budget,
+    vertex_skip_indices,
+    virtual_area,
+)
+from .meshes import inscribed_radius, load_mesh
+from .skinning import bind_strands, skin_strands_reference
 from .sources import parse_groom_source
 
 FORMAT = "hairlook-prepared"
@@ -47,16 +60,38 @@ def sigma_a_from_color(color, beta_n: float) -> list[float]:
     return [(math.log(c) / d) ** 2 for c in color]
 
 
+TINT_MIN = 1e-3   # tint components are clamped to this before the colour fit (0 would be infinite absorption)
+
+
+def sigma_a_from_tint(tint, beta_n: float) -> list[float]:
+    """Absorption a dye of colour ``tint`` adds (Chiang's colour fit; white adds exactly 0)."""
+    return sigma_a_from_color([max(float(c), TINT_MIN) for c in tint], beta_n)
+
+
 def material_record(mat) -> dict[str, Any]:
+    """The prepared-scene material (scene.json; renderer_cpp/src/scene.cpp reads it into HairMaterialGpu).
+
+    ``sigma_a`` is the strand-independent absorption (melanin / absorption / color, plus the tint's). With
+    ``vary_melanin`` (a melanin-based material with melanin_randomize > 0 or tip_melanin) the shader recomputes
+    sigma_a per hit from ``melanin`` = [root, tip, redness] and adds ``tint_sigma_a`` (hair_material.glsl)."""
+    beta_n = float(mat.azimuthal_roughness)
+    tint_sa = sigma_a_from_tint(mat.tint, beta_n)
+    melanin_based = mat.absorption is None and mat.color is None
     if mat.absorption is not None:
-        sigma = [float(x) for x in mat.absorption]
+        base = [float(x) for x in mat.absorption]
     elif mat.color is not None:
-        sigma = sigma_a_from_color(mat.color, mat.azimuthal_roughness)
+        base = sigma_a_from_color(mat.color, beta_n)
     else:
-        sigma = sigma_a_from_melanin(mat.melanin, mat.melanin_redness)
-    return {"model": mat.model, "sigma_a": sigma, "beta_m": float(mat.longitudinal_roughness),
-            "beta_n": float(mat.azimuthal_roughness), "alpha_rad": math.radians(mat.cuticle_tilt_deg),
-            "eta": float(mat.ior), "lobe_mult": [float(mat.r_mult), float(mat.tt_mult), float(mat.trt_mult)]}
+        base = sigma_a_from_melanin(mat.melanin, mat.melanin_redness)
+    tip = float(mat.tip_melanin) if mat.tip_melanin is not None else float(mat.melanin)
+    vary = melanin_based and (mat.melanin_randomize > 0.0 or mat.tip_melanin is not None)
+    return {"model": mat.model, "sigma_a": [b + t for b, t in zip(base, tint_sa, strict=True)],
+            "beta_m": float(mat.longitudinal_roughness), "beta_n": beta_n,
+            "alpha_rad": math.radians(mat.cuticle_tilt_deg),
+            "eta": float(mat.ior), "lobe_mult": [float(mat.r_mult), float(mat.tt_mult), float(mat.trt_mult)],
+            "vary_melanin": bool(vary), "melanin": [float(mat.melanin), tip, float(mat.melanin_redness)],
+            "tint_sigma_a": tint_sa, "melanin_randomize": float(mat.melanin_randomize) if melanin_based else 0.0,
+            "roughness_randomize": float(mat.roughness_randomize), "coat": float(mat.coat)}
 
 
 # ------------------------------------------------------------------------------------------------ strands
@@ -146,23 +181,37 @@ def groom_segments(groom: Groom) -> tuple[np.ndarray, np.ndarray]:
     return first, strand
 
 
-def prepare_groom(groom: Groom, strand_fraction: float = 1.0, max_strands: int | None = None) -> dict[str, Any]:
-    """LOD selection, tangents and Morton-ordered segment table of one (already transformed) groom."""
-    s0 = groom.num_strands
-    order = strand_order(groom)
-    keep = order[:lod_strand_count(s0, strand_fraction, max_strands)]
-    sub, src = select_strands(groom, keep)
+def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = None, radius_scale: float = 1.0,
+                vertex_skip: bool = False) -> dict[str, Any]:
+    """Emitted arrays of one (already transformed) groom: the given strands in that order, radii of live strands
+    scaled by ``radius_scale`` and of the others (``live`` False) set to 0, optional vertex skip; tangents and
+    the Morton-ordered segment table."""
+    sub, src = select_strands(groom, strands)
+    if vertex_skip:
+        k = vertex_skip_indices(sub.strand_offsets)
+        new_counts = skipped_segment_counts(np.diff(sub.strand_offsets) - 1) + 1
+        off = np.zeros(new_counts.shape[0] + 1, np.int64)
+        np.cumsum(new_counts, out=off[1:])
+        sub, src = Groom(sub.points[k], sub.radius[k], off), src[k]
+    r = sub.radius.astype(np.float32)
+    if radius_scale != 1.0:
+        r = (r * np.float32(radius_scale)).astype(np.float32)
+    if live is not None:
+        r = np.where(np.repeat(np.asarray(live, bool), np.diff(sub.strand_offsets)), r, np.float32(0.0))
+    sub = Groom(sub.points, r.astype(np.float32), sub.strand_offsets)
     first, strand = groom_segments(sub)
     orig_first = src[first]
-    orig_strand = keep[strand]
+    orig_strand = strands[strand]
     orig_segment = orig_first - orig_strand
 
     p = sub.points
-    r = sub.radius
     lo = (p - r[:, None]).min(axis=0).astype(np.float64)
     hi = (p + r[:, None]).max(axis=0).astype(np.float64)
     mid = 0.5 * (p[first].astype(np.float64) + p[first + 1])
-    codes = morton_codes(mid, lo, hi)
+    if live is None:
+        codes = morton_codes(mid, lo, hi)
+    else:  # zero_radius: the order must not depend on the LOD (radii), so quantise within the point bounds
+        codes = morton_codes(mid, p.min(axis=0).astype(np.float64), p.max(axis=0).astype(np.float64))
     perm = np.argsort(codes, kind="stable")
 
     segs = np.zeros((first.shape[0], 4), np.uint32)
@@ -170,11 +219,22 @@ def prepare_groom(groom: Groom, strand_fraction: float = 1.0, max_strands: int |
     segs[:, 1] = strand[perm]
     segs[:, 3] = orig_segment[perm]
     verts = np.concatenate([p, r[:, None]], axis=1).astype(np.float32)
+    seg_counts = np.diff(sub.strand_offsets) - 1
+    live_segments = int(seg_counts.sum() if live is None else seg_counts[np.asarray(live, bool)].sum())
     return {
         "groom": sub, "vertices": verts, "tangents": strand_tangents(sub), "segments": segs,
         "bounds": [lo.tolist(), hi.tolist()], "max_radius": float(r.max()) if r.size else 0.0,
-        "strands_in": s0, "segments_in": groom.num_segments, "kept_strands": keep,
+        "strands_in": groom.num_strands, "segments_in": groom.num_segments, "kept_strands": strands,
+        "live_strands": int(strands.shape[0] if live is None else np.count_nonzero(live)),
+        "live_segments": live_segments,
     }
+
+
+def prepare_groom(groom: Groom, strand_fraction: float = 1.0, max_strands: int | None = None) -> dict[str, Any]:
+    """LOD prefix (no camera, no budget), tangents and Morton-ordered segment table of one transformed groom."""
+    order = strand_order(groom)
+    keep = order[:lod_strand_count(groom.num_strands, strand_fraction, max_strands)]
+    return build_groom(groom, keep)
 
 
 # ------------------------------------------------------------------------------------------------ scene
@@ -207,20 +267,114 @@ def _abs(base: Path, p: str) -> Path:
     return (q if q.is_absolute() else base / q).resolve()
 
 
+def _mesh_name(m, mi: int) -> str:
+    if m.source.startswith("builtin:"):
+        return f"mesh{mi}"
+    return Path(m.source[5:].rpartition("?")[0] if "?" in m.source else m.source[5:]).stem
+
+
 def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
     """Write ``out_dir/scene.json`` and the binary arrays for an already validated job."""
     job_path = Path(job_path).resolve()
     base = job_path.parent
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    cam = camera_record(job)
+    view = View.from_record(cam)
+    lod = job.lod
 
-    grooms = []
+    # ---- meshes: rest pose, deformed pose at render.time, cull spheres
+    meshes, rest_meshes, deformed_meshes, animated, spheres = [], [], [], [], []
+    for mi, m in enumerate(job.scene.meshes):
+        rest = load_mesh(m.source, base, m.radius, m.center)
+        anim = m.animation is not None
+        mesh = deform_mesh(rest, m.animation, m.center, job.render.time) if anim else rest
+        rest_meshes.append(rest)
+        deformed_meshes.append(mesh)
+        animated.append(anim)
+        if m.source == "builtin:sphere" and not anim:
+            spheres.append((np.asarray(m.center, np.float64), inscribed_radius(rest, m.center)))
+        v = mesh.num_vertices
+        ones = np.ones((v, 1), np.float32)
+        names = {"positions_file": f"mesh{mi}_positions.f32", "normals_file": f"mesh{mi}_normals.f32",
+                 "indices_file": f"mesh{mi}_indices.u32", "rest_positions_file": f"mesh{mi}_rest_positions.f32"}
+        _write(out / names["positions_file"], np.concatenate([mesh.positions, ones], axis=1), "<f4")
+        _write(out / names["normals_file"], np.concatenate([mesh.normals, 0 * ones], axis=1), "<f4")
+        _write(out / names["indices_file"], mesh.indices, "<u4")
+        _write(out / names["rest_positions_file"], np.concatenate([rest.positions, ones], axis=1), "<f4")
+        meshes.append({
+            "name": m.name or _mesh_name(m, mi),
+            "vertices": v, "triangles": mesh.num_triangles, **names,
+            "albedo": [float(a) for a in m.albedo],
+            "bounds": [mesh.positions.min(axis=0).astype(float).tolist(),
+                       mesh.positions.max(axis=0).astype(float).tolist()],
+            "animated": anim, "time": float(job.render.time),
+        })
+
+    # ---- grooms, pass 1: assets, skin binding, culling, camera classification, LOD requests
+    plans = []
     for gi, g in enumerate(job.scene.grooms):
         src = parse_groom_source(g.source)
         groom = load_groom(g.source, base)
         if g.transform.scale != 1.0 or any(g.transform.translate):
             groom = groom.transformed(g.transform.translate, g.transform.scale)
-        pg = prepare_groom(groom, job.lod.strand_fraction, job.lod.max_strands)
+        off = groom.strand_offsets
+        skin = None
+        world = groom
+        if g.skin_to is not None:
+            rm = rest_meshes[g.skin_to]
+            skin = bind_strands(groom.points[off[:-1]], rm.positions, rm.indices)
+            if animated[g.skin_to]:
+                world = Groom(skin_strands_reference(groom.points, off, skin, rm, deformed_meshes[g.skin_to]),
+                              groom.radius, off)
+        order = strand_order(groom)
+        hidden = hidden_strands(world, spheres) if lod.cull_hidden else np.zeros(groom.num_strands, bool)
+        if hidden.all():
+            hidden[order[0]] = False          # keep one (invisible) strand rather than an empty groom
+        alive_order = order[~hidden[order]]
+        n_alive = int(alive_order.shape[0])
+        counts = np.diff(off)
+        pmask = np.repeat(~hidden, counts)
+        wp, wr = world.points[pmask].astype(np.float64), world.radius[pmask].astype(np.float64)
+        lo, hi = (wp - wr[:, None]).min(axis=0), (wp + wr[:, None]).max(axis=0)
+        on = in_frustum(view, lo, hi)
+        area = projected_area(view, lo, hi)
+        dist = box_distance(view.position, lo, hi)
+        vskip = bool(lod.vertex_skip and dist >= lod.vertex_skip_distance and lod.degenerate_mode == "rebuild")
+        segc = counts[alive_order] - 1
+        if vskip:
+            segc = skipped_segment_counts(segc)
+        cum = np.cumsum(segc)
+        frac = g.lod.strand_fraction if g.lod and g.lod.strand_fraction is not None else lod.strand_fraction
+        mx = g.lod.max_strands if g.lod and g.lod.max_strands is not None else lod.max_strands
+        n_req = lod_strand_count(n_alive, frac, mx)
+        if not on:
+            n_req = max(1, math.ceil(n_req / lod.offscreen_strand_divisor - 1e-9))
+        weight = area if on else virtual_area(view, lo, hi) / lod.offscreen_strand_divisor
+        plans.append({"gi": gi, "g": g, "src": src, "groom": groom, "skin": skin, "order": order,
+                      "hidden": hidden, "alive_order": alive_order, "n_alive": n_alive, "cum": cum,
+                      "n_req": n_req, "demand": int(cum[n_req - 1]), "weight": weight, "on": on, "area": area,
+                      "dist": dist, "vskip": vskip, "world_bounds": [lo.tolist(), hi.tolist()]})
+
+    # ---- segment budget shared by projected area
+    budget = lod.segment_budget
+    grants = split_budget(budget, [p["demand"] for p in plans], [p["weight"] for p in plans]) if budget \
+        else [p["demand"] for p in plans]
+
+    # ---- grooms, pass 2: emit
+    grooms = []
+    for p, grant in zip(plans, grants, strict=True):
+        gi, g, src, groom = p["gi"], p["g"], p["src"], p["groom"]
+        n_keep = min(p["n_req"], max(1, int(np.searchsorted(p["cum"], grant, side="right"))))
+        scale = min(lod.max_radius_scale, p["n_alive"] / n_keep) if lod.thickness_compensation else 1.0
+        keep = p["alive_order"][:n_keep]
+        if lod.degenerate_mode == "rebuild":
+            emit, live = keep, None
+        else:
+            live_set = np.zeros(groom.num_strands, bool)
+            live_set[keep] = True
+            emit, live = p["order"], live_set[p["order"]]
+        pg = build_groom(groom, emit, live, scale, p["vskip"])
         if pg["vertices"].shape[0] >= 2**32 or pg["segments"].shape[0] >= 2**32:
             raise AssetError(f"{g.source}: too many vertices for 32-bit indices")
         names = {k: f"groom{gi}_{k}.{ext}" for k, ext in (("vertices", "f32"), ("tangents", "f32"),
@@ -228,36 +382,45 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
         _write(out / names["vertices"], pg["vertices"], "<f4")
         _write(out / names["tangents"], pg["tangents"], "<f4")
         _write(out / names["segments"], pg["segments"], "<u4")
-        grooms.append({
+        rec = {
             "name": g.name or (f"groom{gi}" if src.kind == "builtin" else Path(src.name).stem),
             "source": g.source,
-            "strands_in": pg["strands_in"], "strands": pg["groom"].num_strands,
-            "segments_in": pg["segments_in"], "segments": int(pg["segments"].shape[0]),
+            "strands_in": pg["strands_in"], "strands": pg["live_strands"],
+            "strands_emitted": int(emit.shape[0]),
+            "segments_in": pg["segments_in"], "segments": pg["live_segments"],
+            "segments_emitted": int(pg["segments"].shape[0]),
             "vertices": int(pg["vertices"].shape[0]),
             "vertices_file": names["vertices"], "tangents_file": names["tangents"],
             "segments_file": names["segments"],
             "bounds": pg["bounds"], "max_radius": pg["max_radius"],
             "material": material_record(g.material),
-        })
-
-    meshes = []
-    for mi, m in enumerate(job.scene.meshes):
-        mesh = load_mesh(m.source, base, m.radius, m.center)
-        v = mesh.num_vertices
-        pos4 = np.concatenate([mesh.positions, np.ones((v, 1), np.float32)], axis=1)
-        nrm4 = np.concatenate([mesh.normals, np.zeros((v, 1), np.float32)], axis=1)
-        names = {"positions_file": f"mesh{mi}_positions.f32", "normals_file": f"mesh{mi}_normals.f32",
-                 "indices_file": f"mesh{mi}_indices.u32"}
-        _write(out / names["positions_file"], pos4, "<f4")
-        _write(out / names["normals_file"], nrm4, "<f4")
-        _write(out / names["indices_file"], mesh.indices, "<u4")
-        meshes.append({
-            "name": m.name or (f"mesh{mi}" if m.source.startswith("builtin:") else Path(m.source[5:]).stem),
-            "vertices": v, "triangles": mesh.num_triangles, **names,
-            "albedo": [float(a) for a in m.albedo],
-            "bounds": [mesh.positions.min(axis=0).astype(float).tolist(),
-                       mesh.positions.max(axis=0).astype(float).tolist()],
-        })
+        }
+        rec["lod"] = {
+            "strand_fraction_applied": n_keep / p["n_alive"], "strands_kept": int(n_keep),
+            "strands_requested": int(p["n_req"]), "radius_scale": float(scale),
+            "on_screen": bool(p["on"]), "projected_area": float(p["area"]),
+            "budget_share": (pg["live_segments"] / budget) if budget else None,
+            "budget_limited": bool(n_keep < p["n_req"]),
+            "vertex_skip": bool(p["vskip"]), "degenerate_mode": lod.degenerate_mode,
+            "strands_culled_hidden": int(np.count_nonzero(p["hidden"])),
+            "camera_distance": float(p["dist"]),
+        }
+        if p["skin"] is not None:
+            mi = g.skin_to
+            off_local = pg["groom"].strand_offsets
+            rec["skin_mesh"] = int(mi)
+            rec["skin_file"] = f"groom{gi}_skin.u32"
+            rec["strand_offsets_file"] = f"groom{gi}_strand_offsets.u32"
+            skin_rows = p["skin"][emit]
+            _write(out / rec["skin_file"], skin_rows, "<u4")
+            _write(out / rec["strand_offsets_file"], off_local, "<u4")
+            if animated[mi]:
+                rec["deformed_reference_file"] = f"groom{gi}_deformed_reference.f32"
+                ref = skin_strands_reference(pg["vertices"], off_local, skin_rows, rest_meshes[mi],
+                                             deformed_meshes[mi])
+                _write(out / rec["deformed_reference_file"], ref, "<f4")
+                rec["deformed_bounds"] = p["world_bounds"]
+        grooms.append(rec)
 
     lights = []
     for light in job.scene.lights:
@@ -282,7 +445,7 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
         "job_path": str(job_path),
         "grooms": grooms,
         "meshes": meshes,
-        "camera": camera_record(job),
+        "camera": cam,
         "lights": lights,
         "environment": {"type": env.type, "radiance": [float(x) for x in env.radiance], "file": env_file,
                         "rotation_rad": math.radians(env.rotation_deg)},
