@@ -82,17 +82,14 @@ BAD_JOBS = [
     ({"render": {"max_bounces": 65}}, "render.max_bounces", "65", "[0, 64]"),
     ({"lod": {"strand_fraction": 0.0}}, "lod.strand_fraction", "0.0", "(0.0, 1.0]"),
 ]
-# Fields typed through Annotated aliases inside a union or a tuple (NonNeg | RGBNonNeg, Vec3, RGB01) name the
-# field and value but not the allowed range: job.py _field_range() reads only FieldInfo.metadata of the named
-# field (empty for these) and gives up when the location ends in a tuple index.
-_RANGE_BUG = pytest.mark.xfail(strict=True, reason="BUG job.py _field_range: no 'allowed range' for union / tuple "
-                               "component fields (irradiance, radiance, albedo, position, ...)")
-BAD_JOBS_RANGE_BUG = [
+# Fields typed through Annotated aliases inside a union or a tuple (NonNeg | RGBNonNeg, Vec3, RGB01): the range
+# comes from the component's own constraints.
+BAD_JOBS_COMPONENTS = [
     pytest.param({"scene": {"lights": [{"type": "directional", "irradiance": -2.0}]}},
-                 "scene.lights.0.irradiance", "-2.0", "[0.0, 1000000.0]", marks=_RANGE_BUG,
+                 "scene.lights.0.irradiance", "-2.0", "[0.0, 1000000.0]",
                  id="scene.lights.0.irradiance"),
     pytest.param({"scene": {"environment": {"type": "uniform", "radiance": [-1.0, 0.5, 0.5]}}},
-                 "scene.environment.radiance.0", "-1.0", "[0.0, 1000000.0]", marks=_RANGE_BUG,
+                 "scene.environment.radiance.0", "-1.0", "[0.0, 1000000.0]",
                  id="scene.environment.radiance.0"),
 ]
 
@@ -106,7 +103,7 @@ def _check_bad_job_message(text: str, path: str, value: str, rng: str):
 
 
 @pytest.mark.parametrize("override,path,value,rng",
-                         [pytest.param(*b, id=b[1]) for b in BAD_JOBS] + BAD_JOBS_RANGE_BUG)
+                         [pytest.param(*b, id=b[1]) for b in BAD_JOBS] + BAD_JOBS_COMPONENTS)
 def test_bad_job_hairlook_render(make_job, tmp_path, override, path, value, rng):
     job = make_job(**override)
     proc = hairlook("render", job, "--out", tmp_path / "out")

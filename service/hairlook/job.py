@@ -399,8 +399,25 @@ def _constraints_text(metadata: list[Any]) -> str | None:
     return f"{lo or '(-inf'}, {hi or 'inf)'}"
 
 
+def _annotation_constraints(ann: Any) -> str | None:
+    """Range text of the first constrained scalar inside an annotation (tuple components, union members)."""
+    if typing.get_origin(ann) is Annotated:
+        base, *meta = typing.get_args(ann)
+        for m in meta:
+            text = _constraints_text(getattr(m, "metadata", None) or [m])
+            if text:
+                return text
+        return _annotation_constraints(base)
+    for a in typing.get_args(ann):
+        text = _annotation_constraints(a)
+        if text:
+            return text
+    return None
+
+
 def _field_range(loc: tuple[Any, ...]) -> str | None:
-    """Full allowed range of the numeric field at ``loc`` (e.g. '[1, 16384]'), if known."""
+    """Full allowed range of the numeric field at ``loc`` (e.g. '[1, 16384]'), if known. Locations that end
+    inside a field (a tuple component such as ``radiance.0``, a union member) take the range of that component."""
     model: Any = Job
     info = None
     for i, part in enumerate(loc):
@@ -408,10 +425,10 @@ def _field_range(loc: tuple[Any, ...]) -> str | None:
             continue
         cands = [c for c in _unwrap(model) if isinstance(c, type) and issubclass(c, BaseModel)]
         if not cands or part not in cands[0].model_fields:
-            return None
+            return _annotation_constraints(info.annotation) if info is not None else None
         info = cands[0].model_fields[part]
         if i == len(loc) - 1:
-            return _constraints_text(info.metadata)
+            return _constraints_text(info.metadata) or _annotation_constraints(info.annotation)
         ann = info.annotation
         # step through list[...] element types
         while typing.get_origin(ann) is list or (
@@ -420,7 +437,7 @@ def _field_range(loc: tuple[Any, ...]) -> str | None:
             args = [a for a in _unwrap(ann) if typing.get_origin(a) is list] or [ann]
             ann = typing.get_args(args[0])[0]
         model = ann
-    return None
+    return _annotation_constraints(info.annotation) if info is not None else None
 
 
 def _fmt_value(v: Any) -> str:
