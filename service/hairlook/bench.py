@@ -166,7 +166,10 @@ def run_scaling(segment_counts: list[int], segments_per_strand: int, width: int,
     res = {"mode": mode, "device": ms[0]["device"], "rows": rows, "exponents": fits,
            "bmf": {f"scaling/{mode}": {f"exponent_{k}": {"value": v} for k, v in fits.items()}}}
     if plot:
-        import matplotlib
+        try:
+            import matplotlib
+        except ImportError:  # plotting is optional where matplotlib is missing (GPU hosts)
+            return res
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
@@ -214,6 +217,7 @@ def add_bench_parser(sub) -> None:
     s.add_argument("--device", type=int, default=None)
     s.add_argument("--plot", type=Path, default=Path("out/bench/scaling.png"))
     s.add_argument("--json", action="store_true")
+    s.add_argument("--out", type=Path, default=None, help="also write the full result JSON here")
     s.set_defaults(func=_cmd_scaling)
 
 
@@ -231,6 +235,9 @@ def _cmd_scaling(args) -> int:
     args.plot.parent.mkdir(parents=True, exist_ok=True)
     res = run_scaling([int(c) for c in args.counts.split(",")], args.segments, args.width, args.height, args.runs,
                       args.mode, args.device, args.plot)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(res, indent=1))
     if args.json:
         print(json.dumps(res["bmf"], indent=1))
     else:
@@ -238,6 +245,6 @@ def _cmd_scaling(args) -> int:
             print(f"{r['segments']:>9d} segments  BLAS {r['blas_build_ms']:9.3f} ms  {r['hair_blas_bytes'] / 1e6:9.2f} MB"
                   f"  hair primary {r['hair_primary_ms']:9.3f} ms")
         print("exponents: " + ", ".join(f"{k} n^{v:.3f}" for k, v in res["exponents"].items()))
-        print(f"plot: {res['plot']}")
+        print(f"plot: {res.get('plot', 'not drawn (no matplotlib)')}")
     return 0
 
