@@ -366,6 +366,21 @@ def test_only_z_aov(render_cache, renders):
     assert np.allclose(r.beauty, full.beauty, atol=1e-3) and np.allclose(r.ch["A"], full.ch["A"], atol=1e-3)
 
 
+def test_no_aovs_skips_visibility_passes(render_cache, renders):
+    """Model only what the picture needs: without N/Z/id AOVs neither visibility pass runs and neither its buffer
+    nor the first-hit accumulation is allocated; the beauty is the same picture."""
+    r = render_cache("no_aovs", geometry={"mode": "lss_emulated"}, render__aovs=[])
+    assert sorted(r.ch) == ["A", "B", "G", "R"]
+    m = r.metrics
+    assert m["timings_ms"]["hair_primary"] == 0 and m["timings_ms"]["opaque_primary"] == 0
+    assert any("visibility passes" in s for s in m["skipped"])
+    npix = m["render"]["width"] * m["render"]["height"]
+    saved = {s["what"]: s["bytes"] for s in m["savings"]}
+    assert saved == {"visibility buffer": 32 * npix, "first-hit AOV accumulation buffer": 32 * npix}
+    full = renders["lss_emulated"]
+    assert np.allclose(r.beauty, full.beauty, atol=1e-3)
+
+
 @pytest.fixture(scope="module")
 def bounce_renders(render_cache):
     small = {"width": 48, "height": 48, "spp": 8, "max_opaque_bounces": 1}

@@ -38,6 +38,35 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
     mats.push_back(d.material);
     gpu.groom_table.push_back(gg);
   }
+  // lss_emulated with segments_per_box > 1: a box table per groom, appended after every groom's segments in the
+  // same buffer (a uint per box: its first segment, local to the groom, plus one end entry; packed 4 per
+  // SegmentRef-sized record). A box is a run of up to segments_per_box table-consecutive segments of one strand
+  // with consecutive vertices (prepare.py emits them so). GroomGpu.info.z = box count, info.w = the table's first
+  // uint in the buffer; info.z = 0: one box per segment (BLAS primitive = segment).
+  std::vector<uint32_t> words;
+  const size_t words_base = segs.size() * 4;
+  for (uint32_t g = 0; geometry == GEOM_AABB && g < scene.grooms.size(); ++g) {
+    const GroomData& d = scene.grooms[g];
+    const uint32_t k = d.segments_per_box, n = static_cast<uint32_t>(d.segs.size());
+    if (k <= 1 || n == 0) continue;
+    GroomGpu& gg = gpu.groom_table[g];
+    gg.info.w = static_cast<uint32_t>(words_base + words.size());
+    uint32_t boxes = 0;
+    for (uint32_t i = 0; i < n;) {
+      words.push_back(i);
+      ++boxes;
+      uint32_t j = 1;
+      while (j < k && i + j < n && d.segs[i + j].strand == d.segs[i].strand &&
+             d.segs[i + j].first_vertex == d.segs[i].first_vertex + j)
+        ++j;
+      i += j;
+    }
+    words.push_back(n);
+    gg.info.z = boxes;
+  }
+  while (words.size() % 4) words.push_back(0);
+  for (size_t w = 0; w < words.size(); w += 4) segs.push_back({words[w], words[w + 1], words[w + 2], words[w + 3]});
+  if (words_base + words.size() >= (size_t(1) << 32)) throw Error("too many hair segments for one segment buffer");
   if (verts.size() >= (1u << 31)) throw Error("too many hair vertices for one vertex buffer");
   gpu.hair_verts = make_buffer(ctx, verts, kAsInput, "hair vertices");
   gpu.hair_tangents = make_buffer(ctx, tangents, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair tangents");
@@ -160,6 +189,7 @@ void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCom
     const GroomGpu& gg = gpu.groom_table[g];
     const uint32_t geometry = gg.info.x, nseg = gg.offsets.z;
     if (nseg == 0 || (geometry != GEOM_AABB && geometry != GEOM_DOTS)) continue;
+    const uint32_t nprim = geometry == GEOM_AABB && gg.info.z > 0 ? gg.info.z : nseg;  // boxes or segments
     if (!kernel) {
       keep.kernels.push_back(std::make_unique<ComputeKernel>(
           ctx, dir, "hair_geometry.comp",
@@ -170,7 +200,7 @@ void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCom
     Buffer& a = gpu.hair_inputs[2 * g];
     Buffer& b = gpu.hair_inputs[2 * g + 1];
     if (geometry == GEOM_AABB) {
-      a = ctx.create_buffer(VkDeviceSize(nseg) * sizeof(VkAabbPositionsKHR), kAsInput, MemUse::GpuOnly, "lss_emulated boxes");
+      a = ctx.create_buffer(VkDeviceSize(nprim) * sizeof(VkAabbPositionsKHR), kAsInput, MemUse::GpuOnly, "lss_emulated boxes");
     } else {
       a = ctx.create_buffer(VkDeviceSize(nseg) * kDotsVertexBytes, kAsInput, MemUse::GpuOnly, "dots vertices");
       b = ctx.create_buffer(VkDeviceSize(nseg) * kDotsIndexBytes, kAsInput, MemUse::GpuOnly, "dots indices");
@@ -180,8 +210,9 @@ void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCom
                                             {B_CS_AABBS, geometry == GEOM_AABB ? &a : nullptr},
                                             {B_CS_DOTS_VERTS, geometry == GEOM_DOTS ? &a : nullptr},
                                             {B_CS_DOTS_INDICES, geometry == GEOM_DOTS ? &b : nullptr}});
-    HairComputePush push{{gg.offsets.y, nseg, geometry, 0}};
-    kernel->dispatch(cmd, set, &push, nseg);
+    // range.w: the box table's first uint (0: one box per segment; a table never starts at 0)
+    HairComputePush push{{gg.offsets.y, nprim, geometry, geometry == GEOM_AABB && gg.info.z > 0 ? gg.info.w : 0u}};
+    kernel->dispatch(cmd, set, &push, nprim);
   }
   if (kernel) compute_barrier(cmd, VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
                               VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR | VK_ACCESS_SHADER_READ_BIT);
@@ -221,7 +252,8 @@ void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkComm
       geom.geometry.aabbs.sType = VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_AABBS_DATA_KHR;
       geom.geometry.aabbs.data.deviceAddress = bb.address;
       geom.geometry.aabbs.stride = sizeof(VkAabbPositionsKHR);
-      gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, nseg,
+      const uint32_t nbox = gg.info.z > 0 ? gg.info.z : nseg;
+      gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, nbox,
                                        "lss_emulated", gpu, keep));
     } else {  // native LSS: float4 (position, radius) per vertex, SUCCESSIVE indexing, no end caps
       std::vector<uint32_t> idx(nseg);

@@ -308,8 +308,19 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   const bool want_aov_accum = scene.wants_aov("albedo") || scene.wants_aov("specular_albedo") || scene.wants_aov("roughness");
   Buffer aov = ctx.create_buffer(want_aov_accum ? npix * sizeof(AovAccum) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
                                  MemUse::GpuOnly, "aov accum");
-  Buffer vis = ctx.create_buffer(npix * sizeof(Visibility), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "visibility");
-  if (!want_aov_accum) res.skipped.push_back("first-hit AOV accumulation (no albedo/specular_albedo/roughness asked)");
+  // The visibility passes only feed the N, Z and hair id AOVs (path tracing traces its own jittered camera rays).
+  const bool want_vis = scene.wants_aov("N") || scene.wants_aov("Z") || scene.wants_aov("hair.primitive_id") ||
+                        scene.wants_aov("hair.model_id");
+  Buffer vis = ctx.create_buffer(want_vis ? npix * sizeof(Visibility) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                 MemUse::GpuOnly, "visibility");
+  if (!want_aov_accum) {
+    res.skipped.push_back("first-hit AOV accumulation (no albedo/specular_albedo/roughness asked)");
+    res.savings.push_back({"first-hit AOV accumulation buffer", double(npix * sizeof(AovAccum)), -1});
+  }
+  if (!want_vis) {
+    res.skipped.push_back("visibility passes opaque_primary/hair_primary (no N/Z/hair id AOVs asked)");
+    res.savings.push_back({"visibility buffer", double(npix * sizeof(Visibility)), -1});
+  }
 
   uint32_t env_w = 0, env_h = 0;
   std::vector<vec4> env_px;
@@ -423,25 +434,25 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   cmd = ctx.begin_commands();
   vkCmdFillBuffer(cmd, accum.buffer, 0, VK_WHOLE_SIZE, 0x7fc00000u);
   vkCmdFillBuffer(cmd, aov.buffer, 0, VK_WHOLE_SIZE, 0x7fc00000u);
-  if (has_meshes || hair_in_bvh)
+  if (want_vis && (has_meshes || hair_in_bvh))
     vkCmdFillBuffer(cmd, vis.buffer, 0, VK_WHOLE_SIZE, 0x7fc00000u);
   else
     vkCmdFillBuffer(cmd, vis.buffer, 0, VK_WHOLE_SIZE, 0u);  // nothing to see: every pixel is a miss
   barrier_rt(cmd);
   bind(cmd);
   uint32_t q_opaque = UINT32_MAX, q_hair = UINT32_MAX;
-  if (has_meshes) {
+  if (want_vis && has_meshes) {
     q_opaque = timer.begin(cmd);
     trace(cmd, RG_OPAQUE_PRIMARY, PushConstants{}, scene.width, scene.height);
     timer.end(cmd, q_opaque);
     barrier_rt(cmd);
   }
-  if (hair_in_bvh) {
+  if (want_vis && hair_in_bvh) {
     q_hair = timer.begin(cmd);
     trace(cmd, RG_HAIR_PRIMARY, PushConstants{}, scene.width, scene.height);
     timer.end(cmd, q_hair);
     barrier_rt(cmd);
-  } else {
+  } else if (!hair_in_bvh) {
     res.skipped.push_back("hair_primary (no hair in the BVH)");
   }
   ctx.submit_and_wait(cmd);
@@ -473,7 +484,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.beauty.resize(npix);
   res.vis.resize(npix);
   ctx.download(accum, res.beauty.data(), npix * sizeof(vec4));
-  ctx.download(vis, res.vis.data(), npix * sizeof(Visibility));
+  if (want_vis) ctx.download(vis, res.vis.data(), npix * sizeof(Visibility));
   const float inv = 1.f / float(scene.spp);
   for (vec4& a : res.beauty) a = {a.x * inv, a.y * inv, a.z * inv, a.w * inv};
   if (want_aov_accum) {

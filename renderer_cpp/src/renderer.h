@@ -20,6 +20,12 @@ struct RenderResult {
   std::map<std::string, double> memory_bytes;
   std::map<std::string, double> counts;
   std::vector<std::string> skipped;           // passes or resources the scene did not need
+  struct Saving {
+    std::string what;
+    double bytes;  // memory not allocated
+    double ms;     // time not spent, where measurable (-1: not measurable without running it)
+  };
+  std::vector<Saving> savings;
   std::string geometry_mode;                  // resolved mode
   std::vector<double> batch_ms;               // GPU time of each path-tracing batch
 };

@@ -20,6 +20,9 @@ struct GroomData {
   HairMaterialGpu material{};
   std::string model;
   float max_radius = 0.f;
+  // lss_emulated: up to this many consecutive segments of one strand share a box (prepare.py puts them next to
+  // each other in segs); 1 = one box per segment.
+  uint32_t segments_per_box = 1;
   // Skinning (optional): vertices/tangents above are the rest pose; the GPU moves them with mesh `skin_mesh`.
   int skin_mesh = -1;
   std::vector<HairRootSkin> skin;       // per kept strand

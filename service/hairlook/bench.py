@@ -1,4 +1,4 @@
-"""Benchmarks of the renderer (numbers, not pass/fail): `hairlook bench table|scaling`.
+"""Benchmarks of the renderer (numbers, not pass/fail): `hairlook bench table|scaling|peer` (peer: peer.py).
 
 Every figure is a median over `--runs` renders of one prepared scene, with min/max as bounds, measured in one
 process on one device, and written as Bencher Metric Format (BMF) JSON:
@@ -29,9 +29,10 @@ TABLE_ROWS = (
 
 
 def standard_job(strands: int, segments: int, width: int, height: int, spp: int, bounces: int,
-                 radius: float = 0.002) -> dict[str, Any]:
-    """The standard bench scene: straight strands on a sphere head, one directional light, far-field BSDF."""
-    return {
+                 radius: float = 0.002, geometry: dict | None = None) -> dict[str, Any]:
+    """The standard bench scene: straight strands on a sphere head, one directional light, far-field BSDF.
+    ``geometry``: extra job geometry settings (segment_order, segments_per_box)."""
+    return {"geometry": dict(geometry or {}),
         "scene": {
             "grooms": [{"source": f"builtin:straight?strands={strands}&segments={segments}&seed=3&radius={radius}",
                         "material": {"model": "far_field", "melanin": 0.5}}],
@@ -39,7 +40,8 @@ def standard_job(strands: int, segments: int, width: int, height: int, spp: int,
             "lights": [{"type": "directional", "direction_to_light": [1, -1, 2], "irradiance": 3.0}],
         },
         "render": {"width": width, "height": height, "spp": spp, "spp_per_batch": spp, "max_bounces": bounces,
-                   "max_opaque_bounces": 2, "seed": 1, "aovs": []},
+                   "max_opaque_bounces": 2, "seed": 1,
+                   "aovs": ["Z"]},  # Z keeps the hair-only visibility pass, whose time the table reports
     }
 
 
@@ -81,23 +83,26 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 
 def run_table(strands: int, segments: int, width: int, height: int, spp: int, bounces: int, runs: int,
-              modes: list[str] | None = None, device: int | None = None, work: Path | None = None) -> dict:
+              modes: list[str] | None = None, device: int | None = None, work: Path | None = None,
+              geometry: dict | None = None) -> dict:
     """Renders the standard scene in every geometry mode `runs` times; returns rows, ratios and BMF."""
     native = any(d.get("native_lss") and d.get("can_trace") for d in devices())
     modes = [m for m in (modes or MODES_ALL) if m != "lss" or native]
     tmp = tempfile.TemporaryDirectory(prefix="hairlook-bench-") if work is None else None
     work = Path(tmp.name) if tmp else work
     job = work / "bench_job.json"
-    job.write_text(json.dumps(standard_job(strands, segments, width, height, spp, bounces)))
+    job.write_text(json.dumps(standard_job(strands, segments, width, height, spp, bounces, geometry=geometry)))
     scene = prepare(job, work / "prepared")
-    per_mode: dict[str, list[dict]] = {}
-    for mode in modes:
-        per_mode[mode] = [render_prepared(scene, mode, work / f"out_{mode}", device) for _ in range(runs)]
+    per_mode: dict[str, list[dict]] = {m: [] for m in modes}
+    for _ in range(runs):           # modes interleaved run by run: drift of a shared machine hits every mode alike
+        for mode in modes:
+            per_mode[mode].append(render_prepared(scene, mode, work / f"out_{mode}", device))
     first = next(iter(per_mode.values()))[0]
     result: dict[str, Any] = {
         "device": first["device"], "runs": runs, "modes": modes,
         "scene": {"strands": strands, "segments_per_strand": segments, "segments": strands * segments,
-                  "width": width, "height": height, "spp": spp, "max_bounces": bounces},
+                  "width": width, "height": height, "spp": spp, "max_bounces": bounces,
+                  "geometry": dict(geometry or {})},
         "rows": [], "bmf": {},
     }
     for mode, ms in per_mode.items():
@@ -140,7 +145,8 @@ def format_table(res: dict) -> str:
 
 
 def run_scaling(segment_counts: list[int], segments_per_strand: int, width: int, height: int, runs: int,
-                mode: str = "lss_emulated", device: int | None = None, plot: Path | None = None) -> dict:
+                mode: str = "lss_emulated", device: int | None = None, plot: Path | None = None,
+                geometry: dict | None = None) -> dict:
     """BLAS build time, BLAS bytes and hair primary time against segment count; fits log-log exponents."""
     import numpy as np
 
@@ -151,7 +157,8 @@ def run_scaling(segment_counts: list[int], segments_per_strand: int, width: int,
             work = Path(tmp) / f"n{n}"
             work.mkdir()
             job = work / "job.json"
-            job.write_text(json.dumps(standard_job(strands, segments_per_strand, width, height, 1, 0)))
+            job.write_text(json.dumps(standard_job(strands, segments_per_strand, width, height, 1, 0,
+                                                   geometry=geometry)))
             scene = prepare(job, work / "prepared")
             ms = [render_prepared(scene, mode, work / "out", device) for _ in range(runs)]
             rows.append({"segments": strands * segments_per_strand,
@@ -206,6 +213,7 @@ def add_bench_parser(sub) -> None:
     t.add_argument("--device", type=int, default=None)
     t.add_argument("--json", action="store_true", help="print BMF JSON instead of the table")
     t.add_argument("--out", type=Path, default=None, help="also write the full result JSON here")
+    _geometry_args(t)
     t.set_defaults(func=_cmd_table)
     s = bsub.add_parser("scaling", help="cost growth with segment count; fitted log-log exponents and a plot")
     s.add_argument("--counts", default="10000,32000,100000,320000,1000000,3000000")
@@ -218,12 +226,31 @@ def add_bench_parser(sub) -> None:
     s.add_argument("--plot", type=Path, default=Path("out/bench/scaling.png"))
     s.add_argument("--json", action="store_true")
     s.add_argument("--out", type=Path, default=None, help="also write the full result JSON here")
+    _geometry_args(s)
     s.set_defaults(func=_cmd_scaling)
+    from .peer import add_peer_parser
+
+    add_peer_parser(bsub)
+
+
+def _geometry_args(p) -> None:
+    p.add_argument("--segment-order", default=None, help="job geometry.segment_order (default: the job default)")
+    p.add_argument("--segments-per-box", type=int, default=None,
+                   help="job geometry.segments_per_box (default: the job default)")
+
+
+def _geometry(args) -> dict:
+    g = {}
+    if args.segment_order is not None:
+        g["segment_order"] = args.segment_order
+    if args.segments_per_box is not None:
+        g["segments_per_box"] = args.segments_per_box
+    return g
 
 
 def _cmd_table(args) -> int:
     res = run_table(args.strands, args.segments, args.width, args.height, args.spp, args.bounces, args.runs,
-                    [m for m in args.modes.split(",") if m], args.device)
+                    [m for m in args.modes.split(",") if m], args.device, geometry=_geometry(args))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(res, indent=1))
@@ -234,7 +261,7 @@ def _cmd_table(args) -> int:
 def _cmd_scaling(args) -> int:
     args.plot.parent.mkdir(parents=True, exist_ok=True)
     res = run_scaling([int(c) for c in args.counts.split(",")], args.segments, args.width, args.height, args.runs,
-                      args.mode, args.device, args.plot)
+                      args.mode, args.device, args.plot, geometry=_geometry(args))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(res, indent=1))
