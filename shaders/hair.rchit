@@ -7,13 +7,22 @@
 // One closest-hit for every hair geometry: DOTS triangles, emulated LSS boxes and native LSS. Segment data comes
 // from our own buffers, so no GLSL LSS built-ins are needed (the shader runs on devices without the extension).
 layout(location = PAYLOAD_RADIANCE) rayPayloadInEXT HitPayload payload;
-hitAttributeEXT vec2 attribs;  // LSS and emulated LSS: x = u along the segment; DOTS: triangle barycentrics
+hitAttributeEXT vec2 attribs;  // LSS and emulated LSS: x = u along the segment (emulated boxes of several
+                               // segments: y = segment offset in the box); DOTS: triangle barycentrics
+
+uint seg_word(uint w) {
+  SegmentRef r = hair_segments[w >> 2u];
+  const uint c = w & 3u;
+  return c == 0u ? r.first_vertex : c == 1u ? r.strand : c == 2u ? r.groom : r.segment;
+}
 
 void main() {
   const uint g = gl_InstanceCustomIndexEXT;
   GroomGpu groom = grooms[g];
   const uint geometry = groom.info.x;
-  const uint local = geometry == GEOM_DOTS ? uint(gl_PrimitiveID) / 4u : uint(gl_PrimitiveID);
+  uint local = geometry == GEOM_DOTS ? uint(gl_PrimitiveID) / 4u : uint(gl_PrimitiveID);
+  // lss_emulated boxes of several segments (round_cone.rint): the box's first segment + the offset in y
+  if (geometry == GEOM_AABB && groom.info.z > 0u) local = seg_word(groom.info.w + local) + uint(attribs.y + 0.5);
   const uint si = groom.offsets.y + local;
   SegmentRef seg = hair_segments[si];
   vec4 p0 = hair_verts[seg.first_vertex];

@@ -1,7 +1,8 @@
 #version 460
 #extension GL_GOOGLE_include_directive : require
 // Build inputs of a hair BLAS from the (possibly skinned) vertex cache, one invocation per segment:
-//   GEOM_AABB: the segment's round-cone bounds (both radii 0 -> an inactive box, NaN min.x, as the spec allows);
+//   GEOM_AABB: the segment's round-cone bounds (both radii 0 -> an inactive box, NaN min.x, as the spec allows),
+//              or with a box table (range.w != 0) one invocation per box of several segments of a strand;
 //   GEOM_DOTS: two orthogonal quads through the axis, half-widths = the vertex radii (8 vertices, 4 triangles).
 // Native LSS needs nothing: its BLAS reads the vertex cache directly.
 #include "host_device.h"
@@ -14,9 +15,34 @@ layout(set = 0, binding = B_CS_DOTS_VERTS, std430) writeonly buffer DotsVerts { 
 layout(set = 0, binding = B_CS_DOTS_INDICES, std430) writeonly buffer DotsIdx { uint dots_indices[]; };
 layout(push_constant) uniform Push { HairComputePush pc; };
 
+// uint w of the segment buffer seen as a uint array (box tables live there, packed 4 per record)
+uint seg_word(uint w) {
+  SegmentRef r = segs[w >> 2u];
+  const uint c = w & 3u;
+  return c == 0u ? r.first_vertex : c == 1u ? r.strand : c == 2u ? r.groom : r.segment;
+}
+
 void main() {
   const uint i = gl_GlobalInvocationID.x;
   if (i >= pc.range.y) return;
+  if (pc.range.z == GEOM_AABB && pc.range.w != 0u) {
+    // Box i of a box table (accel.cpp): segments [first, end) of the groom, consecutive vertices of one strand;
+    // the box of their round cones is the box of all their vertex spheres.
+    const uint first = seg_word(pc.range.w + i), end = seg_word(pc.range.w + i + 1u);
+    const uint v0 = segs[pc.range.x + first].first_vertex;
+    vec3 lo = vec3(3.0e38), hi = vec3(-3.0e38);
+    float rmax = 0.0;
+    for (uint v = v0; v <= v0 + (end - first); ++v) {
+      const vec4 p = verts[v];
+      lo = min(lo, p.xyz - p.w);
+      hi = max(hi, p.xyz + p.w);
+      rmax = max(rmax, p.w);
+    }
+    if (rmax <= 0.0) lo.x = uintBitsToFloat(0x7fc00000u);
+    aabbs[6u * i + 0u] = lo.x; aabbs[6u * i + 1u] = lo.y; aabbs[6u * i + 2u] = lo.z;
+    aabbs[6u * i + 3u] = hi.x; aabbs[6u * i + 4u] = hi.y; aabbs[6u * i + 5u] = hi.z;
+    return;
+  }
   SegmentRef s = segs[pc.range.x + i];
   const vec4 a = verts[s.first_vertex];
   const vec4 b = verts[s.first_vertex + 1u];

@@ -157,6 +157,21 @@ def cmd_render(args: argparse.Namespace) -> int:
         _err(stderr.rstrip())
     exr = Path(done["exr"]) if done and done.get("exr") else out / "render.exr"
     metrics = Path(done["metrics"]) if done and done.get("metrics") else out / "metrics.json"
+    denoised = None
+    if load_job(args.job).render.denoise:
+        from .denoise import DenoiseError, denoise_exr, read_denoised
+
+        try:
+            info = denoise_exr(exr, metrics)
+            from .images import tonemap_preview, write_png
+
+            denoised = out / "render_denoised.png"
+            write_png(denoised, tonemap_preview(read_denoised(exr), args.exposure))
+        except (DenoiseError, OSError) as e:
+            _err(f"render finished but denoising failed: {e}")
+            return 1
+        if not args.quiet:
+            _err(f"denoised in {info['ms']:.0f} ms (guides: {', '.join(info['guides']) or 'none'})")
     preview = out / "render.png"
     try:
         from .images import exr_to_png
@@ -169,6 +184,8 @@ def cmd_render(args: argparse.Namespace) -> int:
     print(f"metrics: {metrics}")
     if preview is not None:
         print(f"preview: {preview}")
+    if denoised is not None:
+        print(f"denoised preview: {denoised}")
     return 0
 
 
@@ -188,6 +205,31 @@ def cmd_wedge(args: argparse.Namespace) -> int:
     print(f"renders: {len(result['renders'])}")
     print(f"contact sheet: {result['contact_sheet']}")
     print(f"wedge: {Path(args.out) / 'wedge.json'}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------ trade
+def cmd_trade(args: argparse.Namespace) -> int:
+    from .trade import TradeError, run_trade
+
+    try:
+        result = run_trade(job=args.job, out=args.out, quick=args.quick, seeds=args.seeds, ref_spp=args.ref_spp,
+                           size=args.size, device=args.device, budgets_ms=args.budget,
+                           refresh_reference=args.refresh_reference, progress=not (args.quiet or args.json))
+    except (JobError, AssetError, TradeError) as e:
+        _err(str(e))
+        return EXIT_BAD_INPUT
+    except RuntimeError as e:
+        _err(str(e))
+        return EXIT_NO_RENDERER if "not found" in str(e) else 1
+    if args.json:
+        print(json.dumps({"rows": result["rows"]}, indent=1))
+    else:
+        from .trade import format_table
+
+        print(format_table(result["rows"]))
+        for k in ("csv", "bmf", "plot", "report"):
+            print(f"{k}: {result['files'][k]}")
     return 0
 
 
@@ -289,6 +331,24 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--exposure", type=float, default=0.0, help="preview exposure in stops")
     w.add_argument("--quiet", action="store_true")
     w.set_defaults(func=cmd_wedge)
+
+    t = sub.add_parser("trade", help="speed vs accuracy: sweep quality knobs against a cached reference; "
+                                     "table (CSV + BMF JSON), Pareto plot and report")
+    t.add_argument("job", nargs="?", default=None, help="job to sweep (default: the standard scene)")
+    t.add_argument("--out", default=str(REPO_ROOT / "out" / "trade"),
+                   help="output directory (default out/trade; the reference is cached under OUT/cache)")
+    t.add_argument("--quick", action="store_true", help="few settings, small image, 2 seeds (fits CI)")
+    t.add_argument("--seeds", type=int, default=None, help="renders per setting with different seeds "
+                                                           "(bias vs noise; default 2 quick, 3 full)")
+    t.add_argument("--ref-spp", type=int, default=None, help="reference samples per pixel")
+    t.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), default=None, help="override image size")
+    t.add_argument("--budget", type=float, action="append", default=None, metavar="MS",
+                   help="time budget in ms for the report's recommendations (repeatable)")
+    t.add_argument("--refresh-reference", action="store_true", help="re-render the cached reference")
+    t.add_argument("--device", type=int, default=None, help="Vulkan device index")
+    t.add_argument("--json", action="store_true", help='print {"rows": [...]} instead of the table')
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=cmd_trade)
 
     from .bench import add_bench_parser
 

@@ -302,6 +302,13 @@ class Geometry(_Model):
         "auto", description="Hair geometry in the BVH: auto, dots (triangles), lss (native linear swept spheres), "
                             "lss_emulated (AABBs + round-cone intersection shader) or off.")
     smooth_tangents: bool = True
+    segment_order: Literal["sah", "morton", "strand", "random"] = Field(
+        "sah", description="Order of the BVH build input (lavapipe splits the input index range in the middle): "
+                              "sah (count-median splits, SAH-chosen axes), morton (3-D Morton codes), strand "
+                              "(as emitted) or random.")
+    segments_per_box: int = Field(
+        1, ge=1, le=8, description="lss_emulated: consecutive segments of one strand per BLAS box (the intersection "
+                                   "shader tests each); fewer boxes, smaller and faster-to-build BLAS.")
 
 
 class Lod(_Model):
@@ -341,6 +348,10 @@ class Render(_Model):
     clamp: float = Field(0.0, ge=0.0, le=1.0e9, description="Radiance clamp per sample; 0 = off.")
     time: float = Field(0.0, ge=-1.0e6, le=1.0e6, allow_inf_nan=False,
                         description="Frame time: mesh animations are evaluated here.")
+    denoise: bool = Field(
+        False, description="Run OIDN (through pyoidn) on the beauty after the render, guided by the albedo and N "
+                           "AOVs where the job writes them; adds denoised.R, denoised.G, denoised.B to the EXR "
+                           "(done by 'hairlook render'; hairpt itself ignores it).")
 
     @field_validator("aovs")
     @classmethod

@@ -3,8 +3,10 @@
 Per groom:
 * strands are put in a deterministic random order (a permutation seeded from the asset's content), so any
   prefix is a uniform sample; LOD keeps the first ceil(strand_fraction * S) strands (at most max_strands);
-* segments are sorted by the 3-D Morton code (21 bits per axis) of their midpoints within the groom
-  bounds, which gives the BVH builder spatially coherent primitive order.
+* segments are grouped into units of up to geometry.segments_per_box consecutive segments of one strand (one
+  lss_emulated box each) and the units are put in geometry.segment_order: the BVH build input order, which is
+  the whole BVH on lavapipe (it splits the input index range in the middle): "sah" (sah_median_order),
+  "morton" (3-D Morton code, 21 bits per axis, of the unit's midpoint within the groom bounds), "strand", "random".
 """
 
 from __future__ import annotations
@@ -181,11 +183,87 @@ def groom_segments(groom: Groom) -> tuple[np.ndarray, np.ndarray]:
     return first, strand
 
 
+def sah_median_order(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Order (int64[n]) of boxes [lo, hi] whose middle-of-the-index-range splits follow a count-balanced
+    binary tree with SAH-chosen axes.
+
+    lavapipe (Mesa <= 25.0) builds its BVH by splitting the input index range [first, last] at
+    (first + last) / 2, the left child taking ceil(n / 2) items, with no sorting. This builds that tree top-down
+    in the input order itself: each range is split into its ceil(n / 2) boxes with the smallest centroid along
+    one axis and the rest, the axis being the one whose split minimises SA(left) n_left + SA(right) n_right.
+    Level by level with numpy: per axis a list of the boxes sorted along that axis inside each range, split by
+    an O(n) stable partition (no sort after the first), so a level costs O(n) and the whole order O(n log n)."""
+    n = lo.shape[0]
+    if n <= 2:
+        return np.arange(n, dtype=np.int64)
+    lo = np.asarray(lo, np.float64)
+    hi = np.asarray(hi, np.float64)
+    cen = lo + hi
+    lists = [np.argsort(cen[:, a], kind="stable").astype(np.int64) for a in range(3)]
+    lo_pad = np.vstack([lo, lo[:1]])
+    hi_pad = np.vstack([hi, hi[:1]])
+    starts, ends = np.array([0], np.int64), np.array([n], np.int64)
+    pos = np.arange(n, dtype=np.int64)
+    while True:
+        sizes = ends - starts
+        active = np.nonzero(sizes > 1)[0]
+        if active.size == 0:
+            break
+        mids = starts + (sizes + 1) // 2
+        rid = np.repeat(np.arange(sizes.shape[0], dtype=np.int64), sizes)
+        # SAH cost of the count-median split of every active range along each axis
+        idx = np.stack([starts[active], mids[active], ends[active]], axis=1).ravel()
+        nl = (mids - starts)[active].astype(np.float64)
+        nr = (ends - mids)[active].astype(np.float64)
+        cost = np.empty((3, active.size))
+        for a in range(3):
+            L = np.append(lists[a], n)
+            mn = np.minimum.reduceat(lo_pad[L], idx, axis=0)
+            mx = np.maximum.reduceat(hi_pad[L], idx, axis=0)
+            e = np.maximum(mx - mn, 0.0)
+            area = e[:, 0] * e[:, 1] + e[:, 1] * e[:, 2] + e[:, 2] * e[:, 0]
+            cost[a] = area[0::3] * nl + area[1::3] * nr
+        axis = np.zeros(sizes.shape[0], np.int64)
+        axis[active] = np.argmin(cost, axis=0)
+        # which boxes go left: the first ceil(n/2) of the range in the chosen axis' list (size-1 ranges: all)
+        is_left = np.zeros(n, bool)
+        in_left = pos < mids[rid]
+        for a in range(3):
+            m = in_left & (axis[rid] == a)
+            is_left[lists[a][m]] = True
+        # stable partition of every list into (left, right) inside each range
+        for a in range(3):
+            L = lists[a]
+            f = is_left[L]
+            cl = np.cumsum(f) - f
+            lrank = cl - cl[starts[rid]]
+            rrank = (pos - starts[rid]) - lrank
+            new_pos = np.where(f, starts[rid] + lrank, mids[rid] + rrank)
+            out = np.empty_like(L)
+            out[new_pos] = L
+            lists[a] = out
+        ns = np.stack([starts, mids], axis=1).ravel()
+        ne = np.stack([mids, ends], axis=1).ravel()
+        keep = ne > ns
+        starts, ends = ns[keep], ne[keep]
+    return lists[0]
+
+
+SEGMENT_ORDERS = ("sah", "morton", "strand", "random")
+
+
 def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = None, radius_scale: float = 1.0,
-                vertex_skip: bool = False) -> dict[str, Any]:
+                vertex_skip: bool = False, order: str = "morton", segments_per_box: int = 1) -> dict[str, Any]:
     """Emitted arrays of one (already transformed) groom: the given strands in that order, radii of live strands
     scaled by ``radius_scale`` and of the others (``live`` False) set to 0, optional vertex skip; tangents and
-    the Morton-ordered segment table."""
+    the segment table in BVH input order.
+
+    The BVH input units are boxes of up to ``segments_per_box`` consecutive segments of one strand (the
+    renderer's lss_emulated mode puts each unit in one AABB); the units are put in ``order`` (SEGMENT_ORDERS:
+    "morton" by the Morton code of the midpoint of the unit's end vertices, "sah" by sah_median_order, "strand"
+    as emitted, "random" a fixed permutation) and the segments of a unit stay consecutive, root first."""
+    if order not in SEGMENT_ORDERS:
+        raise ValueError(f"segment order {order!r} is not one of {SEGMENT_ORDERS}")
     sub, src = select_strands(groom, strands)
     if vertex_skip:
         k = vertex_skip_indices(sub.strand_offsets)
@@ -207,12 +285,34 @@ def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = Non
     p = sub.points
     lo = (p - r[:, None]).min(axis=0).astype(np.float64)
     hi = (p + r[:, None]).max(axis=0).astype(np.float64)
-    mid = 0.5 * (p[first].astype(np.float64) + p[first + 1])
-    if live is None:
-        codes = morton_codes(mid, lo, hi)
-    else:  # zero_radius: the order must not depend on the LOD (radii), so quantise within the point bounds
-        codes = morton_codes(mid, p.min(axis=0).astype(np.float64), p.max(axis=0).astype(np.float64))
-    perm = np.argsort(codes, kind="stable")
+    # units: runs of up to segments_per_box consecutive segments of one strand
+    k = max(1, int(segments_per_box))
+    local = first - sub.strand_offsets[:-1][strand]
+    ustart = np.nonzero(local % k == 0)[0]
+    ucount = np.diff(np.append(ustart, first.shape[0]))
+    ufirst = first[ustart]                       # first vertex of the unit; its last vertex is ufirst + ucount
+    # the order must not depend on the LOD (radii) with zero_radius LOD (live given): points only then
+    rr = r if live is None else np.zeros_like(r)
+    if order == "morton":
+        mid = 0.5 * (p[ufirst].astype(np.float64) + p[ufirst + ucount])
+        if live is None:
+            codes = morton_codes(mid, lo, hi)
+        else:
+            codes = morton_codes(mid, p.min(axis=0).astype(np.float64), p.max(axis=0).astype(np.float64))
+        uperm = np.argsort(codes, kind="stable")
+    elif order == "sah":
+        pv = p.astype(np.float64)
+        seg_lo = np.minimum(pv[first] - rr[first, None], pv[first + 1] - rr[first + 1, None])
+        seg_hi = np.maximum(pv[first] + rr[first, None], pv[first + 1] + rr[first + 1, None])
+        uperm = sah_median_order(np.minimum.reduceat(seg_lo, ustart, axis=0),
+                                 np.maximum.reduceat(seg_hi, ustart, axis=0))
+    elif order == "random":
+        uperm = np.random.Generator(np.random.PCG64(0x5E6)).permutation(ustart.shape[0])
+    else:
+        uperm = np.arange(ustart.shape[0], dtype=np.int64)
+    cnt = ucount[uperm]
+    before = np.cumsum(cnt) - cnt
+    perm = np.repeat(ustart[uperm] - before, cnt) + np.arange(first.shape[0], dtype=np.int64)
 
     segs = np.zeros((first.shape[0], 4), np.uint32)
     segs[:, 0] = first[perm]
@@ -226,15 +326,17 @@ def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = Non
         "bounds": [lo.tolist(), hi.tolist()], "max_radius": float(r.max()) if r.size else 0.0,
         "strands_in": groom.num_strands, "segments_in": groom.num_segments, "kept_strands": strands,
         "live_strands": int(strands.shape[0] if live is None else np.count_nonzero(live)),
-        "live_segments": live_segments,
+        "live_segments": live_segments, "segment_order": order, "segments_per_box": k,
     }
 
 
-def prepare_groom(groom: Groom, strand_fraction: float = 1.0, max_strands: int | None = None) -> dict[str, Any]:
-    """LOD prefix (no camera, no budget), tangents and Morton-ordered segment table of one transformed groom."""
-    order = strand_order(groom)
-    keep = order[:lod_strand_count(groom.num_strands, strand_fraction, max_strands)]
-    return build_groom(groom, keep)
+def prepare_groom(groom: Groom, strand_fraction: float = 1.0, max_strands: int | None = None,
+                  order: str = "morton", segments_per_box: int = 1) -> dict[str, Any]:
+    """LOD prefix (no camera, no budget), tangents and segment table (Morton-ordered segments unless told
+    otherwise) of one transformed groom."""
+    strands = strand_order(groom)
+    keep = strands[:lod_strand_count(groom.num_strands, strand_fraction, max_strands)]
+    return build_groom(groom, keep, order=order, segments_per_box=segments_per_box)
 
 
 # ------------------------------------------------------------------------------------------------ scene
@@ -374,7 +476,8 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
             live_set = np.zeros(groom.num_strands, bool)
             live_set[keep] = True
             emit, live = p["order"], live_set[p["order"]]
-        pg = build_groom(groom, emit, live, scale, p["vskip"])
+        pg = build_groom(groom, emit, live, scale, p["vskip"], job.geometry.segment_order,
+                         job.geometry.segments_per_box)
         if pg["vertices"].shape[0] >= 2**32 or pg["segments"].shape[0] >= 2**32:
             raise AssetError(f"{g.source}: too many vertices for 32-bit indices")
         names = {k: f"groom{gi}_{k}.{ext}" for k, ext in (("vertices", "f32"), ("tangents", "f32"),
@@ -393,6 +496,7 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
             "vertices_file": names["vertices"], "tangents_file": names["tangents"],
             "segments_file": names["segments"],
             "bounds": pg["bounds"], "max_radius": pg["max_radius"],
+            "segment_order": pg["segment_order"], "segments_per_box": pg["segments_per_box"],
             "material": material_record(g.material),
         }
         rec["lod"] = {

@@ -1,0 +1,158 @@
+"""Denoising of a finished render with Intel Open Image Denoise (OIDN, through the ``pyoidn`` PyPI package).
+
+``hairlook render`` runs :func:`denoise_exr` after hairpt succeeds when the job sets ``render.denoise``; the C++
+renderer ignores the flag. The step reads ``render.exr`` (OpenImageIO), denoises the beauty ``R,G,B`` as HDR
+colour with the first-hit ``albedo.{R,G,B}`` and ``N.{X,Y,Z}`` AOVs as guides (each only where the job writes
+it; OIDN prefilters them, ``clean_aux`` off, since the albedo AOV is a per-sample average), and rewrites the EXR
+with three more half channels ``denoised.R``, ``denoised.G``, ``denoised.B``. Every existing channel keeps its
+name, pixel type and values and every header attribute is kept; ``hairlook:denoise`` (what ran, which guides)
+and ``hairlook:timings_ms:denoise`` are added. NaN / Inf never reach OIDN (they become 0; hairpt writes none).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DENOISED_CHANNELS = ("denoised.R", "denoised.G", "denoised.B")
+
+
+class DenoiseError(RuntimeError):
+    """OIDN is unavailable or failed, or the EXR lacks the beauty."""
+
+
+def oidn_available() -> tuple[bool, str]:
+    """(usable, description): whether pyoidn imports and runs on this machine (a 4x4 CPU filter)."""
+    try:
+        import pyoidn
+    except Exception as e:  # noqa: BLE001 -- any import failure means "not available"
+        return False, f"pyoidn cannot be imported: {e}"
+    try:
+        pyoidn.denoise(np.full((4, 4, 3), 0.5, np.float32), hdr=True)
+    except Exception as e:  # noqa: BLE001
+        return False, f"pyoidn is installed but OIDN failed: {e}"
+    return True, f"OIDN via pyoidn {getattr(pyoidn, '__version__', '')}".strip()
+
+
+def _clean(a: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    a = np.nan_to_num(np.asarray(a, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    if lo is not None or hi is not None:
+        a = np.clip(a, lo, hi)
+    return np.ascontiguousarray(a, np.float32)
+
+
+def denoise_arrays(color: np.ndarray, albedo: np.ndarray | None = None, normal: np.ndarray | None = None,
+                   quality: str = "high") -> np.ndarray:
+    """OIDN 'RT' filter on float32[H,W,3] HDR colour with optional albedo [0,1] and normal [-1,1] guides.
+
+    A normal guide is used only together with an albedo guide (OIDN's rule)."""
+    try:
+        import pyoidn
+    except Exception as e:  # noqa: BLE001
+        raise DenoiseError(f"render.denoise needs the pyoidn package (pip install pyoidn): {e}") from None
+    c = _clean(color, 0.0, None)
+    a = _clean(albedo, 0.0, 1.0) if albedo is not None else None
+    n = _clean(normal, -1.0, 1.0) if (normal is not None and a is not None) else None
+    try:
+        out = pyoidn.denoise(c, albedo=a, normal=n, hdr=True, clean_aux=False, quality=quality)
+    except Exception as e:  # noqa: BLE001
+        raise DenoiseError(f"OIDN failed: {e}") from None
+    return np.maximum(_clean(out), 0.0)
+
+
+def _read_exr(path: Path) -> tuple[Any, np.ndarray]:
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise DenoiseError(f"{path}: cannot open image: {oiio.geterror()}")
+    try:
+        spec = inp.spec()
+        px = inp.read_image(0, 0, 0, spec.nchannels, "float")
+        if px is None:
+            raise DenoiseError(f"{path}: cannot read image: {inp.geterror()}")
+        spec = oiio.ImageSpec(spec)  # a copy that outlives the input
+    finally:
+        inp.close()
+    return spec, np.asarray(px, np.float32).reshape(spec.height, spec.width, spec.nchannels)
+
+
+def denoise_exr(exr_path: str | Path, metrics_path: str | Path | None = None, quality: str = "high") -> dict:
+    """Add denoised.{R,G,B} to the EXR in place (replacing earlier ones). Returns {'ms', 'guides', 'exr'}.
+
+    When ``metrics_path`` names the render's metrics.json, ``timings_ms.denoise`` and ``denoise`` {guides, ms,
+    backend} are added there too."""
+    import OpenImageIO as oiio
+
+    exr_path = Path(exr_path)
+    spec, px = _read_exr(exr_path)
+    names = list(spec.channelnames)
+    if not all(c in names for c in ("R", "G", "B")):
+        raise DenoiseError(f"{exr_path}: no R, G, B beauty channels to denoise (channels {names})")
+
+    def stack(chs: tuple[str, ...]) -> np.ndarray | None:
+        if not all(c in names for c in chs):
+            return None
+        return px[..., [names.index(c) for c in chs]]
+
+    color = stack(("R", "G", "B"))
+    albedo = stack(("albedo.R", "albedo.G", "albedo.B"))
+    normal = stack(("N.X", "N.Y", "N.Z"))
+    guides = [g for g, a in (("albedo", albedo), ("N", normal if albedo is not None else None)) if a is not None]
+    t0 = time.perf_counter()
+    den = denoise_arrays(color, albedo, normal, quality=quality)
+    ms = (time.perf_counter() - t0) * 1e3
+
+    # Rebuild the channel list: everything but old denoised channels, then the new ones (half, like R, G, B).
+    keep = [i for i, n in enumerate(names) if n not in DENOISED_CHANNELS]
+    formats = list(spec.channelformats) if len(spec.channelformats) == len(names) else [spec.format] * len(names)
+    out_px = np.concatenate([px[..., keep], den], axis=-1)
+    out_names = [names[i] for i in keep] + list(DENOISED_CHANNELS)
+    out_formats = [formats[i] for i in keep] + [oiio.TypeDesc(oiio.HALF)] * 3
+
+    out_spec = oiio.ImageSpec(spec.width, spec.height, len(out_names), oiio.FLOAT)
+    out_spec.channelnames = tuple(out_names)
+    out_spec.channelformats = tuple(out_formats)
+    out_spec.alpha_channel = out_names.index("A") if "A" in out_names else -1
+    out_spec.z_channel = out_names.index("Z") if "Z" in out_names else -1
+    for a in spec.extra_attribs:
+        out_spec.attribute(a.name, a.type, a.value)
+    out_spec.attribute("hairlook:denoise", f"oidn RT hdr quality={quality} guides={','.join(guides) or 'none'}")
+    out_spec.attribute("hairlook:timings_ms:denoise", float(ms))
+
+    tmp = exr_path.with_name(exr_path.name + ".denoise.tmp.exr")
+    out = oiio.ImageOutput.create(str(tmp))
+    if out is None:
+        raise DenoiseError(f"{tmp}: cannot create EXR writer: {oiio.geterror()}")
+    try:
+        if not out.open(str(tmp), out_spec):
+            raise DenoiseError(f"{tmp}: cannot open for writing: {out.geterror()}")
+        if not out.write_image(np.ascontiguousarray(out_px, np.float32)):
+            raise DenoiseError(f"{tmp}: cannot write: {out.geterror()}")
+    finally:
+        out.close()
+    os.replace(tmp, exr_path)
+
+    if metrics_path is not None and Path(metrics_path).is_file():
+        mp = Path(metrics_path)
+        m = json.loads(mp.read_text())
+        m.setdefault("timings_ms", {})["denoise"] = ms
+        m["denoise"] = {"backend": "oidn (pyoidn, CPU)", "guides": guides, "ms": ms, "quality": quality,
+                        "channels": list(DENOISED_CHANNELS)}
+        mp.write_text(json.dumps(m, indent=2) + "\n")
+    return {"ms": ms, "guides": guides, "exr": str(exr_path)}
+
+
+def read_denoised(exr_path: str | Path) -> np.ndarray:
+    """float32[H,W,3] of the denoised.{R,G,B} channels."""
+    spec, px = _read_exr(Path(exr_path))
+    names = list(spec.channelnames)
+    missing = [c for c in DENOISED_CHANNELS if c not in names]
+    if missing:
+        raise DenoiseError(f"{exr_path}: no {', '.join(missing)} channel (render with render.denoise = true)")
+    return px[..., [names.index(c) for c in DENOISED_CHANNELS]]
