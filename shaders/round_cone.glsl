@@ -17,9 +17,10 @@
 // which is quadratic along a ray. Everything below is divided by |d|^2 (unit axis n = d / |d|, drn = dr / |d|,
 // g' = 1 - drn^2) so that coefficients scale like radius^2 (thin hair far from the origin stays well inside
 // float range), and the Lagrange identity |a|^2 |n|^2 - (a . n)^2 = |a x n|^2 replaces the cancelling terms:
-//     A = |dir x n|^2 - drn^2
-//     B = (w0 x n) . (dir x n) - drn (drn (w0 . dir) + r0 (dir . n))          (half the linear coefficient)
-//     C = |w0 x n|^2 - drn^2 |w0|^2 - r0^2 - 2 r0 drn (w0 . n)
+//     g' |w x n|^2 - (r0 + drn (w . n))^2 = 0, i.e. with r_o = r0 + drn (w0 . n):
+//     A = g' |dir x n|^2 - drn^2 (dir . n)^2
+//     B = g' (w0 x n) . (dir x n) - drn (dir . n) r_o                      (half the linear coefficient)
+//     C = g' |w0 x n|^2 - r_o^2
 // for w(t) = w0 + t dir with a unit dir. Roots are kept when 0 <= s(x) <= 1 (this also drops the mirror nappe,
 // where r(s) < 0). Sphere roots are kept on the outer caps only.
 //
@@ -27,7 +28,8 @@
 // convex, the entry is the smallest root, over the whole line, of all the surface pieces; it is reported when
 // tmin < t < tmax. A ray whose origin is inside (entry behind it) therefore reports no hit.
 //
-// Robustness: the ray origin is first moved along the ray to the projection of the segment midpoint, the
+// Robustness: the ray origin is first moved along the ray to its closest approach to the axis (or the projection
+// of the segment midpoint when that is ill-defined or beyond the ends), the
 // direction is normalised, quadratics use the q = -(B + sign(B) sqrt(disc)) form, sphere discriminants use the
 // perpendicular distance, and the piece-validity tests overlap by a small tolerance so seams have no cracks.
 #ifndef HAIRLOOK_ROUND_CONE_GLSL
@@ -80,15 +82,29 @@ bool round_cone_intersect(vec3 ro, vec3 rd, float tmin, float tmax, vec4 p0, vec
     float inv_len = inversesqrt(rd_len2);
     vec3 dir = rd * inv_len;              // unit direction; distances below are in units of |rd| * t
 
-    // Move the origin next to the segment (projection of the midpoint onto the ray).
+    // Move the origin next to where the ray meets the segment: the ray's closest approach to the axis line when
+    // that lies within the segment's slab (long segments: the hit is near it, not near the midpoint), else the
+    // projection of the midpoint onto the ray (rays parallel to the axis, or passing beyond an end).
+    vec3 axis = p1.xyz - p0.xyz;
+    float L = length(axis);
     vec3 mid = 0.5 * (p0.xyz + p1.xyz);
     float t_shift = dot(mid - ro, dir);
+    if (L > 0.0) {
+        vec3 na = axis / L;
+        vec3 m0 = ro - p0.xyz;
+        float dn = dot(dir, na);
+        float denom = 1.0 - dn * dn;
+        if (denom > 1e-6) {
+            float tc = (dn * dot(m0, na) - dot(m0, dir)) / denom;
+            float sc = dot(m0, na) + tc * dn;           // axial coordinate of that point
+            float slack = max(p0.w, p1.w);
+            if (sc >= -slack && sc <= L + slack) t_shift = tc;
+        }
+    }
     vec3 o = ro + t_shift * dir;
     vec3 w0 = o - p0.xyz;
     vec3 w1 = o - p1.xyz;
 
-    vec3 axis = p1.xyz - p0.xyz;
-    float L = length(axis);
     float dr = r1 - r0;
     float rmax = max(r0, r1);
     float tol = 1e-6 * L + 1e-4 * rmax;   // overlap of the piece-validity tests (crack-free seams)
@@ -117,14 +133,20 @@ bool round_cone_intersect(vec3 ro, vec3 rd, float tmin, float tmax, vec4 p0, vec
         vec3 wxn = cross(w0, n);
         float w_n = dot(w0, n);
         float d_n = dot(dir, n);
-        float A = dot(dxn, dxn) - drn * drn;
-        float B = dot(wxn, dxn) - drn * (drn * dot(w0, dir) + r0 * d_n);
-        float C = dot(wxn, wxn) - drn * drn * dot(w0, w0) - r0 * r0 - 2.0 * r0 * drn * w_n;
+        // g |w x n|^2 - (r0 + drn (w . n))^2 = 0: the swept radius at the origin's axial position is formed
+        // directly, so no term of size |w|^2 cancels (long segments, origins far along the axis).
+        float r_o = r0 + drn * w_n;
+        float A = g * dot(dxn, dxn) - drn * drn * d_n * d_n;
+        float B = g * dot(wxn, dxn) - drn * d_n * r_o;
+        float C = g * dot(wxn, wxn) - r_o * r_o;
         int nc = rc_quadratic(A, B, C, ta, tb);
         for (int i = 0; i < nc; ++i) {
             float tc = (i == 0) ? ta : tb;
             float k = w_n + tc * d_n + r0 * drn;      // = s(x) * g * |d|
-            if (k >= -tol && k <= gL + tol && tc < best) {
+            // The quadric is a double cone: past a zero-radius end (the apex) its roots lie on the mirror nappe,
+            // where the swept radius r0 + s dr would be negative. The seam tolerance must not reach there.
+            float r_s = r0 + (k / gL) * dr;
+            if (k >= -tol && k <= gL + tol && r_s >= 0.0 && tc < best) {
                 best = tc;
                 best_u = clamp(k / gL, 0.0, 1.0);
                 found = true;

@@ -82,8 +82,8 @@ def test_budget_split_by_projected_area(tmp_path, write_job):
     order = strand_order(full)
     verts = _arr((d, tmp_path / "p"), 0, "vertices_file")
     n = g0["strands"]
-    roots = verts[np.arange(n) * 11, :3]
-    assert np.allclose(roots, full.points[full.strand_offsets[order[:n]]])
+    roots = verts[np.arange(n) * 11, :3] + np.asarray(d["origin"])   # render space -> world
+    assert np.allclose(roots, full.points[full.strand_offsets[order[:n]]], atol=1e-6)
     # no budget: everything stays
     data["lod"]["segment_budget"] = None
     d2, _ = _prep(write_job, tmp_path, data, "p2")
@@ -175,9 +175,11 @@ def test_vertex_skip(tmp_path, write_job):
     assert g["segments"] == 300 * 5 and g["vertices"] == 300 * 6
     full = builtin_groom("curly", strands=300, segments=9)
     v = np.fromfile(out / g["vertices_file"], "<f4").reshape(-1, 4)
+    v[:, :3] += np.asarray(d["origin"], np.float32)                    # render space -> world
     order = strand_order(full)
-    assert np.allclose(v[0::6, :3], full.points[full.strand_offsets[order]])           # roots kept
-    assert np.allclose(v[5::6, :3], full.points[full.strand_offsets[order + 1] - 1])   # tips kept
+    # (float32 rounding of the camera-relative positions: atol 1e-5)
+    assert np.allclose(v[0::6, :3], full.points[full.strand_offsets[order]], atol=1e-5)           # roots kept
+    assert np.allclose(v[5::6, :3], full.points[full.strand_offsets[order + 1] - 1], atol=1e-5)   # tips kept
     segs = np.fromfile(out / g["segments_file"], "<u4").reshape(-1, 4)
     assert np.all(segs[:, 3] % 9 % 2 == 0)                      # first original segment of each skipped pair
     base["lod"]["vertex_skip_distance"] = 100.0

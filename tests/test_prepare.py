@@ -106,12 +106,13 @@ def test_segment_ids_map_back_to_original_points(tmp_path, write_job):
     orig_seg_first = np.concatenate([[0], np.cumsum(counts - 1)])
     orig_strand = np.searchsorted(orig_seg_first, segs[:, 3], side="right") - 1
     orig_pt = segs[:, 3] + orig_strand
-    expect = g.points.astype(np.float64) * 2 + [1, 2, 3]
+    # positions are in render space: world minus the camera position ("origin")
+    expect = g.points.astype(np.float64) * 2 + [1, 2, 3] - np.asarray(d["origin"])
     assert np.allclose(verts[segs[:, 0], :3], expect[orig_pt], atol=1e-5)
     assert np.allclose(verts[segs[:, 0] + 1, :3], expect[orig_pt + 1], atol=1e-5)
     assert np.allclose(verts[segs[:, 0], 3], g.radius[orig_pt] * 2)
     # the 'strand' column is the index in the kept, reordered list: first_vertex lies inside that strand
-    order = strand_order(g.transformed((1, 2, 3), 2.0))[:250]
+    order = strand_order(g)[:250]  # the order is the asset's own, whatever its transform
     assert np.array_equal(orig_strand, order[segs[:, 1]])
 
 
@@ -176,12 +177,16 @@ def test_lod_prefix_sizes(tmp_path, write_job):
     for frac, mx, n in [(0.1, None, 100), (0.5, None, 500), (0.5, 42, 42), (1.0, None, 1000)]:
         job = write_job({"scene": {"grooms": [{"source": src}]}, "lod": {"strand_fraction": frac, "max_strands": mx,
                                                                         "thickness_compensation": False}})
-        d = json.loads(prepare(job, tmp_path / f"p{frac}{mx}").read_text())["grooms"][0]
+        scene = json.loads(prepare(job, tmp_path / f"p{frac}{mx}").read_text())
+        d = scene["grooms"][0]
         assert d["strands"] == n and d["strands_in"] == 1000
         assert d["segments"] == 8 * n and d["vertices"] == 9 * n and d["segments_in"] == 8000
         verts = _load(tmp_path / f"p{frac}{mx}", d["vertices_file"], "<f4", 4)
-        # a prefix of the same random strand order as the full groom
-        assert np.array_equal(verts, full["vertices"][: 9 * n])
+        # a prefix of the same random strand order as the full groom (which is in world space; the prepared
+        # vertices are relative to the camera, formed in float64)
+        ref = full["vertices"][: 9 * n]
+        assert np.allclose(verts[:, :3] + np.asarray(scene["origin"]), ref[:, :3], atol=1e-6)
+        assert np.array_equal(verts[:, 3], ref[:, 3])
 
 
 def test_strand_order_is_uniform_and_deterministic():

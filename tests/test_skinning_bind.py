@@ -150,17 +150,21 @@ def test_prepare_writes_skinning_files(tmp_path, write_job):
     v = np.fromfile(out / g["vertices_file"], "<f4").reshape(-1, 4)
     assert np.array_equal(v, np.fromfile(out / plain["vertices_file"], "<f4").reshape(-1, 4))
     # skin rows are in kept strand order: row i binds the root of emitted strand i
-    full = builtin_groom("wavy", strands=1000, segments=8, seed=2)
-    ref_skin = bind_strands(full.points[full.strand_offsets[:-1]], *(lambda m: (m.positions, m.indices))(uv_sphere()))
-    assert np.array_equal(skin, ref_skin[strand_order(full)[:s]])
+    asset = builtin_groom("wavy", strands=1000, segments=8, seed=2)
+    origin = np.asarray(d["origin"])      # prepare binds in render space (world minus the camera position)
+    full = asset.transformed(-origin)
+    head = uv_sphere(1.0, -origin)
+    ref_skin = bind_strands(full.points[full.strand_offsets[:-1]], head.positions, head.indices)
+    assert np.array_equal(skin, ref_skin[strand_order(asset)[:s]])
     # meshes: rest positions and the deformed pose at time 0.5 (45 degrees)
     rest = np.fromfile(out / mesh["rest_positions_file"], "<f4").reshape(-1, 4)
     pos = np.fromfile(out / mesh["positions_file"], "<f4").reshape(-1, 4)
     r45 = euler_matrix([0, 0, 45])
-    assert np.allclose(pos[:, :3], rest[:, :3] @ r45.T, atol=1e-6) and np.all(pos[:, 3] == 1)
+    c = -origin                            # the head's centre (its pivot) in render space
+    assert np.allclose(pos[:, :3], (rest[:, :3] - c) @ r45.T + c, atol=1e-5) and np.all(pos[:, 3] == 1)
     # the CPU reference of the GPU pass: the rest hair rotated with the head
     dref = np.fromfile(out / g["deformed_reference_file"], "<f4").reshape(-1, 4)
-    assert np.abs(dref[:, :3] - v[:, :3] @ r45.T).max() < 5e-4 and np.array_equal(dref[:, 3], v[:, 3])
+    assert np.abs(dref[:, :3] - ((v[:, :3] - c) @ r45.T + c)).max() < 5e-4 and np.array_equal(dref[:, 3], v[:, 3])
     # unanimated mesh: no reference file, positions == rest positions
     data["scene"]["meshes"][0].pop("animation")
     d2 = json.loads(prepare(write_job(data, "j2.json"), tmp_path / "q").read_text())

@@ -42,8 +42,10 @@ def test01_gpu_skinning_matches_reference(tmp_path, hairpt_path):
     got = _probe(hairpt_path, scene, tmp_path / "v.f32")
     assert got.shape[0] == rest0.shape[0] + rest1.shape[0]
     skinned, untouched = got[: rest0.shape[0]], got[rest0.shape[0]:]
-    # float32 GPU arithmetic vs the float64 reference rounded to float32: a few ulps of coordinates of size ~2
-    assert np.abs(skinned[:, :3] - ref[:, :3]).max() < 2e-5
+    # float32 GPU arithmetic vs the float64 reference: the deformed frame is quantised octahedrally on both sides,
+    # and float32 rounding of the triangle's edges can move it to the neighbouring code (6.6e-5 rad) on the GPU:
+    # one such step over strand extents up to 1.5 units is 1e-4.
+    assert np.abs(skinned[:, :3] - ref[:, :3]).max() < 2e-4
     assert np.array_equal(skinned[:, 3], rest0[:, 3]), "radii are not touched by skinning"
     assert np.abs(skinned[:, :3] - rest0[:, :3]).max() > 0.1, "the head turned 45 degrees: the hair must move"
     assert np.array_equal(untouched, rest1), "a groom without skin_to stays in its rest pose"

@@ -151,25 +151,19 @@ def translation_renders(mod_tmp, device_list):
 
 @pytest.mark.parametrize("t", TRANSLATIONS)
 def test_far_from_origin(translation_renders, t):
-    """The groom, head and camera moved together by up to 1e6 (the schema's coordinate bound). Positions are
-    float32 world coordinates, so a vertex far away is quantised to ulp(|p|) = |p| 2^-23 before anything runs;
-    round_cone.glsl moves each ray's origin next to the segment so the quadratic itself never sees |p|.
-    Measured (48 x 48, radius 4e-3, 4 spp): coverage IoU with the origin render 1.0 at 1e3, 0.91 at 1e4 (ulp 1e-3 =
-    1/4 of the radius), 0.53 at 1e5 and 0.28 at 1e6 (ulp 0.06 > the radius: strands are re-shaped by the
-    quantisation); the mean image stays within 1 % everywhere and nothing is ever non-finite."""
+    """The groom, head and camera moved together by up to 1e6 (the schema's coordinate bound). prepare rebases
+    every position on the camera in float64 before rounding to float32 (render space), so what the GPU sees is
+    the scene at the origin: the picture must not change. (Before the rebasing, float32 world coordinates were
+    quantised to ulp(|p|) = |p| 2^-23: coverage IoU fell to 0.91 at 1e4, 0.53 at 1e5 and 0.28 at 1e6 for
+    strands of radius 4e-3.) The bound that remains is the distance from the CAMERA: ulp(distance) must stay well
+    below the strand radius, which perspective already asks of any visible strand."""
     ref, r = translation_renders[0.0], translation_renders[t]
     assert_finite(r, f"translate {t:g}")
     m0, m1 = hair_mask(ref), hair_mask(r)
     iou = (m0 & m1).sum() / max(1, (m0 | m1).sum())
+    assert iou > 0.99, f"IoU {iou:.3f} at {t:g}"
     mean0, mean1 = ref["ch"]["R"].mean(), r["ch"]["R"].mean()
-    assert abs(mean1 - mean0) < 0.03 * mean0, f"mean image moved {mean0:.4f} -> {mean1:.4f}"
-    assert abs(int(m1.sum()) - int(m0.sum())) <= 0.35 * m0.sum()
-    # float32 quantisation: ulp(|t|) relative to the strand radius decides; agreement where ulp << radius
-    ulp_over_radius = t * 2.0 ** -23 / 4e-3
-    if ulp_over_radius < 0.05:
-        assert iou > 0.95, f"IoU {iou:.3f} at {t:g}"
-    elif ulp_over_radius < 0.5:
-        assert iou > 0.8, f"IoU {iou:.3f} at {t:g}"
+    assert abs(mean1 - mean0) < 0.01 * mean0, f"mean image moved {mean0:.4f} -> {mean1:.4f}"
 
 
 def test_long_thin_and_short_fat_segments(tmp_path, hairpt_path):
@@ -422,16 +416,15 @@ _PROPS = settings(max_examples=6, deadline=None, derandomize=True,
 
 @_PROPS
 @given(scale=st.floats(1e-4, 1e2), offset=st.sampled_from([0.0, 1.0, 100.0, 1e4]),
-       taper=st.floats(0.0, 0.9), aspect=st.floats(0.05, 1000.0), seed=st.integers(0, 2**31))
+       taper=st.floats(0.0, 1.0), aspect=st.floats(0.05, 1000.0), seed=st.integers(0, 2**31))
 def test_property_round_cone_matches_reference(tmp_path, hairpt_path, scale, offset, taper, aspect, seed):
     """Random round cones (radius `scale`, length aspect x radius, taper r1 = r0 (1 - taper), placed `offset`
     from the origin) hit by rays from outside: the shipped intersection agrees with the float64 reference
     within the float32 error model of tests/test_intersection.py.
 
-    taper stops at 0.9: with a zero-radius end (taper 1) and a long cone hypothesis finds hits off the surface
-    by up to 8e-4 r and rays missing by 1e-4 r reported as hits (scale=1, offset=0, taper=1, aspect=40,
-    seed=3): round_cone.glsl accepts cone roots up to tol = 1e-6 L + 1e-4 rmax past the apex, where the
-    quadric's mirror nappe lies. Reported to the intersection's owner; see docs/STABILITY.md."""
+    taper reaches 1 (a zero-radius end): hypothesis once found hits off the surface there (scale=1, offset=0,
+    taper=1, aspect=40, seed=3) because the seam tolerance let cone roots past the apex, on the quadric's mirror
+    nappe; round_cone.glsl now rejects roots whose swept radius is negative."""
     import test_intersection as ti
 
     rng = np.random.default_rng(seed)

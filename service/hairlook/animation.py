@@ -64,9 +64,11 @@ def keyframe_at(keys, time: float) -> RigidKey:
     return RigidKey(v[0:3], euler_matrix(v[3:6]), v[6:9])
 
 
-def deform_mesh(mesh: Mesh, animation, pivot, time: float) -> Mesh:
-    """The mesh deformed by a job MeshAnimation at ``time`` (same topology)."""
-    pivot = np.asarray(animation.pivot if animation.pivot is not None else pivot, np.float64)
+def deform_mesh(mesh: Mesh, animation, pivot, time: float, origin=(0.0, 0.0, 0.0)) -> Mesh:
+    """The mesh deformed by a job MeshAnimation at ``time`` (same topology). Mesh positions and the default
+    ``pivot`` are in render space (world minus ``origin``); an explicit ``animation.pivot`` is a world position."""
+    pivot = (np.asarray(animation.pivot, np.float64) - np.asarray(origin, np.float64)) \
+        if animation.pivot is not None else np.asarray(pivot, np.float64)
     p = mesh.positions.astype(np.float64) - pivot
     n = mesh.normals.astype(np.float64)
     if animation.keyframes is not None:

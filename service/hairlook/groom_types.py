@@ -35,7 +35,8 @@ class Groom:
         return np.diff(self.strand_offsets)
 
     def transformed(self, translate=(0.0, 0.0, 0.0), scale: float = 1.0) -> Groom:
-        pts = self.points.astype(np.float32) * np.float32(scale) + np.asarray(translate, np.float32)
+        # float64 arithmetic: a large translation cancelling against the render origin stays exact
+        pts = self.points.astype(np.float64) * float(scale) + np.asarray(translate, np.float64)
         return Groom(pts.astype(np.float32), (self.radius * np.float32(scale)).astype(np.float32),
                      self.strand_offsets.copy())
 

@@ -302,10 +302,11 @@ class Geometry(_Model):
         "auto", description="Hair geometry in the BVH: auto, dots (triangles), lss (native linear swept spheres), "
                             "lss_emulated (AABBs + round-cone intersection shader) or off.")
     smooth_tangents: bool = True
-    segment_order: Literal["sah", "morton", "strand", "random"] = Field(
-        "sah", description="Order of the BVH build input (lavapipe splits the input index range in the middle): "
-                              "sah (count-median splits, SAH-chosen axes), morton (3-D Morton codes), strand "
-                              "(as emitted) or random.")
+    segment_order: Literal["auto", "sah", "morton", "strand", "random"] = Field(
+        "auto", description="Order of the BVH build input (lavapipe splits the input index range in the middle): "
+                            "sah (count-median splits, SAH-chosen axes; about 13 us per segment to compute), "
+                            "morton (3-D Morton codes), strand (as emitted), random, or auto: sah up to "
+                            "1,000,000 boxes per groom, morton above.")
     segments_per_box: int = Field(
         1, ge=1, le=8, description="lss_emulated: consecutive segments of one strand per BLAS box (the intersection "
                                    "shader tests each); fewer boxes, smaller and faster-to-build BLAS.")

@@ -249,7 +249,8 @@ def sah_median_order(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return lists[0]
 
 
-SEGMENT_ORDERS = ("sah", "morton", "strand", "random")
+SEGMENT_ORDERS = ("auto", "sah", "morton", "strand", "random")
+SAH_AUTO_MAX_BOXES = 1_000_000
 
 
 def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = None, radius_scale: float = 1.0,
@@ -293,6 +294,8 @@ def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = Non
     ufirst = first[ustart]                       # first vertex of the unit; its last vertex is ufirst + ucount
     # the order must not depend on the LOD (radii) with zero_radius LOD (live given): points only then
     rr = r if live is None else np.zeros_like(r)
+    if order == "auto":  # the SAH order costs O(n log n) numpy passes: keep it to sizes where it stays seconds
+        order = "sah" if ustart.shape[0] <= SAH_AUTO_MAX_BOXES else "morton"
     if order == "morton":
         mid = 0.5 * (p[ufirst].astype(np.float64) + p[ufirst + ucount])
         if live is None:
@@ -381,21 +384,27 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
     base = job_path.parent
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    # Render space: world coordinates minus the camera position, formed in float64 before anything is rounded to
+    # float32. Precision then follows the distance from the camera (as pixel footprints do) rather than from the
+    # world origin: a groom 1e6 units from the origin, seen from nearby, keeps its sub-millimetre strands.
+    origin = np.asarray(job.scene.camera.position, np.float64)
     cam = camera_record(job)
+    cam["position"] = [0.0, 0.0, 0.0]
     view = View.from_record(cam)
     lod = job.lod
 
     # ---- meshes: rest pose, deformed pose at render.time, cull spheres
     meshes, rest_meshes, deformed_meshes, animated, spheres = [], [], [], [], []
     for mi, m in enumerate(job.scene.meshes):
-        rest = load_mesh(m.source, base, m.radius, m.center)
+        center = np.asarray(m.center, np.float64) - origin
+        rest = load_mesh(m.source, base, m.radius, center)
         anim = m.animation is not None
-        mesh = deform_mesh(rest, m.animation, m.center, job.render.time) if anim else rest
+        mesh = deform_mesh(rest, m.animation, center, job.render.time, origin) if anim else rest
         rest_meshes.append(rest)
         deformed_meshes.append(mesh)
         animated.append(anim)
         if m.source == "builtin:sphere" and not anim:
-            spheres.append((np.asarray(m.center, np.float64), inscribed_radius(rest, m.center)))
+            spheres.append((center, inscribed_radius(rest, center)))
         v = mesh.num_vertices
         ones = np.ones((v, 1), np.float32)
         names = {"positions_file": f"mesh{mi}_positions.f32", "normals_file": f"mesh{mi}_normals.f32",
@@ -418,8 +427,10 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
     for gi, g in enumerate(job.scene.grooms):
         src = parse_groom_source(g.source)
         groom = load_groom(g.source, base)
-        if g.transform.scale != 1.0 or any(g.transform.translate):
-            groom = groom.transformed(g.transform.translate, g.transform.scale)
+        order = strand_order(groom)          # from the asset itself: the same LOD prefix wherever it is placed
+        translate = np.asarray(g.transform.translate, np.float64) - origin
+        if g.transform.scale != 1.0 or translate.any():
+            groom = groom.transformed(translate, g.transform.scale)
         off = groom.strand_offsets
         skin = None
         world = groom
@@ -429,7 +440,6 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
             if animated[g.skin_to]:
                 world = Groom(skin_strands_reference(groom.points, off, skin, rm, deformed_meshes[g.skin_to]),
                               groom.radius, off)
-        order = strand_order(groom)
         hidden = hidden_strands(world, spheres) if lod.cull_hidden else np.zeros(groom.num_strands, bool)
         if hidden.all():
             hidden[order[0]] = False          # keep one (invisible) strand rather than an empty groom
@@ -549,6 +559,7 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
         "job_path": str(job_path),
         "grooms": grooms,
         "meshes": meshes,
+        "origin": origin.tolist(),  # world position of render space's origin (positions below are relative)
         "camera": cam,
         "lights": lights,
         "environment": {"type": env.type, "radiance": [float(x) for x in env.radiance], "file": env_file,
