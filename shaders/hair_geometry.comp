@@ -38,7 +38,7 @@ void main() {
       hi = max(hi, p.xyz + p.w);
       rmax = max(rmax, p.w);
     }
-    if (rmax <= 0.0) lo.x = uintBitsToFloat(0x7fc00000u);
+    if (rmax <= 0.0) hi = lo = verts[v0].xyz;   // a dead box: see below
     aabbs[6u * i + 0u] = lo.x; aabbs[6u * i + 1u] = lo.y; aabbs[6u * i + 2u] = lo.z;
     aabbs[6u * i + 3u] = hi.x; aabbs[6u * i + 4u] = hi.y; aabbs[6u * i + 5u] = hi.z;
     return;
@@ -49,7 +49,10 @@ void main() {
   if (pc.range.z == GEOM_AABB) {
     vec3 lo = min(a.xyz - a.w, b.xyz - b.w);
     vec3 hi = max(a.xyz + a.w, b.xyz + b.w);
-    if (a.w <= 0.0 && b.w <= 0.0) lo.x = uintBitsToFloat(0x7fc00000u);
+    // Both radii 0 (a segment LOD dropped but kept for topology): a zero-volume box at its first vertex that the
+    // round-cone test rejects. (A NaN min.x would make the box inactive per the spec, but lavapipe's builder
+    // propagates the NaN into its parents' bounds, which changes what neighbouring live segments' rays find.)
+    if (a.w <= 0.0 && b.w <= 0.0) hi = lo = a.xyz;
     aabbs[6u * i + 0u] = lo.x; aabbs[6u * i + 1u] = lo.y; aabbs[6u * i + 2u] = lo.z;
     aabbs[6u * i + 3u] = hi.x; aabbs[6u * i + 4u] = hi.y; aabbs[6u * i + 5u] = hi.z;
     return;
