@@ -39,6 +39,8 @@ def standard_job(strands: int, segments: int, width: int, height: int, spp: int,
             "meshes": [{"source": "builtin:sphere", "radius": 1.0}],
             "lights": [{"type": "directional", "direction_to_light": [1, -1, 2], "irradiance": 3.0}],
         },
+        # no per-frame budget: the bench measures the segment count it asks for
+        "lod": {"segment_budget": None},
         "render": {"width": width, "height": height, "spp": spp, "spp_per_batch": spp, "max_bounces": bounces,
                    "max_opaque_bounces": 2, "seed": 1,
                    "aovs": ["Z"]},  # Z keeps the hair-only visibility pass, whose time the table reports
@@ -161,7 +163,7 @@ def run_scaling(segment_counts: list[int], segments_per_strand: int, width: int,
                                                    geometry=geometry)))
             scene = prepare(job, work / "prepared")
             ms = [render_prepared(scene, mode, work / "out", device) for _ in range(runs)]
-            rows.append({"segments": strands * segments_per_strand,
+            rows.append({"segments": int(ms[0]["counts"]["segments"]),
                          "blas_build_ms": statistics.median(_get(m, ("timings_ms", "blas_build")) for m in ms),
                          "hair_blas_bytes": _get(ms[0], ("memory_bytes", "hair_blas")),
                          "hair_primary_ms": statistics.median(_get(m, ("timings_ms", "hair_primary")) for m in ms)})
