@@ -8,8 +8,8 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import render_job
 
+from conftest import render_job
 from hairlook.prepare import prepare
 
 SRC = "builtin:wavy?strands=400&segments=8&seed=2"

@@ -109,7 +109,7 @@ def run_table(strands: int, segments: int, width: int, height: int, spp: int, bo
     }
     for mode, ms in per_mode.items():
         bmf: dict[str, dict] = {}
-        for label, path, unit in TABLE_ROWS:
+        for _label, path, unit in TABLE_ROWS:
             scale = 1e-6 if unit == "MB" else 1.0
             bmf[f"{path[1]}_{unit.lower()}"] = _stats([_get(m, path) * scale for m in ms])
         bmf["hair_blas_bytes_per_segment"] = _stats([_get(m, ("memory_bytes", "hair_blas_per_segment")) for m in ms])

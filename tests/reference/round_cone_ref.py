@@ -70,20 +70,20 @@ def intersect_scalar(ro, rd, tmin, tmax, p0, r0, p1, r1):
             cands.append((t, 0.0 if big0 else 1.0, n))
     else:
         R = _frame(axis)
-        O = R @ (ro - p0)
+        o_f = R @ (ro - p0)
         D = R @ rd
         k = (r1 - r0) / L
         ck = np.sqrt(1.0 - k * k)
         z_a, z_b = -r0 * k, L - r1 * k
         rho_a, rho_b = r0 * ck, r1 * ck
         m = (rho_b - rho_a) / (z_b - z_a)
-        # x^2 + y^2 = (rho_a + m (z - z_a))^2 along O + t D
-        e = rho_a + m * (O[2] - z_a)
+        # x^2 + y^2 = (rho_a + m (z - z_a))^2 along o_f + t D
+        e = rho_a + m * (o_f[2] - z_a)
         a = D[0] ** 2 + D[1] ** 2 - (m * D[2]) ** 2
-        b = 2.0 * (O[0] * D[0] + O[1] * D[1] - m * D[2] * e)
-        c = O[0] ** 2 + O[1] ** 2 - e * e
+        b = 2.0 * (o_f[0] * D[0] + o_f[1] * D[1] - m * D[2] * e)
+        c = o_f[0] ** 2 + o_f[1] ** 2 - e * e
         for t in _quadratic_roots(a, b, c):
-            X = O + t * D
+            X = o_f + t * D
             if z_a <= X[2] <= z_b:
                 rho = rho_a + m * (X[2] - z_a)
                 n_loc = np.array([X[0], X[1], -m * rho])
@@ -139,7 +139,8 @@ def signed_distance(x, p0, r0, p1, r1, iters=200):
     """Distance from x to the round cone (negative inside) by minimising |x - c(s)| - r(s) over s in [0, 1]
     (a convex function of s): an independent check of inside/outside and of u."""
     x, p0, p1 = (np.asarray(v, float) for v in (x, p0, p1))
-    f = lambda s: np.linalg.norm(x - (p0 + s * (p1 - p0))) - (r0 + s * (r1 - r0))
+    def f(s):
+        return np.linalg.norm(x - (p0 + s * (p1 - p0))) - (r0 + s * (r1 - r0))
     lo, hi = 0.0, 1.0
     for _ in range(iters):
         a, b = lo + (hi - lo) / 3.0, hi - (hi - lo) / 3.0
