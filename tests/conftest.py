@@ -189,3 +189,14 @@ def device_list() -> list:
 @pytest.fixture(scope="session")
 def has_native_lss(device_list) -> bool:
     return any(d.get("native_lss") for d in device_list)
+
+
+@pytest.fixture(scope="module")
+def probe():
+    """The BSDF probe (hairpt probe-bsdf) that runs the shipped hair BSDF GLSL; skips when hairpt is not built."""
+    from hairlook import bsdf as hb
+
+    exe = hb.find_hairpt()
+    if not exe:
+        pytest.skip("hairpt is not built")
+    return hb.BsdfProbe(exe)

@@ -20,12 +20,6 @@ MODELS = ("chiang", "far_field")
 BETAS = hb.FURNACE_BETAS
 
 
-@pytest.fixture(scope="module")
-def probe() -> hb.BsdfProbe:
-    exe = hb.find_hairpt()
-    if not exe:
-        pytest.skip("hairpt is not built")
-    return hb.BsdfProbe(exe)
 
 
 @pytest.fixture(scope="module")

@@ -97,12 +97,6 @@ def test_strand_random_mirror_is_uniform_and_seeded():
 
 
 # ---------------------------------------------------------------------------------------------------- probe
-@pytest.fixture(scope="module")
-def probe() -> hb.BsdfProbe:
-    exe = hb.find_hairpt()
-    if not exe:
-        pytest.skip("hairpt is not built")
-    return hb.BsdfProbe(exe)
 
 
 def _params_queries(strands, vs, groom: int, material_index: int = 0) -> np.ndarray:
