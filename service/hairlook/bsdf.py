@@ -153,7 +153,9 @@ class BsdfProbe:
     def __init__(self, hairpt: str | None = None, device: int | None = None, workdir: str | Path | None = None):
         self.hairpt = hairpt or os.environ.get("HAIRLOOK_HAIRPT") or find_hairpt()
         if not self.hairpt:
-            raise ProbeError("hairpt renderer not found: set HAIRLOOK_HAIRPT or build build/hairpt")
+            from .cli import HAIRPT_NOT_FOUND
+
+            raise ProbeError(HAIRPT_NOT_FOUND)
         self.device = device
         self.workdir = Path(workdir) if workdir is not None else None
         self.calls = 0

@@ -21,6 +21,10 @@ EXIT_BAD_INPUT = 2
 EXIT_NO_RENDERER = 127
 
 
+HAIRPT_NOT_FOUND = ("hairpt renderer not found: set HAIRLOOK_HAIRPT, build it into build/hairpt (make build), "
+                    "or put hairpt on PATH")
+
+
 def find_hairpt() -> str | None:
     """Renderer binary: $HAIRLOOK_HAIRPT, else <repo>/build/hairpt, else hairpt on PATH."""
     env = os.environ.get("HAIRLOOK_HAIRPT")
@@ -134,8 +138,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     exe = find_hairpt()
     if exe is None:
-        _err("hairpt renderer not found: set HAIRLOOK_HAIRPT, build it into build/hairpt (make build), "
-             "or put hairpt on PATH")
+        _err(HAIRPT_NOT_FOUND)
         return EXIT_NO_RENDERER
     cmd = [exe, "render", str(scene), "--out", str(out)]
     if args.device is not None:
@@ -237,7 +240,7 @@ def cmd_trade(args: argparse.Namespace) -> int:
 def cmd_devices(args: argparse.Namespace) -> int:
     exe = find_hairpt()
     if exe is None:
-        _err("hairpt renderer not found: set HAIRLOOK_HAIRPT, build build/hairpt, or put hairpt on PATH")
+        _err(HAIRPT_NOT_FOUND)
         return EXIT_NO_RENDERER
     proc = subprocess.run([exe, "devices", "--json"], capture_output=True, text=True)
     if proc.returncode != 0:
@@ -275,7 +278,7 @@ def cmd_bsdf_furnace(args: argparse.Namespace) -> int:
 
     exe = find_hairpt()
     if exe is None:
-        _err("hairpt renderer not found: set HAIRLOOK_HAIRPT, build build/hairpt, or put hairpt on PATH")
+        _err(HAIRPT_NOT_FOUND)
         return EXIT_NO_RENDERER
     if args.samples is not None and args.samples < 64:
         _err("--samples must be at least 64")

@@ -334,11 +334,11 @@ def run_trade(job: str | Path | dict | None = None, out: str | Path = "out/trade
               seeds: int | None = None, ref_spp: int | None = None, size: tuple[int, int] | None = None,
               device: int | None = None, budgets_ms: list[float] | None = None, refresh_reference: bool = False,
               progress: bool = True) -> dict:
-    from .cli import find_hairpt
+    from .cli import HAIRPT_NOT_FOUND, find_hairpt
 
     exe = find_hairpt()
     if exe is None:
-        raise RuntimeError("hairpt renderer not found: set HAIRLOOK_HAIRPT, build build/hairpt, or put hairpt on PATH")
+        raise RuntimeError(HAIRPT_NOT_FOUND)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     base_dir = None
