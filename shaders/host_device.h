@@ -112,6 +112,8 @@ HL_CONST HIT_NONE = 0u;
 HL_CONST HIT_HAIR = 1u;
 HL_CONST HIT_MESH = 2u;
 
+HL_CONST ROULETTE_OFF = 0xffffffffu;
+
 struct FrameParams {
   vec4 cam_pos;      // xyz camera position
   vec4 cam_right;    // xyz: right vector scaled to half the sensor width at unit distance
@@ -123,6 +125,7 @@ struct FrameParams {
   vec4 env_radiance; // uniform environment radiance rgb (also a multiplier of the lat-long map), w unused
   uvec4 env_info;    // type, width, height, unused
   vec4 misc;         // x: hair ray-offset fraction of thickness (0.1), y: tiny offset (1e-5 scaled), z: radiance clamp (0 = off), w: env rotation (radians about +z)
+  uvec4 path;        // x: Russian roulette start bounce (ROULETTE_OFF = never), yzw unused
 };
 
 // Push constants of every pass.
@@ -216,7 +219,7 @@ struct BsdfProbeOut {
 };
 
 #ifdef __cplusplus
-static_assert(sizeof(FrameParams) == 160, "FrameParams layout");
+static_assert(sizeof(FrameParams) == 176, "FrameParams layout");
 static_assert(sizeof(PushConstants) == 16, "PushConstants layout");
 static_assert(sizeof(Visibility) == 32, "Visibility layout");
 static_assert(sizeof(AovAccum) == 32, "AovAccum layout");

@@ -50,6 +50,7 @@ def test_unknown_keys_rejected(data, path):
     ({"render": {"height": 20000}}, "render.height", "20000", "[1, 16384]"),
     ({"render": {"spp": 0}}, "render.spp", "0", "1048576"),
     ({"render": {"seed": 2**32}}, "render.seed", str(2**32), "4294967296"),
+    ({"render": {"roulette_start": -1}}, "render.roulette_start", "-1", "[0, 64]"),
     ({"scene": {"grooms": [{"material": {"melanin": 1.0}}]}}, "scene.grooms.0.material.melanin", "1.0", "[0.0, 1.0)"),
     ({"scene": {"grooms": [{"material": {"ior": 0.5}}]}}, "scene.grooms.0.material.ior", "0.5", "[1.0, 3.0]"),
     ({"scene": {"grooms": [{"material": {"longitudinal_roughness": 0.001}}]}},

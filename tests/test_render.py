@@ -449,3 +449,46 @@ def test_raw_job_error_is_the_only_stderr_line(tmp_path, has_native_lss):
     proc = run_hairpt("render", job, "--out", tmp_path / "lss")
     assert proc.returncode == 1
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+@pytest.fixture(scope="module")
+def roulette_renders(tmp_root, _require_hairpt):
+    """A dense blond groom (3 000 strands, melanin 0.1), 8 bounces, the sun alone (black sky): much of the light
+    is multiple scattering, the part the roulette reweights. Measured on lavapipe: a shader that ends paths
+    but forgets the 1/q weight renders 21 % darker, about 10 sigma of this test; the correct one within 0.1 %."""
+    small = {"width": 48, "height": 48, "spp": 32, "max_bounces": 8, "max_opaque_bounces": 8}
+    groom = {"source": "builtin:wavy?strands=3000&segments=10&seed=3",
+             "material": {"model": "far_field", "melanin": 0.1}}
+    out = {}
+    for rr in (None, 1):
+        for seed in (1, 2):
+            job = _job(scene__grooms=[groom], render={**small, "seed": seed},
+                       scene__environment={"type": "uniform", "radiance": [0.0, 0.0, 0.0]})
+            job["render"]["roulette_start"] = rr  # None (JSON null) = off; build_job would drop a None
+            out[(rr, seed)] = _render(tmp_root, f"roulette_{rr}_{seed}", job)
+    return out
+
+
+def test_russian_roulette_is_unbiased(roulette_renders):
+    """Russian roulette (render.roulette_start) only reweights and ends paths: the expected image is the same.
+    Whole image and 8x8 blocks: |mean with roulette - mean without| <= 5 sigma, sigma from the two seeds of
+    each setting (_block_sigma, 48x48 -> 36 blocks). It must also be active: same seed, different pixels."""
+    on, on_b = roulette_renders[(1, 1)].lum, roulette_renders[(1, 2)].lum
+    off, off_b = roulette_renders[(None, 1)].lum, roulette_renders[(None, 2)].lum
+    for r in roulette_renders.values():
+        assert all(np.isfinite(v).all() for v in r.ch.values())
+    assert not np.array_equal(on, off), "roulette_start 1 rendered the same pixels as roulette off"
+    d2 = lambda a, b: ((a - b) ** 2 / 2.0)  # noqa: E731  per-pixel variance estimate from two seeds
+    sig_img = math.sqrt(float((d2(on, on_b) + d2(off, off_b)).sum())) / on.size
+    assert abs(float(on.mean() - off.mean())) <= 5.0 * sig_img + 1e-4, (on.mean(), off.mean(), sig_img)
+    k, n = 8, on.shape[0] // 8
+
+    def blocks(a):
+        return a.reshape(n, k, n, k).mean(axis=(1, 3))
+
+    def bsig(a, b):
+        return np.sqrt(d2(a, b).reshape(n, k, n, k).sum(axis=(1, 3))) / k**2
+
+    sigma = np.sqrt(bsig(on, on_b) ** 2 + bsig(off, off_b) ** 2)
+    diff = np.abs(blocks(on) - blocks(off))
+    assert (diff <= 5.0 * sigma + 1e-3).all(), f"worst block diff/sigma {np.max(diff / (sigma + 1e-9)):.2f}"

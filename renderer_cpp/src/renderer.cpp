@@ -348,6 +348,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   // Tiny ray offset: relative to the scene's extent so that offsets survive float rounding far from the origin.
   const float extent = std::max(1.f, scene.scene_extent());
   fp.misc = {0.1f, 1e-5f * extent, scene.clamp, scene.env_rotation};
+  fp.path = {scene.roulette_start, 0, 0, 0};
   Buffer frame = ctx.create_buffer(sizeof(FrameParams), VK_BUFFER_USAGE_UNIFORM_BUFFER_BIT, MemUse::Upload, "frame");
   ctx.upload(frame, &fp, sizeof(fp));
 

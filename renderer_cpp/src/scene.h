@@ -50,6 +50,7 @@ struct Scene {
   float env_rotation = 0.f;
   uint32_t width = 0, height = 0, spp = 0, spp_per_batch = 1, max_bounces = 0, max_opaque_bounces = 0, seed = 0;
   float clamp = 0.f;
+  uint32_t roulette_start = ROULETTE_OFF;  // unless the prepared scene names a start bounce
   std::vector<std::string> aovs;
   std::string geometry_mode;
   bool smooth_tangents = true;

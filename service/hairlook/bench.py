@@ -29,10 +29,11 @@ TABLE_ROWS = (
 
 
 def standard_job(strands: int, segments: int, width: int, height: int, spp: int, bounces: int,
-                 radius: float = 0.002, geometry: dict | None = None) -> dict[str, Any]:
+                 radius: float = 0.002, geometry: dict | None = None, render: dict | None = None) -> dict[str, Any]:
     """The standard bench scene: straight strands on a sphere head, one directional light, far-field BSDF.
-    ``geometry``: extra job geometry settings (segment_order, segments_per_box)."""
-    return {"geometry": dict(geometry or {}),
+    ``geometry``: extra job geometry settings (segment_order, segments_per_box); ``render``: extra render
+    settings (roulette_start)."""
+    job = {"geometry": dict(geometry or {}),
         "scene": {
             "grooms": [{"source": f"builtin:straight?strands={strands}&segments={segments}&seed=3&radius={radius}",
                         "material": {"model": "far_field", "melanin": 0.5}}],
@@ -45,6 +46,8 @@ def standard_job(strands: int, segments: int, width: int, height: int, spp: int,
                    "max_opaque_bounces": 2, "seed": 1,
                    "aovs": ["Z"]},  # Z keeps the hair-only visibility pass, whose time the table reports
     }
+    job["render"].update(render or {})
+    return job
 
 
 def _hairpt() -> str:
@@ -86,14 +89,15 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 def run_table(strands: int, segments: int, width: int, height: int, spp: int, bounces: int, runs: int,
               modes: list[str] | None = None, device: int | None = None, work: Path | None = None,
-              geometry: dict | None = None) -> dict:
+              geometry: dict | None = None, render: dict | None = None) -> dict:
     """Renders the standard scene in every geometry mode `runs` times; returns rows, ratios and BMF."""
     native = any(d.get("native_lss") and d.get("can_trace") for d in devices())
     modes = [m for m in (modes or MODES_ALL) if m != "lss" or native]
     tmp = tempfile.TemporaryDirectory(prefix="hairlook-bench-") if work is None else None
     work = Path(tmp.name) if tmp else work
     job = work / "bench_job.json"
-    job.write_text(json.dumps(standard_job(strands, segments, width, height, spp, bounces, geometry=geometry)))
+    job.write_text(json.dumps(standard_job(strands, segments, width, height, spp, bounces, geometry=geometry,
+                                           render=render)))
     scene = prepare(job, work / "prepared")
     per_mode: dict[str, list[dict]] = {m: [] for m in modes}
     for _ in range(runs):           # modes interleaved run by run: drift of a shared machine hits every mode alike
@@ -104,7 +108,7 @@ def run_table(strands: int, segments: int, width: int, height: int, spp: int, bo
         "device": first["device"], "runs": runs, "modes": modes,
         "scene": {"strands": strands, "segments_per_strand": segments, "segments": strands * segments,
                   "width": width, "height": height, "spp": spp, "max_bounces": bounces,
-                  "geometry": dict(geometry or {})},
+                  "geometry": dict(geometry or {}), "render": dict(render or {})},
         "rows": [], "bmf": {},
     }
     for mode, ms in per_mode.items():
@@ -216,6 +220,8 @@ def add_bench_parser(sub) -> None:
     t.add_argument("--json", action="store_true", help="print BMF JSON instead of the table")
     t.add_argument("--out", type=Path, default=None, help="also write the full result JSON here")
     _geometry_args(t)
+    t.add_argument("--roulette-start", default=None,
+                   help="job render.roulette_start: a bounce number or 'off' (default: the job default)")
     t.set_defaults(func=_cmd_table)
     s = bsub.add_parser("scaling", help="cost growth with segment count; fitted log-log exponents and a plot")
     s.add_argument("--counts", default="10000,32000,100000,320000,1000000,3000000")
@@ -250,9 +256,22 @@ def _geometry(args) -> dict:
     return g
 
 
+def _render_args(args) -> dict:
+    v = args.roulette_start
+    if v is None:
+        return {}
+    if v == "off":
+        return {"roulette_start": None}
+    try:
+        return {"roulette_start": int(v)}
+    except ValueError:
+        raise SystemExit(f"--roulette-start: {v!r} is not a bounce number (0-64) or 'off'") from None
+
+
 def _cmd_table(args) -> int:
     res = run_table(args.strands, args.segments, args.width, args.height, args.spp, args.bounces, args.runs,
-                    [m for m in args.modes.split(",") if m], args.device, geometry=_geometry(args))
+                    [m for m in args.modes.split(",") if m], args.device, geometry=_geometry(args),
+                    render=_render_args(args))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(res, indent=1))

@@ -347,6 +347,12 @@ class Render(_Model):
                                       description="Samples per batch; default gives about 16 batches.")
     aovs: list[AovName] = Field(default_factory=lambda: list(AOV_NAMES), max_length=len(AOV_NAMES))
     clamp: float = Field(0.0, ge=0.0, le=1.0e9, description="Radiance clamp per sample; 0 = off.")
+    roulette_start: int | None = Field(
+        1, ge=0, le=64,
+        description="Russian roulette: once a path has made this many bounces it continues with probability "
+                    "min(1, sqrt(max RGB throughput)) and its throughput is divided by that probability (unbiased; "
+                    "the rule Cycles uses, whose default start is 1). null = off: every path runs to its bounce "
+                    "limit.")
     time: float = Field(0.0, ge=-1.0e6, le=1.0e6, allow_inf_nan=False,
                         description="Frame time: mesh animations are evaluated here.")
     denoise: bool = Field(

@@ -6,7 +6,7 @@ cached under ``OUT/cache/<hash>/`` (the hash covers the reference job and the re
 Then every setting of the sweep is rendered with several seeds and compared with it:
 
 * knobs: ``mode`` (dots / lss_emulated / lss), ``bsdf`` (far_field / chiang), ``bounces`` (render.max_bounces),
-  ``spp``, ``strand_fraction`` and ``segment_budget`` (LOD), ``smooth_tangents``, ``denoise`` (OIDN,
+  ``roulette`` (render.roulette_start: Russian roulette from that bounce, None = off), ``spp``, ``strand_fraction`` and ``segment_budget`` (LOD), ``smooth_tangents``, ``denoise`` (OIDN,
   :mod:`hairlook.denoise`). Each is swept alone around the baseline (the job's own values) and in the
   combinations users pick (``COMBOS``);
 * per setting: ``time_ms`` (hairpt's own ``timings_ms.total`` -- device init, acceleration structures, pipelines,
@@ -43,7 +43,8 @@ import numpy as np
 
 from .job import validate_job
 
-KNOBS = ("mode", "bsdf", "bounces", "spp", "strand_fraction", "segment_budget", "smooth_tangents", "denoise")
+KNOBS = ("mode", "bsdf", "bounces", "roulette", "spp", "strand_fraction", "segment_budget", "smooth_tangents",
+         "denoise")
 REL_EPS = 1e-2  # rel_mse denominator offset: (x - ref)^2 / (ref^2 + REL_EPS)
 
 
@@ -78,7 +79,8 @@ def knobs_of(job: dict) -> dict:
     """The job's own knob values (the sweep's baseline)."""
     j = validate_job(job)
     return {"mode": j.geometry.mode, "bsdf": j.scene.grooms[0].material.model if j.scene.grooms else "chiang",
-            "bounces": j.render.max_bounces, "spp": j.render.spp, "strand_fraction": j.lod.strand_fraction,
+            "bounces": j.render.max_bounces, "roulette": j.render.roulette_start, "spp": j.render.spp,
+            "strand_fraction": j.lod.strand_fraction,
             "segment_budget": j.lod.segment_budget, "smooth_tangents": j.geometry.smooth_tangents,
             "denoise": j.render.denoise}
 
@@ -97,6 +99,8 @@ def apply_knobs(job: dict, knobs: dict, seed: int | None = None) -> dict:
     r = j.setdefault("render", {})
     if "bounces" in knobs:
         r["max_bounces"] = int(knobs["bounces"])
+    if "roulette" in knobs:  # render.roulette_start; None = off
+        r["roulette_start"] = None if knobs["roulette"] is None else int(knobs["roulette"])
     if "spp" in knobs:
         r["spp"] = int(knobs["spp"])
     if "denoise" in knobs:
@@ -115,7 +119,7 @@ def apply_knobs(job: dict, knobs: dict, seed: int | None = None) -> dict:
 
 
 def reference_knobs(native_lss: bool) -> dict:
-    return {"mode": "lss" if native_lss else "lss_emulated", "bsdf": "chiang", "bounces": 16,
+    return {"mode": "lss" if native_lss else "lss_emulated", "bsdf": "chiang", "bounces": 16, "roulette": None,
             "strand_fraction": 1.0, "segment_budget": None, "smooth_tangents": True, "denoise": False}
 
 
@@ -154,12 +158,12 @@ def sweep_settings(base: dict, quick: bool, native_lss: bool, segments: int | No
     """One-knob sweeps around ``base`` plus COMBOS; settings equal to the baseline are dropped."""
     if quick:
         values: dict[str, list] = {"mode": ["dots"], "bsdf": ["far_field"], "bounces": [0, 2, 16],
-                                   "spp": [4, 64], "strand_fraction": [0.5], "segment_budget": [],
+                                   "roulette": [None], "spp": [4, 64], "strand_fraction": [0.5], "segment_budget": [],
                                    "smooth_tangents": [False], "denoise": [True]}
         combos = {k: COMBOS[k] for k in QUICK_COMBOS}
     else:
         values = {"mode": ["dots", "lss_emulated", "lss"], "bsdf": ["far_field", "chiang"],
-                  "bounces": [0, 1, 2, 4, 6, 8, 16], "spp": [1, 4, 16, 64, 256],
+                  "bounces": [0, 1, 2, 4, 6, 8, 16], "roulette": [None, 1, 3], "spp": [1, 4, 16, 64, 256],
                   "strand_fraction": [0.25, 0.5, 1.0], "segment_budget": [],
                   "smooth_tangents": [True, False], "denoise": [False, True]}
         combos = dict(COMBOS)
