@@ -48,3 +48,12 @@ if(HAIRLOOK_WITH_OIIO)
   target_link_libraries(hairpt PRIVATE PkgConfig::OIIO)
 endif()
 add_dependencies(hairpt shaders)
+
+# libhairlook_order: the SAH count-median BVH input order for prepare (service/hairlook/bvh_order.py, ctypes).
+# No dependencies, so it is built by the portable build too. No fused multiply-add: the order must be the
+# numpy reference's bit for bit.
+add_library(hairlook_order SHARED src/bvh_order.cpp)
+set_target_properties(hairlook_order PROPERTIES CXX_VISIBILITY_PRESET hidden VISIBILITY_INLINES_HIDDEN ON)
+target_compile_options(hairlook_order PRIVATE -Wall -Wextra -ffp-contract=off)
+find_package(Threads REQUIRED)
+target_link_libraries(hairlook_order PRIVATE Threads::Threads)

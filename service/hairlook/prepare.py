@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from .animation import deform_mesh
+from .bvh_order import native_available, order_implementation, sah_median_order
 from .errors import AssetError
 from .grooms import Groom, load_groom
 from .job import Job, load_job
@@ -183,74 +184,8 @@ def groom_segments(groom: Groom) -> tuple[np.ndarray, np.ndarray]:
     return first, strand
 
 
-def sah_median_order(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Order (int64[n]) of boxes [lo, hi] whose middle-of-the-index-range splits follow a count-balanced
-    binary tree with SAH-chosen axes.
-
-    lavapipe (Mesa <= 25.0) builds its BVH by splitting the input index range [first, last] at
-    (first + last) / 2, the left child taking ceil(n / 2) items, with no sorting. This builds that tree top-down
-    in the input order itself: each range is split into its ceil(n / 2) boxes with the smallest centroid along
-    one axis and the rest, the axis being the one whose split minimises SA(left) n_left + SA(right) n_right.
-    Level by level with numpy: per axis a list of the boxes sorted along that axis inside each range, split by
-    an O(n) stable partition (no sort after the first), so a level costs O(n) and the whole order O(n log n)."""
-    n = lo.shape[0]
-    if n <= 2:
-        return np.arange(n, dtype=np.int64)
-    lo = np.asarray(lo, np.float64)
-    hi = np.asarray(hi, np.float64)
-    cen = lo + hi
-    lists = [np.argsort(cen[:, a], kind="stable").astype(np.int64) for a in range(3)]
-    lo_pad = np.vstack([lo, lo[:1]])
-    hi_pad = np.vstack([hi, hi[:1]])
-    starts, ends = np.array([0], np.int64), np.array([n], np.int64)
-    pos = np.arange(n, dtype=np.int64)
-    while True:
-        sizes = ends - starts
-        active = np.nonzero(sizes > 1)[0]
-        if active.size == 0:
-            break
-        mids = starts + (sizes + 1) // 2
-        rid = np.repeat(np.arange(sizes.shape[0], dtype=np.int64), sizes)
-        # SAH cost of the count-median split of every active range along each axis
-        idx = np.stack([starts[active], mids[active], ends[active]], axis=1).ravel()
-        nl = (mids - starts)[active].astype(np.float64)
-        nr = (ends - mids)[active].astype(np.float64)
-        cost = np.empty((3, active.size))
-        for a in range(3):
-            L = np.append(lists[a], n)
-            mn = np.minimum.reduceat(lo_pad[L], idx, axis=0)
-            mx = np.maximum.reduceat(hi_pad[L], idx, axis=0)
-            e = np.maximum(mx - mn, 0.0)
-            area = e[:, 0] * e[:, 1] + e[:, 1] * e[:, 2] + e[:, 2] * e[:, 0]
-            cost[a] = area[0::3] * nl + area[1::3] * nr
-        axis = np.zeros(sizes.shape[0], np.int64)
-        axis[active] = np.argmin(cost, axis=0)
-        # which boxes go left: the first ceil(n/2) of the range in the chosen axis' list (size-1 ranges: all)
-        is_left = np.zeros(n, bool)
-        in_left = pos < mids[rid]
-        for a in range(3):
-            m = in_left & (axis[rid] == a)
-            is_left[lists[a][m]] = True
-        # stable partition of every list into (left, right) inside each range
-        for a in range(3):
-            L = lists[a]
-            f = is_left[L]
-            cl = np.cumsum(f) - f
-            lrank = cl - cl[starts[rid]]
-            rrank = (pos - starts[rid]) - lrank
-            new_pos = np.where(f, starts[rid] + lrank, mids[rid] + rrank)
-            out = np.empty_like(L)
-            out[new_pos] = L
-            lists[a] = out
-        ns = np.stack([starts, mids], axis=1).ravel()
-        ne = np.stack([mids, ends], axis=1).ravel()
-        keep = ne > ns
-        starts, ends = ns[keep], ne[keep]
-    return lists[0]
-
-
 SEGMENT_ORDERS = ("auto", "sah", "morton", "strand", "random")
-SAH_AUTO_MAX_BOXES = 1_000_000
+SAH_AUTO_MAX_BOXES = 1_000_000  # auto's SAH limit when the order runs in numpy (no limit natively)
 
 
 def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = None, radius_scale: float = 1.0,
@@ -294,8 +229,8 @@ def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = Non
     ufirst = first[ustart]                       # first vertex of the unit; its last vertex is ufirst + ucount
     # the order must not depend on the LOD (radii) with zero_radius LOD (live given): points only then
     rr = r if live is None else np.zeros_like(r)
-    if order == "auto":  # the SAH order costs O(n log n) numpy passes: keep it to sizes where it stays seconds
-        order = "sah" if ustart.shape[0] <= SAH_AUTO_MAX_BOXES else "morton"
+    if order == "auto":  # SAH at every size natively; the numpy order (~13 us a box) only up to SAH_AUTO_MAX_BOXES
+        order = "sah" if native_available() or ustart.shape[0] <= SAH_AUTO_MAX_BOXES else "morton"
     if order == "morton":
         mid = 0.5 * (p[ufirst].astype(np.float64) + p[ufirst + ucount])
         if live is None:
@@ -330,6 +265,7 @@ def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = Non
         "strands_in": groom.num_strands, "segments_in": groom.num_segments, "kept_strands": strands,
         "live_strands": int(strands.shape[0] if live is None else np.count_nonzero(live)),
         "live_segments": live_segments, "segment_order": order, "segments_per_box": k,
+        "segment_order_impl": order_implementation() if order == "sah" else None,
     }
 
 
@@ -507,6 +443,7 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
             "segments_file": names["segments"],
             "bounds": pg["bounds"], "max_radius": pg["max_radius"],
             "segment_order": pg["segment_order"], "segments_per_box": pg["segments_per_box"],
+            "segment_order_impl": pg["segment_order_impl"],
             "material": material_record(g.material),
         }
         rec["lod"] = {
