@@ -33,7 +33,8 @@ struct uvec4 { uint32_t x, y, z, w; };
 #define B_MESHES         13   // MeshGpu per mesh (instance custom index = HL_MESH_INDEX_BASE + mesh index)
 #define B_LIGHTS         14   // LightGpu per light
 #define B_ENVMAP         15   // vec4 per texel of the lat-long environment (w unused)
-#define B_COUNT          16   // number of bindings in the ray-tracing set
+#define B_HAIR_RECT      16   // uvec4: the hair's screen rectangle (hair_rect.comp): min x, min y, ~max x, ~max y
+#define B_COUNT          17   // number of bindings in the ray-tracing set
 
 // ---- descriptor set 0, probe compute pipelines (issue tests run the shipped shader code through these) ----
 #define B_PROBE_IN        0   // ProbeRay[]
@@ -59,11 +60,22 @@ struct uvec4 { uint32_t x, y, z, w; };
 #define B_CS_AABBS         10   // float[6] per segment (VkAabbPositionsKHR)
 #define B_CS_DOTS_VERTS    11   // float[3] x 8 per segment
 #define B_CS_DOTS_INDICES  12   // uint x 12 per segment
-#define B_CS_COUNT         13
+#define B_CS_RECT          13   // uvec4 screen rectangle of all hair (hair_rect.comp; same buffer as B_HAIR_RECT)
+#define B_CS_COUNT         14
 
 // Push constants of the hair compute passes.
 struct HairComputePush {
   uvec4 range;       // skin: strand_count, groom vertex offset, unused, unused; geometry: segment offset, count, mode (GEOM_*), unused
+};
+
+// Push constants of hair_rect.comp: the camera of FrameParams and the vertex range.
+struct HairRectPush {
+  vec4 cam_pos;
+  vec4 cam_right;
+  vec4 cam_up;
+  vec4 cam_forward;
+  uvec4 range;       // vertex count, image width, image height, first index of this dispatch chunk (0-based)
+  uvec4 base;        // x: first vertex of the range in B_CS_HAIR_VERTS, yzw unused
 };
 
 // ---- TLAS instance masks ---------------------------------------------------------------------------------
@@ -102,6 +114,7 @@ HL_CONST FLAG_SMOOTH_TANGENTS = 1u;
 HL_CONST FLAG_HAIR_IN_BVH     = 2u;
 HL_CONST FLAG_HAS_MESHES      = 4u;
 HL_CONST FLAG_WRITE_AOVS      = 8u;
+HL_CONST FLAG_HAIR_RECT       = 16u;  // hair_primary traces only inside B_HAIR_RECT
 
 // ---- environment types (FrameParams.env_info.x) --------------------------------------------------------
 HL_CONST ENV_UNIFORM = 0u;
@@ -226,6 +239,7 @@ static_assert(sizeof(AovAccum) == 32, "AovAccum layout");
 static_assert(sizeof(SegmentRef) == 16, "SegmentRef layout");
 static_assert(sizeof(HairRootSkin) == 16, "HairRootSkin layout");
 static_assert(sizeof(HairComputePush) == 16, "HairComputePush layout");
+static_assert(sizeof(HairRectPush) == 96, "HairRectPush layout");
 static_assert(sizeof(GroomGpu) == 32, "GroomGpu layout");
 static_assert(sizeof(HairMaterialGpu) == 112, "HairMaterialGpu layout");
 static_assert(sizeof(MeshGpu) == 32, "MeshGpu layout");

@@ -121,6 +121,7 @@ void write_metrics(const std::string& path, const Scene& scene, const RenderResu
                  {"max_opaque_bounces", scene.max_opaque_bounces}, {"seed", scene.seed},
                  {"spp_per_batch", scene.spp_per_batch}, {"aovs", scene.aovs}};
   j["skipped"] = r.skipped;
+  if (!r.hair_rect.empty()) j["hair_primary_rect"] = r.hair_rect;
   j["savings"] = nlohmann::json::array();
   for (auto& sv : r.savings)
     j["savings"].push_back({{"what", sv.what}, {"bytes", sv.bytes}, {"ms", sv.ms < 0 ? nlohmann::json() : nlohmann::json(sv.ms)}});

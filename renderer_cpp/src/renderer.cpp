@@ -11,6 +11,7 @@
 #include <cmath>
 #include <cstring>
 #include <fstream>
+#include <memory>
 
 namespace hl {
 
@@ -87,6 +88,40 @@ struct RtPipeline {
   Buffer sbt;
   VkStridedDeviceAddressRegionKHR raygen[3]{}, miss{}, hit{}, callable{};
 };
+
+// Screen rectangle (min x, min y, ~max x, ~max y, as hair_rect.comp stores it) of a groom's vertex spheres seen by
+// the pinhole camera of `fp`, on the CPU for grooms that do not move on the GPU. Same bound as hair_rect.comp
+// (see there): each sphere's NDC interval from the extremes of (dot(q, a) +- r |a|) / (depth +- r), one pixel of
+// margin, clamped to the frame; a sphere that reaches the camera plane gives the whole frame. In double here.
+void groom_screen_rect(const FrameParams& fp, const std::vector<vec4>& verts, std::array<uint32_t, 4>& rc) {
+  const uint32_t w = fp.size.x, h = fp.size.y;
+  const double fw = w, fh = h;
+  auto d3 = [](const vec4& a, const vec4& b) { return double(a.x) * b.x + double(a.y) * b.y + double(a.z) * b.z; };
+  const double r2 = d3(fp.cam_right, fp.cam_right), u2 = d3(fp.cam_up, fp.cam_up);
+  const double lr = 1.0 / std::sqrt(r2), lu = 1.0 / std::sqrt(u2);
+  double xlo = 1e300, xhi = -1e300, ylo = 1e300, yhi = -1e300;
+  for (const vec4& p : verts) {
+    const vec4 q{p.x - fp.cam_pos.x, p.y - fp.cam_pos.y, p.z - fp.cam_pos.z, 0.f};
+    const double d = d3(q, fp.cam_forward);
+    const double r = double(p.w) * 1.001 + 1e-6 * (std::abs(d) + std::sqrt(d3(q, q)));
+    const double dn = d - r, df = d + r;
+    if (!(dn > 1e-6 * std::max(1.0, std::abs(d)))) {
+      rc = {0u, 0u, ~(w - 1u), ~(h - 1u)};
+      return;
+    }
+    const double sx = d3(q, fp.cam_right) / r2, sy = d3(q, fp.cam_up) / u2, ex = r * lr, ey = r * lu;
+    xlo = std::min(xlo, std::min((sx - ex) / dn, (sx - ex) / df));
+    xhi = std::max(xhi, std::max((sx + ex) / dn, (sx + ex) / df));
+    ylo = std::min(ylo, std::min((sy - ey) / dn, (sy - ey) / df));
+    yhi = std::max(yhi, std::max((sy + ey) / dn, (sy + ey) / df));
+  }
+  if (verts.empty()) return;
+  auto px = [](double v, double hi) { return uint32_t(std::clamp(v, 0.0, hi)); };
+  rc[0] = std::min(rc[0], px(std::floor((xlo + 1.0) * 0.5 * fw) - 1.0, fw - 1.0));
+  rc[1] = std::min(rc[1], px(std::floor((1.0 - yhi) * 0.5 * fh) - 1.0, fh - 1.0));
+  rc[2] = std::min(rc[2], ~px(std::ceil((xhi + 1.0) * 0.5 * fw) + 1.0, fw - 1.0));
+  rc[3] = std::min(rc[3], ~px(std::ceil((1.0 - ylo) * 0.5 * fh) + 1.0, fh - 1.0));
+}
 
 enum RaygenIndex : uint32_t { RG_OPAQUE_PRIMARY = 0, RG_HAIR_PRIMARY = 1, RG_PATHTRACE = 2 };
 
@@ -322,6 +357,27 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
     res.savings.push_back({"visibility buffer", double(npix * sizeof(Visibility)), -1});
   }
 
+  // The hair's screen rectangle (hair_rect.comp), read by hair_primary.
+  const bool hair_rect = want_vis && hair_in_bvh && scene.hair_primary_bounds && gpu.hair_verts.size >= sizeof(vec4);
+  Buffer rect = ctx.create_buffer(sizeof(uvec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | VK_BUFFER_USAGE_TRANSFER_DST_BIT |
+                                  VK_BUFFER_USAGE_TRANSFER_SRC_BIT, MemUse::GpuOnly, "hair rect");
+  std::unique_ptr<ComputeKernel> rect_kernel;
+  VkDescriptorSet rect_set = VK_NULL_HANDLE;
+  // Grooms that skinning moves on the GPU get their part of the rectangle from hair_rect.comp over their vertices;
+  // the others from their vertices on the CPU (groom_screen_rect, below, once the camera is known).
+  std::vector<std::pair<uint32_t, uint32_t>> rect_gpu_ranges;  // first vertex, vertex count
+  if (hair_rect) {
+    for (uint32_t g = 0; g < scene.grooms.size(); ++g)
+      if (scene.grooms[g].skin_mesh >= 0 && !scene.grooms[g].vertices.empty())
+        rect_gpu_ranges.push_back({gpu.groom_table[g].offsets.x, uint32_t(scene.grooms[g].vertices.size())});
+  }
+  if (!rect_gpu_ranges.empty()) {
+    rect_kernel = std::make_unique<ComputeKernel>(ctx, shader_dir, "hair_rect.comp",
+                                                  std::vector<uint32_t>{B_CS_HAIR_VERTS, B_CS_RECT},
+                                                  sizeof(HairRectPush), 1);
+    rect_set = rect_kernel->make_set({{B_CS_HAIR_VERTS, &gpu.hair_verts}, {B_CS_RECT, &rect}});
+  }
+
   uint32_t env_w = 0, env_h = 0;
   std::vector<vec4> env_px;
   if (scene.env_type == "latlong") env_px = load_latlong(scene.env_file, env_w, env_h);
@@ -340,6 +396,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   if (hair_in_bvh) flags |= FLAG_HAIR_IN_BVH;
   if (has_meshes) flags |= FLAG_HAS_MESHES;
   if (want_aov_accum) flags |= FLAG_WRITE_AOVS;
+  if (hair_rect) flags |= FLAG_HAIR_RECT;
   fp.config = {scene.spp_per_batch, scene.max_bounces, scene.max_opaque_bounces, flags};
   fp.counts = {static_cast<uint32_t>(scene.lights.size()), static_cast<uint32_t>(scene.grooms.size()),
                static_cast<uint32_t>(scene.meshes.size()), scene.seed};
@@ -385,6 +442,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   bufs[B_MESHES] = &gpu.meshes;
   bufs[B_LIGHTS] = &gpu.lights;
   bufs[B_ENVMAP] = &envmap;
+  bufs[B_HAIR_RECT] = &rect;
   std::vector<VkDescriptorBufferInfo> infos(B_COUNT);
   std::vector<VkWriteDescriptorSet> writes;
   VkWriteDescriptorSetAccelerationStructureKHR asw{VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET_ACCELERATION_STRUCTURE_KHR};
@@ -427,8 +485,24 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
     trace(cmd, rg, PushConstants{{0, 1, 0, 0}}, 1, 1);
     barrier_rt(cmd);
   }
+  auto rect_push = [&](uint32_t first, uint32_t count) {
+    return HairRectPush{fp.cam_pos, fp.cam_right, fp.cam_up, fp.cam_forward, {count, scene.width, scene.height, 0},
+                        {first, 0, 0, 0}};
+  };
+  if (rect_kernel) {  // the rectangle pass too (one vertex; the real pass starts from a fresh rectangle)
+    const HairRectPush one = rect_push(rect_gpu_ranges[0].first, 1);
+    rect_kernel->dispatch(cmd, rect_set, &one, 1, 64, 19);
+  }
   ctx.submit_and_wait(cmd);
   res.timings_ms["pipeline_warmup"] = ms_since(t0);
+
+  // ---- the hair's screen rectangle: static grooms here on the CPU, skinned ones on the GPU below ----------
+  if (hair_rect) {
+    std::array<uint32_t, 4> rc{0xffffffffu, 0xffffffffu, 0xffffffffu, 0xffffffffu};
+    for (const GroomData& d : scene.grooms)
+      if (d.skin_mesh < 0) groom_screen_rect(fp, d.vertices, rc);
+    ctx.upload(rect, rc.data(), sizeof(rc));
+  }
 
   // ---- visibility passes (opaque_primary, then hair_primary culled against the opaque depth) ---------
   // Poison every output first so that a pixel a pass forgot shows up as NaN in the tests.
@@ -450,6 +524,14 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   }
   if (want_vis && hair_in_bvh) {
     q_hair = timer.begin(cmd);
+    if (rect_kernel) {  // skinned grooms: part of the pass's cost, so inside its timing
+      for (auto [first, count] : rect_gpu_ranges) {
+        const HairRectPush rp = rect_push(first, count);
+        rect_kernel->dispatch(cmd, rect_set, &rp, count, 64, 19);  // uint slot 19 = range.w, the chunk's first index
+      }
+      compute_barrier(cmd, VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR, VK_ACCESS_SHADER_READ_BIT);
+      bind(cmd);
+    }
     trace(cmd, RG_HAIR_PRIMARY, PushConstants{}, scene.width, scene.height);
     timer.end(cmd, q_hair);
     barrier_rt(cmd);
@@ -459,6 +541,19 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   ctx.submit_and_wait(cmd);
   res.timings_ms["opaque_primary"] = q_opaque != UINT32_MAX ? timer.ms(q_opaque) : 0.0;
   res.timings_ms["hair_primary"] = q_hair != UINT32_MAX ? timer.ms(q_hair) : 0.0;
+  if (hair_rect) {  // how much of the frame the hair-only pass traced
+    uint32_t rc[4];
+    ctx.download(rect, rc, sizeof(rc));
+    const bool empty = rc[0] > ~rc[2] || rc[1] > ~rc[3];
+    const double traced = empty ? 0.0 : double(~rc[2] - rc[0] + 1) * double(~rc[3] - rc[1] + 1);
+    res.counts["hair_primary_rays"] = traced;
+    res.hair_rect = empty ? std::vector<int64_t>{} : std::vector<int64_t>{rc[0], rc[1], ~rc[2], ~rc[3]};
+    if (traced < double(npix))
+      res.skipped.push_back("hair_primary rays outside the hair's screen rectangle (" +
+                            std::to_string(int64_t(npix - traced)) + " of " + std::to_string(npix) + " pixels)");
+  } else if (want_vis && hair_in_bvh) {
+    res.counts["hair_primary_rays"] = double(npix);
+  }
 
   // ---- path tracing, one submit per batch so progress can be reported ------------------------------------
   const auto t_pt = Clock::now();

@@ -20,6 +20,7 @@ struct RenderResult {
   std::map<std::string, double> memory_bytes;
   std::map<std::string, double> counts;
   std::vector<std::string> skipped;           // passes or resources the scene did not need
+  std::vector<int64_t> hair_rect;             // hair_primary's screen rectangle x0, y0, x1, y1 (inclusive); empty: none
   struct Saving {
     std::string what;
     double bytes;  // memory not allocated

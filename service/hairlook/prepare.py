@@ -505,7 +505,8 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
                    "spp_per_batch": resolve_spp_per_batch(r.spp, r.spp_per_batch),
                    "max_bounces": r.max_bounces, "max_opaque_bounces": r.max_opaque_bounces, "seed": r.seed,
                    "aovs": list(r.aovs), "clamp": r.clamp,
-                   "roulette_start": -1 if r.roulette_start is None else r.roulette_start},
+                   "roulette_start": -1 if r.roulette_start is None else r.roulette_start,
+                   "hair_primary_bounds": r.hair_primary_bounds},
         "geometry": {"mode": job.geometry.mode, "smooth_tangents": job.geometry.smooth_tangents},
     }
     path = out / "scene.json"
