@@ -222,6 +222,8 @@ def add_bench_parser(sub) -> None:
     _geometry_args(t)
     t.add_argument("--roulette-start", default=None,
                    help="job render.roulette_start: a bounce number or 'off' (default: the job default)")
+    t.add_argument("--hair-primary-bounds", choices=("on", "off"), default=None,
+                   help="job render.hair_primary_bounds (default: the job default, on)")
     t.set_defaults(func=_cmd_table)
     s = bsub.add_parser("scaling", help="cost growth with segment count; fitted log-log exponents and a plot")
     s.add_argument("--counts", default="10000,32000,100000,320000,1000000,3000000")
@@ -257,13 +259,16 @@ def _geometry(args) -> dict:
 
 
 def _render_args(args) -> dict:
+    out: dict = {}
+    if args.hair_primary_bounds is not None:
+        out["hair_primary_bounds"] = args.hair_primary_bounds == "on"
     v = args.roulette_start
     if v is None:
-        return {}
+        return out
     if v == "off":
-        return {"roulette_start": None}
+        return {**out, "roulette_start": None}
     try:
-        return {"roulette_start": int(v)}
+        return {**out, "roulette_start": int(v)}
     except ValueError:
         raise SystemExit(f"--roulette-start: {v!r} is not a bounce number (0-64) or 'off'") from None
 
