@@ -121,7 +121,11 @@ def export_prepared(scene_json: Path, out_dir: Path, image: Path) -> Path:
         np.save(out_dir / f"mesh{mi}_indices.npy", idx.astype(np.int32))
         meshes.append({"positions": f"mesh{mi}_positions.npy", "indices": f"mesh{mi}_indices.npy",
                        "albedo": m["albedo"]})
-    cam = job["scene"]["camera"]
+    # The prepared positions are in render space (world minus scene["origin"], prepare.py); so is the camera here.
+    origin = np.asarray(scene.get("origin", [0.0, 0.0, 0.0]), np.float64)
+    cam = dict(job["scene"]["camera"])
+    for k in ("position", "look_at"):
+        cam[k] = (np.asarray(cam[k], np.float64) - origin).tolist()
     r = scene["render"]
     cfg = {"grooms": grooms, "meshes": meshes, "camera": cam,
            "lights": [{"direction": lt["direction"], "irradiance": lt["irradiance"],
