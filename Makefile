@@ -7,7 +7,7 @@ BUILD := $(ROOT)/build
 HAIRPT := $(BUILD)/hairpt
 PYTHON_BOOT ?= python3
 
-.PHONY: all setup system venv build demo test test-all bench clean
+.PHONY: all setup system venv build demo test test-all bench clean trixie-runtime
 
 all: build
 
@@ -37,6 +37,11 @@ test: build
 
 test-all: build
 	HAIRLOOK_HAIRPT=$(HAIRPT) $(PY) -m pytest -q tests
+
+# Optional, not part of demo or test: hairpt built against Debian trixie's Mesa 26.1 lavapipe, in a root outside
+# the repository (docs/TRIXIE.md: measured not worth it for the default geometry; kept for re-checking).
+trixie-runtime: venv
+	./scripts/trixie_runtime.sh
 
 clean:
 	rm -rf $(BUILD) out

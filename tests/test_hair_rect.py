@@ -61,6 +61,7 @@ def test_rect_is_exact_and_tight(tmp_path, meshes):
     assert hx0 - x0 <= 3 and hy0 - y0 <= 3 and x1 - hx1 <= 3 and y1 - hy1 <= 3, (ma["hair_primary_rect"],
                                                                                    (hx0, hy0, hx1, hy1))
     assert ma["counts"]["hair_primary_rays"] == (x1 - x0 + 1) * (y1 - y0 + 1) < w * h
+    assert ma["counts"]["hair_primary_hits"] == mb["counts"]["hair_primary_hits"] == (b["hair.primitive_id"] >= 0).sum()
     assert mb["counts"]["hair_primary_rays"] == w * h and "hair_primary_rect" not in mb
     assert any(s.startswith("hair_primary rays outside") for s in ma["skipped"])
 

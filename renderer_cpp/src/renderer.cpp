@@ -580,7 +580,13 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.beauty.resize(npix);
   res.vis.resize(npix);
   ctx.download(accum, res.beauty.data(), npix * sizeof(vec4));
-  if (want_vis) ctx.download(vis, res.vis.data(), npix * sizeof(Visibility));
+  if (want_vis) {
+    ctx.download(vis, res.vis.data(), npix * sizeof(Visibility));
+    // pixels whose centre sees hair first: the hair's screen coverage, what the hair-only pass's cost scales with
+    if (hair_in_bvh)
+      res.counts["hair_primary_hits"] = double(std::count_if(res.vis.begin(), res.vis.end(),
+                                                             [](const Visibility& v) { return v.ids.x == HIT_HAIR; }));
+  }
   const float inv = 1.f / float(scene.spp);
   for (vec4& a : res.beauty) a = {a.x * inv, a.y * inv, a.z * inv, a.w * inv};
   if (want_aov_accum) {

@@ -167,15 +167,21 @@ def run_scaling(segment_counts: list[int], segments_per_strand: int, width: int,
                                                    geometry=geometry)))
             scene = prepare(job, work / "prepared")
             ms = [render_prepared(scene, mode, work / "out", device) for _ in range(runs)]
+            hp = statistics.median(_get(m, ("timings_ms", "hair_primary")) for m in ms)
+            hits = ms[0]["counts"].get("hair_primary_hits", 0.0)
             rows.append({"segments": int(ms[0]["counts"]["segments"]),
                          "blas_build_ms": statistics.median(_get(m, ("timings_ms", "blas_build")) for m in ms),
                          "hair_blas_bytes": _get(ms[0], ("memory_bytes", "hair_blas")),
-                         "hair_primary_ms": statistics.median(_get(m, ("timings_ms", "hair_primary")) for m in ms)})
+                         "hair_primary_ms": hp,
+                         # the pass's cost split from the hair's growing screen coverage (more strands, more hits)
+                         "hair_coverage": hits / float(width * height),
+                         "hair_primary_us_per_hit": 1e3 * hp / hits if hits else math.nan})
     x = np.log([r["segments"] for r in rows])
     fits = {}
-    for key in ("blas_build_ms", "hair_blas_bytes", "hair_primary_ms"):
-        y = np.log([max(r[key], 1e-9) for r in rows])
-        fits[key] = float(np.polyfit(x, y, 1)[0]) if len(rows) > 1 else math.nan
+    for key in ("blas_build_ms", "hair_blas_bytes", "hair_primary_ms", "hair_coverage", "hair_primary_us_per_hit"):
+        ok = [i for i, r in enumerate(rows) if math.isfinite(r[key]) and r[key] > 0]
+        y = np.log([rows[i][key] for i in ok])
+        fits[key] = float(np.polyfit(x[ok], y, 1)[0]) if len(ok) > 1 else math.nan
     res = {"mode": mode, "device": ms[0]["device"], "rows": rows, "exponents": fits,
            "bmf": {f"scaling/{mode}": {f"exponent_{k}": {"value": v} for k, v in fits.items()}}}
     if plot:
@@ -190,7 +196,8 @@ def run_scaling(segment_counts: list[int], segments_per_strand: int, width: int,
         fig, ax = plt.subplots(figsize=(6, 4))
         n = [r["segments"] for r in rows]
         for key, label in (("blas_build_ms", "BLAS build (ms)"), ("hair_primary_ms", "hair primary (ms)"),
-                           ("hair_blas_bytes", "hair BLAS (MB)")):
+                           ("hair_blas_bytes", "hair BLAS (MB)"),
+                           ("hair_primary_us_per_hit", "hair primary per hair pixel (us)")):
             ys = [r[key] / (1e6 if key == "hair_blas_bytes" else 1) for r in rows]
             ax.loglog(n, ys, "o-", label=f"{label}, n^{fits[key]:.2f}")
         ax.set_xlabel("segments")
@@ -296,7 +303,8 @@ def _cmd_scaling(args) -> int:
     else:
         for r in res["rows"]:
             print(f"{r['segments']:>9d} segments  BLAS {r['blas_build_ms']:9.3f} ms  {r['hair_blas_bytes'] / 1e6:9.2f} MB"
-                  f"  hair primary {r['hair_primary_ms']:9.3f} ms")
+                  f"  hair primary {r['hair_primary_ms']:9.3f} ms  coverage {r['hair_coverage']:6.3f}"
+                  f"  {r['hair_primary_us_per_hit']:8.4f} us/hit")
         print("exponents: " + ", ".join(f"{k} n^{v:.3f}" for k, v in res["exponents"].items()))
         print(f"plot: {res.get('plot', 'not drawn (no matplotlib)')}")
     return 0
