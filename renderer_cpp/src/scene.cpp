@@ -150,7 +150,7 @@ Scene load_scene(const std::string& path) {
     s.max_opaque_bounces = r.at("max_opaque_bounces");
     s.seed = r.at("seed");
     s.clamp = r.value("clamp", 0.f);
-    s.hair_primary_bounds = r.value("hair_primary_bounds", true);
+    s.hair_primary_bounds = r.value("hair_primary_bounds", false);
     const int rr = r.value("roulette_start", -1);
     s.roulette_start = rr < 0 ? ROULETTE_OFF : static_cast<uint32_t>(rr);
     s.aovs = r.at("aovs").get<std::vector<std::string>>();

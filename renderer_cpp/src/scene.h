@@ -54,7 +54,7 @@ struct Scene {
   std::vector<std::string> aovs;
   std::string geometry_mode;
   bool smooth_tangents = true;
-  bool hair_primary_bounds = true;  // render.hair_primary_bounds: trace hair_primary inside the hair's screen rect
+  bool hair_primary_bounds = false;  // render.hair_primary_bounds: trace hair_primary inside the hair's screen rect
 
   bool wants_aov(const std::string& name) const;
   float scene_extent() const;  // largest |coordinate| of any vertex or the camera (for ray offsets)

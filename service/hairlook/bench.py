@@ -230,7 +230,7 @@ def add_bench_parser(sub) -> None:
     t.add_argument("--roulette-start", default=None,
                    help="job render.roulette_start: a bounce number or 'off' (default: the job default)")
     t.add_argument("--hair-primary-bounds", choices=("on", "off"), default=None,
-                   help="job render.hair_primary_bounds (default: the job default, on)")
+                   help="job render.hair_primary_bounds (default: the job default, off)")
     t.set_defaults(func=_cmd_table)
     s = bsub.add_parser("scaling", help="cost growth with segment count; fitted log-log exponents and a plot")
     s.add_argument("--counts", default="10000,32000,100000,320000,1000000,3000000")

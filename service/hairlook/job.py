@@ -354,9 +354,10 @@ class Render(_Model):
                     "the rule Cycles uses, whose default start is 1). null = off: every path runs to its bounce "
                     "limit.")
     hair_primary_bounds: bool = Field(
-        True, description="The hair-only visibility pass (N, Z and hair id AOVs) traces only the pixels inside the "
-                          "hair's screen rectangle, found on the GPU from the (skinned) strand vertices; false traces "
-                          "every pixel. The images are the same either way.")
+        False, description="The hair-only visibility pass (N, Z and hair id AOVs) traces only the pixels inside the "
+                           "hair's screen rectangle, found from the strand vertices (on the GPU after skinning); "
+                           "false traces every pixel. The images are the same either way. Off by default: on "
+                           "lavapipe the skipped rays are misses that cost next to nothing (docs/PERFORMANCE.md).")
     time: float = Field(0.0, ge=-1.0e6, le=1.0e6, allow_inf_nan=False,
                         description="Frame time: mesh animations are evaluated here.")
     denoise: bool = Field(
