@@ -41,7 +41,7 @@ def test_rel_mse_and_bias_noise_split():
 def test_settings_and_knobs():
     job = trade.standard_job(quick=True)
     base = trade.knobs_of(job)
-    assert base == {"mode": "lss_emulated", "bsdf": "chiang", "bounces": 6, "roulette": 1, "spp": 16,
+    assert base == {"mode": "lss_emulated", "bsdf": "chiang", "bounces": 6, "roulette": 3, "spp": 16,
                     "strand_fraction": 1.0, "segment_budget": None, "smooth_tangents": True, "denoise": False}
     full = trade.sweep_settings(base, quick=False, native_lss=False, segments=32000)
     names = [s.name for s in full]
@@ -50,7 +50,7 @@ def test_settings_and_knobs():
         assert f"bounces={b}" in names
     assert "mode=lss" not in names and "mode=dots" in names and "denoise=on" in names
     assert "segment_budget=8000" in names and "preview" in names
-    assert "roulette=none" in names and "roulette=3" in names and "roulette=1" not in names  # 1 is the baseline
+    assert "roulette=none" in names and "roulette=1" in names and "roulette=3" not in names  # 3 is the baseline
     assert trade.apply_knobs(job, {"roulette": None})["render"]["roulette_start"] is None
     j = trade.apply_knobs(job, {"bsdf": "far_field", "spp": 3, "denoise": True, "strand_fraction": 0.5}, seed=9)
     assert j["scene"]["grooms"][0]["material"]["model"] == "far_field"

@@ -348,11 +348,11 @@ class Render(_Model):
     aovs: list[AovName] = Field(default_factory=lambda: list(AOV_NAMES), max_length=len(AOV_NAMES))
     clamp: float = Field(0.0, ge=0.0, le=1.0e9, description="Radiance clamp per sample; 0 = off.")
     roulette_start: int | None = Field(
-        1, ge=0, le=64,
+        3, ge=0, le=64,
         description="Russian roulette: once a path has made this many bounces it continues with probability "
                     "min(1, sqrt(max RGB throughput)) and its throughput is divided by that probability (unbiased; "
-                    "the rule Cycles uses, whose default start is 1). null = off: every path runs to its bounce "
-                    "limit.")
+                    "Cycles' rule, whose default corresponds to 1). null = off: every path runs to its bounce "
+                    "limit. 3 keeps most of the speed at less extra noise than 1 (docs/PERFORMANCE.md).")
     hair_primary_bounds: bool = Field(
         False, description="The hair-only visibility pass (N, Z and hair id AOVs) traces only the pixels inside the "
                            "hair's screen rectangle, found from the strand vertices (on the GPU after skinning); "

@@ -6,8 +6,8 @@ cached under ``OUT/cache/<hash>/`` (the hash covers the reference job and the re
 Then every setting of the sweep is rendered with several seeds and compared with it:
 
 * knobs: ``mode`` (dots / lss_emulated / lss), ``bsdf`` (far_field / chiang), ``bounces`` (render.max_bounces),
-  ``roulette`` (render.roulette_start: Russian roulette from that bounce, None = off), ``spp``, ``strand_fraction`` and ``segment_budget`` (LOD), ``smooth_tangents``, ``denoise`` (OIDN,
-  :mod:`hairlook.denoise`). Each is swept alone around the baseline (the job's own values) and in the
+  ``roulette`` (render.roulette_start: Russian roulette from that bounce, None = off), ``spp``,
+  ``strand_fraction`` and ``segment_budget`` (LOD), ``smooth_tangents``, ``denoise`` (OIDN, :mod:`hairlook.denoise`). Each is swept alone around the baseline (the job's own values) and in the
   combinations users pick (``COMBOS``);
 * per setting: ``time_ms`` (hairpt's own ``timings_ms.total`` -- device init, acceleration structures, pipelines,
   passes, read-back -- plus the denoiser; mean over seeds), ``wall_ms`` (prepare + hairpt process + denoise),
@@ -158,12 +158,12 @@ def sweep_settings(base: dict, quick: bool, native_lss: bool, segments: int | No
     """One-knob sweeps around ``base`` plus COMBOS; settings equal to the baseline are dropped."""
     if quick:
         values: dict[str, list] = {"mode": ["dots"], "bsdf": ["far_field"], "bounces": [0, 2, 16],
-                                   "roulette": [None], "spp": [4, 64], "strand_fraction": [0.5], "segment_budget": [],
+                                   "roulette": [None, 1], "spp": [4, 64], "strand_fraction": [0.5], "segment_budget": [],
                                    "smooth_tangents": [False], "denoise": [True]}
         combos = {k: COMBOS[k] for k in QUICK_COMBOS}
     else:
         values = {"mode": ["dots", "lss_emulated", "lss"], "bsdf": ["far_field", "chiang"],
-                  "bounces": [0, 1, 2, 4, 6, 8, 16], "roulette": [None, 1, 3], "spp": [1, 4, 16, 64, 256],
+                  "bounces": [0, 1, 2, 4, 6, 8, 16], "roulette": [None, 1, 2, 3], "spp": [1, 4, 16, 64, 256],
                   "strand_fraction": [0.25, 0.5, 1.0], "segment_budget": [],
                   "smooth_tangents": [True, False], "denoise": [False, True]}
         combos = dict(COMBOS)
