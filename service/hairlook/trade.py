@@ -7,8 +7,8 @@ Then every setting of the sweep is rendered with several seeds and compared with
 
 * knobs: ``mode`` (dots / lss_emulated / lss), ``bsdf`` (far_field / chiang), ``bounces`` (render.max_bounces),
   ``roulette`` (render.roulette_start: Russian roulette from that bounce, None = off), ``spp``,
-  ``strand_fraction`` and ``segment_budget`` (LOD), ``smooth_tangents``, ``denoise`` (OIDN, :mod:`hairlook.denoise`). Each is swept alone around the baseline (the job's own values) and in the
-  combinations users pick (``COMBOS``);
+  ``strand_fraction`` and ``segment_budget`` (LOD), ``smooth_tangents``, ``denoise`` (OIDN, :mod:`hairlook.denoise`).
+  Each is swept alone around the baseline (the job's own values) and in the combinations users pick (``COMBOS``);
 * per setting: ``time_ms`` (hairpt's own ``timings_ms.total`` -- device init, acceleration structures, pipelines,
   passes, read-back -- plus the denoiser; mean over seeds), ``wall_ms`` (prepare + hairpt process + denoise),
   the GPU pass times, BLAS bytes, ``rel_mse`` (mean over seeds of mean((x - ref)^2 / (ref^2 + 0.01)) over pixels
