@@ -1,7 +1,8 @@
 #version 460
 #extension GL_GOOGLE_include_directive : require
 // Build inputs of a hair BLAS from the (possibly skinned) vertex cache, one invocation per segment:
-//   GEOM_AABB: the segment's round-cone bounds (both radii 0 -> an inactive box, NaN min.x, as the spec allows),
+//   GEOM_AABB: the segment's round-cone bounds (both radii 0 -> a zero-volume box, see below), with
+//              extra.x = split > 1 one invocation per box of 1/split of a segment (box i: segment i / split),
 //              or with a box table (range.w != 0) one invocation per box of several segments of a strand;
 //   GEOM_DOTS: two orthogonal quads through the axis, half-widths = the vertex radii (8 vertices, 4 triangles).
 // Native LSS needs nothing: its BLAS reads the vertex cache directly.
@@ -43,10 +44,21 @@ void main() {
     aabbs[6u * i + 3u] = hi.x; aabbs[6u * i + 4u] = hi.y; aabbs[6u * i + 5u] = hi.z;
     return;
   }
-  SegmentRef s = segs[pc.range.x + i];
-  const vec4 a = verts[s.first_vertex];
-  const vec4 b = verts[s.first_vertex + 1u];
+  const uint split = max(pc.extra.x, 1u);
+  SegmentRef s = segs[pc.range.x + (pc.range.z == GEOM_AABB ? i / split : i)];
+  vec4 a = verts[s.first_vertex];
+  vec4 b = verts[s.first_vertex + 1u];
   if (pc.range.z == GEOM_AABB) {
+    if (split > 1u) {
+      // Box k of `split` along the segment: the spheres of the swept sphere at u = k / split and (k + 1) / split
+      // bound every point of the round cone whose tangency parameter lies between them (round_cone.rint reports
+      // a hit from the box that holds its u). The end boxes hold the end caps.
+      const uint k = i % split;
+      const vec4 a0 = a, b0 = b;
+      a = mix(a0, b0, float(k) / float(split));
+      b = k + 1u == split ? b0 : mix(a0, b0, float(k + 1u) / float(split));
+      if (a0.w <= 0.0 && b0.w <= 0.0) a.w = b.w = 0.0;
+    }
     vec3 lo = min(a.xyz - a.w, b.xyz - b.w);
     vec3 hi = max(a.xyz + a.w, b.xyz + b.w);
     // Both radii 0 (a segment LOD dropped but kept for topology): a zero-volume box at its first vertex that the

@@ -65,7 +65,8 @@ struct uvec4 { uint32_t x, y, z, w; };
 
 // Push constants of the hair compute passes.
 struct HairComputePush {
-  uvec4 range;       // skin: strand_count, groom vertex offset, unused, unused; geometry: segment offset, count, mode (GEOM_*), unused
+  uvec4 range;       // skin: strand_count, groom vertex offset, unused, unused; geometry: segment offset, count, mode (GEOM_*), box table first uint (0: none)
+  uvec4 extra;       // geometry: x = boxes per segment (GEOM_AABB; 1 = one box per segment), yzw unused
 };
 
 // Push constants of hair_rect.comp: the camera of FrameParams and the vertex range.
@@ -173,7 +174,7 @@ struct SegmentRef {
 
 struct GroomGpu {
   uvec4 offsets;     // vertex_offset, segment_offset (into B_HAIR_SEGMENTS), segment_count, material index
-  uvec4 info;        // geometry (GEOM_*), strand_count, unused, unused
+  uvec4 info;        // geometry (GEOM_*), boxes per segment (lss_emulated split boxes, else 1), box table count, box table first uint
 };
 
 // Lookdev controls (hair_material.glsl turns a record into per-strand HairParams at hit time):
@@ -238,7 +239,7 @@ static_assert(sizeof(Visibility) == 32, "Visibility layout");
 static_assert(sizeof(AovAccum) == 32, "AovAccum layout");
 static_assert(sizeof(SegmentRef) == 16, "SegmentRef layout");
 static_assert(sizeof(HairRootSkin) == 16, "HairRootSkin layout");
-static_assert(sizeof(HairComputePush) == 16, "HairComputePush layout");
+static_assert(sizeof(HairComputePush) == 32, "HairComputePush layout");
 static_assert(sizeof(HairRectPush) == 96, "HairRectPush layout");
 static_assert(sizeof(GroomGpu) == 32, "GroomGpu layout");
 static_assert(sizeof(HairMaterialGpu) == 112, "HairMaterialGpu layout");

@@ -27,7 +27,9 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
     GroomGpu gg{};
     gg.offsets = {static_cast<uint32_t>(verts.size()), static_cast<uint32_t>(segs.size()),
                   static_cast<uint32_t>(d.segs.size()), g};
-    gg.info = {geometry, d.strands, 0, 0};
+    // lss_emulated may split each segment's box into boxes_per_segment boxes along the segment (info.y)
+    const uint32_t split = geometry == GEOM_AABB && d.segments_per_box <= 1 ? std::max(1u, d.boxes_per_segment) : 1u;
+    gg.info = {geometry, split, 0, 0};
     for (SegmentRef s : d.segs) {
       s.first_vertex += gg.offsets.x;
       s.groom = g;
@@ -173,7 +175,7 @@ bool record_skinning(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandB
                                             {B_CS_REST_VERTS, &rest}, {B_CS_REST_TANGENTS, &rest_t},
                                             {B_CS_STRANDS, &strands}, {B_CS_SKIN, &skin}, {B_CS_MESH_REST, &mrest},
                                             {B_CS_MESH_DEFORMED, &mdef}, {B_CS_MESH_INDICES, &midx}});
-    HairComputePush push{{static_cast<uint32_t>(d.skin.size()), gpu.groom_table[g].offsets.x, 0, 0}};
+    HairComputePush push{{static_cast<uint32_t>(d.skin.size()), gpu.groom_table[g].offsets.x, 0, 0}, {0, 0, 0, 0}};
     kernel->dispatch(cmd, set, &push, push.range.x);
   }
   if (kernel) compute_barrier(cmd, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT | VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
@@ -189,7 +191,8 @@ void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCom
     const GroomGpu& gg = gpu.groom_table[g];
     const uint32_t geometry = gg.info.x, nseg = gg.offsets.z;
     if (nseg == 0 || (geometry != GEOM_AABB && geometry != GEOM_DOTS)) continue;
-    const uint32_t nprim = geometry == GEOM_AABB && gg.info.z > 0 ? gg.info.z : nseg;  // boxes or segments
+    // boxes of several segments (box table), boxes of part of a segment (split), or one primitive per segment
+    const uint32_t nprim = geometry == GEOM_AABB && gg.info.z > 0 ? gg.info.z : geometry == GEOM_AABB ? nseg * gg.info.y : nseg;
     if (!kernel) {
       keep.kernels.push_back(std::make_unique<ComputeKernel>(
           ctx, dir, "hair_geometry.comp",
@@ -211,7 +214,8 @@ void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCom
                                             {B_CS_DOTS_VERTS, geometry == GEOM_DOTS ? &a : nullptr},
                                             {B_CS_DOTS_INDICES, geometry == GEOM_DOTS ? &b : nullptr}});
     // range.w: the box table's first uint (0: one box per segment; a table never starts at 0)
-    HairComputePush push{{gg.offsets.y, nprim, geometry, geometry == GEOM_AABB && gg.info.z > 0 ? gg.info.w : 0u}};
+    HairComputePush push{{gg.offsets.y, nprim, geometry, geometry == GEOM_AABB && gg.info.z > 0 ? gg.info.w : 0u},
+                         {geometry == GEOM_AABB ? gg.info.y : 1u, 0, 0, 0}};
     kernel->dispatch(cmd, set, &push, nprim);
   }
   if (kernel) compute_barrier(cmd, VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
@@ -252,7 +256,7 @@ void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkComm
       geom.geometry.aabbs.sType = VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_AABBS_DATA_KHR;
       geom.geometry.aabbs.data.deviceAddress = bb.address;
       geom.geometry.aabbs.stride = sizeof(VkAabbPositionsKHR);
-      const uint32_t nbox = gg.info.z > 0 ? gg.info.z : nseg;
+      const uint32_t nbox = gg.info.z > 0 ? gg.info.z : nseg * gg.info.y;
       gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, nbox,
                                        "lss_emulated", gpu, keep));
     } else {  // native LSS: float4 (position, radius) per vertex, SUCCESSIVE indexing, no end caps

@@ -69,6 +69,7 @@ Scene load_scene(const std::string& path) {
       // degenerate_mode zero_radius emits every segment (dropped ones with radius 0): the file holds them all.
       d.segments_emitted = g.value("segments_emitted", d.segments);
       d.segments_per_box = std::max(1u, std::min(8u, g.value("segments_per_box", 1u)));
+      d.boxes_per_segment = std::max(1u, std::min(8u, g.value("boxes_per_segment", 1u)));
       d.segs = read_array<SegmentRef>(s.dir, g.at("segments_file"), d.segments_emitted, "segments");
       for (auto& sr : d.segs)
         if (sr.first_vertex + 1 >= nv) throw Error("prepared scene: a segment points past the last vertex of " + d.name);

@@ -23,6 +23,9 @@ struct GroomData {
   // lss_emulated: up to this many consecutive segments of one strand share a box (prepare.py puts them next to
   // each other in segs); 1 = one box per segment.
   uint32_t segments_per_box = 1;
+  // lss_emulated: each segment's box split into this many boxes along the segment (tighter boxes, more of them);
+  // 1 = one box per segment. Not combined with segments_per_box > 1.
+  uint32_t boxes_per_segment = 1;
   // Skinning (optional): vertices/tangents above are the rest pose; the GPU moves them with mesh `skin_mesh`.
   int skin_mesh = -1;
   std::vector<HairRootSkin> skin;       // per kept strand

@@ -254,6 +254,8 @@ def _geometry_args(p) -> None:
     p.add_argument("--segment-order", default=None, help="job geometry.segment_order (default: the job default)")
     p.add_argument("--segments-per-box", type=int, default=None,
                    help="job geometry.segments_per_box (default: the job default)")
+    p.add_argument("--boxes-per-segment", type=int, default=None,
+                   help="job geometry.boxes_per_segment (default: the job default)")
 
 
 def _geometry(args) -> dict:
@@ -262,6 +264,8 @@ def _geometry(args) -> dict:
         g["segment_order"] = args.segment_order
     if args.segments_per_box is not None:
         g["segments_per_box"] = args.segments_per_box
+    if args.boxes_per_segment is not None:
+        g["boxes_per_segment"] = args.boxes_per_segment
     return g
 
 

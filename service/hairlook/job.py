@@ -304,12 +304,23 @@ class Geometry(_Model):
     smooth_tangents: bool = True
     segment_order: Literal["auto", "sah", "morton", "strand", "random"] = Field(
         "auto", description="Order of the BVH build input (lavapipe splits the input index range in the middle): "
-                            "sah (count-median splits, SAH-chosen axes; about 13 us per segment to compute), "
-                            "morton (3-D Morton codes), strand (as emitted), random, or auto: sah up to "
-                            "1,000,000 boxes per groom, morton above.")
+                            "sah (count-median splits, SAH-chosen axes; about 0.6 us per segment with the native "
+                            "order library, 13 us without), morton (3-D Morton codes), strand (as emitted), random, "
+                            "or auto: sah (without the native library: up to 1,000,000 boxes per groom, morton "
+                            "above).")
     segments_per_box: int = Field(
         1, ge=1, le=8, description="lss_emulated: consecutive segments of one strand per BLAS box (the intersection "
                                    "shader tests each); fewer boxes, smaller and faster-to-build BLAS.")
+    boxes_per_segment: int = Field(
+        1, ge=1, le=4, description="lss_emulated: boxes per segment, split along it (tighter boxes for long "
+                                   "diagonal segments, a bigger BLAS). Not with segments_per_box > 1.")
+
+    @model_validator(mode="after")
+    def _one_box_grouping(self) -> Geometry:
+        if self.segments_per_box > 1 and self.boxes_per_segment > 1:
+            raise ValueError(f"segments_per_box {self.segments_per_box} and boxes_per_segment "
+                             f"{self.boxes_per_segment}: at most one of them may be above 1")
+        return self
 
 
 class Lod(_Model):

@@ -443,6 +443,7 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
             "segments_file": names["segments"],
             "bounds": pg["bounds"], "max_radius": pg["max_radius"],
             "segment_order": pg["segment_order"], "segments_per_box": pg["segments_per_box"],
+            "boxes_per_segment": job.geometry.boxes_per_segment,
             "segment_order_impl": pg["segment_order_impl"],
             "material": material_record(g.material),
         }
