@@ -107,13 +107,14 @@ static AccelStruct build_as(Context& ctx, VkCommandBuffer cmd, VkAccelerationStr
   VkAccelerationStructureBuildGeometryInfoKHR bi{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_BUILD_GEOMETRY_INFO_KHR};
   bi.type = type;
   bi.flags = VK_BUILD_ACCELERATION_STRUCTURE_PREFER_FAST_TRACE_BIT_KHR;
+  if (type == VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR) bi.flags |= VK_BUILD_ACCELERATION_STRUCTURE_ALLOW_COMPACTION_BIT_KHR;
   bi.mode = VK_BUILD_ACCELERATION_STRUCTURE_MODE_BUILD_KHR;
   bi.geometryCount = 1;
   bi.pGeometries = &geom;
   VkAccelerationStructureBuildSizesInfoKHR sz{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_BUILD_SIZES_INFO_KHR};
   ctx.vkGetAccelerationStructureBuildSizesKHR(ctx.device, VK_ACCELERATION_STRUCTURE_BUILD_TYPE_DEVICE_KHR, &bi,
                                               &primitives, &sz);
-  as.size = sz.accelerationStructureSize;
+  as.size = as.build_size = sz.accelerationStructureSize;
   as.scratch = sz.buildScratchSize;
   as.storage = ctx.create_buffer(as.size, VK_BUFFER_USAGE_ACCELERATION_STRUCTURE_STORAGE_BIT_KHR, MemUse::GpuOnly, kind);
   VkAccelerationStructureCreateInfoKHR ci{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_CREATE_INFO_KHR};
@@ -301,6 +302,65 @@ void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkComm
     first_index += static_cast<uint32_t>(m.indices.size());
     first_vertex += static_cast<uint32_t>(m.positions.size());
   }
+}
+
+uint32_t record_blas_size_queries(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, VkQueryPool pool) {
+  std::vector<VkAccelerationStructureKHR> all;
+  for (auto* list : {&gpu.hair_blas, &gpu.mesh_blas})
+    for (const AccelStruct& a : *list)
+      if (a.handle) all.push_back(a.handle);
+  if (all.empty()) return 0;
+  vkCmdResetQueryPool(cmd, pool, 0, static_cast<uint32_t>(all.size()));
+  VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+  mb.srcAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
+  mb.dstAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR;
+  vkCmdPipelineBarrier(cmd, VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
+                       VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR, 0, 1, &mb, 0, nullptr, 0, nullptr);
+  ctx.vkCmdWriteAccelerationStructuresPropertiesKHR(cmd, static_cast<uint32_t>(all.size()), all.data(),
+                                                    VK_QUERY_TYPE_ACCELERATION_STRUCTURE_COMPACTED_SIZE_KHR, pool, 0);
+  return static_cast<uint32_t>(all.size());
+}
+
+uint32_t record_blas_compaction(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, const std::vector<uint64_t>& sizes,
+                                bool force, std::vector<AccelStruct>& keep) {
+  uint32_t q = 0, copies = 0;
+  for (auto* list : {&gpu.hair_blas, &gpu.mesh_blas}) {
+    for (AccelStruct& a : *list) {
+      if (!a.handle) continue;
+      const uint64_t compact = q < sizes.size() ? sizes[q] : 0;
+      ++q;
+      if (compact == 0 || (!force && compact >= a.size)) continue;
+      AccelStruct c = a;
+      c.size = compact;
+      c.storage = ctx.create_buffer(compact, VK_BUFFER_USAGE_ACCELERATION_STRUCTURE_STORAGE_BIT_KHR, MemUse::GpuOnly,
+                                    a.kind.c_str());
+      VkAccelerationStructureCreateInfoKHR ci{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_CREATE_INFO_KHR};
+      ci.buffer = c.storage.buffer;
+      ci.size = compact;
+      ci.type = VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR;
+      VK_CHECK(ctx.vkCreateAccelerationStructureKHR(ctx.device, &ci, nullptr, &c.handle));
+      ctx.name_object(reinterpret_cast<uint64_t>(c.handle), VK_OBJECT_TYPE_ACCELERATION_STRUCTURE_KHR, a.kind.c_str());
+      VkCopyAccelerationStructureInfoKHR cp{VK_STRUCTURE_TYPE_COPY_ACCELERATION_STRUCTURE_INFO_KHR};
+      cp.src = a.handle;
+      cp.dst = c.handle;
+      cp.mode = VK_COPY_ACCELERATION_STRUCTURE_MODE_COMPACT_KHR;
+      ctx.vkCmdCopyAccelerationStructureKHR(cmd, &cp);
+      VkAccelerationStructureDeviceAddressInfoKHR ai{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_DEVICE_ADDRESS_INFO_KHR};
+      ai.accelerationStructure = c.handle;
+      c.address = ctx.vkGetAccelerationStructureDeviceAddressKHR(ctx.device, &ai);
+      keep.push_back(a);
+      a = c;
+      ++copies;
+    }
+  }
+  if (copies) {  // the copies before the TLAS build that references them
+    VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+    mb.srcAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
+    mb.dstAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR | VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
+    vkCmdPipelineBarrier(cmd, VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
+                         VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR, 0, 1, &mb, 0, nullptr, 0, nullptr);
+  }
+  return copies;
 }
 
 void createTopLevelAS(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep) {

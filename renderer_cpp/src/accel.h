@@ -15,7 +15,9 @@ struct AccelStruct {
   VkAccelerationStructureKHR handle = VK_NULL_HANDLE;
   Buffer storage;
   VkDeviceAddress address = 0;
-  VkDeviceSize size = 0;          // accelerationStructureSize from the build-size query
+  VkDeviceSize size = 0;          // accelerationStructureSize from the build-size query (after compaction: the
+                                  // compacted size)
+  VkDeviceSize build_size = 0;    // the build-size query's size (before compaction)
   VkDeviceSize scratch = 0;       // buildScratchSize
   std::string kind;               // "dots", "aabb", "lss", "mesh", "tlas"
   uint32_t primitives = 0;
@@ -52,6 +54,13 @@ void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCom
                           const std::string& shader_dir, BlasInputs& keep);
 // Records BLAS builds for every groom and mesh into `cmd` (between the caller's timestamps).
 void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep);
+// Records the compacted-size queries of every BLAS into `pool` (one query each, hair then mesh) after their builds.
+uint32_t record_blas_size_queries(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, VkQueryPool pool);
+// With the query results: replaces each BLAS whose compacted size is smaller (or every one with `force`) by a
+// compacted copy recorded into `cmd`; the originals go into `keep` to be destroyed after `cmd` has run. Returns the
+// number of copies.
+uint32_t record_blas_compaction(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, const std::vector<uint64_t>& sizes,
+                                bool force, std::vector<AccelStruct>& keep);
 void createTopLevelAS(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep);
 void destroy_gpu_scene(Context& ctx, GpuScene& gpu);
 

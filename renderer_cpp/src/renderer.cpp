@@ -9,6 +9,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdlib>
 #include <cstring>
 #include <fstream>
 #include <memory>
@@ -299,12 +300,42 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   const uint32_t q_blas = timer.begin(cmd);
   createBottomLevelAS(ctx, scene, gpu, cmd, keep);
   timer.end(cmd, q_blas);
+  // Compaction: the compacted size of every BLAS, then a compacted copy of those it makes smaller (lavapipe's
+  // compacted size is its build size, so there it copies nothing), then the TLAS over the final BLAS.
+  VkQueryPool size_pool = VK_NULL_HANDLE;
+  {
+    VkQueryPoolCreateInfo qi{VK_STRUCTURE_TYPE_QUERY_POOL_CREATE_INFO};
+    qi.queryType = VK_QUERY_TYPE_ACCELERATION_STRUCTURE_COMPACTED_SIZE_KHR;
+    qi.queryCount = static_cast<uint32_t>(std::max<size_t>(1, gpu.hair_blas.size() + gpu.mesh_blas.size()));
+    VK_CHECK(vkCreateQueryPool(ctx.device, &qi, nullptr, &size_pool));
+  }
+  const uint32_t n_size_queries = record_blas_size_queries(ctx, gpu, cmd, size_pool);
+  t0 = Clock::now();
+  ctx.submit_and_wait(cmd);
+  std::vector<uint64_t> compact_sizes(n_size_queries, 0);
+  if (n_size_queries)
+    VK_CHECK(vkGetQueryPoolResults(ctx.device, size_pool, 0, n_size_queries, compact_sizes.size() * sizeof(uint64_t),
+                                   compact_sizes.data(), sizeof(uint64_t),
+                                   VK_QUERY_RESULT_64_BIT | VK_QUERY_RESULT_WAIT_BIT));
+  vkDestroyQueryPool(ctx.device, size_pool, nullptr);
+  const char* force_env = std::getenv("HAIRPT_FORCE_BLAS_COMPACTION");  // tests: copy even when not smaller
+  std::vector<AccelStruct> uncompacted;
+  cmd = ctx.begin_commands();
+  const uint32_t q_compact = timer.begin(cmd);
+  const uint32_t copies = record_blas_compaction(ctx, gpu, cmd, compact_sizes, force_env && *force_env == '1',
+                                                 uncompacted);
+  timer.end(cmd, q_compact);
   uint32_t q_tlas = timer.begin(cmd);
   createTopLevelAS(ctx, gpu, cmd, keep);
   timer.end(cmd, q_tlas);
-  t0 = Clock::now();
   ctx.submit_and_wait(cmd);
   res.timings_ms["as_build_wall"] = ms_since(t0);
+  for (AccelStruct& a : uncompacted) {
+    ctx.vkDestroyAccelerationStructureKHR(ctx.device, a.handle, nullptr);
+    ctx.destroy(a.storage);
+  }
+  res.counts["blas_compacted"] = double(copies);
+  res.timings_ms["blas_compact"] = copies ? timer.ms(q_compact) : 0.0;
   res.timings_ms["blas_build"] = timer.ms(q_blas);
   res.timings_ms["skinning"] = skinned ? timer.ms(q_skin) : 0.0;
   res.timings_ms["hair_geometry"] = timer.ms(q_geom);
@@ -313,8 +344,9 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   for (auto& b : keep.buffers) ctx.destroy(b);
   keep.kernels.clear();
 
-  double hair_blas = 0, mesh_blas = 0;
-  for (auto& a : gpu.hair_blas) hair_blas += double(a.size);
+  double hair_blas = 0, mesh_blas = 0, hair_blas_build = 0;
+  for (auto& a : gpu.hair_blas) hair_blas += double(a.size), hair_blas_build += double(a.build_size);
+  res.memory_bytes["hair_blas_build"] = hair_blas_build;  // before compaction (the build-size query)
   for (auto& a : gpu.mesh_blas) mesh_blas += double(a.size);
   res.memory_bytes["hair_blas"] = hair_blas;
   res.memory_bytes["mesh_blas"] = mesh_blas;

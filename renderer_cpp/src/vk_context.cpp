@@ -278,6 +278,8 @@ void Context::open_device(int requested, bool want_lss) {
   HL_LOAD(vkDestroyAccelerationStructureKHR)
   HL_LOAD(vkGetAccelerationStructureBuildSizesKHR)
   HL_LOAD(vkCmdBuildAccelerationStructuresKHR)
+  HL_LOAD(vkCmdWriteAccelerationStructuresPropertiesKHR)
+  HL_LOAD(vkCmdCopyAccelerationStructureKHR)
   HL_LOAD(vkGetAccelerationStructureDeviceAddressKHR)
   HL_LOAD(vkCreateRayTracingPipelinesKHR)
   HL_LOAD(vkGetRayTracingShaderGroupHandlesKHR)
