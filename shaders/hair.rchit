@@ -21,10 +21,14 @@ void main() {
   GroomGpu groom = grooms[g];
   const uint geometry = groom.info.x;
   uint local = geometry == GEOM_DOTS ? uint(gl_PrimitiveID) / 4u : uint(gl_PrimitiveID);
-  // lss_emulated boxes split along their segment (round_cone.rint): primitive / split is the segment
-  if (geometry == GEOM_AABB && groom.info.z == 0u) local /= max(groom.info.y, 1u);
-  // lss_emulated boxes of several segments (round_cone.rint): the box's first segment + the offset in y
-  if (geometry == GEOM_AABB && groom.info.z > 0u) local = seg_word(groom.info.w + local) + uint(attribs.y + 0.5);
+  const uint split = max(groom.info.y, 1u);
+  if (geometry == GEOM_AABB && split > 1u) {
+    // lss_emulated boxes split along their segment (round_cone.rint): in segment order or from the box table
+    local = groom.info.z > 0u ? seg_word(groom.info.w + local) >> 2u : local / split;
+  } else if (geometry == GEOM_AABB && groom.info.z > 0u) {
+    // lss_emulated boxes of several segments (round_cone.rint): the box's first segment + the offset in y
+    local = seg_word(groom.info.w + local) + uint(attribs.y + 0.5);
+  }
   const uint si = groom.offsets.y + local;
   SegmentRef seg = hair_segments[si];
   vec4 p0 = hair_verts[seg.first_vertex];

@@ -26,7 +26,8 @@ uint seg_word(uint w) {
 void main() {
   const uint i = gl_GlobalInvocationID.x;
   if (i >= pc.range.y) return;
-  if (pc.range.z == GEOM_AABB && pc.range.w != 0u) {
+  const uint split = max(pc.extra.x, 1u);
+  if (pc.range.z == GEOM_AABB && pc.range.w != 0u && split == 1u) {
     // Box i of a box table (accel.cpp): segments [first, end) of the groom, consecutive vertices of one strand;
     // the box of their round cones is the box of all their vertex spheres.
     const uint first = seg_word(pc.range.w + i), end = seg_word(pc.range.w + i + 1u);
@@ -44,8 +45,10 @@ void main() {
     aabbs[6u * i + 3u] = hi.x; aabbs[6u * i + 4u] = hi.y; aabbs[6u * i + 5u] = hi.z;
     return;
   }
-  const uint split = max(pc.extra.x, 1u);
-  SegmentRef s = segs[pc.range.x + (pc.range.z == GEOM_AABB ? i / split : i)];
+  // split boxes: box i is k of `split` along its segment, in segment order (i / split) or from the box table
+  const uint word = pc.range.z == GEOM_AABB && split > 1u && pc.range.w != 0u ? seg_word(pc.range.w + i)
+                                                                             : ((i / split) << 2u) | (i % split);
+  SegmentRef s = segs[pc.range.x + (pc.range.z == GEOM_AABB ? word >> 2u : i)];
   vec4 a = verts[s.first_vertex];
   vec4 b = verts[s.first_vertex + 1u];
   if (pc.range.z == GEOM_AABB) {
@@ -53,7 +56,7 @@ void main() {
       // Box k of `split` along the segment: the spheres of the swept sphere at u = k / split and (k + 1) / split
       // bound every point of the round cone whose tangency parameter lies between them (round_cone.rint reports
       // a hit from the box that holds its u). The end boxes hold the end caps.
-      const uint k = i % split;
+      const uint k = word & 3u;
       const vec4 a0 = a, b0 = b;
       a = mix(a0, b0, float(k) / float(split));
       b = k + 1u == split ? b0 : mix(a0, b0, float(k + 1u) / float(split));

@@ -1,5 +1,6 @@
 """lss_emulated box layouts: several segments of a strand per box (geometry.segments_per_box) and a segment's box
-split along it (geometry.boxes_per_segment) change the BLAS, not the picture. The round cones tested and the
+split along it (geometry.boxes_per_segment; the split boxes in their own SAH order through a box table, or
+consecutive in segment order) change the BLAS, not the picture. The round cones tested and the
 hits reported are the same, so beauty, depth and ids must be bit for bit those of one box per segment; the BLAS
 size follows the box count."""
 
@@ -35,6 +36,8 @@ def reference(tmp_path_factory):
 @pytest.mark.parametrize("geometry, boxes_per_segment", [
     ({"segments_per_box": 2}, 0.5), ({"segments_per_box": 4}, 0.25),
     ({"boxes_per_segment": 2}, 2.0), ({"boxes_per_segment": 3}, 3.0),
+    # strand order makes no box table: a segment's boxes stay consecutive (the other path of the shaders)
+    ({"boxes_per_segment": 2, "segment_order": "strand"}, 2.0),
 ])
 def test_same_picture_other_blas(tmp_path, reference, geometry, boxes_per_segment):
     ref, mref = reference

@@ -44,14 +44,22 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
   // same buffer (a uint per box: its first segment, local to the groom, plus one end entry; packed 4 per
   // SegmentRef-sized record). A box is a run of up to segments_per_box table-consecutive segments of one strand
   // with consecutive vertices (prepare.py emits them so). GroomGpu.info.z = box count, info.w = the table's first
-  // uint in the buffer; info.z = 0: one box per segment (BLAS primitive = segment).
+  // uint in the buffer; info.z = 0: one box per segment (BLAS primitive = segment). Split boxes in their own order
+  // (boxes_per_segment > 1 with a prepared box table, info.y = boxes per segment) use the same two fields; their
+  // table holds one uint per box: the segment << 2 | the box's index along it.
   std::vector<uint32_t> words;
   const size_t words_base = segs.size() * 4;
   for (uint32_t g = 0; geometry == GEOM_AABB && g < scene.grooms.size(); ++g) {
     const GroomData& d = scene.grooms[g];
     const uint32_t k = d.segments_per_box, n = static_cast<uint32_t>(d.segs.size());
-    if (k <= 1 || n == 0) continue;
     GroomGpu& gg = gpu.groom_table[g];
+    if (gg.info.y > 1 && !d.box_table.empty()) {  // split boxes in their own order: info.y > 1 and info.z > 0
+      gg.info.w = static_cast<uint32_t>(words_base + words.size());
+      gg.info.z = static_cast<uint32_t>(d.box_table.size());
+      words.insert(words.end(), d.box_table.begin(), d.box_table.end());
+      continue;
+    }
+    if (k <= 1 || n == 0) continue;
     gg.info.w = static_cast<uint32_t>(words_base + words.size());
     uint32_t boxes = 0;
     for (uint32_t i = 0; i < n;) {

@@ -73,6 +73,13 @@ Scene load_scene(const std::string& path) {
       d.segs = read_array<SegmentRef>(s.dir, g.at("segments_file"), d.segments_emitted, "segments");
       for (auto& sr : d.segs)
         if (sr.first_vertex + 1 >= nv) throw Error("prepared scene: a segment points past the last vertex of " + d.name);
+      if (g.contains("box_table_file") && !g.at("box_table_file").is_null()) {
+        d.box_table = read_array<uint32_t>(s.dir, g.at("box_table_file"), size_t(d.segments_emitted) * d.boxes_per_segment,
+                                           "box table");
+        for (uint32_t w : d.box_table)
+          if ((w >> 2) >= d.segments_emitted || (w & 3u) >= d.boxes_per_segment)
+            throw Error("prepared scene: a split box points past the segments of " + d.name);
+      }
       d.max_radius = g.at("max_radius");
       if (g.contains("lod")) d.lod = g.at("lod");
       if (g.contains("skin_file") && !g.at("skin_file").is_null()) {

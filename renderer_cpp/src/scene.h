@@ -26,6 +26,9 @@ struct GroomData {
   // lss_emulated: each segment's box split into this many boxes along the segment (tighter boxes, more of them);
   // 1 = one box per segment. Not combined with segments_per_box > 1.
   uint32_t boxes_per_segment = 1;
+  // with boxes_per_segment > 1: the boxes in their own BVH order, one uint each (segment index << 2 | box index);
+  // empty: each segment's boxes consecutive in segment order
+  std::vector<uint32_t> box_table;
   // Skinning (optional): vertices/tangents above are the rest pose; the GPU moves them with mesh `skin_mesh`.
   int skin_mesh = -1;
   std::vector<HairRootSkin> skin;       // per kept strand

@@ -189,7 +189,8 @@ SAH_AUTO_MAX_BOXES = 1_000_000  # auto's SAH limit when the order runs in numpy 
 
 
 def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = None, radius_scale: float = 1.0,
-                vertex_skip: bool = False, order: str = "morton", segments_per_box: int = 1) -> dict[str, Any]:
+                vertex_skip: bool = False, order: str = "morton", segments_per_box: int = 1,
+                boxes_per_segment: int = 1) -> dict[str, Any]:
     """Emitted arrays of one (already transformed) groom: the given strands in that order, radii of live strands
     scaled by ``radius_scale`` and of the others (``live`` False) set to 0, optional vertex skip; tangents and
     the segment table in BVH input order.
@@ -248,6 +249,13 @@ def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = Non
         uperm = np.random.Generator(np.random.PCG64(0x5E6)).permutation(ustart.shape[0])
     else:
         uperm = np.arange(ustart.shape[0], dtype=np.int64)
+    box_table = None
+    m = max(1, int(boxes_per_segment))
+    if m > 1 and k == 1 and order in ("sah", "morton"):
+        # Split boxes (lss_emulated): box j of segment s bounds the swept spheres at u = j/m .. (j+1)/m. The boxes
+        # are ordered as units of their own, so that a segment's boxes need not share a subtree; the segment
+        # table follows their first box, and the box table (one uint per box: segment << 2 | j) maps back.
+        uperm, box_table = _split_box_order(p.astype(np.float64), rr.astype(np.float64), first, m, order, lo, hi)
     cnt = ucount[uperm]
     before = np.cumsum(cnt) - cnt
     perm = np.repeat(ustart[uperm] - before, cnt) + np.arange(first.shape[0], dtype=np.int64)
@@ -266,7 +274,37 @@ def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = Non
         "live_strands": int(strands.shape[0] if live is None else np.count_nonzero(live)),
         "live_segments": live_segments, "segment_order": order, "segments_per_box": k,
         "segment_order_impl": order_implementation() if order == "sah" else None,
+        "box_table": box_table, "boxes_per_segment": m if box_table is not None else 1,
     }
+
+
+def _split_box_order(p: np.ndarray, r: np.ndarray, first: np.ndarray, m: int, order: str, lo, hi):
+    """(segment order, box table) for m boxes per segment ordered as units: uint32 per box, segment index in the
+    returned order << 2 | box index j in [0, m)."""
+    n = first.shape[0]
+    a, b = p[first], p[first + 1]
+    ra, rb = r[first], r[first + 1]
+    j = np.arange(m, dtype=np.float64)
+    u0 = (j / m)[None, :, None]
+    u1 = ((j + 1) / m)[None, :, None]
+    c0 = a[:, None, :] + u0 * (b - a)[:, None, :]
+    c1 = np.where(u1 >= 1.0, b[:, None, :], a[:, None, :] + u1 * (b - a)[:, None, :])
+    r0 = ra[:, None, None] + u0 * (rb - ra)[:, None, None]
+    r1 = np.where(u1 >= 1.0, rb[:, None, None], ra[:, None, None] + u1 * (rb - ra)[:, None, None])
+    blo = np.minimum(c0 - r0, c1 - r1).reshape(n * m, 3)
+    bhi = np.maximum(c0 + r0, c1 + r1).reshape(n * m, 3)
+    if order == "sah":
+        bperm = sah_median_order(blo, bhi)
+    else:
+        bperm = np.argsort(morton_codes(0.5 * (blo + bhi), np.asarray(lo), np.asarray(hi)), kind="stable")
+    seg_of_box = bperm // m
+    first_pos = np.full(n, n * m, np.int64)
+    np.minimum.at(first_pos, seg_of_box, np.arange(n * m, dtype=np.int64))
+    seg_order = np.argsort(first_pos, kind="stable")       # segments by their first box
+    new_index = np.empty(n, np.int64)
+    new_index[seg_order] = np.arange(n, dtype=np.int64)
+    table = ((new_index[seg_of_box] << 2) | (bperm % m)).astype(np.uint32)
+    return seg_order, table
 
 
 def prepare_groom(groom: Groom, strand_fraction: float = 1.0, max_strands: int | None = None,
@@ -423,7 +461,7 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
             live_set[keep] = True
             emit, live = p["order"], live_set[p["order"]]
         pg = build_groom(groom, emit, live, scale, p["vskip"], job.geometry.segment_order,
-                         job.geometry.segments_per_box)
+                         job.geometry.segments_per_box, job.geometry.boxes_per_segment)
         if pg["vertices"].shape[0] >= 2**32 or pg["segments"].shape[0] >= 2**32:
             raise AssetError(f"{g.source}: too many vertices for 32-bit indices")
         names = {k: f"groom{gi}_{k}.{ext}" for k, ext in (("vertices", "f32"), ("tangents", "f32"),
@@ -431,6 +469,9 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
         _write(out / names["vertices"], pg["vertices"], "<f4")
         _write(out / names["tangents"], pg["tangents"], "<f4")
         _write(out / names["segments"], pg["segments"], "<u4")
+        if pg["box_table"] is not None:
+            names["box_table"] = f"groom{gi}_box_table.u32"
+            _write(out / names["box_table"], pg["box_table"], "<u4")
         rec = {
             "name": g.name or (f"groom{gi}" if src.kind == "builtin" else Path(src.name).stem),
             "source": g.source,
@@ -444,6 +485,7 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
             "bounds": pg["bounds"], "max_radius": pg["max_radius"],
             "segment_order": pg["segment_order"], "segments_per_box": pg["segments_per_box"],
             "boxes_per_segment": job.geometry.boxes_per_segment,
+            "box_table_file": names.get("box_table"),  # split boxes in their own order (else consecutive)
             "segment_order_impl": pg["segment_order_impl"],
             "material": material_record(g.material),
         }
