@@ -81,7 +81,8 @@ def test_scene_json_fields_and_files(demo_job_path, tmp_path):
     assert np.allclose(light["direction"], np.array([1, -1, 2]) / math.sqrt(6))
     assert light["cos_angle"] == 1.0 and light["irradiance"] == [3.0, 3.0, 3.0]
     assert d["environment"] == {"type": "uniform", "radiance": [0.5, 0.5, 0.5], "file": None, "rotation_rad": 0.0}
-    assert d["render"]["spp_per_batch"] == 1 and d["render"]["seed"] == 1
+    # 16 spp at 256 x 256: 16 batches would be 65 536 pixel samples each, below MIN_BATCH_SAMPLES (2^18): 4 spp
+    assert d["render"]["spp_per_batch"] == 4 and d["render"]["seed"] == 1
     assert d["geometry"] == {"mode": "auto", "smooth_tangents": True}
 
 

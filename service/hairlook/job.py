@@ -355,7 +355,8 @@ class Render(_Model):
     max_opaque_bounces: int = Field(2, ge=0, le=64)
     seed: int = Field(1, ge=0, lt=2**32)
     spp_per_batch: int | None = Field(None, ge=1, le=1024,
-                                      description="Samples per batch; default gives about 16 batches.")
+                                      description="Samples per batch (one progress step each); default: about "
+                                                  "16 batches of at least 2^18 pixel samples each.")
     aovs: list[AovName] = Field(default_factory=lambda: list(AOV_NAMES), max_length=len(AOV_NAMES))
     clamp: float = Field(0.0, ge=0.0, le=1.0e9, description="Radiance clamp per sample; 0 = off.")
     roulette_start: int | None = Field(

@@ -43,6 +43,7 @@ FORMAT = "hairlook-prepared"
 VERSION = 1
 MORTON_BITS = 21
 TARGET_BATCHES = 16
+MIN_BATCH_SAMPLES = 1 << 18  # pixel samples per batch at least, unless the job says otherwise
 
 # Melanin absorption per unit concentration (Cycles / RTXCR normalised convention).
 EUMELANIN_SIGMA_A = (0.506, 0.841, 1.653)
@@ -335,9 +336,13 @@ def camera_record(job: Job) -> dict[str, Any]:
             "up": (up * half * aspect).tolist()}
 
 
-def resolve_spp_per_batch(spp: int, spp_per_batch: int | None) -> int:
+def resolve_spp_per_batch(spp: int, spp_per_batch: int | None, pixels: int = 1) -> int:
+    """Samples per path-tracing batch (one submit, one progress event each). Default: about TARGET_BATCHES
+    batches, but no batch below MIN_BATCH_SAMPLES pixel samples: every dispatch ends with threads waiting for the
+    last tile (on lavapipe, 256^2 at 16 spp: 1-spp batches take 1.04x the time of 4-spp ones, 1.08x that of one
+    16-spp batch; 2^18 keeps a few progress steps on small frames)."""
     if spp_per_batch is None:
-        spp_per_batch = math.ceil(spp / TARGET_BATCHES)
+        spp_per_batch = max(math.ceil(spp / TARGET_BATCHES), math.ceil(MIN_BATCH_SAMPLES / max(1, pixels)))
     return max(1, min(spp_per_batch, spp, 1024))
 
 
@@ -545,7 +550,7 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
         "environment": {"type": env.type, "radiance": [float(x) for x in env.radiance], "file": env_file,
                         "rotation_rad": math.radians(env.rotation_deg)},
         "render": {"width": r.width, "height": r.height, "spp": r.spp,
-                   "spp_per_batch": resolve_spp_per_batch(r.spp, r.spp_per_batch),
+                   "spp_per_batch": resolve_spp_per_batch(r.spp, r.spp_per_batch, r.width * r.height),
                    "max_bounces": r.max_bounces, "max_opaque_bounces": r.max_opaque_bounces, "seed": r.seed,
                    "aovs": list(r.aovs), "clamp": r.clamp,
                    "roulette_start": -1 if r.roulette_start is None else r.roulette_start,
