@@ -105,6 +105,30 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
   gpu.lights = make_buffer(ctx, lights, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "lights");
 }
 
+// Orders acceleration-structure builds and copies recorded so far before the ones (or the reads) that follow.
+static void as_barrier(VkCommandBuffer cmd) {
+  VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+  mb.srcAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
+  mb.dstAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR | VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
+  vkCmdPipelineBarrier(cmd, VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
+                       VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR, 0, 1, &mb, 0, nullptr, 0, nullptr);
+}
+
+// The AS object of `as.size` bytes (its storage buffer, handle and device address) for `as.kind`.
+static void create_as_object(Context& ctx, AccelStruct& as, VkAccelerationStructureTypeKHR type) {
+  as.storage = ctx.create_buffer(as.size, VK_BUFFER_USAGE_ACCELERATION_STRUCTURE_STORAGE_BIT_KHR, MemUse::GpuOnly,
+                                 as.kind.c_str());
+  VkAccelerationStructureCreateInfoKHR ci{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_CREATE_INFO_KHR};
+  ci.buffer = as.storage.buffer;
+  ci.size = as.size;
+  ci.type = type;
+  VK_CHECK(ctx.vkCreateAccelerationStructureKHR(ctx.device, &ci, nullptr, &as.handle));
+  ctx.name_object(reinterpret_cast<uint64_t>(as.handle), VK_OBJECT_TYPE_ACCELERATION_STRUCTURE_KHR, as.kind.c_str());
+  VkAccelerationStructureDeviceAddressInfoKHR ai{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_DEVICE_ADDRESS_INFO_KHR};
+  ai.accelerationStructure = as.handle;
+  as.address = ctx.vkGetAccelerationStructureDeviceAddressKHR(ctx.device, &ai);
+}
+
 // Creates the AS object for a geometry description, sized by the build-size query, and records its build.
 static AccelStruct build_as(Context& ctx, VkCommandBuffer cmd, VkAccelerationStructureTypeKHR type,
                             const VkAccelerationStructureGeometryKHR& geom, uint32_t primitives, const char* kind,
@@ -124,16 +148,7 @@ static AccelStruct build_as(Context& ctx, VkCommandBuffer cmd, VkAccelerationStr
                                               &primitives, &sz);
   as.size = as.build_size = sz.accelerationStructureSize;
   as.scratch = sz.buildScratchSize;
-  as.storage = ctx.create_buffer(as.size, VK_BUFFER_USAGE_ACCELERATION_STRUCTURE_STORAGE_BIT_KHR, MemUse::GpuOnly, kind);
-  VkAccelerationStructureCreateInfoKHR ci{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_CREATE_INFO_KHR};
-  ci.buffer = as.storage.buffer;
-  ci.size = as.size;
-  ci.type = type;
-  VK_CHECK(ctx.vkCreateAccelerationStructureKHR(ctx.device, &ci, nullptr, &as.handle));
-  ctx.name_object(reinterpret_cast<uint64_t>(as.handle), VK_OBJECT_TYPE_ACCELERATION_STRUCTURE_KHR, kind);
-  VkAccelerationStructureDeviceAddressInfoKHR ai{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_DEVICE_ADDRESS_INFO_KHR};
-  ai.accelerationStructure = as.handle;
-  as.address = ctx.vkGetAccelerationStructureDeviceAddressKHR(ctx.device, &ai);
+  create_as_object(ctx, as, type);
 
   const VkDeviceSize align = std::max<VkDeviceSize>(ctx.info().min_as_scratch_alignment, 1);
   Buffer scratch = ctx.create_buffer(as.scratch + align, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "AS scratch");
@@ -144,12 +159,8 @@ static AccelStruct build_as(Context& ctx, VkCommandBuffer cmd, VkAccelerationStr
   const VkAccelerationStructureBuildRangeInfoKHR* pr = &range;
   ctx.vkCmdBuildAccelerationStructuresKHR(cmd, 1, &bi, &pr);
   keep.buffers.push_back(scratch);
-  // Builds in one command buffer may share nothing but must be ordered against the TLAS build.
-  VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
-  mb.srcAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
-  mb.dstAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR | VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
-  vkCmdPipelineBarrier(cmd, VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
-                       VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR, 0, 1, &mb, 0, nullptr, 0, nullptr);
+  // Builds in one command buffer may share nothing but must be ordered against the size queries and the TLAS.
+  as_barrier(cmd);
   return as;
 }
 
@@ -318,12 +329,7 @@ uint32_t record_blas_size_queries(Context& ctx, GpuScene& gpu, VkCommandBuffer c
     for (const AccelStruct& a : *list)
       if (a.handle) all.push_back(a.handle);
   if (all.empty()) return 0;
-  vkCmdResetQueryPool(cmd, pool, 0, static_cast<uint32_t>(all.size()));
-  VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
-  mb.srcAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
-  mb.dstAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR;
-  vkCmdPipelineBarrier(cmd, VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
-                       VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR, 0, 1, &mb, 0, nullptr, 0, nullptr);
+  vkCmdResetQueryPool(cmd, pool, 0, static_cast<uint32_t>(all.size()));  // (each build ended with as_barrier)
   ctx.vkCmdWriteAccelerationStructuresPropertiesKHR(cmd, static_cast<uint32_t>(all.size()), all.data(),
                                                     VK_QUERY_TYPE_ACCELERATION_STRUCTURE_COMPACTED_SIZE_KHR, pool, 0);
   return static_cast<uint32_t>(all.size());
@@ -340,34 +346,18 @@ uint32_t record_blas_compaction(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd
       if (compact == 0 || (!force && compact >= a.size)) continue;
       AccelStruct c = a;
       c.size = compact;
-      c.storage = ctx.create_buffer(compact, VK_BUFFER_USAGE_ACCELERATION_STRUCTURE_STORAGE_BIT_KHR, MemUse::GpuOnly,
-                                    a.kind.c_str());
-      VkAccelerationStructureCreateInfoKHR ci{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_CREATE_INFO_KHR};
-      ci.buffer = c.storage.buffer;
-      ci.size = compact;
-      ci.type = VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR;
-      VK_CHECK(ctx.vkCreateAccelerationStructureKHR(ctx.device, &ci, nullptr, &c.handle));
-      ctx.name_object(reinterpret_cast<uint64_t>(c.handle), VK_OBJECT_TYPE_ACCELERATION_STRUCTURE_KHR, a.kind.c_str());
+      create_as_object(ctx, c, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR);
       VkCopyAccelerationStructureInfoKHR cp{VK_STRUCTURE_TYPE_COPY_ACCELERATION_STRUCTURE_INFO_KHR};
       cp.src = a.handle;
       cp.dst = c.handle;
       cp.mode = VK_COPY_ACCELERATION_STRUCTURE_MODE_COMPACT_KHR;
       ctx.vkCmdCopyAccelerationStructureKHR(cmd, &cp);
-      VkAccelerationStructureDeviceAddressInfoKHR ai{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_DEVICE_ADDRESS_INFO_KHR};
-      ai.accelerationStructure = c.handle;
-      c.address = ctx.vkGetAccelerationStructureDeviceAddressKHR(ctx.device, &ai);
       keep.push_back(a);
       a = c;
       ++copies;
     }
   }
-  if (copies) {  // the copies before the TLAS build that references them
-    VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
-    mb.srcAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
-    mb.dstAccessMask = VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR | VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
-    vkCmdPipelineBarrier(cmd, VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
-                         VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR, 0, 1, &mb, 0, nullptr, 0, nullptr);
-  }
+  if (copies) as_barrier(cmd);  // the copies before the TLAS build that references them
   return copies;
 }
 
@@ -405,15 +395,16 @@ void createTopLevelAS(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, BlasInpu
                       "tlas", gpu, keep);
 }
 
+void destroy_as(Context& ctx, AccelStruct& a) {
+  if (a.handle) ctx.vkDestroyAccelerationStructureKHR(ctx.device, a.handle, nullptr);
+  ctx.destroy(a.storage);
+  a = AccelStruct{};
+}
+
 void destroy_gpu_scene(Context& ctx, GpuScene& gpu) {
-  auto kill = [&](AccelStruct& a) {
-    if (a.handle) ctx.vkDestroyAccelerationStructureKHR(ctx.device, a.handle, nullptr);
-    ctx.destroy(a.storage);
-    a = AccelStruct{};
-  };
-  for (auto& a : gpu.hair_blas) kill(a);
-  for (auto& a : gpu.mesh_blas) kill(a);
-  kill(gpu.tlas);
+  for (auto& a : gpu.hair_blas) destroy_as(ctx, a);
+  for (auto& a : gpu.mesh_blas) destroy_as(ctx, a);
+  destroy_as(ctx, gpu.tlas);
   for (auto& b : gpu.hair_inputs) ctx.destroy(b);
   for (Buffer* b : {&gpu.hair_verts, &gpu.hair_tangents, &gpu.hair_segments, &gpu.grooms, &gpu.materials, &gpu.mesh_verts,
                     &gpu.mesh_normals, &gpu.mesh_indices, &gpu.meshes, &gpu.lights, &gpu.instances})

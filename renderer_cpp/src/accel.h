@@ -62,6 +62,7 @@ uint32_t record_blas_size_queries(Context& ctx, GpuScene& gpu, VkCommandBuffer c
 uint32_t record_blas_compaction(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, const std::vector<uint64_t>& sizes,
                                 bool force, std::vector<AccelStruct>& keep);
 void createTopLevelAS(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep);
+void destroy_as(Context& ctx, AccelStruct& a);
 void destroy_gpu_scene(Context& ctx, GpuScene& gpu);
 
 }  // namespace hl

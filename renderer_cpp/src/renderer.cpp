@@ -330,10 +330,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   timer.end(cmd, q_tlas);
   ctx.submit_and_wait(cmd);
   res.timings_ms["as_build_wall"] = ms_since(t0);
-  for (AccelStruct& a : uncompacted) {
-    ctx.vkDestroyAccelerationStructureKHR(ctx.device, a.handle, nullptr);
-    ctx.destroy(a.storage);
-  }
+  for (AccelStruct& a : uncompacted) destroy_as(ctx, a);
   res.counts["blas_compacted"] = double(copies);
   res.timings_ms["blas_compact"] = copies ? timer.ms(q_compact) : 0.0;
   res.timings_ms["blas_build"] = timer.ms(q_blas);
