@@ -24,6 +24,20 @@ layout(set = 0, binding = B_HAIR_RECT, std430) readonly buffer HairRectBlock { u
 
 layout(push_constant) uniform PushBlock { PushConstants pc; };
 
+// uint w of the segment buffer seen as a uint array (accel.cpp appends the box tables there, 4 per SegmentRef).
+uint seg_word(uint w) {
+  SegmentRef r = hair_segments[w >> 2u];
+  const uint c = w & 3u;
+  return c == 0u ? r.first_vertex : c == 1u ? r.strand : c == 2u ? r.groom : r.segment;
+}
+
+// lss_emulated split boxes (GroomGpu.info.y = boxes per segment > 1): the segment of BLAS primitive `prim`
+// (local to the groom) << 2 | the box's index along it, from the box table (info.z > 0) or in segment order.
+uint split_box_word(GroomGpu groom, uint prim) {
+  const uint split = max(groom.info.y, 1u);
+  return groom.info.z > 0u ? seg_word(groom.info.w + prim) : ((prim / split) << 2u) | (prim % split);
+}
+
 // Radiance-ray payload: what the closest-hit shaders found; shading happens in the ray-generation shader.
 struct HitPayload {
   vec4 normal_t;    // world shading normal (hair: outward surface normal), hit distance t

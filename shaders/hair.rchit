@@ -10,12 +10,6 @@ layout(location = PAYLOAD_RADIANCE) rayPayloadInEXT HitPayload payload;
 hitAttributeEXT vec2 attribs;  // LSS and emulated LSS: x = u along the segment (emulated boxes of several
                                // segments: y = segment offset in the box); DOTS: triangle barycentrics
 
-uint seg_word(uint w) {
-  SegmentRef r = hair_segments[w >> 2u];
-  const uint c = w & 3u;
-  return c == 0u ? r.first_vertex : c == 1u ? r.strand : c == 2u ? r.groom : r.segment;
-}
-
 void main() {
   const uint g = gl_InstanceCustomIndexEXT;
   GroomGpu groom = grooms[g];
@@ -24,7 +18,7 @@ void main() {
   const uint split = max(groom.info.y, 1u);
   if (geometry == GEOM_AABB && split > 1u) {
     // lss_emulated boxes split along their segment (round_cone.rint): in segment order or from the box table
-    local = groom.info.z > 0u ? seg_word(groom.info.w + local) >> 2u : local / split;
+    local = split_box_word(groom, local) >> 2u;
   } else if (geometry == GEOM_AABB && groom.info.z > 0u) {
     // lss_emulated boxes of several segments (round_cone.rint): the box's first segment + the offset in y
     local = seg_word(groom.info.w + local) + uint(attribs.y + 0.5);

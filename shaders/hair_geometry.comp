@@ -2,7 +2,8 @@
 #extension GL_GOOGLE_include_directive : require
 // Build inputs of a hair BLAS from the (possibly skinned) vertex cache, one invocation per segment:
 //   GEOM_AABB: the segment's round-cone bounds (both radii 0 -> a zero-volume box, see below), with
-//              extra.x = split > 1 one invocation per box of 1/split of a segment (box i: segment i / split),
+//              extra.x = split > 1 one invocation per box of 1/split of a segment (from the box table when
+//              range.w != 0, else box i is part i % split of segment i / split),
 //              or with a box table (range.w != 0) one invocation per box of several segments of a strand;
 //   GEOM_DOTS: two orthogonal quads through the axis, half-widths = the vertex radii (8 vertices, 4 triangles).
 // Native LSS needs nothing: its BLAS reads the vertex cache directly.
@@ -60,7 +61,6 @@ void main() {
       const vec4 a0 = a, b0 = b;
       a = mix(a0, b0, float(k) / float(split));
       b = k + 1u == split ? b0 : mix(a0, b0, float(k + 1u) / float(split));
-      if (a0.w <= 0.0 && b0.w <= 0.0) a.w = b.w = 0.0;
     }
     vec3 lo = min(a.xyz - a.w, b.xyz - b.w);
     vec3 hi = max(a.xyz + a.w, b.xyz + b.w);

@@ -3,7 +3,7 @@
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_arithmetic : require
 // The screen rectangle of the skinned grooms' hair, from the vertex cache after skinning, one invocation per
-// vertex (static grooms get theirs from their box on the CPU, renderer.cpp). The hair-only visibility pass
+// vertex (static grooms get theirs from their vertices on the CPU, renderer.cpp groom_screen_rect). The hair-only visibility pass
 // (hair_primary.rgen) traces only pixels inside the rectangle, as the seed does.
 //
 // Conservative: a round cone lies inside the convex hull of its two end spheres, and when both spheres are in
