@@ -233,7 +233,15 @@ def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = Non
     rr = r if live is None else np.zeros_like(r)
     if order == "auto":  # SAH at every size natively; the numpy order (~13 us a box) only up to SAH_AUTO_MAX_BOXES
         order = "sah" if native_available() or ustart.shape[0] <= SAH_AUTO_MAX_BOXES else "morton"
-    if order == "morton":
+    box_table = None
+    m = max(1, int(boxes_per_segment))
+    if m > 1 and k == 1 and order in ("sah", "morton"):
+        # Split boxes (lss_emulated): box j of segment s bounds the swept spheres at u = j/m .. (j+1)/m. The boxes
+        # are ordered as units of their own, so that a segment's boxes need not share a subtree; the segment
+        # table follows their first box, and the box table (one uint per box: segment << 2 | j) maps back.
+        blo, bhi = (lo, hi) if live is None else (p.min(axis=0).astype(np.float64), p.max(axis=0).astype(np.float64))
+        uperm, box_table = _split_box_order(p.astype(np.float64), rr.astype(np.float64), first, m, order, blo, bhi)
+    elif order == "morton":
         mid = 0.5 * (p[ufirst].astype(np.float64) + p[ufirst + ucount])
         if live is None:
             codes = morton_codes(mid, lo, hi)
@@ -250,13 +258,6 @@ def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = Non
         uperm = np.random.Generator(np.random.PCG64(0x5E6)).permutation(ustart.shape[0])
     else:
         uperm = np.arange(ustart.shape[0], dtype=np.int64)
-    box_table = None
-    m = max(1, int(boxes_per_segment))
-    if m > 1 and k == 1 and order in ("sah", "morton"):
-        # Split boxes (lss_emulated): box j of segment s bounds the swept spheres at u = j/m .. (j+1)/m. The boxes
-        # are ordered as units of their own, so that a segment's boxes need not share a subtree; the segment
-        # table follows their first box, and the box table (one uint per box: segment << 2 | j) maps back.
-        uperm, box_table = _split_box_order(p.astype(np.float64), rr.astype(np.float64), first, m, order, lo, hi)
     cnt = ucount[uperm]
     before = np.cumsum(cnt) - cnt
     perm = np.repeat(ustart[uperm] - before, cnt) + np.arange(first.shape[0], dtype=np.int64)
@@ -275,7 +276,7 @@ def build_groom(groom: Groom, strands: np.ndarray, live: np.ndarray | None = Non
         "live_strands": int(strands.shape[0] if live is None else np.count_nonzero(live)),
         "live_segments": live_segments, "segment_order": order, "segments_per_box": k,
         "segment_order_impl": order_implementation() if order == "sah" else None,
-        "box_table": box_table, "boxes_per_segment": m if box_table is not None else 1,
+        "box_table": box_table,
     }
 
 
