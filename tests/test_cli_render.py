@@ -171,6 +171,19 @@ def test_no_device_hairlook_render_and_probe(tmp_path, make_job, hairpt_path):
         _assert_clean_device_error(proc.stderr)
 
 
+@pytest.mark.parametrize("command", [["render", "JOB", "--out", "OUT"], ["devices"],
+                                     ["wedge", "JOB", "--set", "render.spp=1,2", "--out", "OUT"],
+                                     ["trade", "JOB", "--quick", "--out", "OUT"]])
+def test_bad_renderer_path_exits_127_with_its_name(tmp_path, make_job, command):
+    """HAIRLOOK_HAIRPT naming no executable: one line naming the variable and its value, exit 127, no traceback."""
+    job = make_job(render=TINY)
+    args = [str(job) if a == "JOB" else str(tmp_path / "o") if a == "OUT" else a for a in command]
+    proc = hairlook(*args, env=hairpt_env(HAIRLOOK_HAIRPT=str(tmp_path / "no-hairpt")))
+    assert proc.returncode == 127, (proc.returncode, proc.stderr[-2000:])
+    assert "Traceback" not in proc.stderr
+    assert "HAIRLOOK_HAIRPT=" in proc.stderr and "no-hairpt" in proc.stderr and "not an executable" in proc.stderr
+
+
 # ---------------------------------------------------------------------------------------------- devices
 def test_devices_json_lists_lavapipe(hairpt_path):
     proc = run_hairpt("devices", "--json", check=True)

@@ -13,7 +13,6 @@ arrays of queries, in the BSDF's local frame (x = fibre tangent; sin theta = w.x
 from __future__ import annotations
 
 import math
-import os
 import subprocess
 import tempfile
 from collections.abc import Mapping
@@ -23,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import hairpt_not_found
 from .job import HairMaterial
 from .prepare import material_record
 
@@ -151,11 +151,9 @@ class BsdfProbe:
     """Runs ``hairpt probe-bsdf`` on query arrays. One hairpt process per call (so batch queries)."""
 
     def __init__(self, hairpt: str | None = None, device: int | None = None, workdir: str | Path | None = None):
-        self.hairpt = hairpt or os.environ.get("HAIRLOOK_HAIRPT") or find_hairpt()
+        self.hairpt = hairpt or find_hairpt()
         if not self.hairpt:
-            from .cli import HAIRPT_NOT_FOUND
-
-            raise ProbeError(HAIRPT_NOT_FOUND)
+            raise ProbeError(hairpt_not_found())
         self.device = device
         self.workdir = Path(workdir) if workdir is not None else None
         self.calls = 0

@@ -13,7 +13,7 @@ import threading
 import time
 from pathlib import Path
 
-from .errors import AssetError
+from .errors import AssetError, RendererNotFound, hairpt_not_found
 from .job import JobError, job_json_schema_text, load_job
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -21,15 +21,14 @@ EXIT_BAD_INPUT = 2
 EXIT_NO_RENDERER = 127
 
 
-HAIRPT_NOT_FOUND = ("hairpt renderer not found: set HAIRLOOK_HAIRPT, build it into build/hairpt (make build), "
-                    "or put hairpt on PATH")
 
 
 def find_hairpt() -> str | None:
-    """Renderer binary: $HAIRLOOK_HAIRPT, else <repo>/build/hairpt, else hairpt on PATH."""
+    """Renderer binary: $HAIRLOOK_HAIRPT (if it is an executable file), else <repo>/build/hairpt, else hairpt on
+    PATH; None if there is none."""
     env = os.environ.get("HAIRLOOK_HAIRPT")
-    if env:
-        return env
+    if env:  # named explicitly: that one or none (hairpt_not_found says why)
+        return env if os.path.isfile(env) and os.access(env, os.X_OK) else None
     local = REPO_ROOT / "build" / "hairpt"
     if local.is_file() and os.access(local, os.X_OK):
         return str(local)
@@ -138,7 +137,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     exe = find_hairpt()
     if exe is None:
-        _err(HAIRPT_NOT_FOUND)
+        _err(hairpt_not_found())
         return EXIT_NO_RENDERER
     cmd = [exe, "render", str(scene), "--out", str(out)]
     if args.device is not None:
@@ -192,19 +191,30 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _guarded(call, bad_input: type[Exception]):
+    """(result, 0) of call(), or (None, exit code) with the error on stderr: bad jobs, assets or arguments
+    (JobError, AssetError, `bad_input`) -> EXIT_BAD_INPUT, no renderer -> EXIT_NO_RENDERER, a failed render -> 1."""
+    try:
+        return call(), 0
+    except (JobError, AssetError, bad_input) as e:
+        _err(str(e))
+        return None, EXIT_BAD_INPUT
+    except RendererNotFound as e:
+        _err(str(e))
+        return None, EXIT_NO_RENDERER
+    except RuntimeError as e:
+        _err(str(e))
+        return None, 1
+
+
 # ------------------------------------------------------------------------------------------------ wedge
 def cmd_wedge(args: argparse.Namespace) -> int:
     from .wedge import WedgeError, run_wedge
 
-    try:
-        result = run_wedge(args.job, args.set or [], args.out, device=args.device, exposure=args.exposure,
-                           quiet=args.quiet)
-    except (JobError, AssetError, WedgeError) as e:
-        _err(str(e))
-        return EXIT_BAD_INPUT
-    except RuntimeError as e:
-        _err(str(e))
-        return EXIT_NO_RENDERER if "not found" in str(e) else 1
+    result, code = _guarded(lambda: run_wedge(args.job, args.set or [], args.out, device=args.device,
+                                               exposure=args.exposure, quiet=args.quiet), WedgeError)
+    if result is None:
+        return code
     print(f"renders: {len(result['renders'])}")
     print(f"contact sheet: {result['contact_sheet']}")
     print(f"wedge: {Path(args.out) / 'wedge.json'}")
@@ -215,16 +225,12 @@ def cmd_wedge(args: argparse.Namespace) -> int:
 def cmd_trade(args: argparse.Namespace) -> int:
     from .trade import TradeError, run_trade
 
-    try:
-        result = run_trade(job=args.job, out=args.out, quick=args.quick, seeds=args.seeds, ref_spp=args.ref_spp,
-                           size=args.size, device=args.device, budgets_ms=args.budget,
-                           refresh_reference=args.refresh_reference, progress=not (args.quiet or args.json))
-    except (JobError, AssetError, TradeError) as e:
-        _err(str(e))
-        return EXIT_BAD_INPUT
-    except RuntimeError as e:
-        _err(str(e))
-        return EXIT_NO_RENDERER if "not found" in str(e) else 1
+    result, code = _guarded(lambda: run_trade(job=args.job, out=args.out, quick=args.quick, seeds=args.seeds,
+                                               ref_spp=args.ref_spp, size=args.size, device=args.device,
+                                               budgets_ms=args.budget, refresh_reference=args.refresh_reference,
+                                               progress=not (args.quiet or args.json)), TradeError)
+    if result is None:
+        return code
     if args.json:
         print(json.dumps({"rows": result["rows"]}, indent=1))
     else:
@@ -240,7 +246,7 @@ def cmd_trade(args: argparse.Namespace) -> int:
 def cmd_devices(args: argparse.Namespace) -> int:
     exe = find_hairpt()
     if exe is None:
-        _err(HAIRPT_NOT_FOUND)
+        _err(hairpt_not_found())
         return EXIT_NO_RENDERER
     proc = subprocess.run([exe, "devices", "--json"], capture_output=True, text=True)
     if proc.returncode != 0:
@@ -278,7 +284,7 @@ def cmd_bsdf_furnace(args: argparse.Namespace) -> int:
 
     exe = find_hairpt()
     if exe is None:
-        _err(HAIRPT_NOT_FOUND)
+        _err(hairpt_not_found())
         return EXIT_NO_RENDERER
     if args.samples is not None and args.samples < 64:
         _err("--samples must be at least 64")

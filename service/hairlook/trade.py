@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import RendererNotFound
 from .job import validate_job
 
 KNOBS = ("mode", "bsdf", "bounces", "roulette", "spp", "strand_fraction", "segment_budget", "smooth_tangents",
@@ -338,11 +339,11 @@ def run_trade(job: str | Path | dict | None = None, out: str | Path = "out/trade
               seeds: int | None = None, ref_spp: int | None = None, size: tuple[int, int] | None = None,
               device: int | None = None, budgets_ms: list[float] | None = None, refresh_reference: bool = False,
               progress: bool = True) -> dict:
-    from .cli import HAIRPT_NOT_FOUND, find_hairpt
+    from .cli import find_hairpt
 
     exe = find_hairpt()
     if exe is None:
-        raise RuntimeError(HAIRPT_NOT_FOUND)
+        raise RendererNotFound()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     base_dir = None

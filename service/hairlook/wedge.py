@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import RendererNotFound
 from .job import JobError, validate_job
 
 MATERIAL_ALIAS = ("scene", "grooms", "*", "material")
@@ -222,7 +223,7 @@ def run_wedge(job_path: str | Path, sets: list[str], out_dir: str | Path, device
               exposure: float = 0.0, quiet: bool = False, hairpt: str | None = None) -> dict[str, Any]:
     """Validate every combination, render each, write the contact sheet and wedge.json; returns wedge.json's
     content. Raises WedgeError / JobError for bad input, RuntimeError when a render fails."""
-    from .cli import HAIRPT_NOT_FOUND, find_hairpt, run_renderer
+    from .cli import find_hairpt, run_renderer
     from .images import read_beauty, tonemap_preview, write_png
     from .job import load_job
     from .prepare import prepare_job
@@ -239,7 +240,7 @@ def run_wedge(job_path: str | Path, sets: list[str], out_dir: str | Path, device
     combos = combinations(base, axes, str(job_path))
     exe = hairpt or find_hairpt()
     if exe is None:
-        raise RuntimeError(HAIRPT_NOT_FOUND)
+        raise RendererNotFound()
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
