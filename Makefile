@@ -7,7 +7,7 @@ BUILD := $(ROOT)/build
 HAIRPT := $(BUILD)/hairpt
 PYTHON_BOOT ?= python3
 
-.PHONY: all setup system venv build demo test test-all bench clean trixie-runtime
+.PHONY: all setup system venv build demo lint test test-all bench clean trixie-runtime
 
 all: build
 
@@ -25,17 +25,22 @@ venv: $(VENV)/.stamp
 setup: system venv
 
 build: setup
-	cmake -S renderer_cpp -B $(BUILD) -G Ninja -DCMAKE_BUILD_TYPE=Release -DHAIRLOOK_PYTHON=$(PY)
+	cmake -S renderer_cpp -B $(BUILD) -G Ninja -DCMAKE_BUILD_TYPE=Release
 	cmake --build $(BUILD)
 
 demo: build
 	HAIRLOOK_HAIRPT=$(HAIRPT) $(VENV)/bin/hairlook render examples/demo_job.json --out out/demo
 	@echo "demo: EXR at out/demo/render.exr, preview out/demo/render.png, metrics out/demo/metrics.json"
 
-test: build
+# ruff and the import layering (pyproject.toml [tool.importlinter]) first: a layering break fails the suite.
+lint: venv
+	$(VENV)/bin/ruff check service tests
+	$(VENV)/bin/lint-imports
+
+test: build lint
 	HAIRLOOK_HAIRPT=$(HAIRPT) $(PY) -m pytest -q -m "not slow" tests
 
-test-all: build
+test-all: build lint
 	HAIRLOOK_HAIRPT=$(HAIRPT) $(PY) -m pytest -q tests
 
 # Optional, not part of demo or test: hairpt built against Debian trixie's Mesa 26.1 lavapipe, in a root outside

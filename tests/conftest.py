@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import copy
+import importlib.util
 import json
-import os
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+
+from support import require_hairpt_binary, run_hairpt, write_job_file
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,71 +42,8 @@ def write_job(tmp_path):
 
 @pytest.fixture
 def hairpt_path() -> str:
-    """Path of the hairpt renderer binary; skips the test when it is not built."""
-    exe = os.environ.get("HAIRLOOK_HAIRPT") or (
-        str(REPO_ROOT / "build" / "hairpt") if (REPO_ROOT / "build" / "hairpt").is_file() else shutil.which("hairpt"))
-    if not exe or not Path(exe).is_file():
-        pytest.skip("hairpt is not built")
-    return exe
-
-
-# ------------------------------------------------------------------------------------------------------------
-# Renderer helpers (real hairpt on a real Vulkan device; lavapipe on CI). Used by test_render.py,
-# test_intersection.py and test_cli_render.py.
-# ------------------------------------------------------------------------------------------------------------
-VENV_PYTHON = REPO_ROOT / ".venv" / "bin" / "python"
-
-# A small scene that renders in well under a second on lavapipe: 500 strands x 10 segments on a unit head
-# sphere, 64x64 pixels, 8 spp. Every test overrides only what it is about.
-SMALL_JOB: dict = {
-    "scene": {
-        "grooms": [{"source": "builtin:wavy?strands=500&segments=10&seed=3",
-                    "material": {"model": "far_field", "melanin": 0.4}}],
-        "meshes": [{"source": "builtin:sphere", "radius": 1.0, "albedo": [0.18, 0.18, 0.18]}],
-        "camera": {"position": [0.0, -4.5, 0.6], "look_at": [0.0, 0.0, 0.2], "up": [0.0, 0.0, 1.0],
-                   "focal_length_mm": 40.0, "sensor_width_mm": 36.0},
-        "lights": [{"type": "directional", "direction_to_light": [1.0, -1.0, 2.0], "irradiance": 3.0}],
-        "environment": {"type": "uniform", "radiance": [0.5, 0.5, 0.5]},
-    },
-    "geometry": {"mode": "lss_emulated"},
-    "render": {"width": 64, "height": 64, "spp": 8, "max_bounces": 3, "max_opaque_bounces": 1, "seed": 1},
-}
-
-
-def _merge(base: dict, overrides: dict) -> dict:
-    """Recursive dict merge; a value of None deletes the key; lists and scalars replace."""
-    out = copy.deepcopy(base)
-    for k, v in overrides.items():
-        if v is None:
-            out.pop(k, None)
-        elif isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
-def build_job(**overrides) -> dict:
-    """SMALL_JOB with overrides. Keys are top-level sections (scene=..., render=..., geometry=...) merged
-    recursively, or dotted shortcuts with '__' (render__spp=4, geometry__mode='dots', scene__meshes=[])."""
-    nested: dict = {}
-    for key, value in overrides.items():
-        parts = key.split("__")
-        d = nested
-        for p in parts[:-1]:
-            d = d.setdefault(p, {})
-        if isinstance(value, dict) and isinstance(d.get(parts[-1]), dict):
-            d[parts[-1]] = _merge(d[parts[-1]], value)
-        else:
-            d[parts[-1]] = value
-    return _merge(SMALL_JOB, nested)
-
-
-def write_job_file(directory: Path, name: str = "job.json", **overrides) -> Path:
-    directory.mkdir(parents=True, exist_ok=True)
-    p = directory / name
-    p.write_text(json.dumps(build_job(**overrides), indent=1))
-    return p
+    """Path of the hairpt renderer binary (the session check has made sure there is one)."""
+    return require_hairpt_binary()
 
 
 @pytest.fixture
@@ -121,69 +56,11 @@ def make_job(tmp_path):
     return _make
 
 
-def hairpt_binary() -> str | None:
-    exe = os.environ.get("HAIRLOOK_HAIRPT") or (
-        str(REPO_ROOT / "build" / "hairpt") if (REPO_ROOT / "build" / "hairpt").is_file() else shutil.which("hairpt"))
-    return exe if exe and Path(exe).is_file() else None
-
-
-def hairpt_env(**extra: str) -> dict:
-    """Environment for running hairpt / hairlook in tests: jobs are prepared with the venv's interpreter."""
-    env = dict(os.environ)
-    env["HAIRLOOK_PYTHON"] = str(VENV_PYTHON) if VENV_PYTHON.is_file() else sys.executable
-    exe = hairpt_binary()
-    if exe:
-        env["HAIRLOOK_HAIRPT"] = exe
-    env.update(extra)
-    return env
-
-
-def run_hairpt(*args, env: dict | None = None, timeout: float = 300, check: bool = False):
-    """Run hairpt with the test environment; returns CompletedProcess (text)."""
-    exe = hairpt_binary()
-    if exe is None:
-        pytest.skip("hairpt is not built")
-    proc = subprocess.run([exe, *map(str, args)], capture_output=True, text=True, timeout=timeout,
-                          env=env or hairpt_env())
-    if check and proc.returncode != 0:
-        raise AssertionError(f"hairpt {' '.join(map(str, args))} failed with {proc.returncode}:\n"
-                             f"stdout:\n{proc.stdout[-3000:]}\nstderr:\n{proc.stderr[-3000:]}")
-    return proc
-
-
-def render_job(job_path: Path, out_dir: Path, *extra) -> dict:
-    """hairpt render JOB --out DIR; asserts success; returns {'out', 'exr', 'metrics', 'events', 'proc'}."""
-    proc = run_hairpt("render", job_path, "--out", out_dir, *extra, check=True)
-    events = [json.loads(line) for line in proc.stdout.splitlines() if line.strip()]
-    return {"out": out_dir, "exr": out_dir / "render.exr", "metrics": json.loads((out_dir / "metrics.json").read_text()),
-            "events": events, "proc": proc}
-
-
-def read_exr(path: Path) -> tuple[dict, dict]:
-    """(channels: name -> float32[H, W], attributes: name -> value) of an EXR, through OpenImageIO."""
-    import numpy as np
-    import OpenImageIO as oiio
-
-    inp = oiio.ImageInput.open(str(path))
-    assert inp is not None, f"cannot open {path}: {oiio.geterror()}"
-    try:
-        spec = inp.spec()
-        px = inp.read_image(0, 0, 0, spec.nchannels, "float")
-        assert px is not None, inp.geterror()
-        names = list(spec.channelnames)
-        attrs = {a.name: a.value for a in spec.extra_attribs}
-    finally:
-        inp.close()
-    px = np.asarray(px, np.float32).reshape(spec.height, spec.width, spec.nchannels)
-    return {n: px[..., i] for i, n in enumerate(names)}, attrs
-
-
 @pytest.fixture(scope="session")
 def device_list() -> list:
-    """`hairpt devices --json` (a list of device objects); skips when hairpt is not built."""
+    """The devices of `hairpt devices --json` (dicts)."""
     proc = run_hairpt("devices", "--json", check=True)
-    data = json.loads(proc.stdout)
-    return data.get("devices", data) if isinstance(data, dict) else data
+    return json.loads(proc.stdout)["devices"]
 
 
 @pytest.fixture(scope="session")
@@ -193,10 +70,39 @@ def has_native_lss(device_list) -> bool:
 
 @pytest.fixture(scope="module")
 def probe():
-    """The BSDF probe (hairpt probe-bsdf) that runs the shipped hair BSDF GLSL; skips when hairpt is not built."""
-    from hairlook import bsdf as hb
+    """The BSDF probe (hairpt probe-bsdf) that runs the shipped hair BSDF GLSL."""
+    from hairlook.tools import bsdf_probe as hb
 
-    exe = hb.find_hairpt()
-    if not exe:
-        pytest.skip("hairpt is not built")
-    return hb.BsdfProbe(exe)
+    return hb.BsdfProbe(require_hairpt_binary())
+
+
+# ------------------------------------------------------------------------------------------------------------
+# What the suite needs. A missing part fails the run at the start instead of turning tests into skips; only
+# hardware that is truly absent (native LSS) is skipped, by the tests that need it, with the reason.
+# ------------------------------------------------------------------------------------------------------------
+REQUIRED_MODULES = {"pxr": "usd-core (USD assets)", "pyoidn": "pyoidn (render.denoise)",
+                    "flip_evaluator": "flip-evaluator (hairlook trade)", "OpenImageIO": "OpenImageIO (images)",
+                    "scipy": "scipy"}
+
+
+def missing_parts() -> list[str]:
+    from hairlook.prepare import bvh_order
+    from hairlook.renderer import find_hairpt
+    from hairlook.renderer.locate import not_found_message
+
+    out = []
+    if find_hairpt() is None:
+        out.append(not_found_message())
+    if not bvh_order.native_available():
+        out.append("libhairlook_order.so (native segment order) not found or not loadable: build renderer_cpp "
+                   "(make build) or set HAIRLOOK_ORDER_LIB")
+    out += [f"Python module {m} missing: install {what} (pip install -e .[dev])"
+            for m, what in REQUIRED_MODULES.items() if importlib.util.find_spec(m) is None]
+    return out
+
+
+def pytest_sessionstart(session):
+    missing = missing_parts()
+    if missing:
+        pytest.exit("the test suite needs every part of hairlook; missing:\n  " + "\n  ".join(missing),
+                    returncode=3)

@@ -4,39 +4,30 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
-import signal
-import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
-from .errors import AssetError, RendererNotFound, hairpt_not_found
-from .job import JobError, job_json_schema_text, load_job
+from hairlook.errors import AssetError
+from hairlook.images.denoise import DenoiseError
+from hairlook.renderer import Progress, RendererNotFound, RenderFailed, find_hairpt, list_devices, render_job
+from hairlook.renderer.locate import not_found_message
+from hairlook.schema.job import JobError, job_json_schema_text, load_job
+from hairlook.schema.scene import scene_json_schema_text
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 EXIT_BAD_INPUT = 2
 EXIT_NO_RENDERER = 127
 
 
-
-
-def find_hairpt() -> str | None:
-    """Renderer binary: $HAIRLOOK_HAIRPT (if it is an executable file), else <repo>/build/hairpt, else hairpt on
-    PATH; None if there is none."""
-    env = os.environ.get("HAIRLOOK_HAIRPT")
-    if env:  # named explicitly: that one or none (hairpt_not_found says why)
-        return env if os.path.isfile(env) and os.access(env, os.X_OK) else None
-    local = REPO_ROOT / "build" / "hairpt"
-    if local.is_file() and os.access(local, os.X_OK):
-        return str(local)
-    return shutil.which("hairpt")
-
-
 def _err(msg: str) -> None:
     print(msg, file=sys.stderr)
+
+
+def _exit_code(e: RenderFailed) -> int:
+    """A failed render's exit code: 128 + N for a signal (as a shell reports it), else hairpt's, else 1."""
+    if e.exit_code is not None and e.exit_code < 0:
+        return 128 - e.exit_code
+    return e.exit_code if e.exit_code else 1
 
 
 # ------------------------------------------------------------------------------------------------ job
@@ -51,7 +42,7 @@ def cmd_job_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_job_schema(args: argparse.Namespace) -> int:
-    text = job_json_schema_text()
+    text = scene_json_schema_text() if args.command == "scene" else job_json_schema_text()
     if args.out:
         Path(args.out).write_text(text, encoding="utf-8")
     else:
@@ -61,7 +52,7 @@ def cmd_job_schema(args: argparse.Namespace) -> int:
 
 # ------------------------------------------------------------------------------------------------ prepare
 def cmd_prepare(args: argparse.Namespace) -> int:
-    from .prepare import prepare
+    from hairlook.prepare.pipeline import prepare
 
     try:
         t0 = time.perf_counter()
@@ -75,144 +66,80 @@ def cmd_prepare(args: argparse.Namespace) -> int:
 
 
 # ------------------------------------------------------------------------------------------------ render
-def _pump_stderr(stream, sink: list[str]) -> None:
-    for line in stream:
-        sink.append(line)
+class _Bar:
+    """A tqdm bar on stderr driven by render progress (created at the first progress event)."""
 
+    def __init__(self, quiet: bool):
+        self.quiet, self.bar = quiet, None
 
-def run_renderer(cmd: list[str], quiet: bool = False) -> tuple[int, dict | None, str, float]:
-    """Run hairpt, driving a tqdm bar from its JSON progress lines. Returns (rc, done event, stderr, seconds)."""
-    from tqdm import tqdm
+    def __call__(self, p: Progress) -> None:
+        if self.quiet:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
 
-    t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
-    err_lines: list[str] = []
-    t = threading.Thread(target=_pump_stderr, args=(proc.stderr, err_lines), daemon=True)
-    t.start()
-    bar = None
-    done = None
-    try:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                ev = json.loads(line)
-            except json.JSONDecodeError:
-                if not quiet:
-                    _err(line)
-                continue
-            if not isinstance(ev, dict):
-                continue
-            if ev.get("event") == "progress":
-                if bar is None and not quiet:
-                    bar = tqdm(total=int(ev.get("spp") or 0) or None, unit="spp", file=sys.stderr,
-                               desc="render", dynamic_ncols=True)
-                if bar is not None:
-                    bar.n = int(ev.get("samples", 0))
-                    bar.set_postfix_str(f"batch {ev.get('batch')}/{ev.get('batches')}", refresh=False)
-                    bar.refresh()
-            elif ev.get("event") == "done":
-                done = ev
-    except KeyboardInterrupt:
-        proc.send_signal(signal.SIGINT)
-        raise
-    finally:
-        rc = proc.wait()
-        t.join(timeout=5)
-        if bar is not None:
-            bar.close()
-    return rc, done, "".join(err_lines), time.monotonic() - t0
+            self.bar = tqdm(total=p.spp or None, unit="spp", file=sys.stderr, desc="render", dynamic_ncols=True)
+        self.bar.n = p.samples
+        self.bar.set_postfix_str(f"batch {p.batch}/{p.batches}", refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from .prepare import prepare
+    bar = _Bar(args.quiet)
 
-    out = Path(args.out)
-    try:
-        scene = prepare(args.job, out / "prepared")
-    except (JobError, AssetError) as e:
-        _err(str(e))
-        return EXIT_BAD_INPUT
-    exe = find_hairpt()
-    if exe is None:
-        _err(hairpt_not_found())
-        return EXIT_NO_RENDERER
-    cmd = [exe, "render", str(scene), "--out", str(out)]
-    if args.device is not None:
-        cmd += ["--device", str(args.device)]
-    try:
-        rc, done, stderr, secs = run_renderer(cmd, quiet=args.quiet)
-    except OSError as e:
-        _err(f"cannot run renderer {exe}: {e}")
-        return EXIT_NO_RENDERER
-    if rc < 0:
-        _err(f"renderer terminated by signal {-rc} after {secs:.1f} s")
-        if stderr.strip():
-            _err(stderr.rstrip())
-        return 128 + (-rc)
-    if rc != 0:
-        _err(stderr.strip() or f"renderer failed with exit code {rc}")
-        return rc
-    if stderr.strip() and not args.quiet:
-        _err(stderr.rstrip())
-    exr = Path(done["exr"]) if done and done.get("exr") else out / "render.exr"
-    metrics = Path(done["metrics"]) if done and done.get("metrics") else out / "metrics.json"
-    denoised = None
-    if load_job(args.job).render.denoise:
-        from .denoise import DenoiseError, denoise_exr, read_denoised
-
+    def run():
         try:
-            info = denoise_exr(exr, metrics)
-            from .images import tonemap_preview, write_png
+            return render_job(args.job, args.out, device=args.device, exposure=args.exposure, on_progress=bar,
+                              timeout_s=args.time_limit)
+        except DenoiseError as e:
+            raise RenderFailed("internal", f"render finished but denoising failed: {e}") from e
+        finally:
+            bar.close()
 
-            denoised = out / "render_denoised.png"
-            write_png(denoised, tonemap_preview(read_denoised(exr), args.exposure))
-        except (DenoiseError, OSError) as e:
-            _err(f"render finished but denoising failed: {e}")
-            return 1
-        if not args.quiet:
-            _err(f"denoised in {info['ms']:.0f} ms (guides: {', '.join(info['guides']) or 'none'})")
-    preview = out / "render.png"
-    try:
-        from .images import exr_to_png
-
-        exr_to_png(exr, preview, exposure=args.exposure)
-    except OSError as e:
-        _err(f"render finished but the preview failed: {e}")
-        preview = None
-    print(f"exr: {exr}")
-    print(f"metrics: {metrics}")
-    if preview is not None:
-        print(f"preview: {preview}")
-    if denoised is not None:
-        print(f"denoised preview: {denoised}")
+    r, code = _guarded(run)
+    if r is None:
+        return code
+    if r.stderr.strip() and not args.quiet:
+        _err(r.stderr.rstrip())
+    if r.denoise is not None and not args.quiet:
+        _err(f"denoised in {r.denoise['ms']:.0f} ms (guides: {', '.join(r.denoise['guides']) or 'none'})")
+    print(f"exr: {r.exr}")
+    print(f"metrics: {r.metrics_path}")
+    if r.preview is not None:
+        print(f"preview: {r.preview}")
+    if r.denoised_preview is not None:
+        print(f"denoised preview: {r.denoised_preview}")
     return 0
 
 
-def _guarded(call, bad_input: type[Exception]):
+def _guarded(call, bad_input: tuple[type[Exception], ...] = ()) -> tuple[object, int]:
     """(result, 0) of call(), or (None, exit code) with the error on stderr: bad jobs, assets or arguments
-    (JobError, AssetError, `bad_input`) -> EXIT_BAD_INPUT, no renderer -> EXIT_NO_RENDERER, a failed render -> 1."""
+    -> EXIT_BAD_INPUT, no renderer -> EXIT_NO_RENDERER, a failed render -> its code (_exit_code)."""
     try:
         return call(), 0
-    except (JobError, AssetError, bad_input) as e:
+    except (JobError, AssetError, *bad_input) as e:
         _err(str(e))
         return None, EXIT_BAD_INPUT
     except RendererNotFound as e:
         _err(str(e))
         return None, EXIT_NO_RENDERER
-    except RuntimeError as e:
+    except RenderFailed as e:
         _err(str(e))
-        return None, 1
+        if e.kind != "signal" and e.stderr.strip() and e.stderr.strip() not in str(e):
+            _err(e.stderr.rstrip())
+        return None, _exit_code(e)
 
 
 # ------------------------------------------------------------------------------------------------ wedge
 def cmd_wedge(args: argparse.Namespace) -> int:
-    from .wedge import WedgeError, run_wedge
+    from hairlook.tools.wedge import WedgeError, run_wedge
 
     result, code = _guarded(lambda: run_wedge(args.job, args.set or [], args.out, device=args.device,
-                                               exposure=args.exposure, quiet=args.quiet), WedgeError)
+                                               exposure=args.exposure, quiet=args.quiet), (WedgeError,))
     if result is None:
         return code
     print(f"renders: {len(result['renders'])}")
@@ -223,18 +150,18 @@ def cmd_wedge(args: argparse.Namespace) -> int:
 
 # ------------------------------------------------------------------------------------------------ trade
 def cmd_trade(args: argparse.Namespace) -> int:
-    from .trade import TradeError, run_trade
+    from hairlook.tools.trade import TradeError, run_trade
 
     result, code = _guarded(lambda: run_trade(job=args.job, out=args.out, quick=args.quick, seeds=args.seeds,
                                                ref_spp=args.ref_spp, size=args.size, device=args.device,
                                                budgets_ms=args.budget, refresh_reference=args.refresh_reference,
-                                               progress=not (args.quiet or args.json)), TradeError)
+                                               progress=not (args.quiet or args.json)), (TradeError,))
     if result is None:
         return code
     if args.json:
         print(json.dumps({"rows": result["rows"]}, indent=1))
     else:
-        from .trade import format_table
+        from hairlook.tools.trade import format_table
 
         print(format_table(result["rows"]))
         for k in ("csv", "bmf", "plot", "report"):
@@ -244,47 +171,33 @@ def cmd_trade(args: argparse.Namespace) -> int:
 
 # ------------------------------------------------------------------------------------------------ devices
 def cmd_devices(args: argparse.Namespace) -> int:
-    exe = find_hairpt()
-    if exe is None:
-        _err(hairpt_not_found())
-        return EXIT_NO_RENDERER
-    proc = subprocess.run([exe, "devices", "--json"], capture_output=True, text=True)
-    if proc.returncode != 0:
-        _err(proc.stderr.strip() or f"hairpt devices failed with exit code {proc.returncode}")
-        return proc.returncode if proc.returncode > 0 else 128 - proc.returncode
+    listing, code = _guarded(lambda: list_devices(device=args.device))
+    if listing is None:
+        return code
     if args.json:
-        sys.stdout.write(proc.stdout)
+        print(listing.model_dump_json(indent=2))
         return 0
-    try:
-        data = json.loads(proc.stdout)
-    except json.JSONDecodeError:
-        _err("hairpt devices --json printed invalid JSON")
-        sys.stdout.write(proc.stdout)
-        return 1
-    devices = data.get("devices", data) if isinstance(data, dict) else data
-    if not isinstance(devices, list) or not devices:
+    if not listing.devices:
         print("no Vulkan devices")
         return 0
-    keys: list[str] = []
-    for d in devices:
-        for k in d:
-            if k not in keys and not isinstance(d[k], dict | list):
-                keys.append(k)
-    rows = [[str(d.get(k, "")) for k in keys] for d in devices]
-    widths = [max(len(k), *(len(r[i]) for r in rows)) for i, k in enumerate(keys)]
-    print("  ".join(k.ljust(w) for k, w in zip(keys, widths, strict=True)))
-    for r in rows:
-        print("  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)))
+    cols = ("index", "name", "backend", "type", "can_trace", "native_lss", "uuid")
+    rows = [[str(getattr(d, c)) for c in cols] for d in listing.devices]
+    widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(cols)]
+    print("  " + "  ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True)))
+    for d, r in zip(listing.devices, rows, strict=True):
+        mark = "* " if d.selected else "  "
+        print(mark + "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True))
+              + (f"  ({d.reason})" if d.reason else ""))
     return 0
 
 
 # ------------------------------------------------------------------------------------------------ bsdf
 def cmd_bsdf_furnace(args: argparse.Namespace) -> int:
-    from .bsdf import BsdfProbe, ProbeError, format_furnace_table, furnace_table
+    from hairlook.tools.bsdf_probe import BsdfProbe, ProbeError, format_furnace_table, furnace_table
 
     exe = find_hairpt()
     if exe is None:
-        _err(hairpt_not_found())
+        _err(not_found_message())
         return EXIT_NO_RENDERER
     if args.samples is not None and args.samples < 64:
         _err("--samples must be at least 64")
@@ -314,6 +227,11 @@ def build_parser() -> argparse.ArgumentParser:
     s = jsub.add_parser("schema", help="print the job JSON Schema")
     s.add_argument("--out", help="write to this file instead of stdout")
     s.set_defaults(func=cmd_job_schema)
+    scene = sub.add_parser("scene", help="prepared scene (scene.json) tools")
+    ssub = scene.add_subparsers(dest="scene_command", required=True)
+    s = ssub.add_parser("schema", help="print the scene.json JSON Schema (what hairpt reads)")
+    s.add_argument("--out", help="write to this file instead of stdout")
+    s.set_defaults(func=cmd_job_schema)
 
     p = sub.add_parser("prepare", help="prepare a job for the renderer (scene.json + binary arrays)")
     p.add_argument("job")
@@ -324,7 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("render", help="prepare and render a job with hairpt")
     r.add_argument("job")
     r.add_argument("--out", required=True, help="output directory (render.exr, metrics.json, render.png)")
-    r.add_argument("--device", type=int, default=None, help="Vulkan device index")
+    r.add_argument("--device", default=None, help="Vulkan device: index or UUID (hairlook devices)")
+    r.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="stop the renderer after S seconds (exit 1, 'time limit' in the message)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--exposure", type=float, default=0.0, help="preview exposure in stops")
     r.set_defaults(func=cmd_render)
@@ -344,7 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("trade", help="speed vs accuracy: sweep quality knobs against a cached reference; "
                                      "table (CSV + BMF JSON), Pareto plot and report")
     t.add_argument("job", nargs="?", default=None, help="job to sweep (default: the standard scene)")
-    t.add_argument("--out", default=str(REPO_ROOT / "out" / "trade"),
+    t.add_argument("--out", default="out/trade",
                    help="output directory (default out/trade; the reference is cached under OUT/cache)")
     t.add_argument("--quick", action="store_true", help="few settings, small image, 2 seeds (fits CI)")
     t.add_argument("--seeds", type=int, default=None, help="renders per setting with different seeds "
@@ -359,11 +279,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_trade)
 
-    from .bench import add_bench_parser
+    from hairlook.tools.bench import add_bench_parser
 
     add_bench_parser(sub)
     d = sub.add_parser("devices", help="list Vulkan devices (hairpt devices --json)")
-    d.add_argument("--json", action="store_true", help="print the raw JSON")
+    d.add_argument("--json", action="store_true", help="print the JSON document (docs/RENDERER.md)")
+    d.add_argument("--device", default=None, help="mark this device (index or UUID) as the selected one")
     d.set_defaults(func=cmd_devices)
 
     b = sub.add_parser("bsdf", help="hair BSDF checks on the shipped shader code (hairpt probe-bsdf)")

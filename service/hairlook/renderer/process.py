@@ -1,0 +1,164 @@
+"""Run one hairpt command: JSON events from stdout, stderr kept, a time limit, cancellation, typed failures.
+
+hairpt writes one JSON object per line on stdout (``progress``, ``done``, ``error``; docs/RENDERER.md) and human
+text on stderr. ``run_hairpt`` is the only function in the package that starts the binary.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+from hairlook.renderer.errors import RENDERER_KINDS, RenderFailed, signal_name
+from hairlook.renderer.locate import require_hairpt
+
+STDERR_KEEP = 200     # last lines of stderr kept for error messages
+TERM_GRACE_S = 5.0    # SIGTERM, then SIGKILL after this long
+
+
+@dataclass(frozen=True)
+class Progress:
+    batch: int
+    batches: int
+    samples: int
+    spp: int
+    elapsed_s: float
+
+    @property
+    def fraction(self) -> float:
+        """0..1 of the samples (of the batches when spp is unknown)."""
+        if self.spp > 0:
+            return min(1.0, self.samples / self.spp)
+        return min(1.0, self.batch / self.batches) if self.batches > 0 else 0.0
+
+
+@dataclass
+class HairptRun:
+    """A successful run: the ``done`` event (None for commands that print none), every event, stderr."""
+
+    done: dict | None
+    events: list[dict] = field(default_factory=list)
+    stderr: str = ""
+    seconds: float = 0.0
+    stdout: str = ""          # the whole stdout, with capture_stdout (a document rather than event lines)
+
+
+def _progress(ev: dict) -> Progress:
+    return Progress(batch=int(ev.get("batch", 0)), batches=int(ev.get("batches", 0)),
+                    samples=int(ev.get("samples", 0)), spp=int(ev.get("spp", 0)),
+                    elapsed_s=float(ev.get("elapsed_s", 0.0)))
+
+
+def _kill_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def run_hairpt(args: Sequence[str], *, exe: str | None = None, device: int | str | None = None,
+               on_progress: Callable[[Progress], None] | None = None, timeout_s: float | None = None,
+               cancel: threading.Event | None = None, env: dict[str, str] | None = None,
+               capture_stdout: bool = False) -> HairptRun:
+    """Run ``hairpt ARGS [--device D]`` to the end. Raises RendererNotFound when there is no binary, and
+    RenderFailed (kind: hairpt's own, or signal / timeout / cancelled / protocol) when the run fails.
+
+    ``timeout_s`` and ``cancel`` stop the run (SIGTERM to its process group, SIGKILL after TERM_GRACE_S).
+    ``capture_stdout``: stdout is one document (``devices --json``), returned whole in ``HairptRun.stdout``."""
+    exe = exe or require_hairpt()
+    cmd = [exe, *map(str, args)]
+    if device is not None:
+        cmd += ["--device", str(device)]
+    t0 = time.monotonic()
+    try:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
+                                start_new_session=True, env=env)
+    except OSError as e:
+        raise RenderFailed("protocol", f"cannot run the renderer {exe}: {e}", exit_code=None) from e
+    err_lines: deque[str] = deque(maxlen=STDERR_KEEP)
+    pump = threading.Thread(target=lambda: err_lines.extend(proc.stderr), daemon=True)  # type: ignore[arg-type]
+    pump.start()
+    stopped: list[str] = []       # why this side stopped the run ('timeout' / 'cancelled'), if it did
+    finished = threading.Event()
+
+    def watch() -> None:
+        deadline = None if timeout_s is None else t0 + timeout_s
+        while not finished.is_set():
+            if cancel is not None and cancel.is_set():
+                stopped.append("cancelled")
+            elif deadline is not None and time.monotonic() >= deadline:
+                stopped.append("timeout")
+            if stopped:
+                _kill_group(proc, signal.SIGTERM)
+                if not finished.wait(TERM_GRACE_S):
+                    _kill_group(proc, signal.SIGKILL)
+                return
+            finished.wait(0.05)
+
+    watcher = None
+    if timeout_s is not None or cancel is not None:
+        watcher = threading.Thread(target=watch, daemon=True)
+        watcher.start()
+    events: list[dict] = []
+    done = error = None
+    out_lines: list[str] = []
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if capture_stdout:
+                out_lines.append(line)
+                if not line.startswith('{"event"'):
+                    continue
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                ev = json.loads(line)
+            except json.JSONDecodeError:
+                if not capture_stdout:
+                    err_lines.append(line + "\n")   # not an event: keep it with the diagnostics
+                continue
+            if not isinstance(ev, dict):
+                continue
+            events.append(ev)
+            kind = ev.get("event")
+            if kind == "progress" and on_progress is not None:
+                on_progress(_progress(ev))
+            elif kind == "done":
+                done = ev
+            elif kind == "error":
+                error = ev
+    except BaseException:
+        _kill_group(proc, signal.SIGINT)
+        raise
+    finally:
+        rc = proc.wait()
+        finished.set()
+        pump.join(timeout=5)
+        if watcher is not None:
+            watcher.join(timeout=TERM_GRACE_S + 1)
+    secs = time.monotonic() - t0
+    stderr = "".join(err_lines)
+    if stopped:
+        what = (f"time limit of {timeout_s:g} s" if stopped[0] == "timeout" else "cancelled")
+        raise RenderFailed(stopped[0], f"renderer stopped after {secs:.1f} s: {what}", exit_code=rc,
+                           seconds=secs, stderr=stderr)
+    if rc < 0:
+        msg = f"renderer terminated by {signal_name(-rc)} after {secs:.1f} s"
+        tail = stderr.strip().splitlines()[-3:]
+        raise RenderFailed("signal", msg + (": " + " | ".join(tail) if tail else ""), exit_code=rc, seconds=secs,
+                           stderr=stderr)
+    if rc != 0:
+        if error is not None and error.get("kind") in RENDERER_KINDS:
+            raise RenderFailed(str(error["kind"]), str(error.get("message", "")), exit_code=rc, seconds=secs,
+                               stderr=stderr)
+        raise RenderFailed("protocol", (stderr.strip() or "no output") + f" (renderer exit code {rc}, no error "
+                           "event)", exit_code=rc, seconds=secs, stderr=stderr)
+    return HairptRun(done=done, events=events, stderr=stderr, seconds=secs, stdout="".join(out_lines))

@@ -1,0 +1,554 @@
+"""The hairlook job schema: the one contract shared by the CLI, the service and the C++ renderer.
+
+A job file is JSON. Relative file paths inside it (``file:...`` sources, environment maps) are
+resolved relative to the directory of the job file. Every field has a default and a range, and
+unknown keys are rejected everywhere.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import typing
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import annotated_types
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+from hairlook.schema.sources import parse_groom_source, parse_mesh_source
+
+SCHEMA_VERSION = 1
+
+AOV_NAMES = ("albedo", "specular_albedo", "N", "roughness", "Z", "hair.primitive_id", "hair.model_id")
+AovName = Literal["albedo", "specular_albedo", "N", "roughness", "Z", "hair.primitive_id", "hair.model_id"]
+
+# Scalars / vectors. Coordinates are finite and bounded so that float32 stays meaningful.
+Coord = Annotated[float, Field(ge=-1.0e6, le=1.0e6, allow_inf_nan=False)]
+NonNeg = Annotated[float, Field(ge=0.0, le=1.0e6, allow_inf_nan=False)]
+Unit01 = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+ColorComp = Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)]
+Vec3 = tuple[Coord, Coord, Coord]
+RGBNonNeg = tuple[NonNeg, NonNeg, NonNeg]
+RGB01 = tuple[Unit01, Unit01, Unit01]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+def _norm(v: tuple[float, float, float]) -> float:
+    return math.sqrt(sum(c * c for c in v))
+
+
+# ---------------------------------------------------------------------------------------------------- grooms
+class GroomTransform(_Model):
+    translate: Vec3 = Field((0.0, 0.0, 0.0), description="Translation applied after scaling (model space).")
+    scale: float = Field(1.0, gt=0.0, le=1.0e6, description="Uniform scale of positions and radii, > 0.")
+
+
+class HairMaterial(_Model):
+    model: Literal["far_field", "chiang"] = Field(
+        "far_field", description="Hair BSDF: 'far_field' (RTXCR-style far-field) or 'chiang' (Chiang 2016).")
+    melanin: float = Field(0.5, ge=0.0, lt=1.0, description="Melanin concentration in [0, 1).")
+    melanin_redness: float = Field(0.0, ge=0.0, le=1.0, description="Fraction of pheomelanin in [0, 1].")
+    absorption: RGBNonNeg | None = Field(
+        None, description="Absorption coefficient sigma_a (RGB, >= 0, per unit fibre radius); overrides melanin.")
+    color: tuple[ColorComp, ColorComp, ColorComp] | None = Field(
+        None, description="Desired fibre colour (RGB in (0, 1]); sigma_a from Chiang 2016's colour fit. "
+                          "Mutually exclusive with 'absorption'.")
+    longitudinal_roughness: float = Field(0.3, ge=0.01, le=1.0, description="beta_m in [0.01, 1].")
+    azimuthal_roughness: float = Field(0.3, ge=0.01, le=1.0, description="beta_n in [0.01, 1].")
+    cuticle_tilt_deg: float = Field(2.0, ge=-10.0, le=10.0, description="Cuticle scale tilt alpha in degrees.")
+    ior: float = Field(1.55, ge=1.0, le=3.0, description="Index of refraction of the fibre.")
+    r_mult: float = Field(1.0, ge=0.0, le=10.0, description="R lobe multiplier; values other than 1 are non-physical.")
+    tt_mult: float = Field(1.0, ge=0.0, le=10.0, description="TT lobe multiplier; values other than 1 are non-physical.")
+    trt_mult: float = Field(1.0, ge=0.0, le=10.0,
+                            description="TRT lobe multiplier; values other than 1 are non-physical.")
+    # Lookdev controls (evaluated per strand at hit time by shaders/hair_material.glsl).
+    melanin_randomize: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="Per-strand relative jitter of the melanin pigment amount in [0, 1]: each strand's "
+                    "-ln(1 - melanin) is scaled by a factor uniform in [1 - r, 1 + r], seeded by the strand "
+                    "and groom index (reproducible; independent of render.seed). Ignored with 'absorption' or "
+                    "'color' (they replace melanin).")
+    roughness_randomize: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="Per-strand relative jitter of both roughnesses in [0, 1]: beta_m and beta_n are scaled by "
+                    "one factor uniform in [1 - r, 1 + r] per strand, clamped to [0.01, 1].")
+    tip_melanin: float | None = Field(
+        None, ge=0.0, lt=1.0,
+        description="Melanin concentration at the tip in [0, 1): the concentration blends linearly from "
+                    "'melanin' at the root (strand parameter 0) to this at the tip (1). None: uniform. Ignored "
+                    "with 'absorption' or 'color'.")
+    tint: RGB01 = Field(
+        (1.0, 1.0, 1.0),
+        description="Dye colour RGB in [0, 1] (white = none), physical: its absorption from Chiang 2016's colour "
+                    "fit (components clamped to >= 0.001) is added to sigma_a, so it darkens roughly like a "
+                    "multiplier of the multiple-scattering colour. Not randomised; works with every colouring.")
+    coat: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="Shiny fur coat in [0, 1]: the primary reflection (R lobe) uses longitudinal roughness "
+                    "beta_m * (1 - coat) (not below min(beta_m, 0.01)); the other lobes keep beta_m. "
+                    "Energy-neutral.")
+
+    @field_validator("color")
+    @classmethod
+    def _color_xor_absorption(cls, v: Any, info: ValidationInfo) -> Any:
+        if v is not None and info.data.get("absorption") is not None:
+            raise ValueError("'color' and 'absorption' are mutually exclusive: give either "
+                             "scene.grooms[].material.absorption or scene.grooms[].material.color, not both")
+        return v
+
+
+class GroomLod(_Model):
+    strand_fraction: float | None = Field(None, gt=0.0, le=1.0,
+                                          description="Overrides lod.strand_fraction for this groom.")
+    max_strands: int | None = Field(None, ge=1, le=2**31 - 1, description="Overrides lod.max_strands for this groom.")
+
+
+class Groom(_Model):
+    source: str = Field(
+        "builtin:straight", max_length=4096,
+        description="'builtin:straight|wavy|curly?strands=..&segments=..&length=..&radius=..&seed=..&"
+                    "head_radius=..&tip_radius_scale=..', 'file:PATH.hair[?max_points=N]' (Cem Yuksel) or "
+                    "'file:PATH.usd|usda|usdc|usdz[?prim=/Root/Hair&tolerance=T&max_subdiv=K&width=W&"
+                    "max_points=N]' (USD BasisCurves); paths relative to the job file.")
+    name: str | None = Field(None, min_length=1, max_length=128, description="Optional display name.")
+    transform: GroomTransform = Field(default_factory=GroomTransform)
+    material: HairMaterial = Field(default_factory=HairMaterial)
+    skin_to: int | None = Field(None, ge=0, lt=64,
+                                description="Index into scene.meshes: bind every strand root to the nearest "
+                                            "triangle of that mesh (skinning).")
+    lod: GroomLod | None = Field(None, description="Per-groom overrides of the job's lod settings.")
+
+    @field_validator("source")
+    @classmethod
+    def _check_source(cls, v: str) -> str:
+        parse_groom_source(v)
+        return v
+
+
+# ---------------------------------------------------------------------------------------------------- meshes
+PosScale = Annotated[float, Field(gt=0.0, le=1.0e6, allow_inf_nan=False)]
+Time = Annotated[float, Field(ge=-1.0e6, le=1.0e6, allow_inf_nan=False)]
+
+
+class Keyframe(_Model):
+    time: Time = Field(description="Time of the key (render.time selects the frame; linear interpolation, "
+                                   "clamped outside the first and last key).")
+    translate: Vec3 = Field((0.0, 0.0, 0.0), description="Translation applied last.")
+    rotate_deg: Vec3 = Field((0.0, 0.0, 0.0),
+                             description="XYZ Euler angles in degrees about the pivot: R = Rz @ Ry @ Rx (x first). "
+                                         "Angles interpolate linearly, so 0 -> 360 is a full turn.")
+    scale: PosScale | tuple[PosScale, PosScale, PosScale] = Field(
+        1.0, description="Scale about the pivot (uniform or per axis), applied before the rotation.")
+
+
+class Bend(_Model):
+    axis: Vec3 = Field((1.0, 0.0, 0.0), description="Rotation axis of the bend (through the pivot).")
+    angle_deg: float = Field(30.0, ge=-360.0, le=360.0, allow_inf_nan=False,
+                             description="Rotation at the far end of the mesh along 'direction'.")
+    direction: Vec3 = Field((0.0, 0.0, 1.0),
+                            description="Spine: a vertex at distance s along it from the pivot rotates by "
+                                        "angle_deg * clamp(s / s_max, 0, 1), s_max the largest such s of the mesh.")
+
+    @field_validator("axis", "direction")
+    @classmethod
+    def _nonzero(cls, v: Any) -> Any:
+        if _norm(v) < 1e-12:
+            raise ValueError("must be a non-zero vector")
+        return v
+
+
+class MeshAnimation(_Model):
+    pivot: Vec3 | None = Field(None, description="Centre of rotation, scale and bend; default the mesh's center.")
+    keyframes: list[Keyframe] | None = Field(None, min_length=1, max_length=10000,
+                                             description="Rigid (plus scale) keys, strictly increasing times.")
+    bend: Bend | None = Field(None, description="A static bend (pose); exclusive with keyframes.")
+
+    @field_validator("keyframes")
+    @classmethod
+    def _increasing(cls, v: Any) -> Any:
+        if v is not None:
+            times = [k.time for k in v]
+            if any(b <= a for a, b in zip(times, times[1:], strict=False)):
+                raise ValueError(f"keyframe times must be strictly increasing (got {times[:20]})")
+        return v
+
+    @model_validator(mode="after")
+    def _exclusive(self) -> MeshAnimation:
+        if (self.keyframes is None) == (self.bend is None):
+            raise ValueError("an animation needs exactly one of 'keyframes' and 'bend'")
+        return self
+
+
+class Mesh(_Model):
+    source: str = Field("builtin:sphere", max_length=4096,
+                        description="'builtin:sphere', 'file:PATH.obj' or 'file:PATH.usd|usda|usdc|usdz"
+                                    "[?prim=/Root/Head&max_points=N]' (USD Mesh); relative to the job file.")
+    name: str | None = Field(None, min_length=1, max_length=128, description="Optional display name.")
+    radius: float = Field(1.0, gt=0.0, le=1.0e6, description="Radius of the builtin sphere (ignored for files).")
+    center: Vec3 = Field((0.0, 0.0, 0.0), description="Sphere centre; for file meshes a translation.")
+    albedo: RGB01 = Field((0.18, 0.18, 0.18), description="Lambert albedo RGB in [0, 1].")
+    animation: MeshAnimation | None = Field(None, description="Deformation evaluated at render.time.")
+
+    @field_validator("source")
+    @classmethod
+    def _check_source(cls, v: str) -> str:
+        parse_mesh_source(v)
+        return v
+
+
+# ---------------------------------------------------------------------------------------------------- camera
+class Camera(_Model):
+    position: Vec3 = Field((0.0, -4.5, 0.6))
+    look_at: Vec3 = Field((0.0, 0.0, 0.2))
+    up: Vec3 = Field((0.0, 0.0, 1.0), description="Up direction; must not be parallel to the view direction.")
+    focal_length_mm: float = Field(40.0, ge=1.0, le=2000.0)
+    sensor_width_mm: float = Field(36.0, ge=1.0, le=200.0)
+
+    @field_validator("look_at")
+    @classmethod
+    def _look_at_differs(cls, v: Any, info: ValidationInfo) -> Any:
+        pos = info.data.get("position")
+        if pos is not None and _norm(tuple(a - b for a, b in zip(v, pos, strict=True))) < 1e-9:
+            raise ValueError(f"look_at must differ from position {list(pos)}")
+        return v
+
+    @field_validator("up")
+    @classmethod
+    def _up_not_parallel(cls, v: Any, info: ValidationInfo) -> Any:
+        n = _norm(v)
+        if n < 1e-12:
+            raise ValueError("up must be a non-zero vector")
+        pos, at = info.data.get("position"), info.data.get("look_at")
+        if pos is not None and at is not None:
+            f = [a - b for a, b in zip(at, pos, strict=True)]
+            fn = _norm(tuple(f))
+            if fn > 0:
+                c = [f[1] * v[2] - f[2] * v[1], f[2] * v[0] - f[0] * v[2], f[0] * v[1] - f[1] * v[0]]
+                if _norm(tuple(c)) / (fn * n) < 1e-6:
+                    raise ValueError("up must not be parallel to the view direction (look_at - position = "
+                                     f"{[round(x, 6) for x in f]})")
+        return v
+
+
+# ---------------------------------------------------------------------------------------------------- lights
+class DirectionalLight(_Model):
+    # More light types join later as a discriminated union on 'type'.
+    type: Literal["directional"] = "directional"
+    direction_to_light: Vec3 = Field((1.0, -1.0, 2.0), description="Direction towards the light (non-zero).")
+    irradiance: NonNeg | RGBNonNeg = Field(3.0, description="Irradiance at normal incidence: float or RGB, >= 0.")
+    angular_radius_deg: float = Field(0.0, ge=0.0, le=45.0, description="Angular radius; 0 = delta light.")
+
+    @field_validator("direction_to_light")
+    @classmethod
+    def _nonzero(cls, v: Any) -> Any:
+        if _norm(v) < 1e-12:
+            raise ValueError("direction_to_light must be a non-zero vector")
+        return v
+
+
+# The light list is discriminated by "type"; with one type so far it is the model itself.
+Light = DirectionalLight
+
+
+class Environment(_Model):
+    type: Literal["uniform", "latlong"] = "uniform"
+    radiance: RGBNonNeg = Field((0.5, 0.5, 0.5), description="Uniform radiance, or multiplier of the lat-long map.")
+    file: str | None = Field(None, min_length=1, max_length=4096, validate_default=True,
+                             description="HDR lat-long map (relative to the job file); required for 'latlong'.")
+    rotation_deg: float = Field(0.0, ge=-360.0, le=360.0, description="Rotation of the map about +z, degrees.")
+
+    @field_validator("file")
+    @classmethod
+    def _file_for_latlong(cls, v: Any, info: ValidationInfo) -> Any:
+        if v is None and info.data.get("type") == "latlong":
+            raise ValueError("a file is required when environment.type is 'latlong'")
+        return v
+
+
+class Scene(_Model):
+    meshes: list[Mesh] = Field(default_factory=list, max_length=64)
+    grooms: list[Groom] = Field(default_factory=list, max_length=64)
+    camera: Camera = Field(default_factory=Camera)
+    lights: list[Light] = Field(default_factory=lambda: [DirectionalLight()], max_length=16)
+    environment: Environment = Field(default_factory=Environment)
+
+    @field_validator("grooms")
+    @classmethod
+    def _skin_targets(cls, v: Any, info: ValidationInfo) -> Any:
+        meshes = info.data.get("meshes")
+        if meshes is None:
+            return v
+        for i, g in enumerate(v):
+            if g.skin_to is not None and g.skin_to >= len(meshes):
+                raise ValueError(f"grooms[{i}].skin_to = {g.skin_to} but the scene has {len(meshes)} mesh(es)")
+        return v
+
+
+# ---------------------------------------------------------------------------------------------------- options
+class Geometry(_Model):
+    mode: Literal["auto", "dots", "lss", "lss_emulated", "off"] = Field(
+        "auto", description="Hair geometry in the BVH: auto, dots (triangles), lss (native linear swept spheres), "
+                            "lss_emulated (AABBs + round-cone intersection shader) or off.")
+    smooth_tangents: bool = True
+    segment_order: Literal["auto", "sah", "morton", "strand", "random"] = Field(
+        "auto", description="Order of the BVH build input (lavapipe splits the input index range in the middle): "
+                            "sah (count-median splits, SAH-chosen axes; about 0.6 us per segment with the native "
+                            "order library, 13 us without), morton (3-D Morton codes), strand (as emitted), random, "
+                            "or auto: sah (without the native library: up to 1,000,000 boxes per groom, morton "
+                            "above).")
+    segments_per_box: int = Field(
+        1, ge=1, le=8, description="lss_emulated: consecutive segments of one strand per BLAS box (the intersection "
+                                   "shader tests each); fewer boxes, smaller and faster-to-build BLAS.")
+    boxes_per_segment: int = Field(
+        1, ge=1, le=4, description="lss_emulated: boxes per segment, split along it (tighter boxes for long "
+                                   "diagonal segments, a bigger BLAS). Not with segments_per_box > 1.")
+
+    @model_validator(mode="after")
+    def _one_box_grouping(self) -> Geometry:
+        if self.segments_per_box > 1 and self.boxes_per_segment > 1:
+            raise ValueError(f"segments_per_box {self.segments_per_box} and boxes_per_segment "
+                             f"{self.boxes_per_segment}: at most one of them may be above 1")
+        return self
+
+
+class Lod(_Model):
+    strand_fraction: float = Field(1.0, gt=0.0, le=1.0,
+                                   description="Fraction of strands kept (a prefix of the random strand order).")
+    max_strands: int | None = Field(None, ge=1, le=2**31 - 1, description="Upper bound on kept strands per groom.")
+    thickness_compensation: bool = Field(
+        True, description="Scale the radius of kept strands by (strands available / strands kept), at most "
+                          "max_radius_scale, so projected coverage stays about constant.")
+    max_radius_scale: float = Field(8.0, ge=1.0, le=1000.0, description="Upper bound of the compensation scale.")
+    segment_budget: int | None = Field(
+        2_000_000, ge=1, le=2**32 - 1,
+        description="Live segments of all grooms together per frame, split by projected screen area; null = none.")
+    offscreen_strand_divisor: float = Field(
+        4.0, ge=1.0, le=1.0e6, description="Grooms outside the view frustum keep this many times fewer strands.")
+    vertex_skip: bool = Field(False, description="Drop every other vertex of distant grooms (root and tip kept).")
+    vertex_skip_distance: float = Field(
+        10.0, gt=0.0, le=1.0e9,
+        description="A groom is distant when the camera is at least this far from its bounding box.")
+    degenerate_mode: Literal["rebuild", "zero_radius"] = Field(
+        "rebuild", description="rebuild: dropped strands are removed; zero_radius: every strand is emitted and "
+                               "the vertices of dropped strands get radius 0 (same topology for every LOD).")
+    cull_hidden: bool = Field(True, description="Drop strands lying entirely inside an opaque, unanimated "
+                                                "builtin sphere.")
+
+
+class Render(_Model):
+    width: int = Field(256, ge=1, le=16384)
+    height: int = Field(256, ge=1, le=16384)
+    spp: int = Field(16, ge=1, le=1048576)
+    max_bounces: int = Field(6, ge=0, le=64)
+    max_opaque_bounces: int = Field(2, ge=0, le=64)
+    seed: int = Field(1, ge=0, lt=2**32)
+    spp_per_batch: int | None = Field(None, ge=1, le=1024,
+                                      description="Samples per batch (one progress step each); default: about "
+                                                  "16 batches of at least 2^18 pixel samples each.")
+    aovs: list[AovName] = Field(default_factory=lambda: list(AOV_NAMES), max_length=len(AOV_NAMES))
+    clamp: float = Field(0.0, ge=0.0, le=1.0e9, description="Radiance clamp per sample; 0 = off.")
+    roulette_start: int | None = Field(
+        3, ge=0, le=64,
+        description="Russian roulette: once a path has made this many bounces it continues with probability "
+                    "min(1, sqrt(max RGB throughput)) and its throughput is divided by that probability (unbiased; "
+                    "Cycles' rule, whose default corresponds to 1). null = off: every path runs to its bounce "
+                    "limit. 3 keeps most of the speed at less extra noise than 1 (docs/PERFORMANCE.md).")
+    hair_primary_bounds: bool = Field(
+        False, description="The hair-only visibility pass (N, Z and hair id AOVs) traces only the pixels inside the "
+                           "hair's screen rectangle, found from the strand vertices (on the GPU after skinning); "
+                           "false traces every pixel. The images are the same either way. Off by default: on "
+                           "lavapipe the skipped rays are misses that cost next to nothing (docs/PERFORMANCE.md).")
+    time: float = Field(0.0, ge=-1.0e6, le=1.0e6, allow_inf_nan=False,
+                        description="Frame time: mesh animations are evaluated here.")
+    denoise: bool = Field(
+        False, description="Run OIDN (through pyoidn) on the beauty after the render, guided by the albedo and N "
+                           "AOVs where the job writes them; adds denoised.R, denoised.G, denoised.B to the EXR "
+                           "(done by 'hairlook render'; hairpt itself ignores it).")
+
+    @field_validator("aovs")
+    @classmethod
+    def _unique(cls, v: list[str]) -> list[str]:
+        dup = sorted({a for a in v if v.count(a) > 1})
+        if dup:
+            raise ValueError(f"duplicate AOV names {dup}")
+        return v
+
+
+class Job(_Model):
+    schema_version: Literal[1] = 1
+    scene: Scene = Field(default_factory=Scene)
+    geometry: Geometry = Field(default_factory=Geometry)
+    lod: Lod = Field(default_factory=Lod)
+    render: Render = Field(default_factory=Render)
+
+
+# ---------------------------------------------------------------------------------------------------- errors
+class JobError(Exception):
+    """A job could not be read or validated. ``errors`` holds one line per problem."""
+
+    def __init__(self, errors: list[str], source: str | None = None):
+        self.errors = list(errors)
+        self.source = source
+        head = f"invalid job {source}" if source else "invalid job"
+        super().__init__(f"{head}: {len(self.errors)} error(s)\n" + "\n".join("  " + e for e in self.errors))
+
+
+def _unwrap(tp: Any) -> list[Any]:
+    """Concrete candidate types inside Optional/Union/Annotated/list wrappers."""
+    origin = typing.get_origin(tp)
+    if origin is Annotated:
+        return _unwrap(typing.get_args(tp)[0])
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        out: list[Any] = []
+        for a in typing.get_args(tp):
+            out += _unwrap(a)
+        return out
+    return [tp]
+
+
+def _constraints_text(metadata: list[Any]) -> str | None:
+    lo = hi = None
+    for m in metadata:
+        if isinstance(m, annotated_types.Ge):
+            lo = f"[{m.ge}"
+        elif isinstance(m, annotated_types.Gt):
+            lo = f"({m.gt}"
+        elif isinstance(m, annotated_types.Le):
+            hi = f"{m.le}]"
+        elif isinstance(m, annotated_types.Lt):
+            hi = f"{m.lt})"
+    if lo is None and hi is None:
+        return None
+    return f"{lo or '(-inf'}, {hi or 'inf)'}"
+
+
+def _annotation_constraints(ann: Any) -> str | None:
+    """Range text of the first constrained scalar inside an annotation (tuple components, union members)."""
+    if typing.get_origin(ann) is Annotated:
+        base, *meta = typing.get_args(ann)
+        for m in meta:
+            text = _constraints_text(getattr(m, "metadata", None) or [m])
+            if text:
+                return text
+        return _annotation_constraints(base)
+    for a in typing.get_args(ann):
+        text = _annotation_constraints(a)
+        if text:
+            return text
+    return None
+
+
+def _field_range(loc: tuple[Any, ...]) -> str | None:
+    """Full allowed range of the numeric field at ``loc`` (e.g. '[1, 16384]'), if known. Locations that end
+    inside a field (a tuple component such as ``radiance.0``, a union member) take the range of that component."""
+    model: Any = Job
+    info = None
+    for i, part in enumerate(loc):
+        if isinstance(part, int):
+            continue
+        cands = [c for c in _unwrap(model) if isinstance(c, type) and issubclass(c, BaseModel)]
+        if not cands or part not in cands[0].model_fields:
+            return _annotation_constraints(info.annotation) if info is not None else None
+        info = cands[0].model_fields[part]
+        if i == len(loc) - 1:
+            return _constraints_text(info.metadata) or _annotation_constraints(info.annotation)
+        ann = info.annotation
+        # step through list[...] element types
+        while typing.get_origin(ann) is list or (
+                typing.get_origin(ann) in (typing.Union,) and any(typing.get_origin(a) is list
+                                                                   for a in typing.get_args(ann))):
+            args = [a for a in _unwrap(ann) if typing.get_origin(a) is list] or [ann]
+            ann = typing.get_args(args[0])[0]
+        model = ann
+    return _annotation_constraints(info.annotation) if info is not None else None
+
+
+def _fmt_value(v: Any) -> str:
+    try:
+        s = json.dumps(v)
+    except (TypeError, ValueError):
+        s = repr(v)
+    return s if len(s) <= 200 else s[:197] + "..."
+
+
+_TYPE_ERRORS = {"tuple_type", "float_type", "float_parsing", "int_type", "int_parsing", "list_type", "none_required",
+                "string_type", "bool_type"}
+
+
+def _is_union_tag(part: Any) -> bool:
+    # pydantic adds the union member (e.g. 'constrained-float', 'tuple[...]') to the location; field
+    # names never contain these characters.
+    return isinstance(part, str) and (any(c in part for c in "[-(") or part in ("float", "int", "str", "bool"))
+
+
+def format_validation_error(err: ValidationError) -> list[str]:
+    errors = err.errors(include_url=False)
+    for e in errors:
+        e["loc"] = tuple(p for p in e["loc"] if not _is_union_tag(p))
+    # For unions (e.g. irradiance: float or RGB), keep the error of the member that matched the input's kind.
+    def _shadowed(e: dict[str, Any]) -> bool:
+        if e["type"] not in _TYPE_ERRORS:
+            return False
+        n = len(e["loc"])
+        return any(o is not e and o["type"] not in _TYPE_ERRORS and o["loc"][:n] == e["loc"] for o in errors)
+
+    errors = [e for e in errors if not _shadowed(e)]
+    lines = []
+    for e in errors:
+        loc = tuple(e["loc"])
+        path = ".".join(str(p) for p in loc) or "<job>"
+        msg = e["msg"]
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        if e["type"] == "extra_forbidden":
+            msg = f"unknown field '{loc[-1]}' (extra inputs are not permitted)"
+        elif e["type"] in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
+            rng = _field_range(loc)
+            if rng:
+                msg += f"; allowed range {rng}"
+        lines.append(f"{path}: {msg} (got {_fmt_value(e.get('input'))})")
+    return lines
+
+
+def validate_job(data: Any, source: str | None = None) -> Job:
+    try:
+        return Job.model_validate(data)
+    except ValidationError as err:
+        raise JobError(format_validation_error(err), source) from None
+
+
+def load_job(path: str | Path) -> Job:
+    """Read and validate a job file; raises JobError naming each bad field, its value and the allowed range."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise JobError([f"<file>: cannot read job file: {e.strerror or e}"], str(p)) from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise JobError([f"<json>: {e.msg} at line {e.lineno} column {e.colno}"], str(p)) from None
+    return validate_job(data, str(p))
+
+
+def job_json_schema() -> dict[str, Any]:
+    schema = Job.model_json_schema()
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = "hairlook job"
+    return schema
+
+
+def job_json_schema_text() -> str:
+    return json.dumps(job_json_schema(), indent=2, sort_keys=True) + "\n"

@@ -1,0 +1,182 @@
+"""The prepared scene (``scene.json``): what ``hairlook prepare`` writes and ``hairpt render`` reads.
+
+This is the one declaration of that file; ``api/scene.schema.json`` is generated from it. Positions are in render
+space (world minus ``origin``, the camera position), arrays live in raw little-endian files next to scene.json
+(``*_file`` fields, relative to it). hairpt rejects a ``format`` or ``version`` it does not know and a missing
+field (docs/RENDERER.md); a change of meaning or layout bumps ``SCENE_VERSION``.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from hairlook.schema.job import Job
+
+SCENE_FORMAT = "hairlook-prepared"
+SCENE_VERSION = 1
+
+Vec3 = tuple[float, float, float]
+Bounds = tuple[Vec3, Vec3]
+Count = Annotated[int, Field(ge=0)]
+
+
+class _Record(BaseModel):
+    # A non-finite number is an error where it arises (prepare), never an Infinity or null in the file.
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class SceneMaterial(_Record):
+    """A groom's hair material, converted for the GPU's HairMaterialGpu (hairlook.prepare.materials)."""
+    model: Literal["far_field", "chiang"]
+    sigma_a: Vec3                    # strand-independent absorption (melanin / absorption / color, plus tint)
+    beta_m: float                    # longitudinal roughness
+    beta_n: float                    # azimuthal roughness
+    alpha_rad: float                 # cuticle tilt
+    eta: float                       # index of refraction
+    lobe_mult: Vec3                  # R, TT, TRT multipliers
+    vary_melanin: bool               # the shader recomputes sigma_a per hit from ``melanin``
+    melanin: Vec3                    # root, tip, redness
+    tint_sigma_a: Vec3
+    melanin_randomize: float
+    roughness_randomize: float
+    coat: float
+
+
+class GroomLodRecord(_Record):
+    """What LOD did to a groom (reported, not read by the renderer)."""
+    strand_fraction_applied: float
+    strands_kept: Count
+    strands_requested: Count
+    radius_scale: float
+    on_screen: bool
+    projected_area: float
+    budget_share: float | None
+    budget_limited: bool
+    vertex_skip: bool
+    degenerate_mode: str
+    strands_culled_hidden: Count
+    camera_distance: float
+
+
+class SceneGroom(_Record):
+    name: str
+    source: str
+    strands_in: Count
+    strands: Count                   # live strands (after LOD)
+    strands_emitted: Count           # strands in the arrays (live + zero-radius ones)
+    segments_in: Count
+    segments: Count
+    segments_emitted: Count
+    vertices: Count
+    vertices_file: str               # float32 x, y, z, radius per vertex
+    tangents_file: str               # float32 x, y, z, 0 per vertex
+    segments_file: str               # uint32 per segment unit (see segment_order / segments_per_box)
+    bounds: Bounds
+    max_radius: float
+    segment_order: str
+    segments_per_box: int
+    boxes_per_segment: int
+    box_table_file: str | None       # split boxes in their own order (None: consecutive)
+    segment_order_impl: str
+    material: SceneMaterial
+    lod: GroomLodRecord
+    skin_mesh: int | None = None             # skinned to this mesh (the skin fields come together)
+    skin_file: str | None = None
+    strand_offsets_file: str | None = None
+    deformed_reference_file: str | None = None
+    deformed_bounds: Bounds | None = None
+
+
+class SceneMesh(_Record):
+    name: str
+    vertices: Count
+    triangles: Count
+    positions_file: str              # float32 x, y, z, 1 per vertex (deformed pose)
+    normals_file: str                # float32 x, y, z, 0 per vertex
+    indices_file: str                # uint32 3 per triangle
+    rest_positions_file: str         # float32 x, y, z, 1 per vertex (rest pose, skin binding)
+    albedo: Vec3
+    bounds: Bounds
+    animated: bool
+    time: float
+
+
+class SceneCamera(_Record):
+    position: Vec3                   # always 0 in render space
+    forward: Vec3
+    right: Vec3                      # scaled by the half sensor width over the focal length
+    up: Vec3                         # scaled likewise times the aspect ratio
+
+
+class SceneLight(_Record):
+    direction: Vec3                  # unit vector towards the light
+    cos_angle: float                 # cosine of the angular radius
+    irradiance: Vec3
+
+
+class SceneEnvironment(_Record):
+    type: Literal["uniform", "latlong"]
+    radiance: Vec3
+    file: str | None                 # absolute path of the latlong map
+    rotation_rad: float
+
+
+class SceneRender(_Record):
+    width: int
+    height: int
+    spp: int
+    spp_per_batch: int
+    max_bounces: int
+    max_opaque_bounces: int
+    seed: int
+    aovs: list[str]
+    clamp: float | None
+    roulette_start: int              # -1: no Russian roulette
+    hair_primary_bounds: bool
+
+
+class SceneGeometry(_Record):
+    mode: Literal["auto", "dots", "lss", "lss_emulated", "off"]
+    smooth_tangents: bool
+
+
+class PreparedScene(_Record):
+    format: Literal["hairlook-prepared"] = SCENE_FORMAT
+    version: Literal[1] = SCENE_VERSION
+    job: Job                         # the validated job it came from (with every default filled in)
+    job_path: str
+    grooms: list[SceneGroom]
+    meshes: list[SceneMesh]
+    origin: Vec3                     # world position of render space's origin
+    camera: SceneCamera
+    lights: list[SceneLight]
+    environment: SceneEnvironment
+    render: SceneRender
+    geometry: SceneGeometry
+
+
+SKIN_FIELDS = ("skin_mesh", "skin_file", "strand_offsets_file", "deformed_reference_file", "deformed_bounds")
+
+
+def scene_json_text(scene: PreparedScene) -> str:
+    """scene.json's text: every field written, except the skin fields of a groom that is not skinned."""
+    data = scene.model_dump(mode="json")
+    for g in data["grooms"]:
+        for k in SKIN_FIELDS:
+            if g[k] is None:
+                del g[k]
+    return json.dumps(data, indent=1) + "\n"
+
+
+def scene_json_schema() -> dict[str, Any]:
+    schema = PreparedScene.model_json_schema(mode="serialization")
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = "hairlook prepared scene (scene.json)"
+    return schema
+
+
+def scene_json_schema_text() -> str:
+    return json.dumps(scene_json_schema(), indent=2, sort_keys=True) + "\n"

@@ -1,0 +1,219 @@
+"""Wedges: render every combination of a few job settings and lay the results out as a contact sheet.
+
+``hairlook wedge JOB --set material.model=chiang,far_field --set render.max_bounces=0,1,2,4,8,16 --out DIR``
+
+* each ``--set PATH=V1,V2,...`` names a dotted path into the job (``render.spp``, ``scene.grooms.0.source``,
+  ``scene.lights.0.irradiance``); integers index lists and ``*`` means every element; a path starting with
+  ``material.`` applies to every groom (``scene.grooms.*.material.``). Values are JSON where they parse
+  (``0.5``, ``true``, ``[1, 0.8, 0.6]``, ``null``), else strings; commas inside brackets or quotes do not split;
+* every combination is validated through the job schema before anything renders (an error names the
+  combination and the field);
+* renders go to ``DIR/NNN_<label>/`` (render.exr, metrics.json, render.png); ``DIR/contact_sheet.png`` has one
+  labelled cell per render (columns: the last ``--set``, rows: the product of the others) and ``DIR/wedge.json``
+  maps every combination to its EXR, wall time and metrics.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import json
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hairlook.images.contact_sheet import contact_sheet
+from hairlook.images.io import tonemap_preview
+from hairlook.renderer import RenderFailed, render_job, require_hairpt
+from hairlook.schema.job import JobError, load_job, validate_job
+
+MATERIAL_ALIAS = ("scene", "grooms", "*", "material")
+
+
+class WedgeError(ValueError):
+    """A --set argument or a combination is unusable."""
+
+
+@dataclass
+class WedgeAxis:
+    path: str
+    values: list[Any]
+
+
+# ------------------------------------------------------------------------------------------------ parsing
+def split_values(text: str) -> list[str]:
+    """Split on commas that are not inside [], {}, () or quotes."""
+    out, cur, depth, quote = [], [], 0, None
+    for ch in text:
+        if quote:
+            cur.append(ch)
+            if ch == quote:
+                quote = None
+            continue
+        if ch in "\"'":
+            quote = ch
+        elif ch in "[{(":
+            depth += 1
+        elif ch in "]})":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            out.append("".join(cur))
+            cur = []
+            continue
+        cur.append(ch)
+    out.append("".join(cur))
+    return [s.strip() for s in out]
+
+
+def parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        if len(text) >= 2 and text[0] == text[-1] == "'":
+            return text[1:-1]
+        return text
+
+
+def parse_set(arg: str) -> WedgeAxis:
+    if "=" not in arg:
+        raise WedgeError(f"--set {arg!r}: expected PATH=V1,V2,...")
+    path, _, vals = arg.partition("=")
+    path = path.strip()
+    if not path or any(not p for p in path.split(".")):
+        raise WedgeError(f"--set {arg!r}: empty path component")
+    values = [parse_value(v) for v in split_values(vals)]
+    if not values or any(v == "" for v in values):
+        raise WedgeError(f"--set {arg!r}: empty value")
+    return WedgeAxis(path, values)
+
+
+def path_parts(path: str) -> list[str]:
+    parts = path.split(".")
+    if parts[0] == "material":
+        parts = [*MATERIAL_ALIAS, *parts[1:]]
+    return parts
+
+
+def set_path(data: dict, path: str, value: Any) -> None:
+    """Set ``value`` at the dotted ``path`` of the job dict (creating missing objects; '*' = every element)."""
+
+    def rec(node: Any, parts: list[str], where: str) -> None:
+        key, rest = parts[0], parts[1:]
+        if isinstance(node, list):
+            if key == "*":
+                targets = range(len(node))
+            elif re.fullmatch(r"\d+", key):
+                if int(key) >= len(node):
+                    raise WedgeError(f"{path}: {where} has {len(node)} element(s), no index {key}")
+                targets = [int(key)]
+            else:
+                raise WedgeError(f"{path}: {where} is a list; use an index or '*', not {key!r}")
+            for i in targets:
+                if rest:
+                    if not isinstance(node[i], dict | list):
+                        raise WedgeError(f"{path}: {where}.{i} is not an object")
+                    rec(node[i], rest, f"{where}.{i}")
+                else:
+                    node[i] = copy.deepcopy(value)
+            return
+        if not isinstance(node, dict):
+            raise WedgeError(f"{path}: {where} is not an object")
+        if not rest:
+            node[key] = copy.deepcopy(value)
+            return
+        if key not in node or node[key] is None:
+            if rest[0] == "*" or re.fullmatch(r"\d+", rest[0]):
+                raise WedgeError(f"{path}: {where}.{key} is not in the job (a list to index must exist)")
+            node[key] = {}
+        rec(node[key], rest, f"{where}.{key}" if where else key)
+
+    rec(data, path_parts(path), "")
+
+
+def _short(path: str) -> str:
+    return path.split(".")[-1]
+
+
+def _fmt(v: Any) -> str:
+    return v if isinstance(v, str) else json.dumps(v)
+
+
+def label_of(settings: dict[str, Any], sep: str = " ") -> str:
+    return sep.join(f"{_short(k)}={_fmt(v)}" for k, v in settings.items())
+
+
+def _slug(settings: dict[str, Any]) -> str:
+    s = "_".join(f"{_short(k)}-{_fmt(v)}" for k, v in settings.items())
+    return re.sub(r"[^A-Za-z0-9.+-]+", "_", s)[:80].strip("_")
+
+
+def combinations(job_data: dict, axes: list[WedgeAxis], source: str | None = None) -> list[tuple[dict, dict]]:
+    """(settings, job dict) for every combination, each validated through the schema (JobError otherwise)."""
+    out = []
+    for combo in itertools.product(*[a.values for a in axes]):
+        settings = {a.path: v for a, v in zip(axes, combo, strict=True)}
+        data = copy.deepcopy(job_data)
+        for p, v in settings.items():
+            set_path(data, p, v)
+        try:
+            validate_job(data, source)
+        except JobError as e:
+            raise JobError([f"[wedge {label_of(settings)}] {line}" for line in e.errors], source) from None
+        out.append((settings, data))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ running
+def run_wedge(job_path: str | Path, sets: list[str], out_dir: str | Path, device: int | str | None = None,
+              exposure: float = 0.0, quiet: bool = False, hairpt: str | None = None) -> dict[str, Any]:
+    """Validate every combination, render each through render_job, write the contact sheet and wedge.json;
+    returns wedge.json's content. Raises WedgeError / JobError / AssetError for bad input, RendererNotFound, and
+    RenderFailed (its message naming the combination) when a render fails."""
+    job_path = Path(job_path)
+    load_job(job_path)                                  # the base job itself must be valid
+    base = json.loads(job_path.read_text(encoding="utf-8"))
+    axes = [parse_set(s) for s in sets]
+    if not axes:
+        raise WedgeError("a wedge needs at least one --set PATH=V1,V2,...")
+    paths = [a.path for a in axes]
+    if len(set(paths)) != len(paths):
+        raise WedgeError(f"a path is set twice: {paths}")
+    combos = combinations(base, axes, str(job_path))
+    exe = hairpt or require_hairpt()
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    renders, cells = [], []
+    for i, (settings, data) in enumerate(combos):
+        d = out / f"{i:03d}_{_slug(settings)}"
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "job.json").write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
+        if not quiet:
+            print(f"[{i + 1}/{len(combos)}] {label_of(settings)}", flush=True)
+        t0 = time.perf_counter()
+        try:
+            # relative paths resolve against the base job
+            r = render_job(validate_job(data, str(job_path)), d, job_path=job_path, device=device,
+                           exposure=exposure, exe=exe)
+        except RenderFailed as e:
+            raise RenderFailed(e.kind, f"wedge render {label_of(settings)} failed: {e}", exit_code=e.exit_code,
+                               seconds=e.seconds, stderr=e.stderr) from e
+        secs = time.perf_counter() - t0
+        png = r.denoised_preview or r.preview
+        img = tonemap_preview(r.beauty(), exposure)
+        cells.append((label_of(settings, "\n"), img))
+        renders.append({"index": i, "settings": settings, "label": label_of(settings), "dir": str(d),
+                        "exr": str(r.exr), "png": str(png), "seconds": secs,
+                        "denoised": r.denoise is not None,
+                        "metrics": {k: r.metrics.get(k) for k in ("device", "geometry_mode", "timings_ms",
+                                                                   "memory_bytes", "counts", "render")}})
+    cols = len(axes[-1].values)
+    sheet = contact_sheet(cells, cols, out / "contact_sheet.png", title=f"{job_path.name}: " + " x ".join(
+        f"{a.path} ({len(a.values)})" for a in axes))
+    result = {"job": str(job_path.resolve()), "axes": [{"path": a.path, "values": a.values} for a in axes],
+              "grid": {"rows": len(combos) // cols, "cols": cols}, "contact_sheet": str(sheet),
+              "renders": renders}
+    (out / "wedge.json").write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+    return result

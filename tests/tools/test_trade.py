@@ -1,0 +1,131 @@
+"""`hairlook trade` (speed vs accuracy) and `render.denoise` (OIDN through pyoidn), on the real device.
+
+The quick trade (standard scene at 48 x 48, 2 seeds per setting, 256-spp reference) runs once per module
+(~20 s on lavapipe, 2 cores); the full sweep is a benchmark (`hairlook trade`), not a test."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hairlook.tools import trade
+from support import hairpt_env, read_exr, write_job_file
+
+
+# ------------------------------------------------------------------------------------------------ pure functions
+def test_pareto_flags():
+    t = [1.0, 2.0, 3.0, 2.0, 5.0, 1.0]
+    e = [5.0, 3.0, 1.0, 4.0, 1.0, 6.0]
+    assert trade.pareto_flags(t, e) == [True, True, True, False, False, False]
+    assert trade.pareto_flags([1.0, float("nan")], [1.0, 0.5]) == [True, False]
+
+
+def test_rel_mse_and_bias_noise_split():
+    rng = np.random.default_rng(3)
+    ref = np.full((32, 32, 3), 0.5)
+    bias = 0.05
+    imgs = [ref + bias + rng.normal(0, 0.1, ref.shape) for _ in range(8)]
+    b2, noise = trade.bias_noise(imgs, ref)
+    w = 1.0 / (0.25 + trade.REL_EPS)
+    assert b2 == pytest.approx(bias * bias * w, rel=0.15)
+    assert noise == pytest.approx(0.01 * w, rel=0.1)
+    assert np.mean([trade.rel_mse(x, ref) for x in imgs]) == pytest.approx(b2 + noise, rel=0.1)
+    assert trade.bias_noise(imgs[:1], ref) == (None, None)
+
+
+def test_settings_and_knobs():
+    job = trade.standard_job(quick=True)
+    base = trade.knobs_of(job)
+    assert base == {"mode": "lss_emulated", "bsdf": "chiang", "bounces": 6, "roulette": 3, "spp": 16,
+                    "strand_fraction": 1.0, "segment_budget": None, "smooth_tangents": True, "denoise": False}
+    full = trade.sweep_settings(base, quick=False, native_lss=False, segments=32000)
+    names = [s.name for s in full]
+    assert len(names) == len(set(names))
+    for b in (0, 1, 2, 4, 8, 16):
+        assert f"bounces={b}" in names
+    assert "mode=lss" not in names and "mode=dots" in names and "denoise=on" in names
+    assert "segment_budget=8000" in names and "preview" in names
+    assert "roulette=none" in names and "roulette=1" in names and "roulette=3" not in names  # 3 is the baseline
+    assert trade.apply_knobs(job, {"roulette": None})["render"]["roulette_start"] is None
+    j = trade.apply_knobs(job, {"bsdf": "far_field", "spp": 3, "denoise": True, "strand_fraction": 0.5}, seed=9)
+    assert j["scene"]["grooms"][0]["material"]["model"] == "far_field"
+    assert j["render"]["spp"] == 3 and j["render"]["denoise"] and j["render"]["seed"] == 9
+    assert j["lod"]["strand_fraction"] == 0.5
+    ref = trade.reference_job(job, native_lss=False, ref_spp=512)
+    assert ref["geometry"]["mode"] == "lss_emulated" and ref["render"]["max_bounces"] == 16
+    assert ref["lod"]["segment_budget"] is None and ref["render"]["spp"] == 512
+    assert ref["render"]["roulette_start"] is None  # the reference runs every path to its bounce limit
+
+
+# ------------------------------------------------------------------------------------------------ denoise
+def test_render_denoise_adds_layer(tmp_path, hairpt_path):
+    job = write_job_file(tmp_path, render={"width": 48, "height": 40, "spp": 2, "denoise": True})
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "hairlook", "render", str(job), "--out", str(out), "--quiet"],
+                          capture_output=True, text=True, env=hairpt_env(), timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    ch, attrs = read_exr(out / "render.exr")
+    for c in ("denoised.R", "denoised.G", "denoised.B", "R", "albedo.R", "N.X", "hair.primitive_id"):
+        assert c in ch, c
+        assert np.isfinite(ch[c]).all()
+    assert ch["denoised.R"].shape == (40, 48)
+    assert "guides=albedo,N" in attrs["hairlook:denoise"]
+    assert attrs["hairlook:spp"] == 2  # the renderer's header survives the rewrite
+    # denoising smooths: the denoised image is much less noisy than the 2-spp beauty but keeps its level
+    r, d = ch["R"].astype(np.float64), ch["denoised.R"].astype(np.float64)
+    assert abs(d.mean() - r.mean()) < 0.05 * r.mean()
+    assert np.abs(np.diff(d, axis=1)).mean() < np.abs(np.diff(r, axis=1)).mean()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["timings_ms"]["denoise"] > 0 and m["denoise"]["guides"] == ["albedo", "N"]
+    assert (out / "render_denoised.png").is_file()
+
+
+# ------------------------------------------------------------------------------------------------ quick trade
+@pytest.fixture(scope="module")
+def quick_trade(tmp_path_factory, device_list):
+    out = tmp_path_factory.mktemp("trade")
+    proc = subprocess.run([sys.executable, "-m", "hairlook", "trade", "--quick", "--json", "--out", str(out)],
+                          capture_output=True, text=True, env=hairpt_env(), timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, json.loads(proc.stdout)
+
+
+def test_quick_trade_rows(quick_trade):
+    _, data = quick_trade
+    rows = data["rows"]
+    assert len(rows) >= 10
+    for r in rows:
+        for k in ("settings", "time_ms", "rel_mse", "flip", "pareto"):
+            assert k in r, k
+        assert set(r["settings"]) == set(trade.KNOBS)
+        assert r["time_ms"] > 0 and np.isfinite(r["rel_mse"]) and 0 <= r["flip"] <= 1
+        assert isinstance(r["pareto"], bool)
+    by = {r["setting"]: r for r in rows}
+    assert any(r["pareto"] for r in rows)
+    # physics the table must show: more samples -> less noise; no bounces -> strongly biased; denoise lowers
+    # the error of the same render
+    assert by["spp=64"]["noise"] < by["baseline"]["noise"] < by["spp=4"]["noise"]
+    assert by["bounces=0"]["bias2"] > 5 * by["baseline"]["bias2"]
+    assert by["denoise=on"]["rel_mse"] < by["baseline"]["rel_mse"]
+    assert by["strand_fraction=0.5"]["blas_bytes"] < by["baseline"]["blas_bytes"]
+    # the frontier: no row is both faster and more accurate than a frontier row
+    for f in (r for r in rows if r["pareto"]):
+        assert not any(o["time_ms"] < f["time_ms"] and o["rel_mse"] < f["rel_mse"] for o in rows)
+
+
+def test_quick_trade_files(quick_trade):
+    out, data = quick_trade
+    with (out / "trade.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == len(data["rows"]) and "gpu_path_tracing_ms" in rows[0]
+    bmf = json.loads((out / "trade.bmf.json").read_text())
+    assert set(bmf["trade/baseline"]) >= {"time_ms", "rel_mse", "flip", "blas_bytes"}
+    assert (out / "pareto.png").stat().st_size > 1000
+    report = (out / "report.md").read_text()
+    assert "Best setting per time budget" in report and "Pareto frontier" in report
+    assert any((out / "cache").iterdir()), "the reference is cached"
