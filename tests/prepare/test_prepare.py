@@ -1,8 +1,6 @@
 import json
 import math
 import os
-import stat
-import sys
 import time
 
 import numpy as np

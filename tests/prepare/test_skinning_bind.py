@@ -8,7 +8,7 @@ import pytest
 
 from hairlook.assets.grooms import builtin_groom
 from hairlook.assets.meshes import Mesh, uv_sphere
-from hairlook.prepare.animation import deform_mesh, euler_matrix, keyframe_at
+from hairlook.prepare.animation import axis_angle_matrices, deform_mesh, euler_matrix, keyframe_at
 from hairlook.prepare.pipeline import prepare, strand_order
 from hairlook.prepare.skinning import (
     BARY_BOUND,
@@ -101,6 +101,48 @@ def test_rotated_mesh_rotates_hair(deg):
     expect = g.points.astype(np.float64) @ r.T + t
     # frames are quantised to 16-bit octahedral (<= 6.6e-5 rad each): error <= ~3e-4 x strand length (< 1.4)
     assert np.abs(out - expect).max() < 5e-4
+
+
+def _rx(deg):
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _ry(deg):
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _rz(deg):
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def test_rotation_conventions_independent():
+    """euler_matrix / axis_angle_matrices against rotations worked out by hand: right-handed (+90 about z maps
+    x to y), XYZ Euler degrees composed as R = Rz Ry Rx (x applied first, fixed axes)."""
+    x, y, z = np.eye(3)
+    assert np.allclose(euler_matrix([0, 0, 90]) @ x, y) and np.allclose(euler_matrix([0, 0, 90]) @ y, -x)
+    assert np.allclose(euler_matrix([90, 0, 0]) @ y, z) and np.allclose(euler_matrix([90, 0, 0]) @ z, -y)
+    assert np.allclose(euler_matrix([0, 90, 0]) @ z, x) and np.allclose(euler_matrix([0, 90, 0]) @ x, -z)
+    # x first, then z: x -> x -> y, y -> z -> z, z -> -y -> x (a cyclic permutation)
+    assert np.allclose(euler_matrix([90, 0, 90]), np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0]]))
+    # arbitrary angles: the product of the elementary matrices, written out here
+    for deg in [(30, -45, 170), (-12.5, 80, 33), (400, 10, -725)]:
+        np.testing.assert_allclose(euler_matrix(deg), _rz(deg[2]) @ _ry(deg[1]) @ _rx(deg[0]), atol=1e-14)
+    # axis-angle: right-handed about the (normalised) axis, one matrix per angle
+    r = axis_angle_matrices([0, 0, 5], np.radians([0, 90, 180, -90]))
+    assert r.shape == (4, 3, 3)
+    np.testing.assert_allclose(r @ x, [x, y, -x, -y], atol=1e-15)
+    # 120 degrees about (1, 1, 1) permutes the axes cyclically: x -> y -> z -> x
+    c = axis_angle_matrices([1, 1, 1], np.radians([120.0]))[0]
+    np.testing.assert_allclose(c, [[0, 0, 1], [1, 0, 0], [0, 1, 0]], atol=1e-15)
+    rng = np.random.default_rng(3)
+    angles = rng.uniform(-7, 7, 50)
+    for axis, elem in ((x, _rx), (y, _ry), (z, _rz)):
+        np.testing.assert_allclose(axis_angle_matrices(axis, angles), [elem(np.degrees(a)) for a in angles],
+                                   atol=1e-14)
+    assert axis_angle_matrices([1, 0, 0], np.zeros(0)).shape == (0, 3, 3)
 
 
 def test_keyframes_and_bend():

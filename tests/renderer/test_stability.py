@@ -4,8 +4,9 @@ every AOV) and, where the scene allows a hard bound, bounded by the light:
 
 * energy bound: the scenes below are lit by a uniform environment of radiance LE only (no directional light), hair
   albedo <= 1 and mesh albedo <= 1. Every path's throughput is a product of BSDF sample weights f cos / pdf <= 1
-  (tests/test_bsdf.py checks the weight is 1 at sigma_a = 0), so every SAMPLE, hence every pixel, is <= LE; more
-  bounces can only add up to that. Allowed: 1 % (half-float rounding of the EXR and float32 weights);
+  (tests/shaders/test_bsdf_hair.py::test04_sampling_weight_is_one_at_zero_absorption_identity guards the
+  weight being 1 at sigma_a = 0), so every SAMPLE, hence every pixel, is <= LE; more bounces can only add up to
+  that. Allowed: 1 % (half-float rounding of the EXR and float32 weights);
 * where a sane reference exists (the same scene at the origin, the mean of short runs, dots vs round cones,
   the white furnace) the render must agree with it.
 
@@ -447,7 +448,7 @@ def test_property_round_cone_matches_reference(tmp_path, hairpt_path, scale, off
        ior=st.floats(1.0001, 2.5), seed=st.integers(0, 2**31))
 def test_property_bsdf_finite_and_consistent(model, melanin, beta_m, beta_n, tilt, ior, seed):
     """Any material in the schema's range: eval, pdf and samples are finite and non-negative, sampled
-    directions are unit length, and at sigma_a = 0 (melanin 0) every sample weight is 1 (energy conserving)."""
+    directions are unit length, and no channel-mean sample weight exceeds 1."""
     from hairlook.tools import bsdf_probe as hb
 
     exe = hb.find_hairpt()
@@ -465,5 +466,3 @@ def test_property_bsdf_finite_and_consistent(model, melanin, beta_m, beta_n, til
     assert np.allclose(np.linalg.norm(s.wi[s.valid], axis=1), 1.0, atol=1e-4)
     # the channel mean of a weight is sum_p a_p <= 1 (lobes are picked by the channel mean of A_p)
     assert s.weight[s.valid].mean(axis=1).max() <= 1.0 + 1e-3
-    if melanin == 0.0:
-        assert np.allclose(s.weight[s.valid], 1.0, atol=2e-3)

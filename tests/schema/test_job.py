@@ -140,5 +140,74 @@ def test_cli_validate(demo_job_path, write_job, capsys):
     bad["render"]["width"] = 0
     assert main(["job", "validate", str(write_job(bad))]) == 2
     assert "render.width" in capsys.readouterr().out
+
+
+def _json_type(value) -> str:
+    return {dict: "object", list: "array", str: "string", bool: "boolean", type(None): "null"}.get(
+        type(value), "number")
+
+
+def _resolve(schema: dict, node: dict, value=None) -> dict:
+    """Follow local "$ref"s; of an anyOf, take the one branch of the value's JSON type (without a value: the one
+    branch that is not null)."""
+    while True:
+        if "$ref" in node:
+            assert node["$ref"].startswith("#/$defs/"), node["$ref"]
+            node = schema["$defs"][node["$ref"].split("/")[-1]]
+        elif "anyOf" in node:
+            want = _json_type(value) if value is not None else None
+            branches = [b for b in (_resolve(schema, b) for b in node["anyOf"])
+                        if (b.get("type") == want if want else b.get("type") != "null")]
+            assert len(branches) == 1, node
+            node = branches[0]
+        else:
+            return node
+
+
+def _missing_keys(schema: dict, node: dict, value, path: str = "") -> list[str]:
+    """Dotted paths of the keys in ``value`` (a job document) that the schema does not declare."""
+    if not isinstance(value, dict | list):
+        return []
+    node = _resolve(schema, node, value)
+    out: list[str] = []
+    if isinstance(value, dict):
+        props = node.get("properties", {})
+        for k, v in value.items():
+            if k not in props:
+                out.append(f"{path}{k}")
+            else:
+                out += _missing_keys(schema, props[k], v, f"{path}{k}.")
+    elif isinstance(node.get("items"), dict):
+        for i, v in enumerate(value):
+            out += _missing_keys(schema, node["items"], v, f"{path}{i}.")
+    return out
+
+
+def test_cli_schema_document(demo_job_path, capsys):
+    """What `hairlook job schema` prints, checked as a JSON Schema document: the demo job's every key is
+    declared, the limits and enums users rely on are there, and unknown fields are refused everywhere."""
     assert main(["job", "schema"]) == 0
-    assert json.loads(capsys.readouterr().out) == job_json_schema()
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["$schema"] == "https://json-schema.org/draft/2020-12/schema"
+    assert doc["type"] == "object" and doc["additionalProperties"] is False
+    assert set(doc["properties"]) == {"schema_version", "scene", "geometry", "lod", "render"}
+    demo = json.loads(demo_job_path.read_text())
+    assert _missing_keys(doc, doc, demo) == []
+    render = _resolve(doc, doc["properties"]["render"])["properties"]
+    assert render["width"]["type"] == "integer"
+    assert (render["width"]["minimum"], render["width"]["maximum"]) == (1, 16384)
+    assert (render["height"]["minimum"], render["height"]["maximum"]) == (1, 16384)
+    mode = _resolve(doc, _resolve(doc, doc["properties"]["geometry"])["properties"]["mode"])
+    assert mode["enum"] == ["auto", "dots", "lss", "lss_emulated", "off"] and mode["default"] == "auto"
+    objects = [d for d in doc["$defs"].values() if d.get("type") == "object"]
+    assert objects and all(d.get("additionalProperties") is False for d in objects)
+    try:   # not a declared dependency: a full metaschema check where it happens to be installed
+        import jsonschema
+    except ImportError:
+        return
+    jsonschema.Draft202012Validator.check_schema(doc)
+    jsonschema.validate(demo, doc)
+    bad = copy.deepcopy(demo)
+    bad["render"]["width"] = 0
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(bad, doc)

@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.stats import chi2 as chi2_dist
 
 from hairlook.prepare.materials import sigma_a_from_color, sigma_a_from_melanin
 from hairlook.tools import bsdf_probe as hb
@@ -81,18 +82,23 @@ def test02_probe_echo_and_chunked_dispatch(probe):
 # ---------------------------------------------------------------------------------------------------- furnace
 @pytest.mark.parametrize("model", MODELS)
 def test03_white_furnace(furnace, model):
-    """sigma_a = 0: the integral of f |cos theta_i| over the sphere is 1 for every beta_m, beta_n, tilt."""
+    """sigma_a = 0: the integral of f |cos theta_i| over the sphere, estimated with uniform-sphere directions
+    (independent of the sampler), is 1 for every beta_m, beta_n, tilt."""
     table = furnace(model)
     assert len(table["rows"]) == 2 * len(BETAS) ** 2
     bad_u = [r for r in table["rows"] if not 0.95 <= r["uniform"] <= 1.05]
-    bad_s = [r for r in table["rows"] if not 0.99 <= r["sampled"] <= 1.01]
     assert not bad_u, f"uniform-sphere furnace out of [0.95, 1.05]: {bad_u}"
-    assert not bad_s, f"importance-sampled furnace out of [0.99, 1.01]: {bad_s}"
 
 
 @pytest.mark.parametrize("model", MODELS)
-def test04_sample_weight_is_one(probe, model):
-    """sigma_a = 0: every sample's f |cos| / pdf is 1 (within 1%), for a spread of materials and (wo, h)."""
+def test04_sampling_weight_is_one_at_zero_absorption_identity(probe, model):
+    """sigma_a = 0: every sample's f |cos| / pdf is 1 (within 1%), for a spread of materials and (wo, h).
+
+    This is an identity by construction: the sampler picks lobe p in proportion to A_p and its pdf is the same
+    mixture sum_p (A_p / sum A) M_p N_p (over the Gauss-Legendre h nodes for far_field), so f |cos| / pdf reduces
+    to sum_p A_p, which the attenuation terms make exactly 1 when nothing is absorbed. It is a regression guard
+    for that bookkeeping (and for the share of valid samples), not evidence of energy conservation: the
+    uniform-sphere furnace (test03) is that."""
     rng = rng_for(4, MODELS.index(model))
     mats, qs = [], []
     for k, (bm, bn, tilt, eta, coat) in enumerate([
@@ -146,50 +152,6 @@ def test05_sampled_vs_uniform_consistency(probe, model):
 
 
 # ---------------------------------------------------------------------------------------------------- chi-square
-def chi2_sf(x: float, dof: int) -> float:
-    """P[X >= x] for X ~ chi-square(dof): regularised upper incomplete gamma Q(dof/2, x/2)."""
-    a, z = 0.5 * dof, 0.5 * x
-    if z <= 0:
-        return 1.0
-    lg = a * math.log(z) - z - math.lgamma(a)
-    if z < a + 1.0:  # series for P, then Q = 1 - P
-        term = total = 1.0 / a
-        n = a
-        for _ in range(100000):
-            n += 1.0
-            term *= z / n
-            total += term
-            if abs(term) < abs(total) * 1e-15:
-                break
-        return max(0.0, 1.0 - total * math.exp(lg))
-    # continued fraction for Q (modified Lentz)
-    tiny = 1e-300
-    b = z + 1.0 - a
-    c = 1.0 / tiny
-    d = 1.0 / b
-    h = d
-    for i in range(1, 100000):
-        an = -i * (i - a)
-        b += 2.0
-        d = an * d + b
-        d = tiny if abs(d) < tiny else d
-        c = b + an / c
-        c = tiny if abs(c) < tiny else c
-        d = 1.0 / d
-        delta = d * c
-        h *= delta
-        if abs(delta - 1.0) < 1e-15:
-            break
-    return math.exp(lg) * h
-
-
-def test06_chi2_sf_reference():
-    # chi-square tables: P[X >= 3.841] = 0.05 (1 dof), P[X >= 18.307] = 0.05 (10), P[X >= 1118.95] ~ 0.01 (1000)
-    assert chi2_sf(3.841459, 1) == pytest.approx(0.05, abs=1e-5)
-    assert chi2_sf(18.307038, 10) == pytest.approx(0.05, abs=1e-5)
-    assert chi2_sf(1106.969, 1000) == pytest.approx(0.01, rel=0.02)
-
-
 GL4_X = np.array([-0.8611363115940526, -0.3399810435848563, 0.3399810435848563, 0.8611363115940526])
 GL4_W = np.array([0.3478548451374536, 0.6521451548625464, 0.6521451548625464, 0.3478548451374536])
 
@@ -268,7 +230,7 @@ def chi2_check(probe, case, seed):
     e = e * (o.sum() / e.sum())  # the counts are compared as a distribution over the kept cells
     chi2 = float(np.sum((o - e) ** 2 / e))
     dof = e.shape[0] - 1
-    p = chi2_sf(chi2, dof)
+    p = float(chi2_dist.sf(chi2, dof))
     assert p >= CHI2_ALPHA, f"{case}: chi2 = {chi2:.1f} with {dof} dof, p = {p:.3g} < {CHI2_ALPHA:.3g}"
     return chi2, dof, p
 
@@ -348,7 +310,6 @@ def test10_melanin_darkens_monotonically(probe, model):
     mats = [hb.material_gpu({"model": model, "melanin": m, "melanin_redness": 0.2}) for m in levels]
     alb = sampled_albedo(probe, model, mats, 1)
     assert np.all(np.diff(alb, axis=0) < 0), f"albedo per melanin level:\n{alb}"
-    assert np.all(alb[0] > 0.99)  # melanin 0: white furnace
     # eumelanin-dominated: absorbs blue most, so r > g > b
     assert np.all(alb[1:, 0] > alb[1:, 1]) and np.all(alb[1:, 1] > alb[1:, 2])
 
@@ -379,13 +340,12 @@ def test12_cli_furnace_json(capsys):
     assert set(data["rows"][0]) == {"beta_m", "beta_n", "tilt_deg", "uniform", "sampled", "weight_min",
                                     "weight_max"}
     assert {r["tilt_deg"] for r in data["rows"]} == {0.0, 2.0}
-    assert all(abs(r["sampled"] - 1.0) < 0.01 for r in data["rows"])
 
 
 # ---------------------------------------------------------------------------------------------------- coat
 @pytest.mark.parametrize("model", MODELS)
 def test13_coat_furnace_and_energy(probe, model):
-    """coat > 0 at sigma_a = 0: still a white furnace (uniform and sampled); with absorption the sampled albedo
+    """coat > 0 at sigma_a = 0: still a white furnace (uniform-sphere estimate); with absorption the sampled albedo
     is <= 1 and does not change with coat (coat moves the R lobe's energy, never adds any); coat = 0 is
     bit-identical to no coat field at all."""
     rng = rng_for(13, MODELS.index(model))
@@ -411,7 +371,6 @@ def test13_coat_furnace_and_energy(probe, model):
         uniform.append(4.0 * np.pi * e.fcos.mean(axis=0))
     sampled, uniform = np.asarray(sampled), np.asarray(uniform)
     for k in range(4):   # sigma_a = 0
-        assert np.all(np.abs(sampled[k] - 1.0) < 0.01), (configs[k], sampled[k])
         assert np.all(np.abs(uniform[k] - 1.0) < 0.05), (configs[k], uniform[k])
     assert np.all(sampled[4:] <= 1.0) and np.all(uniform[4:] <= 1.02)
     np.testing.assert_allclose(sampled[5], sampled[4], rtol=0.01)   # same lobe energies with and without coat

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from hairlook.prepare import lookdev
-from hairlook.prepare.materials import material_record, sigma_a_from_color, sigma_a_from_melanin
+from hairlook.prepare.materials import material_record
 from hairlook.schema.job import HairMaterial, JobError, validate_job
 from hairlook.tools import bsdf_probe as hb
 from support import REPO_ROOT, build_job, read_exr, render_job, write_job_file
@@ -56,29 +56,79 @@ def test_validation_tint():
     assert "unknown field 'coat_strength'" in str(ei.value)
 
 
+# Melanin -> sigma_a, the normalised convention (Cycles / RTXCR): pigment amount m' = -ln(1 - m),
+# sigma_a = m' (1 - redness) EU + m' redness PHEO. Values below are worked out by hand from these constants.
+EU = np.array([0.506, 0.841, 1.653])
+PHEO = np.array([0.343, 0.733, 1.924])
+# m = 0.5, redness 0: m' = ln 2 = 0.693147...
+SIGMA_A_M05 = [0.350732473, 0.582936779, 1.14577229]
+# m = 0.3, redness 0.4: m' = -ln 0.7 = 0.356675..., eu = 0.214005..., pheo = 0.142670...
+SIGMA_A_M03_R04 = [0.157222315, 0.28455527, 0.628247246]
+# tint (1, 0.5, 0.25) at beta_n = 0.4: D(0.4) = 5.7466032, sigma_a = (ln c / D)^2 (Chiang 2016, eq. 9)
+TINT_SA_04 = [0.0, 0.0145488445, 0.0581953779]
+
+
+def _sigma_a(rec) -> np.ndarray:
+    return np.asarray(rec["sigma_a"], np.float64)
+
+
 def test_defaults_leave_the_record_unchanged():
     r = material_record(HairMaterial())
-    assert r["sigma_a"] == pytest.approx(sigma_a_from_melanin(0.5, 0.0), abs=0)
+    assert r["sigma_a"] == pytest.approx(SIGMA_A_M05, rel=1e-8)       # melanin 0.5, redness 0, nothing added
     assert r["tint_sigma_a"] == [0.0, 0.0, 0.0] and r["coat"] == 0.0
     assert not r["vary_melanin"] and r["melanin_randomize"] == 0.0 and r["roughness_randomize"] == 0.0
     g = hb.material_gpu(HairMaterial())
     assert g["model"][1] == 0 and np.all(g["lookdev"] == 0) and np.all(g["tint_sigma_a"] == 0)
 
 
+def test_melanin_sigma_a_published_values():
+    """The record's sigma_a for a melanin material against values computed by hand from the convention
+    (the formula is written out here, independently of hairlook.prepare.materials)."""
+    for mel, red, want in [(0.5, 0.0, SIGMA_A_M05), (0.3, 0.4, SIGMA_A_M03_R04)]:
+        got = material_record(HairMaterial(melanin=mel, melanin_redness=red))["sigma_a"]
+        assert got == pytest.approx(want, rel=1e-8)
+        amount = -math.log(1.0 - mel)
+        np.testing.assert_allclose(got, amount * ((1 - red) * EU + red * PHEO), rtol=1e-12)
+    assert material_record(HairMaterial(melanin=0.0))["sigma_a"] == [0.0, 0.0, 0.0]
+
+
+def test_melanin_sigma_a_properties():
+    """More melanin absorbs strictly more in every channel; redness (pheomelanin) lowers the red channel's
+    absorption relative to blue; a white tint adds exactly nothing."""
+    levels = [0.0, 0.05, 0.2, 0.4, 0.6, 0.8, 0.95, 0.999]
+    for red in (0.0, 0.3, 0.7, 1.0):
+        sa = np.array([_sigma_a(material_record(HairMaterial(melanin=m, melanin_redness=red))) for m in levels])
+        assert np.all(np.diff(sa, axis=0) > 0), (red, sa)
+        assert np.all(sa[1:, 0] < sa[1:, 1]) and np.all(sa[1:, 1] < sa[1:, 2])   # absorbs blue most
+    for m in (0.2, 0.5, 0.9):
+        sa = np.array([_sigma_a(material_record(HairMaterial(melanin=m, melanin_redness=r)))
+                       for r in (0.0, 0.25, 0.5, 0.75, 1.0)])
+        assert np.all(np.diff(sa[:, 0] / sa[:, 2]) < 0), (m, sa)
+        assert np.all(np.diff(sa[:, 0]) < 0) and np.all(np.diff(sa[:, 2]) > 0)
+    for kw in ({"melanin": 0.37, "melanin_redness": 0.6}, {"absorption": (0.1, 0.2, 0.3)},
+               {"color": (0.6, 0.4, 0.2)}):
+        plain = material_record(HairMaterial(**kw))
+        white = material_record(HairMaterial(tint=(1.0, 1.0, 1.0), **kw))
+        assert white["tint_sigma_a"] == [0.0, 0.0, 0.0] and white["sigma_a"] == plain["sigma_a"]
+    assert material_record(HairMaterial(absorption=(0.1, 0.2, 0.3)))["sigma_a"] == [0.1, 0.2, 0.3]
+
+
 def test_record_lookdev_fields():
     r = material_record(HairMaterial(melanin=0.3, melanin_redness=0.4, tip_melanin=0.8, melanin_randomize=0.5,
                                      roughness_randomize=0.25, tint=(1.0, 0.5, 0.25), coat=0.7,
                                      azimuthal_roughness=0.4))
-    tint_sa = sigma_a_from_color([1.0, 0.5, 0.25], 0.4)
     assert r["vary_melanin"] and r["melanin"] == [0.3, 0.8, 0.4]
-    assert r["tint_sigma_a"] == pytest.approx(tint_sa) and tint_sa[0] == 0.0
-    assert r["sigma_a"] == pytest.approx(np.add(sigma_a_from_melanin(0.3, 0.4), tint_sa))
+    assert r["tint_sigma_a"] == pytest.approx(TINT_SA_04, rel=1e-7) and r["tint_sigma_a"][0] == 0.0
+    # the colour fit inverted: a fibre of that sigma_a has multiple-scattering colour exp(-sqrt(sigma_a) D)
+    np.testing.assert_allclose(np.exp(-np.sqrt(r["tint_sigma_a"]) * _d(0.4)), [1.0, 0.5, 0.25], rtol=1e-12)
+    assert r["sigma_a"] == pytest.approx(np.add(SIGMA_A_M03_R04, TINT_SA_04), rel=1e-7)
     assert r["coat"] == 0.7 and r["roughness_randomize"] == 0.25
     # absorption / color replace melanin: no melanin variation, the tint still adds its absorption
     a = material_record(HairMaterial(absorption=(0.1, 0.2, 0.3), tip_melanin=0.9, melanin_randomize=0.5,
                                      tint=(0.5, 1.0, 1.0)))
     assert not a["vary_melanin"] and a["melanin_randomize"] == 0.0
-    assert a["sigma_a"] == pytest.approx(np.add([0.1, 0.2, 0.3], sigma_a_from_color([0.5, 1, 1], 0.3)))
+    # tint (0.5, 1, 1) at beta_n = 0.3 (default): (ln 0.5 / D(0.3))^2, D(0.3) = 5.88841475
+    assert a["sigma_a"] == pytest.approx([0.1 + 0.0138565189, 0.2, 0.3], rel=1e-7)
     # a tint of 0 is clamped (finite absorption)
     z = material_record(HairMaterial(tint=(0.0, 1.0, 1.0)))
     assert math.isfinite(z["tint_sigma_a"][0]) and z["tint_sigma_a"][0] > 1.0

@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from hairlook.images.io import write_image
+
 DENOISED_CHANNELS = ("denoised.R", "denoised.G", "denoised.B")
 
 
@@ -126,16 +128,10 @@ def denoise_exr(exr_path: str | Path, metrics_path: str | Path | None = None, qu
     out_spec.attribute("hairlook:timings_ms:denoise", float(ms))
 
     tmp = exr_path.with_name(exr_path.name + ".denoise.tmp.exr")
-    out = oiio.ImageOutput.create(str(tmp))
-    if out is None:
-        raise DenoiseError(f"{tmp}: cannot create EXR writer: {oiio.geterror()}")
-    try:
-        if not out.open(str(tmp), out_spec):
-            raise DenoiseError(f"{tmp}: cannot open for writing: {out.geterror()}")
-        if not out.write_image(np.ascontiguousarray(out_px, np.float32)):
-            raise DenoiseError(f"{tmp}: cannot write: {out.geterror()}")
-    finally:
-        out.close()
+    try:   # ImageBuf.write honours out_spec's per-channel formats (half R, G, B; float depth and ids)
+        write_image(tmp, np.asarray(out_px, np.float32), out_spec)
+    except OSError as e:
+        raise DenoiseError(str(e)) from None
     os.replace(tmp, exr_path)
 
     if metrics_path is not None and Path(metrics_path).is_file():

@@ -1,4 +1,4 @@
-"""Image helpers (OpenImageIO): EXR beauty -> sRGB PNG preview."""
+"""Image helpers (OpenImageIO): EXR beauty -> sRGB PNG preview, and the one image writer (write_image)."""
 
 from __future__ import annotations
 
@@ -41,20 +41,25 @@ def tonemap_preview(rgb: np.ndarray, exposure: float = 0.0) -> np.ndarray:
     return np.round(v * 255.0).astype(np.uint8)
 
 
+def write_image(path: str | Path, pixels: np.ndarray, spec) -> None:
+    """Write pixels [H,W,C] through an OpenImageIO ImageBuf of ``spec`` (an ``oiio.ImageSpec``: size, channel
+    names, per-channel formats and header attributes all come from it; the file type from the extension).
+    Raises OSError naming the path and OpenImageIO's message."""
+    import OpenImageIO as oiio
+
+    buf = oiio.ImageBuf(spec)
+    if not buf.set_pixels(oiio.ROI(), np.ascontiguousarray(pixels)):
+        raise OSError(f"{path}: cannot set pixels: {buf.geterror() or oiio.geterror()}")
+    if not buf.write(str(path)):
+        raise OSError(f"{path}: cannot write: {buf.geterror() or oiio.geterror()}")
+
+
 def write_png(path: str | Path, img8: np.ndarray) -> None:
+    """Write uint8[H,W,C] as PNG."""
     import OpenImageIO as oiio
 
     h, w, c = img8.shape
-    out = oiio.ImageOutput.create(str(path))
-    if out is None:
-        raise OSError(f"{path}: cannot create image writer: {oiio.geterror()}")
-    try:
-        if not out.open(str(path), oiio.ImageSpec(w, h, c, "uint8")):
-            raise OSError(f"{path}: cannot open for writing: {out.geterror()}")
-        if not out.write_image(np.ascontiguousarray(img8)):
-            raise OSError(f"{path}: cannot write: {out.geterror()}")
-    finally:
-        out.close()
+    write_image(path, img8, oiio.ImageSpec(w, h, c, "uint8"))
 
 
 def write_exr(path: str | Path, pixels: np.ndarray, channel_names: list[str] | None = None) -> None:
@@ -65,15 +70,7 @@ def write_exr(path: str | Path, pixels: np.ndarray, channel_names: list[str] | N
     spec = oiio.ImageSpec(w, h, c, "float")
     if channel_names:
         spec.channelnames = tuple(channel_names)
-    out = oiio.ImageOutput.create(str(path))
-    if out is None:
-        raise OSError(f"{path}: cannot create image writer: {oiio.geterror()}")
-    try:
-        if not out.open(str(path), spec):
-            raise OSError(f"{path}: cannot open for writing: {out.geterror()}")
-        out.write_image(np.ascontiguousarray(pixels, np.float32))
-    finally:
-        out.close()
+    write_image(path, np.asarray(pixels, np.float32), spec)
 
 
 def exr_to_png(exr_path: str | Path, png_path: str | Path, exposure: float = 0.0) -> Path:

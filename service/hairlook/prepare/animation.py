@@ -15,26 +15,24 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from hairlook.assets.meshes import Mesh
 
 
 def euler_matrix(rotate_deg) -> np.ndarray:
-    ax, ay, az = (math.radians(float(a)) for a in rotate_deg)
-    cx, sx, cy, sy, cz, sz = math.cos(ax), math.sin(ax), math.cos(ay), math.sin(ay), math.cos(az), math.sin(az)
-    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return rz @ ry @ rx
+    """Rotation matrix [3, 3] for XYZ Euler degrees: R = Rz @ Ry @ Rx (x applied first, each about the fixed
+    world axis, right-handed: +90 about z maps x to y)."""
+    # scipy's lower-case "xyz" is extrinsic: rotations about the fixed x, y, z axes in that order = Rz Ry Rx
+    return Rotation.from_euler("xyz", [float(a) for a in rotate_deg], degrees=True).as_matrix()
 
 
 def axis_angle_matrices(axis, angles_rad: np.ndarray) -> np.ndarray:
-    """Rotation matrices [n, 3, 3] about one unit axis (Rodrigues)."""
+    """Rotation matrices [n, 3, 3] about one axis (normalised here), right-handed, one per angle."""
     k = np.asarray(axis, np.float64)
     k = k / np.linalg.norm(k)
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    c, s = np.cos(angles_rad)[:, None, None], np.sin(angles_rad)[:, None, None]
-    return c * np.eye(3) + s * kx + (1 - c) * np.outer(k, k)
+    angles = np.asarray(angles_rad, np.float64).reshape(-1)
+    return Rotation.from_rotvec(angles[:, None] * k[None, :]).as_matrix().reshape(-1, 3, 3)
 
 
 @dataclass

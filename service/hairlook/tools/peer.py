@@ -308,17 +308,11 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 def side_by_side(ours_exr: Path, peer_exr: Path, png: Path) -> dict[str, float]:
     """Writes both beauty images (same sRGB preview transform) side by side; returns simple image statistics."""
-    import OpenImageIO as oiio
-
-    from hairlook.images.io import read_beauty, tonemap_preview
+    from hairlook.images.io import read_beauty, tonemap_preview, write_png
 
     a, b = read_beauty(ours_exr), read_beauty(peer_exr)
     gap = np.full((a.shape[0], 4, 3), 255, np.uint8)
-    img = np.concatenate([tonemap_preview(a), gap, tonemap_preview(b)], axis=1)
-    out = oiio.ImageOutput.create(str(png))
-    out.open(str(png), oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8"))
-    out.write_image(img)
-    out.close()
+    write_png(png, np.concatenate([tonemap_preview(a), gap, tonemap_preview(b)], axis=1))
     la, lb = a.mean(axis=2), b.mean(axis=2)
     return {"mean_ours": float(la.mean()), "mean_cycles": float(lb.mean()),
             "mean_ratio_ours_over_cycles": float(la.mean() / max(lb.mean(), 1e-12)),
