@@ -148,7 +148,7 @@ def test_metrics(mode_render):
     else:
         assert m["counts"]["segments"] == n_seg and m["counts"]["strands"] == 500
         assert mem["hair_blas"] > 0 and t["hair_primary"] > 0
-        # only the rays outside the hair's screen rectangle may be skipped (tests/test_hair_rect.py)
+        # only the rays outside the hair's screen rectangle may be skipped (tests/renderer/test_hair_rect.py)
         assert not any("hair" in s and not s.startswith("hair_primary rays outside") for s in m["skipped"])
 
 

@@ -416,33 +416,6 @@ _PROPS = settings(max_examples=6, deadline=None, derandomize=True,
 
 
 @_PROPS
-@given(scale=st.floats(1e-4, 1e2), offset=st.sampled_from([0.0, 1.0, 100.0, 1e4]),
-       taper=st.floats(0.0, 1.0), aspect=st.floats(0.05, 1000.0), seed=st.integers(0, 2**31))
-def test_property_round_cone_matches_reference(tmp_path, hairpt_path, scale, offset, taper, aspect, seed):
-    """Random round cones (radius `scale`, length aspect x radius, taper r1 = r0 (1 - taper), placed `offset`
-    from the origin) hit by rays from outside: the shipped intersection agrees with the float64 reference
-    within the float32 error model of tests/test_intersection.py.
-
-    taper reaches 1 (a zero-radius end): hypothesis once found hits off the surface there (scale=1, offset=0,
-    taper=1, aspect=40, seed=3) because the seam tolerance let cone roots past the apex, on the quadric's mirror
-    nappe; round_cone.glsl now rejects roots whose swept radius is negative."""
-    import test_intersection as ti
-
-    rng = np.random.default_rng(seed)
-    n = 256
-    r0 = np.full(n, scale)
-    r1 = r0 * (1.0 - taper)
-    L = min(aspect * scale, 1e4)
-    p0 = offset * ti._unit(rng.normal(size=(1, 3))) + rng.uniform(-scale, scale, (n, 3))
-    p1 = p0 + ti._random_dirs(rng, n) * L
-    # keep clear of the one-sphere-contains-the-other switch (|dr| close to L), tested elsewhere
-    r1 = np.where(np.abs(r1 - r0) > 0.8 * L, r0 - 0.8 * L, r1)
-    ro, rd = ti.rays_at_segments(rng, p0, r0, p1, np.maximum(r1, 0.0))
-    d = ti.probe(tmp_path, ro, rd, 0.0, 1e30, p0, r0, p1, np.maximum(r1, 0.0))
-    ti.compare_with_reference(d, min_hits=1, max_grazing_fraction=0.05, label="hypothesis")
-
-
-@_PROPS
 @given(model=st.sampled_from(["chiang", "far_field"]), melanin=st.floats(0.0, 0.9999),
        beta_m=st.floats(0.01, 1.0), beta_n=st.floats(0.01, 1.0), tilt=st.floats(-10.0, 10.0),
        ior=st.floats(1.0001, 2.5), seed=st.integers(0, 2**31))

@@ -509,10 +509,15 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
         text = scene_json_text(PreparedScene.model_validate(scene))
     except ValidationError as e:
         first = e.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        raise AssetError(f"{job_path}: the prepared scene is unusable at {where} = {first.get('input')!r}: "
-                         f"{first['msg']} ({e.error_count()} error(s); an asset has values float32 cannot "
-                         "hold, or the scene is degenerate)") from None
+        loc = first["loc"]
+        where = ".".join(str(p) for p in loc)
+        asset = ""
+        if len(loc) >= 2 and loc[0] in ("grooms", "meshes") and isinstance(loc[1], int):
+            items = job.scene.grooms if loc[0] == "grooms" else job.scene.meshes
+            asset = f"{items[loc[1]].source}: "
+        raise AssetError(f"{asset}the prepared scene is unusable at {where} = {first.get('input')!r}: "
+                         f"{first['msg']} (float32 cannot hold a value of the asset, or the scene is "
+                         f"degenerate; {e.error_count()} error(s); job {job_path})") from None
     path = out / "scene.json"
     tmp = out / "scene.json.tmp"
     tmp.write_text(text, encoding="utf-8")
