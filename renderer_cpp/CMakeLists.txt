@@ -7,7 +7,6 @@ if(NOT CMAKE_BUILD_TYPE)
   set(CMAKE_BUILD_TYPE Release)
 endif()
 
-set(HAIRLOOK_PYTHON "python3" CACHE STRING "Python interpreter with the hairlook package (job preparation)")
 set(SHADER_SRC ${CMAKE_CURRENT_SOURCE_DIR}/../shaders)
 
 find_package(Vulkan REQUIRED)
@@ -40,7 +39,6 @@ add_custom_target(shaders ALL DEPENDS ${SPV_FILES})
 
 add_executable(hairpt src/main.cpp src/vk_context.cpp src/scene.cpp src/accel.cpp src/renderer.cpp src/output.cpp
                       src/probes.cpp src/compute.cpp)
-target_compile_definitions(hairpt PRIVATE HAIRLOOK_PYTHON="${HAIRLOOK_PYTHON}")
 target_compile_options(hairpt PRIVATE -Wall -Wextra -Wno-missing-field-initializers)
 target_link_libraries(hairpt PRIVATE Vulkan::Vulkan nlohmann_json::nlohmann_json)
 if(HAIRLOOK_WITH_OIIO)

@@ -16,8 +16,7 @@
 # dynamic loader (ROOT/lib64/ld-linux-x86-64.so.2 --library-path ROOT/... --inhibit-cache), with the Vulkan loader
 # pointed at the root's lavapipe ICD only (build-trixie/lvp_icd.json, absolute library path) and implicit layers
 # off. No chroot, no mounts, so it works as root and as any user who can read the root; paths (jobs, --out) mean
-# the same as for build/hairpt, and the `python -m hairlook prepare` child hairpt runs for a raw job is the host's
-# ($HAIRLOOK_PYTHON, default <repo>/.venv/bin/python): the loader's --library-path is not inherited by children.
+# the same as for build/hairpt (which renders prepared scenes only and starts no child process).
 # Use it wherever build/hairpt goes:  HAIRLOOK_HAIRPT=$PWD/build-trixie/hairpt .venv/bin/hairlook render ...
 #
 # Creating the root needs root (mmdebstrap/debootstrap, chroot). Idempotent: an existing, complete root (stamp
@@ -105,7 +104,7 @@ build_hairpt() {
   fi
   log "building hairpt in the root ($BUILD_IN_ROOT) from $(cat "$src/REVISION")"
   in_root /bin/sh -ec "
-    cmake -S /opt/hairlook/src/renderer_cpp -B $BUILD_IN_ROOT -G Ninja -DCMAKE_BUILD_TYPE=Release -DHAIRLOOK_PYTHON=$REPO/.venv/bin/python >/dev/null
+    cmake -S /opt/hairlook/src/renderer_cpp -B $BUILD_IN_ROOT -G Ninja -DCMAKE_BUILD_TYPE=Release >/dev/null
     cmake --build $BUILD_IN_ROOT"
 }
 
@@ -136,7 +135,6 @@ D='$OUTDIR'
 L="$libpath"
 export VK_DRIVER_FILES="\$D/lvp_icd.json" VK_ICD_FILENAMES="\$D/lvp_icd.json" VK_LOADER_LAYERS_DISABLE='~implicit~'
 export HAIRLOOK_SHADER_DIR="\${HAIRLOOK_SHADER_DIR:-\$R$BUILD_IN_ROOT/shaders}"
-export HAIRLOOK_PYTHON="\${HAIRLOOK_PYTHON:-$REPO/.venv/bin/python}"
 exec "\$R/lib64/ld-linux-x86-64.so.2" --inhibit-cache --library-path "\$L" "\$R$BUILD_IN_ROOT/hairpt" "\$@"
 EOF
   chmod +x "$OUTDIR/hairpt"

@@ -1,5 +1,6 @@
-"""Command-line behaviour of rendering, end to end with the real hairpt and Vulkan device: `hairlook render`,
-`hairpt render` error paths (bad job, no device) and `hairpt devices --json`."""
+"""The hairlook command line, end to end with the real hairpt and Vulkan device: `hairlook render` (progress,
+outputs, preview), bad jobs, no device, a missing renderer, `hairlook devices`. hairpt's own contract (events,
+error kinds, exit codes, the devices document) is tested in tests/renderer/test_hairpt_contract.py."""
 
 from __future__ import annotations
 
@@ -45,31 +46,17 @@ def test_hairlook_render_end_to_end(make_job, tmp_path, hairpt_path):
     assert m["render"]["spp_per_batch"] == 2 and len(m["timings_ms"]["path_tracing_batches"]) == 3
     import OpenImageIO as oiio
 
-    from hairlook.images.io import read_beauty, tonemap_preview
-
     png = oiio.ImageInput.open(str(out / "render.png"))
     assert png is not None
     spec = png.spec()
     px = np.asarray(png.read_image(0, 0, 0, spec.nchannels, "uint8")).reshape(spec.height, spec.width, -1)
     png.close()
     assert (spec.width, spec.height, spec.nchannels) == (48, 40, 3)
-    # the preview is the sRGB tone map of the EXR beauty
-    assert np.abs(px.astype(int) - tonemap_preview(read_beauty(out / "render.exr")).astype(int)).max() <= 1
+    # the preview is the EXR beauty through the sRGB transfer function (IEC 61966-2-1, written out here), clamped
+    lin = np.clip(np.stack([ch["R"], ch["G"], ch["B"]], axis=-1).astype(np.float64), 0.0, 1.0)
+    srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+    assert np.abs(px.astype(int) - np.round(srgb * 255).astype(int)).max() <= 1
     assert px.std() > 1.0, "the preview should not be a flat image"
-
-
-def test_run_renderer_receives_progress_and_done(tmp_path, make_job, hairpt_path):
-    """The CLI's hairpt driver (in process) parses the renderer's JSON lines: it gets the done event."""
-    from hairlook.cli import run_renderer
-    from hairlook.prepare.pipeline import prepare
-
-    scene = prepare(make_job(render={**TINY, "spp_per_batch": 1}), tmp_path / "prepared")
-    rc, done, stderr, secs = run_renderer([hairpt_path, "render", str(scene), "--out", str(tmp_path / "o")],
-                                          quiet=True)
-    assert rc == 0, stderr
-    assert done == {"event": "done", "exr": str(tmp_path / "o" / "render.exr"),
-                    "metrics": str(tmp_path / "o" / "metrics.json")}
-    assert secs > 0 and (tmp_path / "o" / "render.exr").is_file()
 
 
 # ---------------------------------------------------------------------------------------------- bad jobs
@@ -112,63 +99,27 @@ def test_bad_job_hairlook_render(make_job, tmp_path, override, path, value, rng)
     assert not (tmp_path / "out" / "render.exr").exists()
 
 
-@pytest.mark.parametrize("override,path,value,rng", [pytest.param(*b, id=b[1]) for b in BAD_JOBS])
-def test_bad_job_hairpt_render(make_job, tmp_path, override, path, value, rng, hairpt_path):
-    job = make_job(**override)
-    proc = run_hairpt("render", job, "--out", tmp_path / "out")
-    assert proc.returncode == 2, (proc.returncode, proc.stderr)
-    _check_bad_job_message(proc.stderr, path, value, rng)
-    assert proc.stdout == "", "no progress events for a job that never rendered"
-    assert not (tmp_path / "out" / "render.exr").exists()
-
-
 def test_unknown_field_and_bad_json_rejected(tmp_path, make_job, hairpt_path):
     job = make_job(render={"sppp": 4})
-    for proc in (hairlook("render", job, "--out", tmp_path / "a"), run_hairpt("render", job, "--out", tmp_path / "b")):
-        assert proc.returncode == 2 and "render.sppp: unknown field 'sppp'" in proc.stderr, proc.stderr
+    proc = hairlook("render", job, "--out", tmp_path / "a")
+    assert proc.returncode == 2 and "render.sppp: unknown field 'sppp'" in proc.stderr, proc.stderr
     bad = tmp_path / "broken.json"
     bad.write_text('{"render": {"width": 8,}}')
-    for proc in (hairlook("render", bad, "--out", tmp_path / "c"), run_hairpt("render", bad, "--out", tmp_path / "d")):
-        assert proc.returncode == 2 and "<json>:" in proc.stderr and "line 1" in proc.stderr, proc.stderr
+    proc = hairlook("render", bad, "--out", tmp_path / "c")
+    assert proc.returncode == 2 and "<json>:" in proc.stderr and "line 1" in proc.stderr, proc.stderr
 
 
 # ---------------------------------------------------------------------------------------------- no device
-def _assert_clean_device_error(stderr: str):
-    assert "Traceback" not in stderr and "terminate called" not in stderr
-    err = stderr.strip().splitlines()[-1]
-    assert err.startswith("hairpt: error:"), stderr
-    assert "vulkan" in err.lower() and ("device" in err.lower() or "driver" in err.lower()), err
-    return err
-
-
-def test_no_device_hairpt_render(tmp_path, make_job, hairpt_path):
-    job = make_job(render=TINY)
-    env = hairpt_env(**NO_DEVICE)
-    proc = run_hairpt("render", job, "--out", tmp_path / "raw", env=env)
-    assert proc.returncode not in (0, 2) and proc.returncode > 0, (proc.returncode, proc.stderr)
-    err = _assert_clean_device_error(proc.stderr)
-    assert proc.stdout == "" and not (tmp_path / "raw" / "render.exr").exists()
-    # for a prepared scene the error is the one and only stderr line
-    proc = run_hairpt("render", tmp_path / "raw" / "prepared" / "scene.json", "--out", tmp_path / "prep", env=env)
-    assert proc.returncode == 1 and proc.stderr.strip() == err
-
-
-def test_no_device_hairlook_render_and_probe(tmp_path, make_job, hairpt_path):
-    env = hairpt_env(**NO_DEVICE)
-    proc = hairlook("render", make_job(render=TINY), "--out", tmp_path / "o", env=env)
-    assert proc.returncode == 1, (proc.returncode, proc.stderr)
-    _assert_clean_device_error(proc.stderr)
-    rays = tmp_path / "rays.bin"
-    np.zeros((4, 16), np.float32).tofile(rays)
-    proc = run_hairpt("probe-lss", rays, tmp_path / "hits.bin", env=env)
-    assert proc.returncode == 1
-    _assert_clean_device_error(proc.stderr)
-    proc = run_hairpt("devices", "--json", env=env)
-    assert proc.returncode >= 0, "no crash (signal) without devices"
-    if proc.returncode == 0:
-        assert json.loads(proc.stdout) in ([], {"devices": []})
-    else:
-        _assert_clean_device_error(proc.stderr)
+def test_no_device_hairlook_render(tmp_path, make_job, hairpt_path):
+    """Without a Vulkan driver: hairpt's no_device exit code (4) and its one-line message, no traceback."""
+    proc = hairlook("render", make_job(render=TINY), "--out", tmp_path / "o", env=hairpt_env(**NO_DEVICE))
+    assert proc.returncode == 4, (proc.returncode, proc.stderr)
+    assert "Traceback" not in proc.stderr and "terminate called" not in proc.stderr
+    first = proc.stderr.strip().splitlines()[0].lower()
+    assert "vulkan" in first and ("device" in first or "driver" in first), proc.stderr
+    assert not (tmp_path / "o" / "render.exr").exists()
+    proc = hairlook("devices", env=hairpt_env(**NO_DEVICE))
+    assert proc.returncode in (0, 4) and "Traceback" not in proc.stderr, proc.stderr
 
 
 @pytest.mark.parametrize("command", [["render", "JOB", "--out", "OUT"], ["devices"],
@@ -185,31 +136,28 @@ def test_bad_renderer_path_exits_127_with_its_name(tmp_path, make_job, command):
 
 
 # ---------------------------------------------------------------------------------------------- devices
-def test_devices_json_lists_lavapipe(hairpt_path):
-    proc = run_hairpt("devices", "--json", check=True)
-    data = json.loads(proc.stdout)
-    devices = data.get("devices", data) if isinstance(data, dict) else data
-    assert isinstance(devices, list) and devices
-    for d in devices:
-        assert {"index", "name", "backend", "ray_tracing_pipeline", "native_lss"} <= set(d), sorted(d)
-        assert isinstance(d["native_lss"], bool) and isinstance(d["ray_tracing_pipeline"], bool)
-    lvp = [d for d in devices if d["backend"] == "lavapipe" or "llvmpipe" in d["name"]]
-    if not lvp:
-        pytest.skip("lavapipe is not installed here (another Vulkan driver is)")
-    assert lvp[0]["ray_tracing_pipeline"] is True and lvp[0]["native_lss"] is False
-    assert sum(bool(d.get("selected")) for d in devices) == 1
-    # hairlook devices --json passes the same JSON through
-    proc2 = hairlook("devices", "--json")
-    assert proc2.returncode == 0 and json.loads(proc2.stdout) == data
+def test_devices_table_and_json(hairpt_path):
+    proc = hairlook("devices")
+    assert proc.returncode == 0, proc.stderr
+    header, *rows = proc.stdout.strip().splitlines()
+    assert header.split() == ["index", "name", "backend", "type", "can_trace", "native_lss", "uuid"]
+    assert sum(r.startswith("* ") for r in rows) == 1, "exactly one device is marked as the default"
+    doc = json.loads(hairlook("devices", "--json").stdout)
+    raw = json.loads(run_hairpt("devices", "--json", check=True).stdout)
+    assert [d["uuid"] for d in doc["devices"]] == [d["uuid"] for d in raw["devices"]]
+    assert doc["selected"] == raw["selected"]
 
 
-def test_device_index_out_of_range(tmp_path, make_job, hairpt_path, device_list):
-    proc = run_hairpt("render", make_job(render=TINY), "--out", tmp_path / "o", "--device", len(device_list))
-    assert proc.returncode == 1
-    err = proc.stderr.strip().splitlines()[-1]
-    assert err.startswith("hairpt: error: --device") and "out of range" in err
-    proc = run_hairpt("render", make_job(render=TINY), "--out", tmp_path / "o", "--device", "x")
-    assert proc.returncode == 1 and "--device expects a device index" in proc.stderr
+def test_render_on_a_device_named_by_uuid(tmp_path, make_job, device_list):
+    uuid = next(d["uuid"] for d in device_list if d["can_trace"])
+    proc = hairlook("render", make_job(render=TINY), "--out", tmp_path / "o", "--device", uuid, "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((tmp_path / "o" / "metrics.json").read_text())["device"]["uuid"] == uuid
+
+
+def test_device_out_of_range_is_no_device(tmp_path, make_job, device_list):
+    proc = hairlook("render", make_job(render=TINY), "--out", tmp_path / "o", "--device", len(device_list))
+    assert proc.returncode == 4 and "out of range" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
 
 def test_progress_bar_has_a_total(make_job, tmp_path, hairpt_path):

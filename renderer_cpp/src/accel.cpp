@@ -76,8 +76,9 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
   }
   while (words.size() % 4) words.push_back(0);
   for (size_t w = 0; w < words.size(); w += 4) segs.push_back({words[w], words[w + 1], words[w + 2], words[w + 3]});
-  if (words_base + words.size() >= (size_t(1) << 32)) throw Error("too many hair segments for one segment buffer");
-  if (verts.size() >= (1u << 31)) throw Error("too many hair vertices for one vertex buffer");
+  if (words_base + words.size() >= (size_t(1) << 32))
+    throw SceneError("too many hair segments for one segment buffer (segments and box tables: under 2^32 words)");
+  if (verts.size() >= (1u << 31)) throw SceneError("too many hair vertices for one vertex buffer (under 2^31)");
   gpu.hair_verts = make_buffer(ctx, verts, kAsInput, "hair vertices");
   gpu.hair_tangents = make_buffer(ctx, tangents, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair tangents");
   gpu.hair_segments = make_buffer(ctx, segs, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair segments");

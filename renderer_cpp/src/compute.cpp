@@ -96,9 +96,11 @@ void ComputeKernel::dispatch(VkCommandBuffer cmd, VkDescriptorSet set, const voi
   vkCmdBindPipeline(cmd, VK_PIPELINE_BIND_POINT_COMPUTE, pipeline_);
   vkCmdBindDescriptorSets(cmd, VK_PIPELINE_BIND_POINT_COMPUTE, layout_, 0, 1, &set, 0, nullptr);
   const uint64_t groups = (uint64_t(count) + local_size - 1) / local_size;
-  const uint32_t limit = std::max<uint32_t>(ctx_.info().max_compute_wg_count_x, 65535);
+  const uint32_t limit = std::max<uint32_t>(ctx_.info().max_compute_wg_count[0], 65535);
   if (base_offset_in_push < 0 || groups <= limit) {
-    if (groups > limit) throw Error("compute dispatch of " + std::to_string(count) + " items exceeds the device limit");
+    if (groups > limit)
+      throw NoDeviceError("compute dispatch of " + std::to_string(count) +
+                          " items exceeds the device limit (maxComputeWorkGroupCount[0] " + std::to_string(limit) + ")");
     if (push_size_) vkCmdPushConstants(cmd, layout_, VK_SHADER_STAGE_COMPUTE_BIT, 0, push_size_, push);
     vkCmdDispatch(cmd, static_cast<uint32_t>(groups), 1, 1);
     return;

@@ -1,18 +1,18 @@
-// hairpt: headless Vulkan strand path tracer.
-//   hairpt devices [--json]
-//   hairpt render JOB.json|scene.json --out DIR [--device N]
-//   hairpt probe-lss RAYS.bin HITS.bin [--device N]
-//   hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N]
-//   hairpt probe-skin scene.json VERTICES.f32 [--device N]
-#include <sys/wait.h>
-#include <unistd.h>
-
+// hairpt: headless Vulkan strand path tracer. It renders prepared scenes only (hairlook prepare writes them);
+// the command-line contract (commands, stdout events, error kinds and exit codes) is docs/RENDERER.md.
+//   hairpt devices [--json] [--device N|UUID]
+//   hairpt render SCENE.json --out DIR [--device N|UUID]
+//   hairpt probe-lss RAYS.bin HITS.bin [--device N|UUID]
+//   hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]
+//   hairpt probe-skin SCENE.json VERTICES.f32 [--device N|UUID]
 #include <cstdio>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <new>
 #include <nlohmann/json.hpp>
+#include <set>
 
 #include "accel.h"
 #include "output.h"
@@ -21,50 +21,70 @@
 #include "scene.h"
 #include "vk_context.h"
 
-#ifndef HAIRLOOK_PYTHON
-#define HAIRLOOK_PYTHON "python3"
-#endif
-
 namespace fs = std::filesystem;
 
 namespace {
 
-struct ExitCode {
-  int code;
-};
+const char* const kUsage =
+    "usage: hairpt devices [--json] [--device N|UUID]\n"
+    "       hairpt render SCENE.json --out DIR [--device N|UUID]\n"
+    "       hairpt probe-lss RAYS.bin HITS.bin [--device N|UUID]\n"
+    "       hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]\n"
+    "       hairpt probe-skin SCENE.json VERTICES.f32 [--device N|UUID]\n"
+    "SCENE.json is a prepared scene (hairlook prepare JOB --out DIR); see docs/RENDERER.md.\n";
 
 struct Args {
   std::string command;
   std::vector<std::string> positional;
   std::string out;
-  int device = -1;
+  std::string device;  // index or UUID; empty: the best device
   bool json = false;
+  bool help = false;
 };
 
 Args parse_args(int argc, char** argv) {
   Args a;
-  if (argc < 2) throw hl::Error("usage: hairpt devices [--json] | render JOB.json --out DIR [--device N] | probe-lss IN OUT | probe-bsdf QUERIES MATERIAL RESULTS");
+  if (argc < 2)
+    throw hl::UsageError("no command given (devices, render, probe-lss, probe-bsdf, probe-skin); try hairpt --help");
   a.command = argv[1];
+  if (a.command == "--help" || a.command == "-h" || a.command == "help") {
+    a.help = true;
+    return a;
+  }
+  static const std::set<std::string> commands = {"devices", "render", "probe-lss", "probe-bsdf", "probe-skin"};
+  if (!commands.count(a.command))
+    throw hl::UsageError("unknown command '" + a.command + "' (devices, render, probe-lss, probe-bsdf, probe-skin)");
+  const std::set<std::string> allowed = a.command == "devices"  ? std::set<std::string>{"--json", "--device"}
+                                        : a.command == "render" ? std::set<std::string>{"--out", "--device"}
+                                                                : std::set<std::string>{"--device"};
   for (int i = 2; i < argc; ++i) {
     std::string s = argv[i];
-    auto value = [&](const char* flag) {
-      if (i + 1 >= argc) throw hl::Error(std::string(flag) + " needs a value");
+    auto value = [&](const std::string& flag) {
+      if (i + 1 >= argc) throw hl::UsageError(flag + " needs a value");
       return std::string(argv[++i]);
     };
-    if (s == "--out")
-      a.out = value("--out");
-    else if (s == "--device") {
-      std::string v = value("--device");
-      char* end = nullptr;
-      long d = std::strtol(v.c_str(), &end, 10);
-      if (*end || d < 0) throw hl::Error("--device expects a device index >= 0 (got '" + v + "'); see `hairpt devices`");
-      a.device = static_cast<int>(d);
-    } else if (s == "--json")
-      a.json = true;
-    else if (!s.empty() && s[0] == '-')
-      throw hl::Error("unknown option " + s);
-    else
+    if (s == "--help" || s == "-h") {
+      a.help = true;
+    } else if (!s.empty() && s[0] == '-' && s != "-") {
+      std::string flag = s, inline_value;
+      const size_t eq = s.find('=');
+      if (s.rfind("--", 0) == 0 && eq != std::string::npos) flag = s.substr(0, eq), inline_value = s.substr(eq + 1);
+      if (!allowed.count(flag)) throw hl::UsageError("unknown option " + flag + " for hairpt " + a.command);
+      const bool has_inline = eq != std::string::npos && flag.size() < s.size();
+      if (flag == "--json") {
+        if (has_inline) throw hl::UsageError("--json takes no value");
+        a.json = true;
+      } else {
+        std::string v = has_inline ? inline_value : value(flag);
+        if (v.empty()) throw hl::UsageError(flag + " needs a value");
+        if (flag == "--device" && !hl::is_device_spec(v))
+          throw hl::UsageError("--device expects a device index >= 0 or a device UUID (got '" + v +
+                               "'); see `hairpt devices`");
+        (flag == "--out" ? a.out : a.device) = v;
+      }
+    } else {
       a.positional.push_back(s);
+    }
   }
   return a;
 }
@@ -80,62 +100,30 @@ std::string shader_dir() {
   return exe_dir() + "/shaders";
 }
 
-// A raw job goes through the Python job schema (the one set of models the CLI and service share) first.
-std::string prepare_job(const std::string& job, const std::string& out) {
-  const std::string python = std::getenv("HAIRLOOK_PYTHON") ? std::getenv("HAIRLOOK_PYTHON") : HAIRLOOK_PYTHON;
-  const std::string dir = out + "/prepared";
-  pid_t pid = fork();
-  if (pid == 0) {
-    dup2(STDERR_FILENO, STDOUT_FILENO);  // stdout carries only progress JSON
-    execlp(python.c_str(), python.c_str(), "-m", "hairlook", "prepare", job.c_str(), "--out", dir.c_str(), "--quiet",
-           nullptr);
-    std::fprintf(stderr, "hairpt: error: cannot run %s to prepare the job: %s\n", python.c_str(), std::strerror(errno));
-    _exit(127);
-  }
-  int status = 0;
-  waitpid(pid, &status, 0);
-  if (!WIFEXITED(status) || WEXITSTATUS(status) != 0) throw ExitCode{WIFEXITED(status) ? WEXITSTATUS(status) : 1};
-  return dir + "/scene.json";
-}
-
-bool is_prepared(const std::string& path) {
-  std::ifstream f(path);
-  if (!f) throw hl::Error("cannot open " + path);
-  nlohmann::json j = nlohmann::json::parse(f, nullptr, false);
-  return !j.is_discarded() && j.is_object() && j.value("format", "") == "hairlook-prepared";
-}
-
 int cmd_devices(const Args& a) {
+  if (!a.positional.empty()) throw hl::UsageError("hairpt devices takes no arguments (got '" + a.positional[0] + "')");
   hl::Context ctx;
-  int chosen = -1;
-  {
-    int best = -1;
-    for (auto& d : ctx.devices())
-      if (d.can_trace()) {
-        int rank = d.native_lss ? 3 : (d.backend != "lavapipe" && d.type != "cpu") ? 2 : 1;
-        if (best < rank) best = rank, chosen = static_cast<int>(d.index);
-      }
-    if (a.device >= 0) chosen = a.device;
-  }
+  const int chosen = ctx.find_device(a.device);
   if (a.json) {
     std::cout << hl::devices_json(ctx.devices(), chosen) << std::endl;
   } else {
     for (auto& d : ctx.devices())
       std::cout << (static_cast<int>(d.index) == chosen ? "* " : "  ") << d.index << ": " << d.name << " [" << d.backend
                 << ", " << d.driver_name << " " << d.driver_info << "] ray tracing " << (d.can_trace() ? "yes" : "no")
-                << ", native LSS " << (d.native_lss ? "yes" : "no") << (d.reason.empty() ? "" : " (" + d.reason + ")")
-                << "\n";
+                << ", native LSS " << (d.native_lss ? "yes" : "no") << ", uuid " << (d.uuid.empty() ? "-" : d.uuid)
+                << (d.reason.empty() ? "" : " (" + d.reason + ")") << "\n";
   }
   return 0;
 }
 
 int cmd_render(const Args& a) {
-  if (a.positional.size() != 1) throw hl::Error("usage: hairpt render JOB.json --out DIR [--device N]");
-  if (a.out.empty()) throw hl::Error("render needs --out DIR");
-  fs::create_directories(a.out);
-  std::string scene_path = a.positional[0];
-  if (!is_prepared(scene_path)) scene_path = prepare_job(scene_path, a.out);
-  hl::Scene scene = hl::load_scene(scene_path);
+  if (a.positional.size() != 1)
+    throw hl::UsageError("hairpt render takes one prepared scene: hairpt render SCENE.json --out DIR [--device N]");
+  if (a.out.empty()) throw hl::UsageError("hairpt render needs --out DIR");
+  hl::Scene scene = hl::load_scene(a.positional[0]);
+  std::error_code ec;
+  fs::create_directories(a.out, ec);
+  if (ec) throw hl::Error("cannot create the output directory " + a.out + ": " + ec.message());
   hl::Context ctx;
   const bool want_lss = scene.geometry_mode == "auto" || scene.geometry_mode == "lss";
   ctx.open_device(a.device, want_lss);
@@ -148,14 +136,17 @@ int cmd_render(const Args& a) {
   const std::string exr = a.out + "/render.exr", metrics = a.out + "/metrics.json";
   hl::write_exr(exr, scene, r, ctx.info());
   hl::write_metrics(metrics, scene, r, ctx);
-  std::cout << nlohmann::json({{"event", "done"}, {"exr", exr}, {"metrics", metrics}}).dump() << std::endl;
+  std::cout << nlohmann::json({{"event", "done"}, {"exr", exr}, {"metrics", metrics}})
+                   .dump(-1, ' ', false, nlohmann::json::error_handler_t::replace)
+            << std::endl;
   return 0;
 }
 
 // Runs only the skinning pass of a prepared scene and writes the vertex cache (all grooms, float4 each) it made:
 // tests compare it with the Python reference of the same rigid root-frame transform.
 int cmd_probe_skin(const Args& a) {
-  if (a.positional.size() != 2) throw hl::Error("usage: hairpt probe-skin scene.json VERTICES.f32 [--device N]");
+  if (a.positional.size() != 2)
+    throw hl::UsageError("usage: hairpt probe-skin SCENE.json VERTICES.f32 [--device N|UUID]");
   hl::Scene scene = hl::load_scene(a.positional[0]);
   hl::Context ctx;
   ctx.open_device(a.device, false);
@@ -180,11 +171,11 @@ int cmd_probe_skin(const Args& a) {
 }
 
 int cmd_probe_lss(const Args& a) {
-  if (a.positional.size() != 2) throw hl::Error("usage: hairpt probe-lss RAYS.bin HITS.bin [--device N]");
+  if (a.positional.size() != 2) throw hl::UsageError("usage: hairpt probe-lss RAYS.bin HITS.bin [--device N|UUID]");
   std::ifstream f(a.positional[0], std::ios::binary | std::ios::ate);
-  if (!f) throw hl::Error("cannot open " + a.positional[0]);
+  if (!f) throw hl::UsageError("cannot open " + a.positional[0]);
   const size_t bytes = static_cast<size_t>(f.tellg());
-  if (bytes % sizeof(hl::ProbeRay)) throw hl::Error("probe input size is not a multiple of sizeof(ProbeRay)");
+  if (bytes % sizeof(hl::ProbeRay)) throw hl::UsageError("probe input size is not a multiple of sizeof(ProbeRay)");
   std::vector<hl::ProbeRay> rays(bytes / sizeof(hl::ProbeRay));
   f.seekg(0);
   f.read(reinterpret_cast<char*>(rays.data()), static_cast<std::streamsize>(bytes));
@@ -200,15 +191,15 @@ int cmd_probe_lss(const Args& a) {
 // Queries: BsdfProbeIn[], material: one HairMaterialGpu (or several, picked by mode.y), results: BsdfProbeOut[] (raw little-endian structs).
 int cmd_probe_bsdf(const Args& a) {
   if (a.positional.size() != 3)
-    throw hl::Error("usage: hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N]");
+    throw hl::UsageError("usage: hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]");
   // Reads a file of whole T records straight into a vector (no intermediate copy: the arrays can be large).
   auto read_records = [](const std::string& path, auto& v, const char* what) {
     using T = typename std::remove_reference_t<decltype(v)>::value_type;
     std::ifstream f(path, std::ios::binary | std::ios::ate);
-    if (!f) throw hl::Error("cannot open " + path);
+    if (!f) throw hl::UsageError("cannot open " + path);
     const size_t bytes = static_cast<size_t>(f.tellg());
     if (bytes == 0 || bytes % sizeof(T))
-      throw hl::Error(path + ": size is not a positive multiple of sizeof(" + what + ") = " + std::to_string(sizeof(T)));
+      throw hl::UsageError(path + ": size is not a positive multiple of sizeof(" + what + ") = " + std::to_string(sizeof(T)));
     v.resize(bytes / sizeof(T));
     f.seekg(0);
     f.read(reinterpret_cast<char*>(v.data()), static_cast<std::streamsize>(bytes));
@@ -227,21 +218,36 @@ int cmd_probe_bsdf(const Args& a) {
   return 0;
 }
 
+// The one place failures are reported: one JSON line on stdout (the stream that carries the progress events),
+// one human line on stderr, and the kind's exit code.
+int report_error(hl::ErrorKind kind, const std::string& message) {
+  const nlohmann::json j = {{"event", "error"}, {"kind", hl::error_kind_name(kind)}, {"message", message}};
+  std::cout << j.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace) << std::endl;
+  std::cerr << "hairpt: error: " << message << std::endl;
+  return hl::error_exit_code(kind);
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   try {
     Args a = parse_args(argc, argv);
+    if (a.help) {
+      std::cout << kUsage;
+      return 0;
+    }
     if (a.command == "devices") return cmd_devices(a);
     if (a.command == "render") return cmd_render(a);
     if (a.command == "probe-lss") return cmd_probe_lss(a);
     if (a.command == "probe-skin") return cmd_probe_skin(a);
-    if (a.command == "probe-bsdf") return cmd_probe_bsdf(a);
-    throw hl::Error("unknown command '" + a.command + "' (devices, render, probe-lss, probe-bsdf)");
-  } catch (const ExitCode& e) {
-    return e.code;  // the job preparation already printed its message
+    return cmd_probe_bsdf(a);
+  } catch (const hl::Error& e) {
+    return report_error(e.kind, e.what());
+  } catch (const std::bad_alloc&) {
+    return report_error(hl::ErrorKind::OutOfMemory, "out of host memory (std::bad_alloc)");
   } catch (const std::exception& e) {
-    std::cerr << "hairpt: error: " << e.what() << std::endl;
-    return 1;
+    return report_error(hl::ErrorKind::Internal, e.what());
+  } catch (...) {
+    return report_error(hl::ErrorKind::Internal, "unknown exception");
   }
 }

@@ -88,6 +88,7 @@ void write_exr(const std::string& path, const Scene& scene, const RenderResult& 
   spec_out.attribute("hairlook:max_opaque_bounces", static_cast<int>(scene.max_opaque_bounces));
   spec_out.attribute("hairlook:seed", static_cast<int>(scene.seed));
   spec_out.attribute("hairlook:device", dev.name);
+  spec_out.attribute("hairlook:device_uuid", dev.uuid);
   spec_out.attribute("hairlook:driver", dev.driver_name + " " + dev.driver_info);
   spec_out.attribute("hairlook:backend", dev.backend);
   spec_out.attribute("hairlook:native_lss", static_cast<int>(dev.native_lss));
@@ -110,7 +111,7 @@ void write_metrics(const std::string& path, const Scene& scene, const RenderResu
   const DeviceInfo& d = ctx.info();
   nlohmann::json j;
   j["device"] = {{"name", d.name}, {"driver", d.driver_name + " " + d.driver_info}, {"backend", d.backend},
-                 {"native_lss", d.native_lss}, {"index", d.index}, {"type", d.type}};
+                 {"native_lss", d.native_lss}, {"index", d.index}, {"uuid", d.uuid}, {"type", d.type}};
   j["geometry_mode"] = r.geometry_mode;
   j["requested_geometry_mode"] = scene.geometry_mode;
   j["counts"] = r.counts;

@@ -36,8 +36,8 @@ std::vector<BsdfProbeOut> probe_bsdf(Context& ctx, const std::vector<BsdfProbeIn
                                      const std::vector<HairMaterialGpu>& materials, const std::string& dir) {
   std::vector<BsdfProbeOut> out(queries.size());
   if (queries.empty()) return out;
-  if (materials.empty()) throw Error("BSDF probe needs at least one material");
-  if (queries.size() > 0xFFFFFFFFull - 64) throw Error("too many BSDF probe queries for one call");
+  if (materials.empty()) throw UsageError("BSDF probe needs at least one material");
+  if (queries.size() > 0xFFFFFFFFull - 64) throw UsageError("too many BSDF probe queries for one call");
   Buffer in = upload_array(ctx, queries, "bsdf probe in");
   Buffer mat = upload_array(ctx, materials, "bsdf probe materials");
   Buffer res = ctx.create_buffer(out.size() * sizeof(BsdfProbeOut), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,

@@ -24,10 +24,11 @@ static double ms_since(Clock::time_point t0) {
 std::string resolve_geometry_mode(const std::string& requested, const Context& ctx) {
   if (requested == "auto") return ctx.lss_enabled() ? "lss" : "lss_emulated";
   if (requested == "lss" && !ctx.lss_enabled())
-    throw Error("geometry.mode 'lss' needs native linear swept spheres (VK_NV_ray_tracing_linear_swept_spheres); device '" +
-                ctx.info().name + "' does not expose them: use 'auto' or 'lss_emulated'");
+    throw NoDeviceError(
+        "geometry.mode 'lss' needs native linear swept spheres (VK_NV_ray_tracing_linear_swept_spheres); device '" +
+        ctx.info().name + "' does not expose them: use 'auto' or 'lss_emulated'");
   if (requested != "lss" && requested != "lss_emulated" && requested != "dots" && requested != "off")
-    throw Error("geometry.mode '" + requested + "' is not one of auto, dots, lss, lss_emulated, off");
+    throw SceneError("geometry.mode '" + requested + "' is not one of auto, dots, lss, lss_emulated, off");
   return requested;
 }
 
@@ -249,14 +250,14 @@ std::vector<vec4> load_latlong(const std::string& path, uint32_t& w, uint32_t& h
   throw Error("scene.environment.file " + path + ": this hairpt was built without OpenImageIO (lat-long maps need it)");
 #else
   auto in = OIIO::ImageInput::open(path);
-  if (!in) throw Error("scene.environment.file: cannot read " + path + ": " + OIIO::geterror());
+  if (!in) throw SceneError("scene.environment.file: cannot read " + path + ": " + OIIO::geterror());
   const OIIO::ImageSpec& spec = in->spec();
   w = static_cast<uint32_t>(spec.width);
   h = static_cast<uint32_t>(spec.height);
   const int nc = spec.nchannels;
   std::vector<float> px(size_t(w) * h * nc);
   if (!in->read_image(0, 0, 0, nc, OIIO::TypeDesc::FLOAT, px.data()))
-    throw Error("scene.environment.file: cannot decode " + path + ": " + in->geterror());
+    throw SceneError("scene.environment.file: cannot decode " + path + ": " + in->geterror());
   std::vector<vec4> out(size_t(w) * h);
   for (size_t i = 0; i < out.size(); ++i) {
     const float* p = &px[i * nc];
@@ -519,6 +520,12 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
                         {first, 0, 0, 0}};
   };
   if (rect_kernel) {  // the rectangle pass too (one vertex; the real pass starts from a fresh rectangle)
+    // after hair_primary's read of the rectangle above (a write after read across stages)
+    VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+    mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT;
+    mb.dstAccessMask = VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_SHADER_WRITE_BIT;
+    vkCmdPipelineBarrier(cmd, VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT, 0, 1,
+                         &mb, 0, nullptr, 0, nullptr);
     const HairRectPush one = rect_push(rect_gpu_ranges[0].first, 1);
     rect_kernel->dispatch(cmd, rect_set, &one, 1, 64, 19);
   }
@@ -629,7 +636,8 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.memory_bytes["frame_buffers"] = double(accum.size + aov.size + vis.size);
   res.memory_bytes["device_peak"] = double(ctx.device_bytes_peak());
   destroy_pipeline(ctx, pl);
-  for (Buffer* b : {&accum, &aov, &vis, &envmap, &frame}) ctx.destroy(*b);
+  rect_kernel.reset();
+  for (Buffer* b : {&accum, &aov, &vis, &rect, &envmap, &frame}) ctx.destroy(*b);
   destroy_gpu_scene(ctx, gpu);
   res.timings_ms["total"] = ms_since(t_total);
   return res;

@@ -10,6 +10,11 @@
 
 namespace hl {
 
+// scene.json's "format" and the one "version" this hairpt reads (hairlook.schema.scene SCENE_FORMAT / SCENE_VERSION;
+// docs/RENDERER.md has the versioning rule).
+inline constexpr const char* kSceneFormat = "hairlook-prepared";
+inline constexpr int kSceneVersion = 1;
+
 struct GroomData {
   std::string name, source;
   uint32_t strands = 0, strands_in = 0, segments = 0, segments_in = 0;  // segments: live (radius > 0)
@@ -51,7 +56,7 @@ struct Scene {
   std::vector<MeshData> meshes;
   std::array<float, 3> cam_pos{}, cam_forward{}, cam_right{}, cam_up{};
   std::vector<LightGpu> lights;
-  std::string env_type = "uniform", env_file;
+  std::string env_type, env_file;
   std::array<float, 3> env_radiance{};
   float env_rotation = 0.f;
   uint32_t width = 0, height = 0, spp = 0, spp_per_batch = 1, max_bounces = 0, max_opaque_bounces = 0, seed = 0;
@@ -66,7 +71,8 @@ struct Scene {
   float scene_extent() const;  // largest |coordinate| of any vertex or the camera (for ray offsets)
 };
 
-// Reads scene.json and the arrays it names; throws hl::Error with the file and what is wrong.
+// Reads scene.json and the arrays it names. Every field prepare always writes is required; a missing or mistyped
+// field, another format or version, or a bad array file throws SceneError (kind bad_scene) naming the field.
 Scene load_scene(const std::string& scene_json_path);
 
 }  // namespace hl

@@ -1,6 +1,7 @@
 #include "vk_context.h"
 
 #include <algorithm>
+#include <cctype>
 #include <cstring>
 #include <nlohmann/json.hpp>
 
@@ -26,11 +27,42 @@ std::string vk_result_name(VkResult r) {
     HL_CASE(VK_ERROR_INCOMPATIBLE_DRIVER)
     HL_CASE(VK_ERROR_TOO_MANY_OBJECTS)
     HL_CASE(VK_ERROR_FORMAT_NOT_SUPPORTED)
+    HL_CASE(VK_ERROR_FRAGMENTED_POOL)
+    HL_CASE(VK_ERROR_OUT_OF_POOL_MEMORY)
+    HL_CASE(VK_ERROR_INVALID_EXTERNAL_HANDLE)
+    HL_CASE(VK_ERROR_FRAGMENTATION)
+    HL_CASE(VK_ERROR_INVALID_OPAQUE_CAPTURE_ADDRESS)
     HL_CASE(VK_ERROR_UNKNOWN)
 #undef HL_CASE
     default:
       return "VkResult(" + std::to_string(static_cast<int>(r)) + ")";
   }
+}
+
+ErrorKind vk_error_kind(VkResult r, ErrorKind otherwise) {
+  switch (r) {
+    case VK_ERROR_DEVICE_LOST:
+      return ErrorKind::DeviceLost;
+    case VK_ERROR_OUT_OF_HOST_MEMORY:
+    case VK_ERROR_OUT_OF_DEVICE_MEMORY:
+    case VK_ERROR_MEMORY_MAP_FAILED:
+    case VK_ERROR_TOO_MANY_OBJECTS:
+      return ErrorKind::OutOfMemory;
+    default:
+      return otherwise;
+  }
+}
+
+// Lowercase 8-4-4-4-12 hex of a 16-byte UUID.
+static std::string uuid_string(const uint8_t* u) {
+  static const char* hex = "0123456789abcdef";
+  std::string s;
+  for (uint32_t i = 0; i < VK_UUID_SIZE; ++i) {
+    if (i == 4 || i == 6 || i == 8 || i == 10) s += '-';
+    s += hex[u[i] >> 4];
+    s += hex[u[i] & 15];
+  }
+  return s;
 }
 
 static bool has_ext(const std::vector<VkExtensionProperties>& exts, const char* name) {
@@ -46,9 +78,15 @@ Context::Context() {
   app.apiVersion = VK_API_VERSION_1_3;
 
   uint32_t n = 0;
-  vkEnumerateInstanceExtensionProperties(nullptr, &n, nullptr);
+  const char* no_instance = "no Vulkan instance could be created: is a Vulkan driver installed (mesa-vulkan-drivers from "
+                            "bookworm-backports) and found (VK_DRIVER_FILES / VK_ICD_FILENAMES)?";
+  VkResult r = vkEnumerateInstanceExtensionProperties(nullptr, &n, nullptr);
   std::vector<VkExtensionProperties> exts(n);
-  vkEnumerateInstanceExtensionProperties(nullptr, &n, exts.data());
+  if (r == VK_SUCCESS) r = vkEnumerateInstanceExtensionProperties(nullptr, &n, exts.data());
+  if (r != VK_SUCCESS && r != VK_INCOMPLETE)
+    throw Error(std::string(no_instance) + " (vkEnumerateInstanceExtensionProperties: " + vk_result_name(r) + ")",
+                vk_error_kind(r, ErrorKind::NoDevice));
+  exts.resize(n);
   std::vector<const char*> enabled;
   if (has_ext(exts, VK_EXT_DEBUG_UTILS_EXTENSION_NAME)) {
     enabled.push_back(VK_EXT_DEBUG_UTILS_EXTENSION_NAME);
@@ -58,10 +96,12 @@ Context::Context() {
   ci.pApplicationInfo = &app;
   ci.enabledExtensionCount = static_cast<uint32_t>(enabled.size());
   ci.ppEnabledExtensionNames = enabled.data();
-  VkResult r = vkCreateInstance(&ci, nullptr, &instance);
-  if (r != VK_SUCCESS)
-    throw Error("no Vulkan instance could be created (" + vk_result_name(r) +
-                "): is a Vulkan driver installed (mesa-vulkan-drivers from bookworm-backports)?");
+  r = vkCreateInstance(&ci, nullptr, &instance);
+  if (r != VK_SUCCESS) {
+    instance = VK_NULL_HANDLE;
+    throw Error(std::string(no_instance) + " (vkCreateInstance: " + vk_result_name(r) + ")",
+                vk_error_kind(r, ErrorKind::NoDevice));
+  }
   enumerate();
 }
 
@@ -76,9 +116,14 @@ Context::~Context() {
 
 void Context::enumerate() {
   uint32_t n = 0;
-  vkEnumeratePhysicalDevices(instance, &n, nullptr);
+  VK_CHECK_OR(vkEnumeratePhysicalDevices(instance, &n, nullptr), ErrorKind::NoDevice);
   physicals_.resize(n);
-  if (n) vkEnumeratePhysicalDevices(instance, &n, physicals_.data());
+  if (n) {
+    const VkResult r = vkEnumeratePhysicalDevices(instance, &n, physicals_.data());
+    if (r != VK_SUCCESS && r != VK_INCOMPLETE)
+      throw Error("vkEnumeratePhysicalDevices failed: " + vk_result_name(r), vk_error_kind(r, ErrorKind::NoDevice));
+    physicals_.resize(n);
+  }
   for (uint32_t i = 0; i < n; ++i) {
     VkPhysicalDevice pd = physicals_[i];
     DeviceInfo d;
@@ -117,12 +162,20 @@ void Context::enumerate() {
     VkPhysicalDeviceAccelerationStructurePropertiesKHR asprops{
         VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_ACCELERATION_STRUCTURE_PROPERTIES_KHR};
     VkPhysicalDeviceDriverProperties drv{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_DRIVER_PROPERTIES};
+    VkPhysicalDeviceIDProperties idp{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_ID_PROPERTIES};
+    VkPhysicalDeviceMaintenance3Properties m3{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_MAINTENANCE_3_PROPERTIES};
     VkPhysicalDeviceProperties2 p2{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_PROPERTIES_2};
-    p2.pNext = &drv;
-    if (rt_ext) {
-      drv.pNext = &rtprops;
-      rtprops.pNext = &asprops;
-    }
+    // Structures of a core version are chained only where the device reports that version.
+    VkPhysicalDeviceProperties core{};
+    vkGetPhysicalDeviceProperties(pd, &core);
+    void** tail = &p2.pNext;
+    auto chain = [&tail](auto& st) {
+      *tail = &st;
+      tail = &st.pNext;
+    };
+    if (core.apiVersion >= VK_API_VERSION_1_1) chain(idp), chain(m3);
+    if (core.apiVersion >= VK_API_VERSION_1_2) chain(drv);
+    if (rt_ext) chain(rtprops), chain(asprops);
     vkGetPhysicalDeviceProperties2(pd, &p2);
     const auto& p = p2.properties;
     d.name = p.deviceName;
@@ -145,9 +198,16 @@ void Context::enumerate() {
       d.backend = "nvidia";
     else
       d.backend = "vulkan";
+    if (core.apiVersion >= VK_API_VERSION_1_1) {
+      d.uuid = uuid_string(idp.deviceUUID);
+      d.driver_uuid = uuid_string(idp.driverUUID);
+      d.max_memory_allocation_size = m3.maxMemoryAllocationSize;
+    }
     d.timestamp_period_ns = p.limits.timestampPeriod;
     d.timestamps = p.limits.timestampComputeAndGraphics;
-    d.max_compute_wg_count_x = p.limits.maxComputeWorkGroupCount[0];
+    for (int k = 0; k < 3; ++k) d.max_compute_wg_count[k] = p.limits.maxComputeWorkGroupCount[k];
+    d.max_storage_buffer_range = p.limits.maxStorageBufferRange;
+    d.max_image_dimension_2d = p.limits.maxImageDimension2D;
     d.ray_query = rq_ext && rq.rayQuery;
     d.ray_tracing_pipeline = rt_ext && rtp.rayTracingPipeline && asf.accelerationStructure &&
                              v12.bufferDeviceAddress && v12.scalarBlockLayout && d.api_version >= VK_API_VERSION_1_2;
@@ -182,29 +242,72 @@ static int device_rank(const DeviceInfo& d) {
   return 1;
 }
 
-void Context::open_device(int requested, bool want_lss) {
-  if (infos_.empty()) throw Error("no Vulkan device found (check VK_DRIVER_FILES / VK_ICD_FILENAMES and the driver install)");
-  if (requested >= 0) {
-    if (requested >= static_cast<int>(infos_.size()))
-      throw Error("--device " + std::to_string(requested) + " out of range: " + std::to_string(infos_.size()) +
-                  " device(s) present (see `hairpt devices`)");
-    if (!infos_[requested].can_trace())
-      throw Error("device " + std::to_string(requested) + " (" + infos_[requested].name +
-                  ") cannot trace rays: " + infos_[requested].reason);
-    chosen_ = static_cast<uint32_t>(requested);
-  } else {
+static bool parse_uuid(const std::string& s, std::string& canonical) {
+  if (s.size() != 36) return false;
+  canonical.clear();
+  for (size_t i = 0; i < s.size(); ++i) {
+    const char c = s[i];
+    if (i == 8 || i == 13 || i == 18 || i == 23) {
+      if (c != '-') return false;
+      canonical += c;
+    } else if (std::isxdigit(static_cast<unsigned char>(c))) {
+      canonical += static_cast<char>(std::tolower(static_cast<unsigned char>(c)));
+    } else {
+      return false;
+    }
+  }
+  return true;
+}
+
+bool is_device_spec(const std::string& spec) {
+  std::string uuid;
+  if (parse_uuid(spec, uuid)) return true;
+  if (spec.empty() || spec.size() > 9) return false;
+  return std::all_of(spec.begin(), spec.end(), [](char c) { return std::isdigit(static_cast<unsigned char>(c)); });
+}
+
+int Context::find_device(const std::string& spec) const {
+  if (spec.empty()) {
     int best = -1, best_rank = -1;
     for (auto& d : infos_) {
-      int r = device_rank(d);
+      const int r = device_rank(d);
       if (r > best_rank) best_rank = r, best = static_cast<int>(d.index);
     }
-    if (best_rank < 0) {
-      std::string msg = "no Vulkan device can trace rays:";
-      for (auto& d : infos_) msg += " [" + std::to_string(d.index) + "] " + d.name + ": " + d.reason + ";";
-      throw Error(msg);
-    }
-    chosen_ = static_cast<uint32_t>(best);
+    return best_rank < 0 ? -1 : best;
   }
+  std::string uuid;
+  if (parse_uuid(spec, uuid)) {
+    for (auto& d : infos_)
+      if (d.uuid == uuid) return static_cast<int>(d.index);
+    std::string msg = "--device " + spec + ": no Vulkan device has this UUID (";
+    if (infos_.empty()) msg += "no device present";
+    for (size_t i = 0; i < infos_.size(); ++i)
+      msg += (i ? ", " : "") + std::to_string(infos_[i].index) + ": " + infos_[i].name + " " +
+             (infos_[i].uuid.empty() ? "(no UUID)" : infos_[i].uuid);
+    throw NoDeviceError(msg + "; see `hairpt devices`)");
+  }
+  if (!is_device_spec(spec))
+    throw UsageError("--device expects a device index >= 0 or a device UUID (got '" + spec + "'); see `hairpt devices`");
+  const unsigned long i = std::stoul(spec);
+  if (i >= infos_.size())
+    throw NoDeviceError("--device " + spec + " out of range: " + std::to_string(infos_.size()) +
+                        " device(s) present (see `hairpt devices`)");
+  return static_cast<int>(i);
+}
+
+void Context::open_device(const std::string& spec, bool want_lss) {
+  if (infos_.empty())
+    throw NoDeviceError("no Vulkan device found (check VK_DRIVER_FILES / VK_ICD_FILENAMES and the driver install)");
+  const int found = find_device(spec);
+  if (found < 0) {
+    std::string msg = "no Vulkan device can trace rays:";
+    for (auto& d : infos_) msg += " [" + std::to_string(d.index) + "] " + d.name + ": " + d.reason + ";";
+    throw NoDeviceError(msg);
+  }
+  if (!infos_[found].can_trace())
+    throw NoDeviceError("device " + std::to_string(found) + " (" + infos_[found].name + ") cannot trace rays: " +
+                        infos_[found].reason);
+  chosen_ = static_cast<uint32_t>(found);
   const DeviceInfo& d = infos_[chosen_];
   physical = physicals_[chosen_];
   vkGetPhysicalDeviceMemoryProperties(physical, &mem_props_);
@@ -219,7 +322,7 @@ void Context::open_device(int requested, bool want_lss) {
       queue_family = i;
       break;
     }
-  if (queue_family == UINT32_MAX) throw Error("device " + d.name + " has no compute queue with timestamps");
+  if (queue_family == UINT32_MAX) throw NoDeviceError("device " + d.name + " has no compute queue with timestamps");
 
   std::vector<const char*> exts = {VK_KHR_RAY_TRACING_PIPELINE_EXTENSION_NAME,
                                    VK_KHR_ACCELERATION_STRUCTURE_EXTENSION_NAME,
@@ -264,16 +367,16 @@ void Context::open_device(int requested, bool want_lss) {
   dci.pQueueCreateInfos = &qci;
   dci.enabledExtensionCount = static_cast<uint32_t>(exts.size());
   dci.ppEnabledExtensionNames = exts.data();
-  VK_CHECK(vkCreateDevice(physical, &dci, nullptr, &device));
+  VK_CHECK_OR(vkCreateDevice(physical, &dci, nullptr, &device), ErrorKind::NoDevice);
   vkGetDeviceQueue(device, queue_family, 0, &queue);
   VkCommandPoolCreateInfo pci{VK_STRUCTURE_TYPE_COMMAND_POOL_CREATE_INFO};
   pci.queueFamilyIndex = queue_family;
-  pci.flags = VK_COMMAND_POOL_CREATE_RESET_COMMAND_BUFFER_BIT;
+  pci.flags = VK_COMMAND_POOL_CREATE_TRANSIENT_BIT;  // one-time command buffers, freed after their submit
   VK_CHECK(vkCreateCommandPool(device, &pci, nullptr, &pool));
 
 #define HL_LOAD(fn)                                                             \
   fn = reinterpret_cast<PFN_##fn>(vkGetDeviceProcAddr(device, #fn));          \
-  if (!fn) throw Error("device " + d.name + " lacks entry point " #fn);
+  if (!fn) throw NoDeviceError("device " + d.name + " lacks entry point " #fn);
   HL_LOAD(vkCreateAccelerationStructureKHR)
   HL_LOAD(vkDestroyAccelerationStructureKHR)
   HL_LOAD(vkGetAccelerationStructureBuildSizesKHR)
@@ -303,7 +406,8 @@ uint32_t Context::find_memory_type(uint32_t bits, VkMemoryPropertyFlags want, Vk
   for (VkMemoryPropertyFlags flags : {want, fallback})
     for (uint32_t i = 0; i < mem_props_.memoryTypeCount; ++i)
       if ((bits & (1u << i)) && (mem_props_.memoryTypes[i].propertyFlags & flags) == flags) return i;
-  throw Error("no suitable Vulkan memory type");
+  throw NoDeviceError("no Vulkan memory type with the properties a buffer needs (VkMemoryPropertyFlags " +
+                      std::to_string(want) + ")");
 }
 
 Buffer Context::create_buffer(VkDeviceSize size, VkBufferUsageFlags usage, MemUse use, const char* name) {
@@ -313,6 +417,12 @@ Buffer Context::create_buffer(VkDeviceSize size, VkBufferUsageFlags usage, MemUs
   bci.size = b.size;
   bci.usage = usage | VK_BUFFER_USAGE_SHADER_DEVICE_ADDRESS_BIT | VK_BUFFER_USAGE_TRANSFER_DST_BIT |
               VK_BUFFER_USAGE_TRANSFER_SRC_BIT;
+  const std::string what = name ? name : "buffer";
+  const DeviceInfo& di = infos_[chosen_];
+  if (di.max_memory_allocation_size && b.size > di.max_memory_allocation_size)
+    throw OutOfMemoryError(what + " needs " + std::to_string(b.size) + " bytes, more than one allocation of " +
+                           di.name + " may hold (maxMemoryAllocationSize " +
+                           std::to_string(di.max_memory_allocation_size) + ")");
   VK_CHECK(vkCreateBuffer(device, &bci, nullptr, &b.buffer));
   VkMemoryRequirements req;
   vkGetBufferMemoryRequirements(device, b.buffer, &req);
@@ -340,9 +450,12 @@ Buffer Context::create_buffer(VkDeviceSize size, VkBufferUsageFlags usage, MemUs
     ai.memoryTypeIndex = find_memory_type(req.memoryTypeBits, host, host);
     r = vkAllocateMemory(device, &ai, nullptr, &b.memory);
   }
-  if (r != VK_SUCCESS)
-    throw Error(std::string("allocating ") + std::to_string(req.size) + " bytes for " + (name ? name : "buffer") +
-                " failed: " + vk_result_name(r));
+  if (r != VK_SUCCESS) {
+    vkDestroyBuffer(device, b.buffer, nullptr);
+    throw Error("allocating " + std::to_string(req.size) + " bytes for " + what + " failed: " + vk_result_name(r) +
+                    " (" + std::to_string(bytes_now_) + " bytes of buffers allocated before it)",
+                vk_error_kind(r, ErrorKind::OutOfMemory));
+  }
   VK_CHECK(vkBindBufferMemory(device, b.buffer, b.memory, 0));
   if (mem_props_.memoryTypes[ai.memoryTypeIndex].propertyFlags & VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT)
     VK_CHECK(vkMapMemory(device, b.memory, 0, VK_WHOLE_SIZE, 0, &b.mapped));
@@ -411,6 +524,16 @@ VkCommandBuffer Context::begin_commands() {
 }
 
 void Context::submit_and_wait(VkCommandBuffer cmd) {
+  // Every write of the command buffer made available and visible to the host (the caller reads mapped memory
+  // once the fence has signalled, which alone does not make device writes visible) and to later submissions.
+  VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+  mb.srcAccessMask = VK_ACCESS_MEMORY_WRITE_BIT;
+  mb.dstAccessMask = VK_ACCESS_HOST_READ_BIT | VK_ACCESS_HOST_WRITE_BIT | VK_ACCESS_MEMORY_READ_BIT |
+                     VK_ACCESS_MEMORY_WRITE_BIT;
+  const VkPipelineStageFlags used = VK_PIPELINE_STAGE_TRANSFER_BIT | VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT |
+                                    VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR |
+                                    VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR;
+  vkCmdPipelineBarrier(cmd, used, used | VK_PIPELINE_STAGE_HOST_BIT, 0, 1, &mb, 0, nullptr, 0, nullptr);
   VK_CHECK(vkEndCommandBuffer(cmd));
   VkFenceCreateInfo fci{VK_STRUCTURE_TYPE_FENCE_CREATE_INFO};
   VkFence fence;
@@ -429,6 +552,8 @@ std::string devices_json(const std::vector<DeviceInfo>& infos, int chosen) {
   for (auto& d : infos) {
     nlohmann::json j;
     j["index"] = d.index;
+    j["uuid"] = d.uuid;                // "" for a Vulkan 1.0 device (no VkPhysicalDeviceIDProperties)
+    j["driver_uuid"] = d.driver_uuid;
     j["name"] = d.name;
     j["type"] = d.type;
     j["backend"] = d.backend;
@@ -447,13 +572,23 @@ std::string devices_json(const std::vector<DeviceInfo>& infos, int chosen) {
     j["limits"] = {{"max_ray_hit_attribute_size", d.max_ray_hit_attribute_size},
                    {"max_ray_recursion_depth", d.max_ray_recursion_depth},
                    {"shader_group_handle_size", d.shader_group_handle_size},
-                   {"timestamp_period_ns", d.timestamp_period_ns}};
+                   {"timestamp_period_ns", d.timestamp_period_ns},
+                   {"max_storage_buffer_range", d.max_storage_buffer_range},
+                   {"max_memory_allocation_size",
+                    d.max_memory_allocation_size ? nlohmann::json(d.max_memory_allocation_size) : nlohmann::json()},
+                   {"max_image_dimension_2d", d.max_image_dimension_2d},
+                   {"max_compute_work_group_count",
+                    {d.max_compute_wg_count[0], d.max_compute_wg_count[1], d.max_compute_wg_count[2]}}};
     j["can_trace"] = d.can_trace();
     if (!d.reason.empty()) j["reason"] = d.reason;
     j["selected"] = static_cast<int>(d.index) == chosen;
     arr.push_back(j);
   }
-  return arr.dump(2);
+  nlohmann::ordered_json out;
+  out["version"] = 1;
+  out["selected"] = chosen >= 0 ? nlohmann::ordered_json(chosen) : nlohmann::ordered_json();
+  out["devices"] = nlohmann::ordered_json::parse(arr.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace));
+  return out.dump(2, ' ', false, nlohmann::json::error_handler_t::replace);
 }
 
 }  // namespace hl

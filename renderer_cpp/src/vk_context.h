@@ -1,32 +1,35 @@
 // Vulkan instance, device selection and the few resource helpers the renderer needs (no window, no surface).
 #pragma once
 #include <cstdint>
-#include <stdexcept>
 #include <string>
 #include <vector>
 
+#include "errors.h"
 #include "lss_ext.h"
 
 namespace hl {
 
-struct Error : std::runtime_error {
-  using std::runtime_error::runtime_error;
-};
-
 std::string vk_result_name(VkResult r);
 
-#define VK_CHECK(expr)                                                                                   \
+// The kind of failure a VkResult means: device_lost, out_of_memory (out of host or device memory, a failed map,
+// too many allocations), else `otherwise`.
+ErrorKind vk_error_kind(VkResult r, ErrorKind otherwise = ErrorKind::Internal);
+
+#define VK_CHECK_OR(expr, otherwise)                                                                      \
   do {                                                                                                   \
     VkResult hl_r_ = (expr);                                                                             \
     if (hl_r_ != VK_SUCCESS)                                                                             \
       throw ::hl::Error(std::string(#expr) + " failed: " + ::hl::vk_result_name(hl_r_) + " at " + __FILE__ + \
-                        ":" + std::to_string(__LINE__));                                                 \
+                            ":" + std::to_string(__LINE__),                                              \
+                        ::hl::vk_error_kind(hl_r_, otherwise));                                          \
   } while (0)
+#define VK_CHECK(expr) VK_CHECK_OR(expr, ::hl::ErrorKind::Internal)
 
 // What a physical device can do, as `hairpt devices --json` reports it.
 struct DeviceInfo {
   uint32_t index = 0;
   std::string name, driver_name, driver_info, type, backend;
+  std::string uuid, driver_uuid;      // VkPhysicalDeviceIDProperties, lowercase 8-4-4-4-12 hex
   uint32_t api_version = 0, vendor_id = 0, device_id = 0, driver_id = 0;
   bool ray_tracing_pipeline = false;  // VK_KHR_ray_tracing_pipeline + acceleration_structure + features
   bool ray_query = false;
@@ -39,7 +42,9 @@ struct DeviceInfo {
   uint32_t min_as_scratch_alignment = 0;
   float timestamp_period_ns = 1.f;
   bool timestamps = false;
-  uint32_t max_compute_wg_count_x = 0;
+  uint32_t max_compute_wg_count[3] = {0, 0, 0};
+  uint32_t max_storage_buffer_range = 0, max_image_dimension_2d = 0;
+  uint64_t max_memory_allocation_size = 0;  // VkPhysicalDeviceMaintenance3Properties (0: not reported)
   std::string reason;  // why it cannot trace rays, if it cannot
   bool can_trace() const { return ray_tracing_pipeline; }
 };
@@ -62,8 +67,11 @@ class Context {
   Context& operator=(const Context&) = delete;
 
   const std::vector<DeviceInfo>& devices() const { return infos_; }
-  // Picks native-LSS GPU > ray-tracing GPU > lavapipe (or `requested` when >= 0) and creates the device.
-  void open_device(int requested, bool want_lss);
+  // The device a `--device` value names: an index or a device UUID (any case); throws no_device when none matches.
+  // Empty: the best device that can trace (native-LSS GPU > ray-tracing GPU > lavapipe), -1 when none can.
+  int find_device(const std::string& spec) const;
+  // Creates the device `spec` names (find_device; empty: the best one), which must be able to trace rays.
+  void open_device(const std::string& spec, bool want_lss);
   const DeviceInfo& info() const { return infos_[chosen_]; }
   bool lss_enabled() const { return lss_enabled_; }
 
@@ -112,6 +120,10 @@ class Context {
   uint64_t bytes_now_ = 0, bytes_peak_ = 0;
 };
 
+// Whether `spec` has the shape of a `--device` value: a decimal index or a UUID (8-4-4-4-12 hex digits, any case).
+bool is_device_spec(const std::string& spec);
+
+// `hairpt devices --json`: {"version": 1, "selected": index or null, "devices": [...]} (docs/RENDERER.md).
 std::string devices_json(const std::vector<DeviceInfo>& infos, int chosen);
 
 }  // namespace hl

@@ -8,16 +8,17 @@ import json
 
 import numpy as np
 
-from support import build_job, hairpt_env, read_exr, run_hairpt
+from support import build_job, hairpt_env, prepare_scene, read_exr, run_hairpt
 
 
 def test_compacted_copies_render_the_same(tmp_path):
     job = tmp_path / "job.json"
     job.write_text(json.dumps(build_job(geometry={"mode": "lss_emulated"},
                                         render={"width": 48, "height": 48, "spp": 2})))
+    scene = prepare_scene(job, tmp_path)
     out = {}
     for name, env in (("plain", hairpt_env()), ("forced", hairpt_env(HAIRPT_FORCE_BLAS_COMPACTION="1"))):
-        run_hairpt("render", job, "--out", tmp_path / name, env=env, check=True)
+        run_hairpt("render", scene, "--out", tmp_path / name, env=env, check=True)
         out[name] = (read_exr(tmp_path / name / "render.exr")[0],
                      json.loads((tmp_path / name / "metrics.json").read_text()))
     (a, ma), (b, mb) = out["plain"], out["forced"]

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from support import build_job, read_exr, render_job, run_hairpt, write_job_file
+from support import build_job, prepare_scene, read_exr, render_job, run_hairpt, write_job_file
 
 W = H = 64
 SPP = 16
@@ -424,26 +424,14 @@ def test_auto_resolves_and_lss_fails_clearly(tmp_path, has_native_lss):
     if has_native_lss:
         pytest.skip("a device with native LSS is present: 'lss' is rendered by the mode fixture instead")
     job = write_job_file(tmp_path, "lss.json", geometry={"mode": "lss"}, render={"width": 16, "height": 16, "spp": 1})
-    proc = run_hairpt("render", job, "--out", tmp_path / "lss")
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    proc = run_hairpt("render", prepare_scene(job, tmp_path / "lss"), "--out", tmp_path / "lss")
+    assert proc.returncode == 4 and "Traceback" not in proc.stderr, (proc.returncode, proc.stderr)
     assert not (tmp_path / "lss" / "render.exr").exists()
-    errors = [ln for ln in proc.stderr.splitlines() if "error" in ln.lower()]
-    assert len(errors) == 1, proc.stderr
-    err = errors[0]
-    assert err.startswith("hairpt: error:") and "geometry.mode" in err and "'lss'" in err
-    assert "lss_emulated" in err or "auto" in err, "the message should say what to use instead"
-    # The prepared scene (what `hairlook render` hands over) gives exactly that one line on stderr.
-    proc = run_hairpt("render", tmp_path / "lss" / "prepared" / "scene.json", "--out", tmp_path / "lss2")
-    assert proc.returncode == 1 and proc.stderr.strip() == err, proc.stderr
-
-
-def test_raw_job_error_is_the_only_stderr_line(tmp_path, has_native_lss):
-    if has_native_lss:
-        pytest.skip("needs a device without native LSS to provoke the error")
-    job = write_job_file(tmp_path, "lss.json", geometry={"mode": "lss"}, render={"width": 16, "height": 16, "spp": 1})
-    proc = run_hairpt("render", job, "--out", tmp_path / "lss")
-    assert proc.returncode == 1
-    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    err = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert err["event"] == "error" and err["kind"] == "no_device", err
+    assert "geometry.mode" in err["message"] and "'lss'" in err["message"]
+    assert "lss_emulated" in err["message"] or "auto" in err["message"], "the message says what to use instead"
+    assert proc.stderr.strip() == f"hairpt: error: {err['message']}", "one line on stderr"
 
 
 @pytest.fixture(scope="module")

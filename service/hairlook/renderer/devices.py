@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
@@ -36,7 +37,7 @@ class Device(BaseModel):
     reason: str | None = None   # why it cannot trace, when it cannot
     selected: bool
     memory: dict[str, int]
-    limits: dict[str, float]
+    limits: dict[str, Any]         # Vulkan limits a frame is checked against (docs/RENDERER.md)
 
 
 class DeviceList(BaseModel):

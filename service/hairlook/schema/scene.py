@@ -80,7 +80,7 @@ class SceneGroom(_Record):
     segments_per_box: int
     boxes_per_segment: int
     box_table_file: str | None       # split boxes in their own order (None: consecutive)
-    segment_order_impl: str
+    segment_order_impl: str | None   # "native" or "numpy" for SAH, None for the other orders
     material: SceneMaterial
     lod: GroomLodRecord
     skin_mesh: int | None = None             # skinned to this mesh (the skin fields come together)
