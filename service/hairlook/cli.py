@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -12,6 +15,7 @@ from hairlook.errors import AssetError
 from hairlook.images.denoise import DenoiseError
 from hairlook.renderer import Progress, RendererNotFound, RenderFailed, find_hairpt, list_devices, render_job
 from hairlook.renderer.locate import not_found_message
+from hairlook.renderer.render import OutputInUse
 from hairlook.schema.job import JobError, job_json_schema_text, load_job
 from hairlook.schema.scene import scene_json_schema_text
 
@@ -21,6 +25,38 @@ EXIT_NO_RENDERER = 127
 
 def _err(msg: str) -> None:
     print(msg, file=sys.stderr)
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived: unwinds like Ctrl-C, so the renderer's process group is stopped on the way out."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated()
+
+
+def _exposure(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of stops") from None
+    if not -32.0 <= v <= 32.0:
+        raise argparse.ArgumentTypeError(f"{text} is outside the allowed range [-32, 32] stops")
+    return v
+
+
+def _output_dir(text: str) -> str:
+    """--out: a folder that exists or can be made, and is writable."""
+    p = Path(text)
+    if p.exists() and not p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} exists and is not a folder")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise argparse.ArgumentTypeError(f"cannot create {text}: {e.strerror}") from None
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"{text} is not writable")
+    return text
 
 
 def _exit_code(e: RenderFailed) -> int:
@@ -54,12 +90,10 @@ def cmd_job_schema(args: argparse.Namespace) -> int:
 def cmd_prepare(args: argparse.Namespace) -> int:
     from hairlook.prepare.pipeline import prepare
 
-    try:
-        t0 = time.perf_counter()
-        path = prepare(args.job, args.out)
-    except (JobError, AssetError) as e:
-        _err(str(e))
-        return EXIT_BAD_INPUT
+    t0 = time.perf_counter()
+    path, code = _guarded(lambda: prepare(args.job, args.out))
+    if path is None:
+        return code
     if not args.quiet:
         print(f"prepared {path} in {time.perf_counter() - t0:.2f} s")
     return 0
@@ -132,6 +166,13 @@ def _guarded(call, bad_input: tuple[type[Exception], ...] = ()) -> tuple[object,
         if e.kind != "signal" and e.stderr.strip() and e.stderr.strip() not in str(e):
             _err(e.stderr.rstrip())
         return None, _exit_code(e)
+    except OutputInUse as e:
+        _err(e.strerror)
+        return None, EXIT_BAD_INPUT
+    except OSError as e:            # a full disk, a folder removed under us: one line, not a traceback
+        where = f": {e.filename}" if e.filename else ""
+        _err(f"hairlook: {e.strerror or e}{where}")
+        return None, 1
 
 
 # ------------------------------------------------------------------------------------------------ wedge
@@ -235,18 +276,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("prepare", help="prepare a job for the renderer (scene.json + binary arrays)")
     p.add_argument("job")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, type=_output_dir, help="output directory")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_prepare)
 
     r = sub.add_parser("render", help="prepare and render a job with hairpt")
     r.add_argument("job")
-    r.add_argument("--out", required=True, help="output directory (render.exr, metrics.json, render.png)")
+    r.add_argument("--out", required=True, type=_output_dir,
+                   help="output directory (render.exr, metrics.json, render.png)")
     r.add_argument("--device", default=None, help="Vulkan device: index or UUID (hairlook devices)")
     r.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="stop the renderer after S seconds (exit 1, 'time limit' in the message)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
-    r.add_argument("--exposure", type=float, default=0.0, help="preview exposure in stops")
+    r.add_argument("--exposure", type=_exposure, default=0.0, help="preview exposure in stops, [-32, 32]")
     r.set_defaults(func=cmd_render)
 
     w = sub.add_parser("wedge", help="render every combination of job settings; contact sheet + wedge.json")
@@ -254,10 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--set", action="append", metavar="PATH=V1,V2,...",
                    help="dotted job path and its values (JSON where they parse); 'material.X' applies to every "
                         "groom; repeat for more axes (the last one gives the sheet's columns)")
-    w.add_argument("--out", required=True, help="output directory (one folder per render, contact_sheet.png, "
+    w.add_argument("--out", required=True, type=_output_dir, help="output directory (one folder per render, contact_sheet.png, "
                                                 "wedge.json)")
     w.add_argument("--device", type=int, default=None, help="Vulkan device index")
-    w.add_argument("--exposure", type=float, default=0.0, help="preview exposure in stops")
+    w.add_argument("--exposure", type=_exposure, default=0.0, help="preview exposure in stops, [-32, 32]")
     w.add_argument("--quiet", action="store_true")
     w.set_defaults(func=cmd_wedge)
 
@@ -302,7 +344,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if threading.current_thread() is threading.main_thread() \
+        else None
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        _err("hairlook: interrupted")
+        return 130
+    except Terminated:
+        _err("hairlook: terminated")
+        return 128 + signal.SIGTERM
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

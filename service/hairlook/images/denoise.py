@@ -57,14 +57,27 @@ def denoise_arrays(color: np.ndarray, albedo: np.ndarray | None = None, normal: 
         import pyoidn
     except Exception as e:  # noqa: BLE001
         raise DenoiseError(f"render.denoise needs the pyoidn package (pip install pyoidn): {e}") from None
-    c = _clean(color, 0.0, None)
-    a = _clean(albedo, 0.0, 1.0) if albedo is not None else None
-    n = _clean(normal, -1.0, 1.0) if (normal is not None and a is not None) else None
+    c = _pad(_clean(color, 0.0, None))
+    a = _pad(_clean(albedo, 0.0, 1.0)) if albedo is not None else None
+    n = _pad(_clean(normal, -1.0, 1.0)) if (normal is not None and a is not None) else None
     try:
         out = pyoidn.denoise(c, albedo=a, normal=n, hdr=True, clean_aux=False, quality=quality)
     except Exception as e:  # noqa: BLE001
         raise DenoiseError(f"OIDN failed: {e}") from None
+    out = np.asarray(out)[PAD:-PAD, PAD:-PAD]
     return np.maximum(_clean(out), 0.0)
+
+
+# OIDN's filter misjudges the frame's border: a constant 0.5 comes back as 0.48-0.51 along the edges of a 256^2
+# frame, 0.31-0.54 at 64 x 2 and 0.09 at 1 x 1. Mirroring the frame PAD pixels outwards (repeating an axis of
+# one pixel) and cropping afterwards gives 0.499-0.501 at every size (tests/images/test_denoise.py).
+PAD = 32
+
+
+def _pad(a: np.ndarray) -> np.ndarray:
+    h, w = a.shape[:2]
+    rows = np.pad(a, ((PAD, PAD), (0, 0), (0, 0)), mode="reflect" if h > 1 else "edge")
+    return np.ascontiguousarray(np.pad(rows, ((0, 0), (PAD, PAD), (0, 0)), mode="reflect" if w > 1 else "edge"))
 
 
 def _read_exr(path: Path) -> tuple[Any, np.ndarray]:

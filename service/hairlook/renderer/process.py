@@ -63,6 +63,15 @@ def _kill_group(proc: subprocess.Popen, sig: int) -> None:
         pass
 
 
+def _stop(proc: subprocess.Popen) -> None:
+    """SIGTERM to the renderer's process group, SIGKILL if it is still there after TERM_GRACE_S."""
+    _kill_group(proc, signal.SIGTERM)
+    try:
+        proc.wait(TERM_GRACE_S)
+    except subprocess.TimeoutExpired:
+        _kill_group(proc, signal.SIGKILL)
+
+
 def run_hairpt(args: Sequence[str], *, exe: str | None = None, device: int | str | None = None,
                on_progress: Callable[[Progress], None] | None = None, timeout_s: float | None = None,
                cancel: threading.Event | None = None, env: dict[str, str] | None = None,
@@ -135,8 +144,8 @@ def run_hairpt(args: Sequence[str], *, exe: str | None = None, device: int | str
                 done = ev
             elif kind == "error":
                 error = ev
-    except BaseException:
-        _kill_group(proc, signal.SIGINT)
+    except BaseException:     # interrupted (Ctrl-C, SIGTERM turned into an exception, a callback's error)
+        _stop(proc)
         raise
     finally:
         rc = proc.wait()

@@ -4,14 +4,24 @@ service's workers all render through it, so a job renders the same way wherever 
 
 Outputs in ``out``: render.exr (beauty + AOVs, plus denoised.R/G/B when denoised), metrics.json, render.png
 (sRGB preview of the beauty), render_denoised.png (when denoised), prepared/ (scene.json + arrays).
+
+Outputs appear only when complete: a run holds an exclusive lock on ``out`` (a second run into the same folder is
+refused, so two jobs never swap scenes), removes the previous run's outputs first, works in ``out/.partial-*``
+and moves each finished file into place with a rename, metrics.json last. What a run did not produce is not there.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
+import os
+import shutil
+import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,6 +61,54 @@ def _as_job(job: Job | dict | str | Path, job_path: str | Path | None) -> tuple[
     return load_job(job), Path(job)
 
 
+OUTPUT_NAMES = ("render.exr", "render.exr.f32", "render.exr.json", "metrics.json", "render.png",
+                "render_denoised.png", "prepared")
+LOCK_NAME = ".hairlook.lock"
+PARTIAL_PREFIX = ".partial-"
+
+
+class OutputInUse(OSError):
+    """Another run holds the output folder."""
+
+
+@contextmanager
+def _exclusive(out: Path) -> Iterator[None]:
+    fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            if e.errno in (errno.EAGAIN, errno.EACCES):
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+                raise OutputInUse(errno.EBUSY, f"{out} is in use by another render (pid {holder}); use another "
+                                               "--out folder") from None
+            raise
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)   # releases the lock
+
+
+def _clear(out: Path) -> None:
+    """Remove a previous run's outputs and any run's leftovers (under the lock, so no run is using them)."""
+    for name in OUTPUT_NAMES:
+        p = out / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+    for p in out.glob(PARTIAL_PREFIX + "*"):
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def _publish(stage: Path, out: Path) -> None:
+    """Move everything the run produced into out, metrics.json last (its presence says the run completed)."""
+    names = sorted((p.name for p in stage.iterdir()), key=lambda n: n == "metrics.json")
+    for name in names:
+        os.replace(stage / name, out / name)
+
+
 def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str | Path | None = None,
                prepared: str | Path | None = None, device: int | str | None = None, exposure: float = 0.0,
                previews: bool = True, on_progress: Callable[[Progress], None] | None = None,
@@ -66,22 +124,46 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
     job, base_path = _as_job(job, job_path)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    with _exclusive(out):
+        _clear(out)
+        stage = Path(tempfile.mkdtemp(prefix=PARTIAL_PREFIX, dir=out))
+        try:
+            result = _render_into(job, base_path, stage, prepared, device=device, exposure=exposure,
+                                  previews=previews, on_progress=on_progress, timeout_s=timeout_s, cancel=cancel,
+                                  exe=exe)
+            _publish(stage, out)
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+    for attr in ("exr", "metrics_path", "scene", "preview", "denoised_preview"):   # the paths they now have
+        p = getattr(result, attr)
+        if p is not None and stage in p.parents:
+            setattr(result, attr, out / p.relative_to(stage))
+    result.out = out
+    result.seconds["total"] = time.perf_counter() - t_start
+    return result
+
+
+def _render_into(job: Job, base_path: Path, stage: Path, prepared: str | Path | None, *, device, exposure,
+                 previews, on_progress, timeout_s, cancel, exe) -> RenderResult:
     seconds: dict[str, float] = {}
     t = time.perf_counter()
-    scene = Path(prepared) if prepared is not None else prepare_job(job, base_path, out / "prepared")
+    scene = Path(prepared) if prepared is not None else prepare_job(job, base_path, stage / "prepared")
     seconds["prepare"] = time.perf_counter() - t
 
-    run = run_hairpt(["render", str(scene), "--out", str(out)], exe=exe, device=device, on_progress=on_progress,
+    run = run_hairpt(["render", str(scene), "--out", str(stage)], exe=exe, device=device, on_progress=on_progress,
                      timeout_s=timeout_s, cancel=cancel)
     seconds["render"] = run.seconds
     if run.done is None:
         raise RenderFailed("protocol", "the renderer exited 0 without a done event", exit_code=0,
                            seconds=run.seconds, stderr=run.stderr)
-    exr = Path(run.done.get("exr") or out / "render.exr")
-    metrics_path = Path(run.done.get("metrics") or out / "metrics.json")
-    result = RenderResult(out=out, exr=exr, metrics_path=metrics_path, metrics={}, scene=scene, preview=None,
+    exr = stage / "render.exr"
+    metrics_path = stage / "metrics.json"
+    if not metrics_path.is_file() or not (exr.is_file() or (stage / "render.exr.f32").is_file()):
+        missing = "metrics.json" if exr.is_file() or (stage / "render.exr.f32").is_file() else "render.exr"
+        raise RenderFailed("protocol", f"the renderer reported done but wrote no {missing}", exit_code=0,
+                           seconds=run.seconds, stderr=run.stderr)
+    result = RenderResult(out=stage, exr=exr, metrics_path=metrics_path, metrics={}, scene=scene, preview=None,
                           seconds=seconds, stderr=run.stderr)
-
     if job.render.denoise:
         t = time.perf_counter()
         info = denoise_exr(exr, metrics_path)
@@ -90,17 +172,16 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
     if previews:
         t = time.perf_counter()
         try:
-            result.preview = out / "render.png"
+            result.preview = stage / "render.png"
             write_png(result.preview, tonemap_preview(read_beauty(exr), exposure))
             if result.denoise is not None:
-                result.denoised_preview = out / "render_denoised.png"
+                result.denoised_preview = stage / "render_denoised.png"
                 write_png(result.denoised_preview, tonemap_preview(read_denoised(exr), exposure))
         except OSError as e:
             raise RenderFailed("internal", f"the render finished but its preview failed: {e}") from e
         seconds["previews"] = time.perf_counter() - t
     result.metrics = json.loads(metrics_path.read_text(encoding="utf-8"))
-    seconds["total"] = time.perf_counter() - t_start
     return result
 
 
-__all__ = ["DenoiseError", "RenderResult", "render_job"]
+__all__ = ["DenoiseError", "OutputInUse", "RenderResult", "render_job"]
