@@ -5,8 +5,12 @@ error kinds, exit codes, the devices document) is tested in tests/renderer/test_
 from __future__ import annotations
 
 import json
+import os
+import resource
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -164,3 +168,81 @@ def test_progress_bar_has_a_total(make_job, tmp_path, hairpt_path):
     proc = hairlook("render", make_job(render={**TINY, "spp_per_batch": 2}), "--out", tmp_path / "o")
     assert proc.returncode == 0, proc.stderr
     assert "4/4" in proc.stderr, proc.stderr
+
+
+# ---------------------------------------------------------------------------------------------- hostile use
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(d))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_stops_the_renderer_too(make_job, tmp_path, sig, code):
+    """SIGTERM or Ctrl-C to `hairlook render` mid-render: hairpt goes with it, the exit code says why, nothing
+    half-written is left under the final names."""
+    job = make_job(render={"width": 128, "height": 128, "spp": 100000, "spp_per_batch": 1})
+    proc = subprocess.Popen([str(VENV_PYTHON), "-m", "hairlook", "render", str(job), "--out", str(tmp_path / "o")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=hairpt_env())
+    deadline = time.monotonic() + 60
+    renderer = []
+    while time.monotonic() < deadline and not renderer:
+        renderer = [c for c in _children(proc.pid) if "hairpt" in open(f"/proc/{c}/cmdline").read()]
+        time.sleep(0.1)
+    assert renderer, "hairpt never started"
+    time.sleep(1.0)
+    proc.send_signal(sig)
+    assert proc.wait(30) == code, proc.stderr.read()
+    for _ in range(100):
+        if not _alive(renderer[0]):
+            break
+        time.sleep(0.05)
+    assert not _alive(renderer[0]), "hairpt outlived hairlook render"
+    assert "Traceback" not in proc.stderr.read()
+    assert not (tmp_path / "o" / "render.exr").exists() and not list((tmp_path / "o").glob(".partial-*"))
+
+
+@pytest.mark.parametrize("args,text", [
+    (["--exposure", "1e308"], "outside the allowed range [-32, 32]"),
+    (["--exposure", "nan"], "outside the allowed range [-32, 32]"),
+    (["--exposure", "bright"], "is not a number of stops"),
+    (["--out", "/proc/no/such/dir"], "cannot create /proc/no/such/dir"),
+    (["--out", "FILE"], "exists and is not a folder"),
+], ids=["huge-exposure", "nan-exposure", "word-exposure", "uncreatable-out", "out-is-a-file"])
+def test_bad_arguments_are_one_line_exit_2(make_job, tmp_path, args, text):
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    argv = ["render", make_job(render=TINY), "--out", tmp_path / "o", *[str(f) if a == "FILE" else a for a in args]]
+    proc = hairlook(*argv)
+    assert proc.returncode == 2 and text in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_a_full_disk_while_preparing_is_one_line(make_job, tmp_path):
+    """Writes beyond a file-size limit fail like a full disk does (EFBIG instead of ENOSPC): one line, exit 1."""
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, 64 * 1024))
+
+    job = make_job(scene__grooms=[{"source": "builtin:wavy?strands=4000&segments=16&seed=3"}], render=TINY)
+    proc = subprocess.run([str(VENV_PYTHON), "-m", "hairlook", "render", str(job), "--out", str(tmp_path / "o")],
+                          capture_output=True, text=True, env=hairpt_env(), preexec_fn=limit, timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    line = proc.stderr.strip()
+    assert line.startswith("hairlook: cannot write ") and "prepared" in line and "\n" not in line, line
+    assert not (tmp_path / "o" / "render.exr").exists() and not list((tmp_path / "o").glob(".partial-*"))

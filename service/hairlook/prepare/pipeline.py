@@ -267,7 +267,11 @@ def prepare_groom(groom: Groom, strand_fraction: float = 1.0, max_strands: int |
 
 # ------------------------------------------------------------------------------------------------ scene
 def _write(path: Path, arr: np.ndarray, dtype: str) -> None:
-    np.ascontiguousarray(arr, dtype=dtype).tofile(path)
+    a = np.ascontiguousarray(arr, dtype=dtype)
+    try:
+        a.tofile(path)
+    except OSError as e:   # a full disk or a file-size limit: say which file and how much
+        raise OSError(e.errno, f"cannot write {a.nbytes} bytes to {path}: {e.strerror or e}") from None
 
 
 def camera_record(job: Job) -> dict[str, Any]:
