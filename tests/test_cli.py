@@ -222,13 +222,14 @@ def test_a_signal_stops_the_renderer_too(make_job, tmp_path, sig, code):
     (["--exposure", "1e308"], "outside the allowed range [-32, 32]"),
     (["--exposure", "nan"], "outside the allowed range [-32, 32]"),
     (["--exposure", "bright"], "is not a number of stops"),
-    (["--out", "/proc/no/such/dir"], "cannot create /proc/no/such/dir"),
+    (["--out", "FILE/sub"], "is not a folder"),
     (["--out", "FILE"], "exists and is not a folder"),
 ], ids=["huge-exposure", "nan-exposure", "word-exposure", "uncreatable-out", "out-is-a-file"])
 def test_bad_arguments_are_one_line_exit_2(make_job, tmp_path, args, text):
     f = tmp_path / "a_file"
     f.write_text("x")
-    argv = ["render", make_job(render=TINY), "--out", tmp_path / "o", *[str(f) if a == "FILE" else a for a in args]]
+    argv = ["render", make_job(render=TINY), "--out", tmp_path / "o",
+            *[a.replace("FILE", str(f)) for a in args]]
     proc = hairlook(*argv)
     assert proc.returncode == 2 and text in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 

@@ -46,16 +46,17 @@ def _exposure(text: str) -> float:
 
 
 def _output_dir(text: str) -> str:
-    """--out: a folder that exists or can be made, and is writable."""
+    """--out: a folder, or a path one can be made at (made later, only once the input is valid)."""
     p = Path(text)
     if p.exists() and not p.is_dir():
         raise argparse.ArgumentTypeError(f"{text} exists and is not a folder")
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise argparse.ArgumentTypeError(f"cannot create {text}: {e.strerror}") from None
-    if not os.access(p, os.W_OK | os.X_OK):
-        raise argparse.ArgumentTypeError(f"{text} is not writable")
+    parent = p
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"cannot create {text}: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"cannot create {text}: {parent} is not writable")
     return text
 
 
