@@ -6,10 +6,18 @@ builds a fresh instance on every call, so a changed environment (tests, a worker
 
 from __future__ import annotations
 
+import json
+import os
 from pathlib import Path
+from typing import Annotated, Any
 
-from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+# The budget of one job's inputs (hairlook.schema.limits.Budget reads these): every loader checks it before it
+# allocates or reads, for every source (builtin grooms, .hair, OBJ, USD, environment maps, job files).
+DEFAULT_MAX_POINTS = 10_000_000
+MAX_POINTS_CAP = 500_000_000
 
 
 def source_checkout() -> Path | None:
@@ -35,6 +43,39 @@ class Settings(BaseSettings):
     peer_venv: str | None = Field(
         None, description="virtual environment with Blender's bpy for `hairlook bench peer` "
                           "(default <checkout>/.venv-peer, else ~/.cache/hairlook/venv-peer)")
+
+    # ---- input budget (hairlook.schema.limits.Budget)
+    max_points: int = Field(
+        DEFAULT_MAX_POINTS, ge=1, le=MAX_POINTS_CAP,
+        description="points (grooms: strand vertices; meshes: vertices) of one asset when its source names no "
+                    "?max_points=N; builtin grooms use it as their limit")
+    max_points_cap: int = Field(
+        MAX_POINTS_CAP, ge=1, le=MAX_POINTS_CAP,
+        description="the largest ?max_points=N a source may ask for (a service lowers it to max_points)")
+    max_job_points: int | None = Field(
+        None, ge=1, description="points of all assets of one job together (None: no total, only per asset)")
+    max_asset_bytes: int = Field(
+        1 << 30, ge=1, description="bytes of one asset file (a USD asset: all its layers together; an "
+                                   "environment map: the texels hairpt holds); checked before reading")
+    max_job_bytes: int = Field(16 << 20, ge=1, description="bytes of one job file, checked before parsing")
+    max_wedge_combinations: int = Field(10_000, ge=1,
+                                        description="combinations one wedge may render, counted before building")
+    asset_roots: Annotated[list[str] | None, NoDecode] = Field(
+        None, description="folders asset files (file: sources, environment maps, USD sublayers and references) "
+                          "must lie in, after resolving '..' and symbolic links; None = anywhere (a local CLI). "
+                          "The environment variable is a JSON list or a os.pathsep-separated list")
+
+    @field_validator("asset_roots", mode="before")
+    @classmethod
+    def _split_roots(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            text = v.strip()
+            if not text:
+                return None
+            if text.startswith("["):
+                return json.loads(text)
+            return [p for p in text.split(os.pathsep) if p]
+        return v
 
 
 def settings() -> Settings:

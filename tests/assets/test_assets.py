@@ -21,8 +21,9 @@ from hairlook.schema.sources import parse_groom_source, parse_mesh_source
 def test_source_syntax():
     s = parse_groom_source("file:a/b.usda?prim=/Root/Hair&tolerance=0.001&max_subdiv=8&width=0.02")
     assert s.format == "usd" and s.name == "a/b.usda"
+    # max_points None: the loader takes the budget's limit (HAIRLOOK_MAX_POINTS, default 10 M)
     assert s.params == {"prim": "/Root/Hair", "tolerance": 0.001, "max_subdiv": 8, "width": 0.02,
-                        "max_points": 10_000_000}
+                        "max_points": None}
     assert parse_groom_source("file:x.usdc").params["prim"] is None
     assert parse_groom_source("file:x.hair?max_points=5").params == {"max_points": 5}
     assert parse_mesh_source("file:h.usd?prim=/Head").params["prim"] == "/Head"

@@ -195,7 +195,7 @@ def test_prepare_errors(tmp_path, write_job):
         prepare(write_job({"render": {"spp": 0}}), tmp_path / "p")
     with pytest.raises(AssetError, match="missing.hair"):
         prepare(write_job({"scene": {"grooms": [{"source": "file:missing.hair"}]}}), tmp_path / "p")
-    with pytest.raises(AssetError, match="environment map not found"):
+    with pytest.raises(AssetError, match=r"scene.environment.file = .none.hdr.: cannot read environment map .*No such file"):
         prepare(write_job({"scene": {"environment": {"type": "latlong", "file": "none.hdr"}}}), tmp_path / "p")
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 
 import pytest
 
@@ -35,11 +36,14 @@ def test_prepared_demo_round_trips(demo_job_path, tmp_path):
 
 
 def test_float32_overflow_is_an_asset_error_not_infinity(tmp_path, write_job):
-    """A vertex float64 can hold but float32 cannot (1e39) never reaches scene.json as Infinity."""
+    """A vertex float64 can hold but float32 cannot (1e39) never reaches scene.json as Infinity: the OBJ loader
+    names the file, the line and the float32 range, and numpy prints no warning."""
     obj = tmp_path / "big.obj"
     obj.write_text("v 0 0 0\nv 1e39 0 0\nv 0 1 0\nf 1 2 3\n")
     job = write_job({"scene": {"meshes": [{"source": f"file:{obj}"}], "grooms": []}})
-    with pytest.raises(AssetError) as e:
-        prepare(job, tmp_path / "p")
-    assert str(e.value).startswith(f"file:{obj}: the prepared scene is unusable at meshes.0.bounds.1.0 = inf")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(AssetError) as e:
+            prepare(job, tmp_path / "p")
+    assert str(e.value).startswith(f"{obj}:2: coordinate 1e+39 exceeds the float32 range")
     assert not (tmp_path / "p" / "scene.json").exists()

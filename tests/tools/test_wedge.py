@@ -68,4 +68,87 @@ def test_wedge_cli_small(tmp_path, capsys):
     bad = tmp_path / "bad"
     assert main(["wedge", str(job), "--set", "material.coat=0,3", "--out", str(bad), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "scene.grooms.0.material.coat" in err and "coat=3" in err and not bad.exists()
+    # (the CLI creates --out when it parses the arguments; nothing is rendered into it)
+    assert "scene.grooms.0.material.coat" in err and "coat=3" in err and not (bad.exists() and any(bad.iterdir()))
+
+
+# ------------------------------------------------------------------------------------------------ hostile wedges
+def test_wedge_counts_combinations_before_building_them(tmp_path, monkeypatch):
+    """2000 x 2000 values would be 4 M job dicts (GBs): refused from the count, in no time, naming it."""
+    import time
+
+    from hairlook.tools.wedge import WedgeError, count_combinations, iter_combinations, parse_set
+
+    axes = [parse_set("render.spp=" + ",".join(str(i) for i in range(1, 2001))),
+            parse_set("render.seed=" + ",".join(str(i) for i in range(2000)))]
+    t0 = time.perf_counter()
+    with pytest.raises(WedgeError) as ei:
+        next(iter_combinations({}, axes))
+    assert time.perf_counter() - t0 < 1.0
+    msg = str(ei.value)
+    assert "4000000 combinations" in msg and "2000 (render.spp) x 2000 (render.seed)" in msg and "10000" in msg
+    assert count_combinations(axes[:1]) == 2000
+    monkeypatch.setenv("HAIRLOOK_MAX_WEDGE_COMBINATIONS", "100")
+    with pytest.raises(WedgeError, match="2000 combinations .* at most 100 allowed"):
+        count_combinations(axes[:1])
+    job = write_job_file(tmp_path)
+    out = tmp_path / "w"
+    with pytest.raises(WedgeError, match="at most 100 allowed"):
+        run_wedge(job, ["render.spp=" + ",".join(str(i) for i in range(1, 2001))], out, quiet=True, hairpt="x")
+    assert not out.exists()
+
+
+def test_wedge_combinations_are_built_one_at_a_time():
+    import types
+
+    from hairlook.tools.wedge import iter_combinations, parse_set, validate_combinations
+
+    axes = [parse_set("render.spp=1,2,3"), parse_set("material.coat=0,0.5")]
+    job = {"scene": {"grooms": [{}]}}
+    it = iter_combinations(job, axes)
+    assert isinstance(it, types.GeneratorType)
+    first = next(it)
+    assert first[0] == {"render.spp": 1, "material.coat": 0}
+    assert job == {"scene": {"grooms": [{}]}}              # the base job is never changed
+    assert validate_combinations(job, axes) == 6
+
+
+@pytest.mark.parametrize("text, expect", [
+    ("[" * 100_000, "nested"),
+    ("9" * 5000, "integer of 5000 digits"),
+    ("NaN", "NaN is not JSON"),
+    ('{"a": 1, "a": 2}', 'duplicate key "a"'),
+])
+def test_wedge_values_are_parsed_strictly(text, expect):
+    from hairlook.tools.wedge import WedgeError, parse_set, parse_value
+
+    with pytest.raises(WedgeError) as ei:
+        parse_value(text)
+    assert expect in str(ei.value) and len(str(ei.value)) < 300
+    with pytest.raises(WedgeError):
+        parse_set(f"render.spp={text}")
+    assert parse_value("chiang") == "chiang" and parse_value("'a,b'") == "a,b" and parse_value("[1, 2]") == [1, 2]
+
+
+def test_contact_sheet_cells_shrink_to_a_bounded_total():
+    import numpy as np
+
+    from hairlook.tools.wedge import SHEET_PIXELS, thumbnail
+
+    img = np.full((1024, 2048, 3), 200, np.uint8)
+    assert thumbnail(img, SHEET_PIXELS) is img              # small wedges keep full-size cells
+    for n in (100, 10_000):
+        t = thumbnail(img, SHEET_PIXELS // n)
+        assert t.shape[0] * t.shape[1] * n <= SHEET_PIXELS and t.dtype == np.uint8 and (t == 200).all()
+
+
+def test_wedge_errors_keep_the_capped_count():
+    from hairlook.schema.job import MAX_ERRORS
+    from hairlook.tools.wedge import combinations, parse_set
+
+    bad = json.dumps({f"k{i}": i for i in range(60)})
+    with pytest.raises(JobError) as ei:
+        combinations({}, [parse_set(f"render={bad}")])
+    err = ei.value
+    assert err.count == 60 and len(err.errors) == MAX_ERRORS + 1
+    assert err.errors[0].startswith("[wedge render=") and err.errors[-1] == "... and 10 more error(s)"

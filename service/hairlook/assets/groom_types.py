@@ -34,11 +34,18 @@ class Groom:
     def points_per_strand(self) -> np.ndarray:
         return np.diff(self.strand_offsets)
 
-    def transformed(self, translate=(0.0, 0.0, 0.0), scale: float = 1.0) -> Groom:
+    def transformed(self, translate=(0.0, 0.0, 0.0), scale: float = 1.0, name: str = "groom") -> Groom:
+        """Scaled, then translated copy. A result float32 cannot hold raises AssetError naming ``name``."""
+        from hairlook.assets.numeric import to_float32
+
         # float64 arithmetic: a large translation cancelling against the render origin stays exact
-        pts = self.points.astype(np.float64) * float(scale) + np.asarray(translate, np.float64)
-        return Groom(pts.astype(np.float32), (self.radius * np.float32(scale)).astype(np.float32),
-                     self.strand_offsets.copy())
+        with np.errstate(all="ignore"):
+            pts = self.points.astype(np.float64) * float(scale) + np.asarray(translate, np.float64)
+            rad = (self.radius * np.float32(scale)).astype(np.float32)
+        where = f"{name} (scale {float(scale):g}, translate {[float(t) for t in translate]})"
+        if not np.isfinite(rad).all():   # names the radius float32 cannot hold
+            to_float32(self.radius.astype(np.float64) * float(scale), where, "transformed radius")
+        return Groom(to_float32(pts, where, "transformed point"), rad, self.strand_offsets.copy())
 
 
 def check_groom(groom: Groom, name: str, max_points: int | None = None) -> Groom:
@@ -60,8 +67,8 @@ def check_groom(groom: Groom, name: str, max_points: int | None = None) -> Groom
     if np.any(counts < 2):
         bad = int(np.flatnonzero(counts < 2)[0])
         raise AssetError(f"{name}: strand {bad} has {int(counts[bad])} point(s); every strand needs at least 2")
-    finite = np.isfinite(groom.points).all(axis=1)
-    if not finite.all():
+    if not np.isfinite(groom.points).all():
+        finite = np.isfinite(groom.points).all(axis=1)
         bad = int(np.flatnonzero(~finite)[0])
         raise AssetError(f"{name}: point {bad} is not finite (NaN/Inf): {groom.points[bad].tolist()}")
     r = groom.radius

@@ -11,8 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
+from hairlook.assets.access import AccessPolicy, resolve_asset_path
 from hairlook.assets.groom_types import Groom, check_groom
+from hairlook.assets.numeric import quiet_numpy
 from hairlook.errors import AssetError
+from hairlook.schema.limits import Budget, budget_or_default
 from hairlook.schema.sources import parse_groom_source
 
 __all__ = ["Groom", "builtin_groom", "load_groom"]
@@ -21,15 +24,28 @@ _GRAVITY = 4.0       # how strongly strands bend towards -z at the tip (relative
 _LENGTH_JITTER = 0.15
 _CAP_Z = 0.2         # roots have z > _CAP_Z * head_radius
 _PUSH_OUT = 1.02     # points that fall inside the head are pushed out to this multiple of its radius
+_CHUNK_POINTS = 1 << 18   # points generated per batch of strands (bounds the float64 temporaries to ~25 MB)
 
 
+@quiet_numpy
 def builtin_groom(style: str, strands: int = 2000, segments: int = 16, length: float = 1.2,
                   radius: float = 0.004, seed: int = 1, head_radius: float = 1.0,
-                  tip_radius_scale: float = 0.3) -> Groom:
-    """Deterministic procedural groom (numpy Generator(PCG64(seed)))."""
+                  tip_radius_scale: float = 0.3, *, budget: Budget | None = None, name: str | None = None) -> Groom:
+    """Deterministic procedural groom (numpy Generator(PCG64(seed))).
+
+    strands x (segments + 1) points are checked against the budget's max_points before anything is allocated;
+    the strands are generated in batches, so the memory is the result (16 bytes per point) plus a bounded
+    working set."""
     if style not in ("straight", "wavy", "curly"):
         raise AssetError(f"builtin:{style}: unknown builtin groom (allowed: straight, wavy, curly)")
     S, K = int(strands), int(segments)
+    name = name or f"builtin:{style}?strands={S}&segments={K}"
+    if S < 1 or K < 1:
+        raise AssetError(f"{name}: strands and segments must be at least 1 (got {S} strands, {K} segments)")
+    budget = budget_or_default(budget)
+    budget.check_points(S * (K + 1), name, budget.max_points, what="point",
+                        hint=f"{S} strands x ({K} segments + 1); use fewer strands or segments, or raise "
+                             "HAIRLOOK_MAX_POINTS")
     R = float(head_radius)
     rng = np.random.Generator(np.random.PCG64(int(seed)))
 
@@ -41,6 +57,27 @@ def builtin_groom(style: str, strands: int = 2000, segments: int = 16, length: f
     phase = rng.uniform(0.0, 2.0 * np.pi, S)
     freq_jitter = rng.uniform(0.85, 1.15, S)
 
+    pts = np.empty((S, K + 1, 3), np.float32)
+    step = max(1, _CHUNK_POINTS // (K + 1))
+    for a in range(0, S, step):
+        b = min(S, a + step)
+        _strand_points(style, K, R, radius, cz[a:b], phi[a:b], sz[a:b], length_s[a:b], phase[a:b],
+                       freq_jitter[a:b], pts[a:b])
+
+    s = np.linspace(0.0, 1.0, K + 1)
+    rad = radius * (1.0 - (1.0 - tip_radius_scale) * s)                           # linear taper
+    points = pts.reshape(-1, 3)
+    radii = np.broadcast_to(rad, (S, K + 1)).reshape(-1).astype(np.float32)
+    offsets = np.arange(S + 1, dtype=np.int64) * (K + 1)
+    groom = check_groom(Groom(points, radii, offsets), name)
+    budget.charge_points(groom.num_points)
+    return groom
+
+
+def _strand_points(style: str, K: int, R: float, radius: float, cz, phi, sz, length_s, phase, freq_jitter,
+                   out: np.ndarray) -> None:
+    """Points of a batch of strands (per-strand random values given) into out [S, K+1, 3] float32."""
+    S = cz.shape[0]
     # Each strand lies in the vertical plane through its root normal n = (sz*h, cz), h = (cos phi, sin phi):
     # work in that plane's coordinates (H along h, Z along +z) plus an offset Off along the horizontal
     # side vector perpendicular to the plane. All arrays are [S, K+1] (no per-point Python loops).
@@ -87,35 +124,40 @@ def builtin_groom(style: str, strands: int = 2000, segments: int = 16, length: f
     Off *= k
 
     hx, hy = np.cos(phi)[:, None], np.sin(phi)[:, None]                          # side = (hy, -hx, 0)
-    pts = np.empty((S, K + 1, 3), np.float32)
-    pts[..., 0] = hx * H + hy * Off
-    pts[..., 1] = hy * H - hx * Off
-    pts[..., 2] = Z
-
-    rad = radius * (1.0 - (1.0 - tip_radius_scale) * s)                           # linear taper
-    points = pts.reshape(-1, 3)
-    radii = np.broadcast_to(rad, (S, K + 1)).reshape(-1).astype(np.float32)
-    offsets = np.arange(S + 1, dtype=np.int64) * (K + 1)
-    return Groom(points, radii, offsets)
+    out[..., 0] = hx * H + hy * Off
+    out[..., 1] = hy * H - hx * Off
+    out[..., 2] = Z
 
 
-def load_groom(source: str, base_dir: str | Path = ".") -> Groom:
+def _source_where(source: str, field: str | None) -> str:
+    return f"{field} = {source!r}" if field else source
+
+
+def load_groom(source: str, base_dir: str | Path = ".", *, policy: AccessPolicy | None = None,
+               budget: Budget | None = None, field: str | None = None) -> Groom:
     """Load the groom named by a job source string (``builtin:...``, ``file:PATH.hair`` or ``file:PATH.usd*``).
 
-    Every groom is checked (check_groom): >= 1 strand, >= 2 points per strand, finite points and radii."""
+    A file path resolves against ``base_dir`` (the job's folder) through the access policy (``policy``; None:
+    AccessPolicy.from_settings(), unrestricted unless HAIRLOOK_ASSET_ROOTS is set). Counts and sizes are checked
+    against ``budget`` (None: Budget.from_settings()) before anything is allocated. ``field`` (e.g.
+    'scene.grooms.0.source') is named in errors. Every groom is checked (check_groom): >= 1 strand, >= 2 points
+    per strand, finite points and radii."""
+    budget = budget_or_default(budget)
     try:
         src = parse_groom_source(source)
     except ValueError as e:
-        raise AssetError(f"{source}: {e}") from None
+        raise AssetError(f"{_source_where(source, field)}: {e}") from None
     if src.kind == "builtin":
-        return builtin_groom(src.name, **src.params)
-    path = Path(src.name)
-    if not path.is_absolute():
-        path = Path(base_dir) / path
+        return builtin_groom(src.name, **src.params, budget=budget, name=_source_where(source, field))
+    path = resolve_asset_path(src.name, base_dir, policy, field=field or "groom source",
+                              max_bytes=budget.max_asset_bytes, what="groom file")
     if src.format == "usd":
         from hairlook.assets.usd import read_usd_curves
 
-        return read_usd_curves(path, **src.params)
+        return read_usd_curves(path, **src.params, budget=budget, policy=policy)
     from hairlook.assets.hairfile import read_hair
 
-    return check_groom(read_hair(path, max_points=int(src.params["max_points"])).to_groom(), str(path))
+    groom = check_groom(read_hair(path, max_points=src.params["max_points"], budget=budget,
+                                  policy=policy).to_groom(), str(path))
+    budget.charge_points(groom.num_points)
+    return groom

@@ -9,15 +9,17 @@ A strand has segments+1 points. Thickness is a diameter (radius = thickness / 2)
 
 from __future__ import annotations
 
-import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from hairlook.assets.access import AccessPolicy, resolve_asset_path
 from hairlook.assets.groom_types import Groom
+from hairlook.assets.numeric import quiet_numpy, to_float32
 from hairlook.errors import AssetError
+from hairlook.schema.limits import Budget, InputRefused, budget_or_default, open_regular, read_at_most
 from hairlook.schema.sources import DEFAULT_MAX_POINTS
 
 HAIR_MAGIC = b"HAIR"
@@ -63,46 +65,71 @@ class HairFile:
         return Groom(self.points.astype(np.float32), self.radius(), self.strand_offsets)
 
 
-def _expected_size(n_strands: int, n_points: int, flags: int) -> int:
-    return HEADER_SIZE + (2 * n_strands if flags & FLAG_SEGMENTS else 0) + (12 * n_points if flags & FLAG_POINTS
-                                                                            else 0) + \
-        (4 * n_points if flags & FLAG_THICKNESS else 0) + (4 * n_points if flags & FLAG_TRANSPARENCY else 0) + \
-        (12 * n_points if flags & FLAG_COLORS else 0)
-
-
-def read_hair(path: str | Path, max_points: int = DEFAULT_MAX_POINTS) -> HairFile:
+def read_hair(path: str | Path, max_points: int | None = None, *, budget: Budget | None = None,
+              policy: AccessPolicy | None = None) -> HairFile:
     """Read a .hair file, raising AssetError (naming the file and the problem) for malformed input.
 
-    The header is read and checked against the file size and ``max_points`` before the body is read, so an
-    oversized or absurd file is rejected without reading it into memory."""
-    path = Path(path)
+    The path goes through the access policy (``policy``; regular files only). Only the 128-byte header is read
+    before it is checked: magic first, then the counts against ``max_points`` (None: the budget's limit), the
+    header defaults, and the size the header implies against the file's size and the budget's max_asset_bytes. The
+    body is then read into buffers of exactly that size, so a file that is not a .hair file, an oversized file or
+    one whose header lies is refused without reading it (and /dev/zero or a FIFO is never opened for reading)."""
+    budget = budget_or_default(budget)
+    name = str(path)
+    limit = budget.point_limit(max_points, name)
+    real = resolve_asset_path(path, None, policy, what="hair file")
     try:
-        with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            head = f.read(HEADER_SIZE)
-            if len(head) == HEADER_SIZE and head[:4] == HAIR_MAGIC:
-                _, n_strands, n_points, flags = struct.unpack_from("<4sIII", head)
-                if n_points > max_points or n_strands > max_points or size != _expected_size(
-                        n_strands, n_points, flags):
-                    parse_hair(head, str(path), max_points, file_size=size)  # raises the error
-            data = head + f.read() if len(head) == HEADER_SIZE else head
-    except OSError as e:
-        raise AssetError(f"{path}: cannot read hair file: {e.strerror or e}") from None
-    return parse_hair(data, str(path), max_points)
+        f, size = open_regular(real, None, nofollow=True)
+    except InputRefused as e:
+        raise AssetError(f"{name}: cannot read hair file: {e}") from None
+    with f:
+        try:
+            head = read_at_most(f, HEADER_SIZE)
+            hdr = _check_header(head, name, limit, size, budget)
+            body = bytearray(hdr.expected - HEADER_SIZE)
+            got = f.readinto(body) if body else 0
+            while got < len(body):
+                n = f.readinto(memoryview(body)[got:])
+                if not n:
+                    break
+                got += n
+            extra = f.read(1)
+        except OSError as e:
+            raise AssetError(f"{name}: cannot read hair file: {e.strerror or e}") from None
+    if got < len(body) or extra:
+        raise AssetError(f"{name}: the file changed while it was read (its size no longer matches the header)")
+    return _parse_body(hdr, body, name)
 
 
-def parse_hair(data: bytes, name: str = "<hair>", max_points: int = DEFAULT_MAX_POINTS,
-               file_size: int | None = None) -> HairFile:
-    """Parse the bytes of a .hair file (``file_size`` overrides len(data) for the size checks)."""
+@dataclass(frozen=True)
+class _Header:
+    n_strands: int
+    n_points: int
+    flags: int
+    d_seg: int
+    d_thick: float
+    d_transp: float
+    color: tuple[float, float, float]
+    info: bytes
+    expected: int       # file size the header implies
+
+
+_SIZES = ((FLAG_SEGMENTS, "segments", 2, "<u2"), (FLAG_POINTS, "points", 12, "<f4"),
+          (FLAG_THICKNESS, "thickness", 4, "<f4"), (FLAG_TRANSPARENCY, "transparency", 4, "<f4"),
+          (FLAG_COLORS, "colors", 12, "<f4"))
+
+
+def _check_header(head: bytes, name: str, max_points: int, nbytes: int, budget: Budget | None = None) -> _Header:
+    """Check a header (and the file size ``nbytes``) before any array is allocated; raises AssetError."""
 
     def fail(msg: str) -> AssetError:
         return AssetError(f"{name}: {msg}")
 
-    if len(data) < 4 or data[:4] != HAIR_MAGIC:
-        raise fail(f"not a .hair file: bad magic {data[:4]!r} (expected b'HAIR')")
-    if len(data) < HEADER_SIZE:
-        raise fail(f"truncated file: {len(data)} bytes, the header alone needs {HEADER_SIZE}")
-    magic, n_strands, n_points, flags, d_seg, d_thick, d_transp, c0, c1, c2, info = _HEADER.unpack_from(data)
+    if len(head) < 4 or head[:4] != HAIR_MAGIC:
+        raise fail(f"not a .hair file: bad magic {bytes(head[:4])!r} (expected b'HAIR')")
+    if len(head) < HEADER_SIZE:
+        raise fail(f"truncated file: {nbytes} bytes, the header alone needs {HEADER_SIZE}")
+    _, n_strands, n_points, flags, d_seg, d_thick, d_transp, c0, c1, c2, info = _HEADER.unpack_from(head)
     if n_strands == 0:
         raise fail("file has zero strands")
     if n_points > max_points:
@@ -111,63 +138,85 @@ def parse_hair(data: bytes, name: str = "<hair>", max_points: int = DEFAULT_MAX_
         raise fail(f"absurd strand count {n_strands} (limit {max_points}); raise the limit with ?max_points=N")
     if not flags & FLAG_POINTS:
         raise fail("points array missing (flag 2 not set); a hair file without points cannot be rendered")
-
-    sizes = [
-        (FLAG_SEGMENTS, "segments", 2 * n_strands),
-        (FLAG_POINTS, "points", 12 * n_points),
-        (FLAG_THICKNESS, "thickness", 4 * n_points),
-        (FLAG_TRANSPARENCY, "transparency", 4 * n_points),
-        (FLAG_COLORS, "colors", 12 * n_points),
-    ]
-    expected = HEADER_SIZE + sum(sz for f, _, sz in sizes if flags & f)
-    nbytes = len(data) if file_size is None else file_size
+    expected = HEADER_SIZE + sum((n_strands if key == "segments" else n_points) * per
+                                 for f, key, per, _ in _SIZES if flags & f)
     if nbytes < expected:
         raise fail(f"truncated file: {nbytes} bytes but the header ({n_strands} strands, {n_points} points, "
                    f"flags {flags}) requires {expected}")
     if nbytes > expected:
         raise fail(f"file size {nbytes} bytes disagrees with the header ({n_strands} strands, "
                    f"{n_points} points, flags {flags}) which requires {expected} bytes")
+    if budget is not None:
+        budget.check_bytes(expected, name, "file size")
+        budget.check_points(n_points, name, max_points)
+    if n_points < 2 * n_strands:
+        raise fail(f"{n_strands} strands need at least {2 * n_strands} points (2 per strand) but the header "
+                   f"declares {n_points}")
+    if not flags & FLAG_SEGMENTS:
+        if not 1 <= d_seg <= 0xFFFF:
+            raise fail(f"default segments {d_seg} out of range; without a segments array every strand has the "
+                       "header's default segment count, allowed [1, 65535]")
+        total = n_strands * (d_seg + 1)
+        if total != n_points:
+            raise fail(f"sum of segments+1 over strands ({total}, from the default segments {d_seg} x {n_strands} "
+                       f"strands) != total points {n_points}")
+    return _Header(n_strands, n_points, flags, d_seg, d_thick, d_transp, (c0, c1, c2), info, expected)
+
+
+def parse_hair(data: bytes, name: str = "<hair>", max_points: int = DEFAULT_MAX_POINTS,
+               file_size: int | None = None) -> HairFile:
+    """Parse the bytes of a .hair file (``file_size`` overrides len(data) for the size checks)."""
+    hdr = _check_header(data[:HEADER_SIZE], name, max_points, len(data) if file_size is None else file_size)
+    if len(data) < hdr.expected:
+        raise AssetError(f"{name}: truncated data: {len(data)} bytes given, the header requires {hdr.expected}")
+    return _parse_body(hdr, memoryview(data)[HEADER_SIZE:hdr.expected], name)
+
+
+@quiet_numpy
+def _parse_body(hdr: _Header, body, name: str) -> HairFile:
+    def fail(msg: str) -> AssetError:
+        return AssetError(f"{name}: {msg}")
 
     arrays: dict[str, np.ndarray] = {}
-    off = HEADER_SIZE
-    for f, key, sz in sizes:
-        if flags & f:
-            dt = "<u2" if key == "segments" else "<f4"
-            arrays[key] = np.frombuffer(data, dtype=dt, count=sz // np.dtype(dt).itemsize, offset=off)
-            off += sz
+    off = 0
+    for f, key, per, dt in _SIZES:
+        if hdr.flags & f:
+            n = hdr.n_strands if key == "segments" else hdr.n_points
+            arrays[key] = np.frombuffer(body, dtype=dt, count=n * per // np.dtype(dt).itemsize, offset=off)
+            off += n * per
 
     if "segments" in arrays:
         segments = arrays["segments"].astype(np.uint16)
     else:
-        segments = np.full(n_strands, d_seg, np.uint16)
+        segments = np.full(hdr.n_strands, hdr.d_seg, np.uint16)
     if np.any(segments == 0):
         bad = int(np.flatnonzero(segments == 0)[0])
         raise fail(f"strand {bad} has 0 segments (every strand needs at least 1 segment / 2 points)")
-    total = int(segments.astype(np.int64).sum()) + n_strands
-    if total != n_points:
-        src = "segments array" if "segments" in arrays else f"default segments {d_seg} x {n_strands} strands"
-        raise fail(f"sum of segments+1 over strands ({total}, from the {src}) != total points {n_points}")
+    total = int(segments.astype(np.int64).sum()) + hdr.n_strands
+    if total != hdr.n_points:
+        src = "segments array" if "segments" in arrays else f"default segments {hdr.d_seg} x {hdr.n_strands} strands"
+        raise fail(f"sum of segments+1 over strands ({total}, from the {src}) != total points {hdr.n_points}")
 
-    points = arrays["points"].reshape(-1, 3).astype(np.float32)
-    if not np.all(np.isfinite(points)):
-        bad = int(np.flatnonzero(~np.all(np.isfinite(points), axis=1))[0])
-        raise fail(f"point {bad} is not finite (NaN/Inf): {points[bad].tolist()}")
+    points = to_float32(arrays["points"].reshape(-1, 3), name, "point")
     thickness = arrays.get("thickness")
     if thickness is not None:
         thickness = thickness.astype(np.float32)
         if not np.all(np.isfinite(thickness)) or np.any(thickness < 0):
-            raise fail("thickness array contains negative or non-finite values")
-    elif not (np.isfinite(d_thick) and d_thick >= 0):
-        raise fail(f"default thickness {d_thick} is negative or non-finite")
+            bad = int(np.flatnonzero(~(np.isfinite(thickness) & (thickness >= 0)))[0])
+            raise fail(f"thickness array contains negative or non-finite values (point {bad}: "
+                       f"{float(thickness[bad])})")
+    elif not (np.isfinite(hdr.d_thick) and hdr.d_thick >= 0):
+        raise fail(f"default thickness {hdr.d_thick} is negative or non-finite")
     transparency = arrays.get("transparency")
     colors = arrays.get("colors")
+    c0, c1, c2 = hdr.color
     return HairFile(
         points=points, segments=segments, thickness=thickness,
         transparency=None if transparency is None else transparency.astype(np.float32),
         colors=None if colors is None else colors.reshape(-1, 3).astype(np.float32),
-        default_segments=int(d_seg), default_thickness=float(d_thick), default_transparency=float(d_transp),
-        default_color=(float(c0), float(c1), float(c2)),
-        info=info.split(b"\0", 1)[0].decode("utf-8", "replace"), flags=int(flags))
+        default_segments=int(hdr.d_seg), default_thickness=float(hdr.d_thick),
+        default_transparency=float(hdr.d_transp), default_color=(float(c0), float(c1), float(c2)),
+        info=hdr.info.split(b"\0", 1)[0].decode("utf-8", "replace"), flags=int(hdr.flags))
 
 
 def write_hair(path: str | Path, points: np.ndarray, segments: np.ndarray | None = None, *,

@@ -19,17 +19,31 @@ Meshes (``read_usd_mesh``): faceVertexCounts / faceVertexIndices triangulated as
 subdivision cage is rendered as is), ``orientation = leftHanded`` flips the winding, normals from
 ``primvars:normals`` / ``normals`` (vertex / varying or faceVarying / uniform interpolation), otherwise
 area-weighted vertex normals.
+
+Files (``_open_stage``): the root layer and every layer it pulls in (sublayers, references, payloads, in every
+variant, recursively) go through the access policy (regular files inside the allowed roots) before usd-core opens
+them; their sizes together must fit the budget's max_asset_bytes, binary (crate) layers, also inside .usdz
+packages, are pre-checked by ``usd_crate.check_crate`` (declared array sizes against the file and the budget) and
+a package's entries must be stored uncompressed, as .usdz requires. After the stage is open, and again after the
+values are read, every layer the stage used must be one of those checked (value clips or asset-path expressions
+that name other files are refused). At most 256 layers.
 """
 
 from __future__ import annotations
 
+import os
+import struct
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from hairlook.assets.access import AccessPolicy, policy_or_default, resolve_asset_path
 from hairlook.assets.groom_types import Groom, check_groom
+from hairlook.assets.numeric import quiet_numpy, to_float32
+from hairlook.assets.usd_crate import CRATE_MAGIC, check_crate
 from hairlook.errors import AssetError
-from hairlook.schema.sources import DEFAULT_MAX_POINTS
+from hairlook.schema.limits import Budget, InputRefused, budget_or_default, open_regular
 
 CUBIC_BASES = ("bezier", "bspline", "catmullRom")
 
@@ -50,23 +64,167 @@ def _pxr():
     return Usd, UsdGeom
 
 
-def _open_stage(path: Path):
-    Usd, _ = _pxr()
-    if not path.is_file():
-        raise AssetError(f"{path}: cannot read USD file: No such file or directory")
+MAX_LAYERS = 256
+
+
+def _split_identifier(identifier: str) -> tuple[str, str]:
+    """(file path, package-inner path or '') of a layer identifier (format arguments dropped)."""
+    from pxr import Ar, Sdf
+
+    path, _args = Sdf.Layer.SplitIdentifier(identifier)
+    if path.endswith("]") and "[" in path:
+        outer, inner = Ar.SplitPackageRelativePathOuter(path)
+        return outer, inner
+    return path, ""
+
+
+def _precheck_file(real: Path, name: str, budget: Budget, max_elements: int) -> None:
+    """Crate layers (and every crate entry of a .usdz package) through check_crate; packages must store their
+    entries uncompressed."""
+    try:
+        f, size = open_regular(real, budget.max_asset_bytes, nofollow=True)
+    except InputRefused as e:
+        raise AssetError(f"{name}: cannot read USD file {real}: {e}") from None
+    with f:
+        magic = f.read(8)
+        if magic == CRATE_MAGIC:
+            check_crate(f, f"{name} (layer {real})", budget.max_asset_bytes, max_elements, 0, size)
+            return
+        if magic[:4] != b"PK\x03\x04":
+            return                                          # a text layer: its size is its bound
+        f.seek(0)
+        try:
+            zf = zipfile.ZipFile(f)
+            infos = zf.infolist()
+        except (zipfile.BadZipFile, OSError, ValueError) as e:
+            raise AssetError(f"{name}: {real} is not a valid .usdz package: {e}") from None
+        if len(infos) > 4 * MAX_LAYERS:
+            raise AssetError(f"{name}: package {real} has {len(infos)} entries (at most {4 * MAX_LAYERS})")
+        for info in infos:
+            if info.compress_type != zipfile.ZIP_STORED:
+                raise AssetError(f"{name}: package {real} entry {info.filename!r} is compressed; .usdz packages "
+                                 "store their files uncompressed")
+            f.seek(info.header_offset)
+            local = f.read(30)
+            if len(local) != 30 or local[:4] != b"PK\x03\x04":
+                raise AssetError(f"{name}: package {real} entry {info.filename!r} has no valid local header")
+            n_name, n_extra = struct.unpack_from("<HH", local, 26)
+            start = info.header_offset + 30 + n_name + n_extra
+            if start + info.file_size > size:
+                raise AssetError(f"{name}: package {real} entry {info.filename!r} lies outside the file")
+            f.seek(start)
+            if f.read(8) == CRATE_MAGIC:
+                check_crate(f, f"{name} (layer {real}[{info.filename}])", budget.max_asset_bytes, max_elements,
+                            start, info.file_size)
+
+
+def _clip_asset_paths(layer, policy: AccessPolicy, name: str) -> list[str]:
+    """Asset paths of the value clips authored in a layer (every prim spec, inside variants too): usd-core opens
+    them with the stage, so they are checked like references. Clip templates (file patterns) cannot be checked
+    before opening and are refused under a restricted policy."""
+    out: list[str] = []
+    stack = list(layer.rootPrims)
+    while stack:
+        spec = stack.pop()
+        stack.extend(spec.nameChildren)
+        for vset in spec.variantSets.values():
+            stack.extend(v.primSpec for v in vset.variants.values())
+        sets = []
+        if spec.HasInfo("clips"):
+            sets = [d for d in dict(spec.GetInfo("clips")).values() if isinstance(d, dict)]
+        for clip_set in sets:
+            for key in ("assetPaths", "manifestAssetPath"):
+                val = clip_set.get(key)
+                items = [val] if val is None or isinstance(val, str) or hasattr(val, "path") else list(val)
+                for a in items:
+                    p = getattr(a, "path", a)
+                    if isinstance(p, str) and p:
+                        out.append(p)
+            if clip_set.get("templateAssetPath") and policy.restricted:
+                raise AssetError(f"{name}: value clips from a file template ({clip_set['templateAssetPath']!r} at "
+                                 f"{spec.path}) cannot be checked against the asset roots; allowed: "
+                                 f"{policy.describe()}")
+    return out
+
+
+def _open_layers(root: Path, name: str, policy: AccessPolicy, budget: Budget, max_elements: int):
+    """Check and open the root layer and every layer it depends on; returns (layers, approved file paths)."""
     from pxr import Sdf
 
+    approved: set[str] = set()
+    total = 0
+    layers = []
+    seen: set[str] = set()
+    queue: list[tuple[str, str]] = [(str(root), "")]
+    while queue:
+        identifier, how = queue.pop(0)
+        outer, inner = _split_identifier(identifier)
+        field = f"USD {how}" if how else None
+        real = resolve_asset_path(outer, None, policy, field=field, max_bytes=budget.max_asset_bytes,
+                                  what="USD file")
+        key = str(real)
+        if key not in approved:
+            total += os.stat(real).st_size
+            budget.check_bytes(total, name, "USD layers together")
+            _precheck_file(real, name, budget, max_elements)
+            approved.add(key)
+        layer_id = f"{key}[{inner}]" if inner else key
+        if layer_id in seen:
+            continue
+        seen.add(layer_id)
+        if len(seen) > MAX_LAYERS:
+            raise AssetError(f"{name}: the stage pulls in more than {MAX_LAYERS} layers")
+        try:
+            layer = Sdf.Layer.Find(layer_id)
+            if layer:
+                layer.Reload()   # the file may have changed since this process last opened it
+            else:
+                layer = Sdf.Layer.FindOrOpen(layer_id)
+        except Exception as e:  # pxr raises Tf.ErrorException
+            msg = " ".join(str(e).split())
+            raise AssetError(f"{name}: cannot open USD stage: {layer_id}: {msg[:400]}") from None
+        if not layer:
+            raise AssetError(f"{name}: cannot open USD stage: {layer_id} is not a USD layer")
+        layers.append(layer)
+        for dep in layer.GetCompositionAssetDependencies():
+            if dep:
+                queue.append((layer.ComputeAbsolutePath(dep), f"layer @{dep}@ used by {layer_id}"))
+        for dep in _clip_asset_paths(layer, policy, name):
+            queue.append((layer.ComputeAbsolutePath(dep), f"value clip @{dep}@ used by {layer_id}"))
+    return layers, approved
+
+
+def _check_used_layers(stage, approved: set[str], name: str, policy: AccessPolicy) -> None:
+    """Every layer the stage has used must be one the pre-check approved."""
+    for layer in stage.GetUsedLayers():
+        if layer.anonymous:
+            continue
+        outer, _ = _split_identifier(layer.realPath or layer.identifier)
+        if outer and os.path.realpath(outer) not in approved:
+            raise AssetError(f"{name}: the stage used the layer {layer.identifier!r}, which is not among the layers "
+                             f"checked before opening (value clips or asset-path expressions naming other files are "
+                             f"not supported); allowed: {policy.describe()}")
+
+
+def _open_stage(path: Path, policy: AccessPolicy | None = None, budget: Budget | None = None,
+                max_elements: int | None = None):
+    """(stage, approved layer files) of a USD file, every layer checked first (see the module docstring)."""
+    Usd, _ = _pxr()
+    policy = policy_or_default(policy)
+    budget = budget_or_default(budget)
+    max_elements = 4 * budget.max_points if max_elements is None else max_elements
+    name = str(path)
+    root = resolve_asset_path(path, None, policy, max_bytes=budget.max_asset_bytes, what="USD file")
+    layers, approved = _open_layers(root, name, policy, budget, max_elements)
     try:
-        cached = Sdf.Layer.Find(str(path))
-        if cached:
-            cached.Reload()  # the file may have changed since this process last opened it
-        stage = Usd.Stage.Open(str(path))
+        stage = Usd.Stage.Open(layers[0], load=Usd.Stage.LoadAll)
     except Exception as e:  # pxr raises Tf.ErrorException
         msg = " ".join(str(e).split())
         raise AssetError(f"{path}: cannot open USD stage: {msg[:400]}") from None
     if stage is None:
         raise AssetError(f"{path}: cannot open USD stage")
-    return stage
+    _check_used_layers(stage, approved, name, policy)
+    return stage, approved, layers      # the caller keeps the checked layers alive while it reads
 
 
 def _select_prim(stage, path: Path, prim_path: str | None, schema, kind: str):
@@ -89,12 +247,23 @@ def _select_prim(stage, path: Path, prim_path: str | None, schema, kind: str):
     return found[0]
 
 
-def _as_array(value, dtype, name: str, cols: int | None = None) -> np.ndarray:
+def _as_array(value, dtype, attr: str, cols: int | None = None, where: str = "") -> np.ndarray:
+    """An attribute's value as a numeric numpy array (rows of ``cols``); AssetError when it is not one."""
     if value is None:
         return np.zeros((0, cols) if cols else 0, dtype)
-    a = np.asarray(value, dtype=dtype)
+    try:
+        a = np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise AssetError(f"{where}: attribute {attr} is not a numeric array ({' '.join(str(e).split())[:120]})") \
+            from None
+    if a.dtype.kind not in "iufb":
+        raise AssetError(f"{where}: attribute {attr} holds {a.dtype} values, not numbers")
     if cols:
+        if a.size % cols:
+            raise AssetError(f"{where}: attribute {attr} has {a.size} values, not a multiple of {cols}")
         a = a.reshape(-1, cols)
+    elif a.ndim != 1:
+        raise AssetError(f"{where}: attribute {attr} is not a list of scalars (shape {a.shape})")
     return a
 
 
@@ -178,26 +347,35 @@ def _span_counts(counts: np.ndarray, ctype: str, basis: str) -> np.ndarray:
     return counts - 3
 
 
+@quiet_numpy
 def read_usd_curves(path: str | Path, prim: str | None = None, tolerance: float | None = None,
-                    max_subdiv: int = 64, width: float = 0.01,
-                    max_points: int = DEFAULT_MAX_POINTS) -> Groom:
-    """Read one BasisCurves prim as a Groom (polylines; cubic curves tessellated to ``tolerance``)."""
+                    max_subdiv: int = 64, width: float = 0.01, max_points: int | None = None, *,
+                    budget: Budget | None = None, policy: AccessPolicy | None = None) -> Groom:
+    """Read one BasisCurves prim as a Groom (polylines; cubic curves tessellated to ``tolerance``).
+
+    ``max_points`` None: the budget's limit. Every layer goes through the access policy and the budget first
+    (``_open_stage``)."""
     path = Path(path)
+    budget = budget_or_default(budget)
+    policy = policy_or_default(policy)
+    max_points = budget.point_limit(max_points, str(path))
     _, UsdGeom = _pxr()
-    stage = _open_stage(path)
+    stage, approved, _layers = _open_stage(path, policy, budget, 4 * max_points)
     p = _select_prim(stage, path, prim, UsdGeom.BasisCurves, "BasisCurves")
     name = f"{path}:{p.GetPath()}"
     curves = UsdGeom.BasisCurves(p)
 
-    counts = _as_array(curves.GetCurveVertexCountsAttr().Get(), np.int64, "curveVertexCounts")
-    pts_attr = curves.GetPointsAttr()
-    n_pts_decl = len(pts_attr.Get()) if pts_attr.HasValue() else 0
+    counts = _as_array(curves.GetCurveVertexCountsAttr().Get(), np.int64, "curveVertexCounts", where=name)
+    pts_val = curves.GetPointsAttr().Get()
+    n_pts_decl = 0 if pts_val is None else len(pts_val)
     if counts.shape[0] == 0:
         raise AssetError(f"{name}: the curves prim has zero curves (curveVertexCounts is empty)")
     if counts.shape[0] > max_points or n_pts_decl > max_points:
         raise AssetError(f"{name}: absurd count: {counts.shape[0]} curves, {n_pts_decl} points (limit "
                          f"{max_points}); raise the limit with ?max_points=N")
-    pts = _as_array(pts_attr.Get(), np.float32, "points", 3)
+    budget.check_points(n_pts_decl, name, max_points)
+    pts = to_float32(_as_array(pts_val, None, "points", 3, where=name), name, "point")
+    del pts_val
     if np.any(counts < 1):
         bad = int(np.flatnonzero(counts < 1)[0])
         raise AssetError(f"{name}: curve {bad} has {int(counts[bad])} vertices")
@@ -283,10 +461,15 @@ def read_usd_curves(path: str | Path, prim: str | None = None, tolerance: float 
     if pos.shape[0] > max_points:
         raise AssetError(f"{name}: {pos.shape[0]} points after tessellation (limit {max_points}); raise "
                          "?tolerance or ?max_points")
+    budget.check_points(pos.shape[0], name, max_points)
     off = np.zeros(out_counts.shape[0] + 1, np.int64)
     np.cumsum(out_counts, out=off[1:])
-    g = Groom(pos.astype(np.float32), (0.5 * wscale * w).astype(np.float32), off)
-    return check_groom(g, name, max_points)
+    g = Groom(to_float32(pos, name, "point (after the prim's transform)"),
+              to_float32(0.5 * wscale * w, name, "radius (half width, after the prim's transform)"), off)
+    g = check_groom(g, name, max_points)
+    _check_used_layers(stage, approved, name, policy)
+    budget.charge_points(g.num_points)
+    return g
 
 
 def _tessellate(data, counts, spans, basis, tolerance, max_subdiv, interp, wv, wrap, max_points, name):
@@ -353,23 +536,32 @@ def _tessellate(data, counts, spans, basis, tolerance, max_subdiv, interp, wv, w
 
 
 # ------------------------------------------------------------------------------------------------ meshes
-def read_usd_mesh(path: str | Path, prim: str | None = None, max_points: int = DEFAULT_MAX_POINTS):
-    """Read one UsdGeom.Mesh prim (world space) as a hairlook Mesh (triangles, unit normals)."""
+@quiet_numpy
+def read_usd_mesh(path: str | Path, prim: str | None = None, max_points: int | None = None, *,
+                  budget: Budget | None = None, policy: AccessPolicy | None = None):
+    """Read one UsdGeom.Mesh prim (world space) as a hairlook Mesh (triangles, unit normals).
+
+    ``max_points`` None: the budget's limit. Every layer goes through the access policy and the budget first."""
     from hairlook.assets.meshes import Mesh, vertex_normals
 
     path = Path(path)
+    budget = budget_or_default(budget)
+    policy = policy_or_default(policy)
+    max_points = budget.point_limit(max_points, str(path))
     _, UsdGeom = _pxr()
-    stage = _open_stage(path)
+    stage, approved, _layers = _open_stage(path, policy, budget, 4 * max_points)
     p = _select_prim(stage, path, prim, UsdGeom.Mesh, "Mesh")
     name = f"{path}:{p.GetPath()}"
     mesh = UsdGeom.Mesh(p)
-    fvc = _as_array(mesh.GetFaceVertexCountsAttr().Get(), np.int64, "faceVertexCounts")
-    fvi = _as_array(mesh.GetFaceVertexIndicesAttr().Get(), np.int64, "faceVertexIndices")
+    fvc = _as_array(mesh.GetFaceVertexCountsAttr().Get(), np.int64, "faceVertexCounts", where=name)
+    fvi = _as_array(mesh.GetFaceVertexIndicesAttr().Get(), np.int64, "faceVertexIndices", where=name)
     pts_val = mesh.GetPointsAttr().Get()
     n_pts = 0 if pts_val is None else len(pts_val)
     if n_pts > max_points or fvi.shape[0] > 4 * max_points:
         raise AssetError(f"{name}: absurd count: {n_pts} points, {fvi.shape[0]} face vertices (limit {max_points})")
-    pts = _as_array(pts_val, np.float64, "points", 3)
+    budget.check_points(n_pts, name, max_points)
+    pts = _as_array(pts_val, np.float64, "points", 3, where=name)
+    del pts_val
     if fvc.shape[0] == 0 or pts.shape[0] == 0:
         raise AssetError(f"{name}: mesh has no faces")
     if np.any(fvc < 3):
@@ -398,6 +590,7 @@ def read_usd_mesh(path: str | Path, prim: str | None = None, max_points: int = D
 
     lin, tr = _world_transform(p)
     P = _apply_transform(pts, lin, tr)
+    P32 = to_float32(P, name, "point (after the prim's transform)")
     if np.linalg.det(lin) < 0:
         corners = corners[:, [0, 2, 1]]
     normal_xf = np.linalg.inv(lin).T if abs(np.linalg.det(lin)) > 1e-30 else np.eye(3)
@@ -409,7 +602,7 @@ def read_usd_mesh(path: str | Path, prim: str | None = None, max_points: int = D
     elif mesh.GetNormalsAttr().HasAuthoredValue():
         nv, ninterp = mesh.GetNormalsAttr().Get(), mesh.GetNormalsInterpolation()
     if nv is not None:
-        nv = np.asarray(nv, np.float64).reshape(-1, 3) @ normal_xf     # row vectors: n' = n inv(L)^T
+        nv = _as_array(nv, np.float64, "normals", 3, where=name) @ normal_xf   # row vectors: n' = n inv(L)^T
         need = {"vertex": pts.shape[0], "varying": pts.shape[0], "faceVarying": fvi.shape[0],
                 "uniform": fvc.shape[0]}.get(ninterp)
         if need is None or nv.shape[0] != need or not np.isfinite(nv).all():
@@ -424,7 +617,8 @@ def read_usd_mesh(path: str | Path, prim: str | None = None, max_points: int = D
             nrm = np.where(good[:, None], nv / np.maximum(ln, 1e-30), 0.0)
             if not good.all():
                 nrm[~good] = vertex_normals(P, idx)[~good]
-        return Mesh(P.astype(np.float32), nrm.astype(np.float32), idx)
+        return _finish_mesh(Mesh(P32, to_float32(nrm, name, "normal"), idx), stage, approved, name, policy,
+                            budget)
     # faceVarying / uniform normals: one GPU vertex per distinct (point, normal) pair
     per_corner = nv if ninterp == "faceVarying" else nv[np.repeat(np.arange(fvc.shape[0]), fvc)]
     ln = np.linalg.norm(per_corner, axis=1, keepdims=True)
@@ -433,7 +627,14 @@ def read_usd_mesh(path: str | Path, prim: str | None = None, max_points: int = D
     uniq, first_idx, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
     inv = inv.reshape(-1)
     idx = inv[corners].astype(np.uint32)
-    return Mesh(P[fvi[first_idx]].astype(np.float32), per_corner[first_idx].astype(np.float32), idx)
+    return _finish_mesh(Mesh(P32[fvi[first_idx]], to_float32(per_corner[first_idx], name, "normal"), idx), stage,
+                        approved, name, policy, budget)
+
+
+def _finish_mesh(m, stage, approved: set[str], name: str, policy: AccessPolicy, budget: Budget):
+    _check_used_layers(stage, approved, name, policy)
+    budget.charge_points(m.num_vertices)
+    return m
 
 
 def write_usd_curves(path: str | Path, points: np.ndarray, counts: np.ndarray, *, curve_type: str = "linear",

@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
+from hairlook.assets.access import AccessPolicy
+from hairlook.assets.envmap import check_environment_map
 from hairlook.assets.grooms import Groom, load_groom
 from hairlook.assets.meshes import inscribed_radius, load_mesh
 from hairlook.errors import AssetError
@@ -38,6 +40,7 @@ from hairlook.prepare.lod import (
 from hairlook.prepare.materials import material_record
 from hairlook.prepare.skinning import bind_strands, skin_strands_reference
 from hairlook.schema.job import Job, load_job
+from hairlook.schema.limits import Budget
 from hairlook.schema.scene import SCENE_FORMAT, SCENE_VERSION, PreparedScene, scene_json_text
 from hairlook.schema.sources import parse_groom_source
 
@@ -309,8 +312,13 @@ def _mesh_name(m, mi: int) -> str:
     return Path(m.source[5:].rpartition("?")[0] if "?" in m.source else m.source[5:]).stem
 
 
-def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
-    """Write ``out_dir/scene.json`` and the binary arrays for an already validated job."""
+def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path, *, policy: AccessPolicy | None = None,
+                budget: Budget | None = None) -> Path:
+    """Write ``out_dir/scene.json`` and the binary arrays for an already validated job.
+
+    ``policy``: which files the job may read (None: HAIRLOOK_ASSET_ROOTS, unrestricted when unset); ``budget``:
+    points and bytes for the whole job (one per job, so every asset counts against the same total)."""
+    limits = budget if budget is not None else Budget.from_settings()
     job_path = Path(job_path).resolve()
     base = job_path.parent
     out = Path(out_dir)
@@ -328,7 +336,8 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
     meshes, rest_meshes, deformed_meshes, animated, spheres = [], [], [], [], []
     for mi, m in enumerate(job.scene.meshes):
         center = np.asarray(m.center, np.float64) - origin
-        rest = load_mesh(m.source, base, m.radius, center)
+        rest = load_mesh(m.source, base, m.radius, center, policy=policy, budget=limits,
+                         field=f"scene.meshes.{mi}.source")
         anim = m.animation is not None
         mesh = deform_mesh(rest, m.animation, center, job.render.time, origin) if anim else rest
         rest_meshes.append(rest)
@@ -357,11 +366,11 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
     plans = []
     for gi, g in enumerate(job.scene.grooms):
         src = parse_groom_source(g.source)
-        groom = load_groom(g.source, base)
+        groom = load_groom(g.source, base, policy=policy, budget=limits, field=f"scene.grooms.{gi}.source")
         order = strand_order(groom)          # from the asset itself: the same LOD prefix wherever it is placed
         translate = np.asarray(g.transform.translate, np.float64) - origin
         if g.transform.scale != 1.0 or translate.any():
-            groom = groom.transformed(translate, g.transform.scale)
+            groom = groom.transformed(translate, g.transform.scale, name=f"scene.grooms.{gi}")
         off = groom.strand_offsets
         skin = None
         world = groom
@@ -484,10 +493,7 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
     env = job.scene.environment
     env_file = None
     if env.type == "latlong" and env.file:
-        p = _abs(base, env.file)
-        if not p.is_file():
-            raise AssetError(f"{p}: environment map not found (scene.environment.file = {env.file!r})")
-        env_file = str(p)
+        env_file = str(check_environment_map(env.file, base, policy, limits))
 
     r = job.render
     scene = {
@@ -529,9 +535,9 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path) -> Path:
     return path
 
 
-def prepare(job_path: str | Path, out_dir: str | Path) -> Path:
+def prepare(job_path: str | Path, out_dir: str | Path, *, policy: AccessPolicy | None = None) -> Path:
     """Validate the job file and write the prepared scene; returns the path of scene.json.
 
     Raises JobError for an invalid job and AssetError for unusable assets."""
     job = load_job(job_path)
-    return prepare_job(job, job_path, out_dir)
+    return prepare_job(job, job_path, out_dir, policy=policy)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hairlook.assets.access import AccessPolicy
 from hairlook.images.denoise import DenoiseError, denoise_exr, read_denoised
 from hairlook.images.io import read_beauty, tonemap_preview, write_png
 from hairlook.prepare.pipeline import prepare_job
@@ -113,12 +114,13 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
                prepared: str | Path | None = None, device: int | str | None = None, exposure: float = 0.0,
                previews: bool = True, on_progress: Callable[[Progress], None] | None = None,
                timeout_s: float | None = None, cancel: threading.Event | None = None,
-               exe: str | None = None) -> RenderResult:
+               exe: str | None = None, policy: AccessPolicy | None = None) -> RenderResult:
     """Render ``job`` (a Job, a job dict or a job file) into ``out``.
 
     ``job_path``: where a Job or dict came from (relative ``file:`` sources resolve against its folder).
     ``prepared``: a scene.json already prepared from this very job (a benchmark repeating one job); skips
-    preparing. Raises JobError / AssetError for bad input, RendererNotFound, RenderFailed (typed, see
+    preparing. ``policy``: the files the job may read (hairlook.assets.access; the service confines them to its
+    asset roots). Raises JobError / AssetError for bad input, RendererNotFound, RenderFailed (typed, see
     hairlook.renderer.errors), DenoiseError when the job asked for denoising and it failed."""
     t_start = time.perf_counter()
     job, base_path = _as_job(job, job_path)
@@ -130,7 +132,7 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
         try:
             result = _render_into(job, base_path, stage, prepared, device=device, exposure=exposure,
                                   previews=previews, on_progress=on_progress, timeout_s=timeout_s, cancel=cancel,
-                                  exe=exe)
+                                  exe=exe, policy=policy)
             _publish(stage, out)
         finally:
             shutil.rmtree(stage, ignore_errors=True)
@@ -144,10 +146,11 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
 
 
 def _render_into(job: Job, base_path: Path, stage: Path, prepared: str | Path | None, *, device, exposure,
-                 previews, on_progress, timeout_s, cancel, exe) -> RenderResult:
+                 previews, on_progress, timeout_s, cancel, exe, policy) -> RenderResult:
     seconds: dict[str, float] = {}
     t = time.perf_counter()
-    scene = Path(prepared) if prepared is not None else prepare_job(job, base_path, stage / "prepared")
+    scene = Path(prepared) if prepared is not None else prepare_job(job, base_path, stage / "prepared",
+                                                                    policy=policy)
     seconds["prepare"] = time.perf_counter() - t
 
     run = run_hairpt(["render", str(scene), "--out", str(stage)], exe=exe, device=device, on_progress=on_progress,

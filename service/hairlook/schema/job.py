@@ -3,12 +3,20 @@
 A job file is JSON. Relative file paths inside it (``file:...`` sources, environment maps) are
 resolved relative to the directory of the job file. Every field has a default and a range, and
 unknown keys are rejected everywhere.
+
+Jobs may come from strangers, so reading one is strict and bounded (``read_job_json`` / ``parse_job_json``): the
+file is a regular file of at most ``max_job_bytes`` (checked before it is read), UTF-8, strict JSON (no NaN or
+Infinity, no duplicate keys, integers of at most 64 digits, nesting at most ``MAX_JSON_DEPTH`` deep), and each
+problem is one JobError line naming the file. Booleans and integers are strict (``true`` is not 1, ``"yes"`` is not
+true, ``2.0`` is not an integer); numbers for float fields may be integers. At most ``MAX_ERRORS`` error lines
+are kept.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -16,14 +24,18 @@ from typing import Annotated, Any, Literal
 import annotated_types
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
+    Strict,
+    StrictBool,
     ValidationError,
     ValidationInfo,
     field_validator,
     model_validator,
 )
 
+from hairlook.schema.limits import Budget, InputRefused, read_limited
 from hairlook.schema.sources import parse_groom_source, parse_mesh_source
 
 SCHEMA_VERSION = 1
@@ -31,11 +43,24 @@ SCHEMA_VERSION = 1
 AOV_NAMES = ("albedo", "specular_albedo", "N", "roughness", "Z", "hair.primitive_id", "hair.model_id")
 AovName = Literal["albedo", "specular_albedo", "N", "roughness", "Z", "hair.primitive_id", "hair.model_id"]
 
+
+def _exactly_one(v: Any) -> Any:
+    if type(v) is not int or v != 1:
+        raise ValueError("schema_version must be the integer 1")
+    return v
+
+
+# Strict scalars: an integer field takes JSON integers only (not true, 2.0 or "2"), a boolean field true / false
+# only, a float field any JSON number (integers included) but not booleans or strings.
+SInt = Annotated[int, Strict()]
+SFloat = Annotated[float, Strict()]
+SBool = StrictBool
+
 # Scalars / vectors. Coordinates are finite and bounded so that float32 stays meaningful.
-Coord = Annotated[float, Field(ge=-1.0e6, le=1.0e6, allow_inf_nan=False)]
-NonNeg = Annotated[float, Field(ge=0.0, le=1.0e6, allow_inf_nan=False)]
-Unit01 = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
-ColorComp = Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)]
+Coord = Annotated[float, Strict(), Field(ge=-1.0e6, le=1.0e6, allow_inf_nan=False)]
+NonNeg = Annotated[float, Strict(), Field(ge=0.0, le=1.0e6, allow_inf_nan=False)]
+Unit01 = Annotated[float, Strict(), Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+ColorComp = Annotated[float, Strict(), Field(gt=0.0, le=1.0, allow_inf_nan=False)]
 Vec3 = tuple[Coord, Coord, Coord]
 RGBNonNeg = tuple[NonNeg, NonNeg, NonNeg]
 RGB01 = tuple[Unit01, Unit01, Unit01]
@@ -52,39 +77,39 @@ def _norm(v: tuple[float, float, float]) -> float:
 # ---------------------------------------------------------------------------------------------------- grooms
 class GroomTransform(_Model):
     translate: Vec3 = Field((0.0, 0.0, 0.0), description="Translation applied after scaling (model space).")
-    scale: float = Field(1.0, gt=0.0, le=1.0e6, description="Uniform scale of positions and radii, > 0.")
+    scale: SFloat = Field(1.0, gt=0.0, le=1.0e6, description="Uniform scale of positions and radii, > 0.")
 
 
 class HairMaterial(_Model):
     model: Literal["far_field", "chiang"] = Field(
         "far_field", description="Hair BSDF: 'far_field' (RTXCR-style far-field) or 'chiang' (Chiang 2016).")
-    melanin: float = Field(0.5, ge=0.0, lt=1.0, description="Melanin concentration in [0, 1).")
-    melanin_redness: float = Field(0.0, ge=0.0, le=1.0, description="Fraction of pheomelanin in [0, 1].")
+    melanin: SFloat = Field(0.5, ge=0.0, lt=1.0, description="Melanin concentration in [0, 1).")
+    melanin_redness: SFloat = Field(0.0, ge=0.0, le=1.0, description="Fraction of pheomelanin in [0, 1].")
     absorption: RGBNonNeg | None = Field(
         None, description="Absorption coefficient sigma_a (RGB, >= 0, per unit fibre radius); overrides melanin.")
     color: tuple[ColorComp, ColorComp, ColorComp] | None = Field(
         None, description="Desired fibre colour (RGB in (0, 1]); sigma_a from Chiang 2016's colour fit. "
                           "Mutually exclusive with 'absorption'.")
-    longitudinal_roughness: float = Field(0.3, ge=0.01, le=1.0, description="beta_m in [0.01, 1].")
-    azimuthal_roughness: float = Field(0.3, ge=0.01, le=1.0, description="beta_n in [0.01, 1].")
-    cuticle_tilt_deg: float = Field(2.0, ge=-10.0, le=10.0, description="Cuticle scale tilt alpha in degrees.")
-    ior: float = Field(1.55, ge=1.0, le=3.0, description="Index of refraction of the fibre.")
-    r_mult: float = Field(1.0, ge=0.0, le=10.0, description="R lobe multiplier; values other than 1 are non-physical.")
-    tt_mult: float = Field(1.0, ge=0.0, le=10.0, description="TT lobe multiplier; values other than 1 are non-physical.")
-    trt_mult: float = Field(1.0, ge=0.0, le=10.0,
-                            description="TRT lobe multiplier; values other than 1 are non-physical.")
+    longitudinal_roughness: SFloat = Field(0.3, ge=0.01, le=1.0, description="beta_m in [0.01, 1].")
+    azimuthal_roughness: SFloat = Field(0.3, ge=0.01, le=1.0, description="beta_n in [0.01, 1].")
+    cuticle_tilt_deg: SFloat = Field(2.0, ge=-10.0, le=10.0, description="Cuticle scale tilt alpha in degrees.")
+    ior: SFloat = Field(1.55, ge=1.0, le=3.0, description="Index of refraction of the fibre.")
+    r_mult: SFloat = Field(1.0, ge=0.0, le=10.0, description="R lobe multiplier; values other than 1 are non-physical.")
+    tt_mult: SFloat = Field(1.0, ge=0.0, le=10.0, description="TT lobe multiplier; values other than 1 are non-physical.")
+    trt_mult: SFloat = Field(1.0, ge=0.0, le=10.0,
+                             description="TRT lobe multiplier; values other than 1 are non-physical.")
     # Lookdev controls (evaluated per strand at hit time by shaders/hair_material.glsl).
-    melanin_randomize: float = Field(
+    melanin_randomize: SFloat = Field(
         0.0, ge=0.0, le=1.0,
         description="Per-strand relative jitter of the melanin pigment amount in [0, 1]: each strand's "
                     "-ln(1 - melanin) is scaled by a factor uniform in [1 - r, 1 + r], seeded by the strand "
                     "and groom index (reproducible; independent of render.seed). Ignored with 'absorption' or "
                     "'color' (they replace melanin).")
-    roughness_randomize: float = Field(
+    roughness_randomize: SFloat = Field(
         0.0, ge=0.0, le=1.0,
         description="Per-strand relative jitter of both roughnesses in [0, 1]: beta_m and beta_n are scaled by "
                     "one factor uniform in [1 - r, 1 + r] per strand, clamped to [0.01, 1].")
-    tip_melanin: float | None = Field(
+    tip_melanin: SFloat | None = Field(
         None, ge=0.0, lt=1.0,
         description="Melanin concentration at the tip in [0, 1): the concentration blends linearly from "
                     "'melanin' at the root (strand parameter 0) to this at the tip (1). None: uniform. Ignored "
@@ -94,7 +119,7 @@ class HairMaterial(_Model):
         description="Dye colour RGB in [0, 1] (white = none), physical: its absorption from Chiang 2016's colour "
                     "fit (components clamped to >= 0.001) is added to sigma_a, so it darkens roughly like a "
                     "multiplier of the multiple-scattering colour. Not randomised; works with every colouring.")
-    coat: float = Field(
+    coat: SFloat = Field(
         0.0, ge=0.0, le=1.0,
         description="Shiny fur coat in [0, 1]: the primary reflection (R lobe) uses longitudinal roughness "
                     "beta_m * (1 - coat) (not below min(beta_m, 0.01)); the other lobes keep beta_m. "
@@ -110,9 +135,9 @@ class HairMaterial(_Model):
 
 
 class GroomLod(_Model):
-    strand_fraction: float | None = Field(None, gt=0.0, le=1.0,
-                                          description="Overrides lod.strand_fraction for this groom.")
-    max_strands: int | None = Field(None, ge=1, le=2**31 - 1, description="Overrides lod.max_strands for this groom.")
+    strand_fraction: SFloat | None = Field(None, gt=0.0, le=1.0,
+                                           description="Overrides lod.strand_fraction for this groom.")
+    max_strands: SInt | None = Field(None, ge=1, le=2**31 - 1, description="Overrides lod.max_strands for this groom.")
 
 
 class Groom(_Model):
@@ -125,8 +150,8 @@ class Groom(_Model):
     name: str | None = Field(None, min_length=1, max_length=128, description="Optional display name.")
     transform: GroomTransform = Field(default_factory=GroomTransform)
     material: HairMaterial = Field(default_factory=HairMaterial)
-    skin_to: int | None = Field(None, ge=0, lt=64,
-                                description="Index into scene.meshes: bind every strand root to the nearest "
+    skin_to: SInt | None = Field(None, ge=0, lt=64,
+                                 description="Index into scene.meshes: bind every strand root to the nearest "
                                             "triangle of that mesh (skinning).")
     lod: GroomLod | None = Field(None, description="Per-groom overrides of the job's lod settings.")
 
@@ -138,8 +163,8 @@ class Groom(_Model):
 
 
 # ---------------------------------------------------------------------------------------------------- meshes
-PosScale = Annotated[float, Field(gt=0.0, le=1.0e6, allow_inf_nan=False)]
-Time = Annotated[float, Field(ge=-1.0e6, le=1.0e6, allow_inf_nan=False)]
+PosScale = Annotated[float, Strict(), Field(gt=0.0, le=1.0e6, allow_inf_nan=False)]
+Time = Annotated[float, Strict(), Field(ge=-1.0e6, le=1.0e6, allow_inf_nan=False)]
 
 
 class Keyframe(_Model):
@@ -155,8 +180,8 @@ class Keyframe(_Model):
 
 class Bend(_Model):
     axis: Vec3 = Field((1.0, 0.0, 0.0), description="Rotation axis of the bend (through the pivot).")
-    angle_deg: float = Field(30.0, ge=-360.0, le=360.0, allow_inf_nan=False,
-                             description="Rotation at the far end of the mesh along 'direction'.")
+    angle_deg: SFloat = Field(30.0, ge=-360.0, le=360.0, allow_inf_nan=False,
+                              description="Rotation at the far end of the mesh along 'direction'.")
     direction: Vec3 = Field((0.0, 0.0, 1.0),
                             description="Spine: a vertex at distance s along it from the pivot rotates by "
                                         "angle_deg * clamp(s / s_max, 0, 1), s_max the largest such s of the mesh.")
@@ -196,7 +221,7 @@ class Mesh(_Model):
                         description="'builtin:sphere', 'file:PATH.obj' or 'file:PATH.usd|usda|usdc|usdz"
                                     "[?prim=/Root/Head&max_points=N]' (USD Mesh); relative to the job file.")
     name: str | None = Field(None, min_length=1, max_length=128, description="Optional display name.")
-    radius: float = Field(1.0, gt=0.0, le=1.0e6, description="Radius of the builtin sphere (ignored for files).")
+    radius: SFloat = Field(1.0, gt=0.0, le=1.0e6, description="Radius of the builtin sphere (ignored for files).")
     center: Vec3 = Field((0.0, 0.0, 0.0), description="Sphere centre; for file meshes a translation.")
     albedo: RGB01 = Field((0.18, 0.18, 0.18), description="Lambert albedo RGB in [0, 1].")
     animation: MeshAnimation | None = Field(None, description="Deformation evaluated at render.time.")
@@ -213,8 +238,8 @@ class Camera(_Model):
     position: Vec3 = Field((0.0, -4.5, 0.6))
     look_at: Vec3 = Field((0.0, 0.0, 0.2))
     up: Vec3 = Field((0.0, 0.0, 1.0), description="Up direction; must not be parallel to the view direction.")
-    focal_length_mm: float = Field(40.0, ge=1.0, le=2000.0)
-    sensor_width_mm: float = Field(36.0, ge=1.0, le=200.0)
+    focal_length_mm: SFloat = Field(40.0, ge=1.0, le=2000.0)
+    sensor_width_mm: SFloat = Field(36.0, ge=1.0, le=200.0)
 
     @field_validator("look_at")
     @classmethod
@@ -248,7 +273,7 @@ class DirectionalLight(_Model):
     type: Literal["directional"] = "directional"
     direction_to_light: Vec3 = Field((1.0, -1.0, 2.0), description="Direction towards the light (non-zero).")
     irradiance: NonNeg | RGBNonNeg = Field(3.0, description="Irradiance at normal incidence: float or RGB, >= 0.")
-    angular_radius_deg: float = Field(0.0, ge=0.0, le=45.0, description="Angular radius; 0 = delta light.")
+    angular_radius_deg: SFloat = Field(0.0, ge=0.0, le=45.0, description="Angular radius; 0 = delta light.")
 
     @field_validator("direction_to_light")
     @classmethod
@@ -267,7 +292,7 @@ class Environment(_Model):
     radiance: RGBNonNeg = Field((0.5, 0.5, 0.5), description="Uniform radiance, or multiplier of the lat-long map.")
     file: str | None = Field(None, min_length=1, max_length=4096, validate_default=True,
                              description="HDR lat-long map (relative to the job file); required for 'latlong'.")
-    rotation_deg: float = Field(0.0, ge=-360.0, le=360.0, description="Rotation of the map about +z, degrees.")
+    rotation_deg: SFloat = Field(0.0, ge=-360.0, le=360.0, description="Rotation of the map about +z, degrees.")
 
     @field_validator("file")
     @classmethod
@@ -301,17 +326,17 @@ class Geometry(_Model):
     mode: Literal["auto", "dots", "lss", "lss_emulated", "off"] = Field(
         "auto", description="Hair geometry in the BVH: auto, dots (triangles), lss (native linear swept spheres), "
                             "lss_emulated (AABBs + round-cone intersection shader) or off.")
-    smooth_tangents: bool = True
+    smooth_tangents: SBool = True
     segment_order: Literal["auto", "sah", "morton", "strand", "random"] = Field(
         "auto", description="Order of the BVH build input (lavapipe splits the input index range in the middle): "
                             "sah (count-median splits, SAH-chosen axes; about 0.6 us per segment with the native "
                             "order library, 13 us without), morton (3-D Morton codes), strand (as emitted), random, "
                             "or auto: sah (without the native library: up to 1,000,000 boxes per groom, morton "
                             "above).")
-    segments_per_box: int = Field(
+    segments_per_box: SInt = Field(
         1, ge=1, le=8, description="lss_emulated: consecutive segments of one strand per BLAS box (the intersection "
                                    "shader tests each); fewer boxes, smaller and faster-to-build BLAS.")
-    boxes_per_segment: int = Field(
+    boxes_per_segment: SInt = Field(
         1, ge=1, le=4, description="lss_emulated: boxes per segment, split along it (tighter boxes for long "
                                    "diagonal segments, a bigger BLAS). Not with segments_per_box > 1.")
 
@@ -324,55 +349,55 @@ class Geometry(_Model):
 
 
 class Lod(_Model):
-    strand_fraction: float = Field(1.0, gt=0.0, le=1.0,
-                                   description="Fraction of strands kept (a prefix of the random strand order).")
-    max_strands: int | None = Field(None, ge=1, le=2**31 - 1, description="Upper bound on kept strands per groom.")
-    thickness_compensation: bool = Field(
+    strand_fraction: SFloat = Field(1.0, gt=0.0, le=1.0,
+                                    description="Fraction of strands kept (a prefix of the random strand order).")
+    max_strands: SInt | None = Field(None, ge=1, le=2**31 - 1, description="Upper bound on kept strands per groom.")
+    thickness_compensation: SBool = Field(
         True, description="Scale the radius of kept strands by (strands available / strands kept), at most "
                           "max_radius_scale, so projected coverage stays about constant.")
-    max_radius_scale: float = Field(8.0, ge=1.0, le=1000.0, description="Upper bound of the compensation scale.")
-    segment_budget: int | None = Field(
+    max_radius_scale: SFloat = Field(8.0, ge=1.0, le=1000.0, description="Upper bound of the compensation scale.")
+    segment_budget: SInt | None = Field(
         2_000_000, ge=1, le=2**32 - 1,
         description="Live segments of all grooms together per frame, split by projected screen area; null = none.")
-    offscreen_strand_divisor: float = Field(
+    offscreen_strand_divisor: SFloat = Field(
         4.0, ge=1.0, le=1.0e6, description="Grooms outside the view frustum keep this many times fewer strands.")
-    vertex_skip: bool = Field(False, description="Drop every other vertex of distant grooms (root and tip kept).")
-    vertex_skip_distance: float = Field(
+    vertex_skip: SBool = Field(False, description="Drop every other vertex of distant grooms (root and tip kept).")
+    vertex_skip_distance: SFloat = Field(
         10.0, gt=0.0, le=1.0e9,
         description="A groom is distant when the camera is at least this far from its bounding box.")
     degenerate_mode: Literal["rebuild", "zero_radius"] = Field(
         "rebuild", description="rebuild: dropped strands are removed; zero_radius: every strand is emitted and "
                                "the vertices of dropped strands get radius 0 (same topology for every LOD).")
-    cull_hidden: bool = Field(True, description="Drop strands lying entirely inside an opaque, unanimated "
+    cull_hidden: SBool = Field(True, description="Drop strands lying entirely inside an opaque, unanimated "
                                                 "builtin sphere.")
 
 
 class Render(_Model):
-    width: int = Field(256, ge=1, le=16384)
-    height: int = Field(256, ge=1, le=16384)
-    spp: int = Field(16, ge=1, le=1048576)
-    max_bounces: int = Field(6, ge=0, le=64)
-    max_opaque_bounces: int = Field(2, ge=0, le=64)
-    seed: int = Field(1, ge=0, lt=2**32)
-    spp_per_batch: int | None = Field(None, ge=1, le=1024,
-                                      description="Samples per batch (one progress step each); default: about "
+    width: SInt = Field(256, ge=1, le=16384)
+    height: SInt = Field(256, ge=1, le=16384)
+    spp: SInt = Field(16, ge=1, le=1048576)
+    max_bounces: SInt = Field(6, ge=0, le=64)
+    max_opaque_bounces: SInt = Field(2, ge=0, le=64)
+    seed: SInt = Field(1, ge=0, lt=2**32)
+    spp_per_batch: SInt | None = Field(None, ge=1, le=1024,
+                                       description="Samples per batch (one progress step each); default: about "
                                                   "16 batches of at least 2^18 pixel samples each.")
     aovs: list[AovName] = Field(default_factory=lambda: list(AOV_NAMES), max_length=len(AOV_NAMES))
-    clamp: float = Field(0.0, ge=0.0, le=1.0e9, description="Radiance clamp per sample; 0 = off.")
-    roulette_start: int | None = Field(
+    clamp: SFloat = Field(0.0, ge=0.0, le=1.0e9, description="Radiance clamp per sample; 0 = off.")
+    roulette_start: SInt | None = Field(
         3, ge=0, le=64,
         description="Russian roulette: once a path has made this many bounces it continues with probability "
                     "min(1, sqrt(max RGB throughput)) and its throughput is divided by that probability (unbiased; "
                     "Cycles' rule, whose default corresponds to 1). null = off: every path runs to its bounce "
                     "limit. 3 keeps most of the speed at less extra noise than 1 (docs/PERFORMANCE.md).")
-    hair_primary_bounds: bool = Field(
+    hair_primary_bounds: SBool = Field(
         False, description="The hair-only visibility pass (N, Z and hair id AOVs) traces only the pixels inside the "
                            "hair's screen rectangle, found from the strand vertices (on the GPU after skinning); "
                            "false traces every pixel. The images are the same either way. Off by default: on "
                            "lavapipe the skipped rays are misses that cost next to nothing (docs/PERFORMANCE.md).")
-    time: float = Field(0.0, ge=-1.0e6, le=1.0e6, allow_inf_nan=False,
-                        description="Frame time: mesh animations are evaluated here.")
-    denoise: bool = Field(
+    time: SFloat = Field(0.0, ge=-1.0e6, le=1.0e6, allow_inf_nan=False,
+                         description="Frame time: mesh animations are evaluated here.")
+    denoise: SBool = Field(
         False, description="Run OIDN (through pyoidn) on the beauty after the render, guided by the albedo and N "
                            "AOVs where the job writes them; adds denoised.R, denoised.G, denoised.B to the EXR "
                            "(done by 'hairlook render'; hairpt itself ignores it).")
@@ -387,7 +412,7 @@ class Render(_Model):
 
 
 class Job(_Model):
-    schema_version: Literal[1] = 1
+    schema_version: Annotated[Literal[1], BeforeValidator(_exactly_one)] = 1
     scene: Scene = Field(default_factory=Scene)
     geometry: Geometry = Field(default_factory=Geometry)
     lod: Lod = Field(default_factory=Lod)
@@ -395,14 +420,26 @@ class Job(_Model):
 
 
 # ---------------------------------------------------------------------------------------------------- errors
-class JobError(Exception):
-    """A job could not be read or validated. ``errors`` holds one line per problem."""
+MAX_ERRORS = 50          # error lines a JobError keeps; the rest are counted in one last line
+MAX_JSON_DEPTH = 64      # nesting of arrays / objects in a job document (a job needs about 8)
+MAX_INT_DIGITS = 64      # digits of one JSON integer (the largest job integer, 2**32 - 1, has 10)
 
-    def __init__(self, errors: list[str], source: str | None = None):
-        self.errors = list(errors)
+
+class JobError(Exception):
+    """A job could not be read or validated. ``errors`` holds one line per problem (at most MAX_ERRORS, then one
+    line '... and N more error(s)'); ``count`` is the number of problems found (``count`` may be given when the
+    lines passed are already a shortened list)."""
+
+    def __init__(self, errors: list[str], source: str | None = None, count: int | None = None):
+        errors = list(errors)
+        self.count = max(len(errors), count or 0)
+        shown = errors[:MAX_ERRORS]
+        if self.count > len(shown):
+            shown.append(f"... and {self.count - len(shown)} more error(s)")
+        self.errors = shown
         self.source = source
         head = f"invalid job {source}" if source else "invalid job"
-        super().__init__(f"{head}: {len(self.errors)} error(s)\n" + "\n".join("  " + e for e in self.errors))
+        super().__init__(f"{head}: {self.count} error(s)\n" + "\n".join("  " + e for e in self.errors))
 
 
 def _unwrap(tp: Any) -> list[Any]:
@@ -475,12 +512,50 @@ def _field_range(loc: tuple[Any, ...]) -> str | None:
     return _annotation_constraints(info.annotation) if info is not None else None
 
 
-def _fmt_value(v: Any) -> str:
-    try:
-        s = json.dumps(v)
-    except (TypeError, ValueError):
-        s = repr(v)
-    return s if len(s) <= 200 else s[:197] + "..."
+def _fmt_value(v: Any, limit: int = 200) -> str:
+    """JSON-like text of an input value, at most ``limit`` characters, built without formatting all of a large
+    or deep value (and without converting a huge integer to text)."""
+    out: list[str] = []
+    size = 0
+
+    def put(text: str) -> bool:
+        nonlocal size
+        out.append(text)
+        size += len(text)
+        return size <= limit
+
+    def rec(x: Any, depth: int) -> bool:
+        if depth > 8:
+            return put("...")
+        if isinstance(x, bool) or x is None:
+            return put(json.dumps(x))
+        if isinstance(x, int):
+            if x.bit_length() > 200:
+                return put(f"<integer of about {int(x.bit_length() * 0.30103)} digits>")
+            return put(str(x))
+        if isinstance(x, float):
+            return put(json.dumps(x) if math.isfinite(x) else repr(x))
+        if isinstance(x, str):
+            return put(json.dumps(x[:limit]) + ("..." if len(x) > limit else ""))
+        if isinstance(x, dict):
+            if not put("{"):
+                return False
+            for i, (k, val) in enumerate(x.items()):
+                if (i and not put(", ")) or not put(json.dumps(str(k)[:limit]) + ": ") or not rec(val, depth + 1):
+                    return False
+            return put("}")
+        if isinstance(x, list | tuple):
+            if not put("["):
+                return False
+            for i, val in enumerate(x):
+                if (i and not put(", ")) or not rec(val, depth + 1):
+                    return False
+            return put("]")
+        return put(repr(x)[:limit])
+
+    rec(v, 0)
+    s = "".join(out)
+    return s if len(s) <= limit else s[:limit - 3] + "..."
 
 
 _TYPE_ERRORS = {"tuple_type", "float_type", "float_parsing", "int_type", "int_parsing", "list_type", "none_required",
@@ -498,13 +573,10 @@ def format_validation_error(err: ValidationError) -> list[str]:
     for e in errors:
         e["loc"] = tuple(p for p in e["loc"] if not _is_union_tag(p))
     # For unions (e.g. irradiance: float or RGB), keep the error of the member that matched the input's kind.
-    def _shadowed(e: dict[str, Any]) -> bool:
-        if e["type"] not in _TYPE_ERRORS:
-            return False
-        n = len(e["loc"])
-        return any(o is not e and o["type"] not in _TYPE_ERRORS and o["loc"][:n] == e["loc"] for o in errors)
-
-    errors = [e for e in errors if not _shadowed(e)]
+    # A type error is shadowed when another kind of error lies at or below its location (one pass over the
+    # locations' prefixes, so a job with many errors costs linear time).
+    prefixes = {tuple(o["loc"][:k]) for o in errors if o["type"] not in _TYPE_ERRORS for k in range(len(o["loc"]) + 1)}
+    errors = [e for e in errors if e["type"] not in _TYPE_ERRORS or tuple(e["loc"]) not in prefixes]
     lines = []
     for e in errors:
         loc = tuple(e["loc"])
@@ -514,7 +586,8 @@ def format_validation_error(err: ValidationError) -> list[str]:
             msg = msg[len("Value error, "):]
         if e["type"] == "extra_forbidden":
             msg = f"unknown field '{loc[-1]}' (extra inputs are not permitted)"
-        elif e["type"] in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
+        elif e["type"] in ("greater_than", "greater_than_equal", "less_than", "less_than_equal", "int_type",
+                           "float_type", "int_parsing", "float_parsing", "int_from_float"):
             rng = _field_range(loc)
             if rng:
                 msg += f"; allowed range {rng}"
@@ -522,25 +595,114 @@ def format_validation_error(err: ValidationError) -> list[str]:
     return lines
 
 
+def _depth_error(data: Any) -> str | None:
+    """A JobError line when ``data`` nests arrays / objects deeper than MAX_JSON_DEPTH (checked without
+    recursion), else None."""
+    stack = [(data, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, dict | list | tuple):
+            if depth > MAX_JSON_DEPTH:
+                return (f"<json>: arrays / objects nested more than {MAX_JSON_DEPTH} levels deep (a job needs about "
+                        "8)")
+            stack.extend((c, depth + 1) for c in (node.values() if isinstance(node, dict) else node))
+    return None
+
+
 def validate_job(data: Any, source: str | None = None) -> Job:
+    """Validate a job document (parsed JSON); raises JobError naming each bad field, its value and what is
+    allowed."""
+    depth = _depth_error(data)
+    if depth:
+        raise JobError([depth], source)
     try:
         return Job.model_validate(data)
     except ValidationError as err:
         raise JobError(format_validation_error(err), source) from None
+    except RecursionError:
+        raise JobError(["<json>: the document is nested too deeply to validate"], source) from None
 
 
-def load_job(path: str | Path) -> Job:
-    """Read and validate a job file; raises JobError naming each bad field, its value and the allowed range."""
-    p = Path(path)
+class _Refused(Exception):
+    def __init__(self, line: str):
+        super().__init__(line)
+        self.line = line
+
+
+def _pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in pairs:
+        if k in out:
+            others = ", ".join(json.dumps(x) for x in list(out)[:8])
+            raise _Refused(f"<json>: duplicate key {json.dumps(k)[:100]} in an object (keys so far: {others}); "
+                           "every key may appear once")
+        out[k] = v
+    return out
+
+
+def _int(text: str) -> int:
+    digits = len(text.lstrip("-"))
+    if digits > MAX_INT_DIGITS:
+        raise _Refused(f"<json>: an integer of {digits} digits (at most {MAX_INT_DIGITS}; no job field takes a "
+                       "number that large)")
+    return int(text)
+
+
+def _constant(name: str) -> Any:
+    raise _Refused(f"<json>: {name} is not JSON (numbers must be finite)")
+
+
+def parse_job_json(data: bytes | str, source: str | None = None, max_bytes: int | None = None) -> Any:
+    """Parse the text of a job document strictly (UTF-8; at most ``max_bytes``, default the budget's
+    max_job_bytes; no NaN / Infinity; no duplicate keys; integers of at most MAX_INT_DIGITS digits; nesting at most
+    MAX_JSON_DEPTH). Returns the parsed value; raises JobError with one line naming the problem."""
+    limit = Budget.from_settings().max_job_bytes if max_bytes is None else max_bytes
+    if len(data) > limit:
+        raise JobError([f"<file>: the job is {len(data)} bytes, more than the limit of {limit} (max_job_bytes)"],
+                       source)
+    if isinstance(data, bytes | bytearray | memoryview):
+        try:
+            text = bytes(data).decode("utf-8")
+        except UnicodeDecodeError as e:
+            bad = bytes(data)[e.start:e.start + 1]
+            raise JobError([f"<file>: not UTF-8 text: byte 0x{bad.hex()} at offset {e.start} cannot be decoded "
+                            f"({e.reason}); a job file is UTF-8 JSON"], source) from None
+    else:
+        text = data
+    if text.startswith("\ufeff"):
+        text = text[1:]   # a UTF-8 byte order mark is not part of the document
     try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as e:
-        raise JobError([f"<file>: cannot read job file: {e.strerror or e}"], str(p)) from None
-    try:
-        data = json.loads(text)
+        value = json.loads(text, object_pairs_hook=_pairs, parse_int=_int, parse_constant=_constant)
+    except _Refused as e:
+        raise JobError([e.line], source) from None
     except json.JSONDecodeError as e:
-        raise JobError([f"<json>: {e.msg} at line {e.lineno} column {e.colno}"], str(p)) from None
-    return validate_job(data, str(p))
+        raise JobError([f"<json>: {e.msg} at line {e.lineno} column {e.colno}"], source) from None
+    except RecursionError:
+        raise JobError([f"<json>: arrays / objects nested too deeply to parse (at most {MAX_JSON_DEPTH} levels)"],
+                       source) from None
+    except ValueError as e:   # e.g. the int-string conversion limit, should a number slip past the hooks
+        raise JobError([f"<json>: {' '.join(str(e).split())[:200]}"], source) from None
+    depth = _depth_error(value)
+    if depth:
+        raise JobError([depth], source)
+    return value
+
+
+def read_job_json(path: str | Path, max_bytes: int | None = None) -> Any:
+    """Read a job file (a regular file of at most ``max_bytes``, default the budget's max_job_bytes, checked
+    before it is read) and parse it with parse_job_json. Raises JobError naming the file."""
+    p = Path(path)
+    limit = Budget.from_settings().max_job_bytes if max_bytes is None else max_bytes
+    try:
+        data = read_limited(os.fspath(p), limit, limit_name="max_job_bytes, HAIRLOOK_MAX_JOB_BYTES")
+    except InputRefused as e:
+        raise JobError([f"<file>: cannot read job file: {e}"], str(p)) from None
+    return parse_job_json(data, str(p), max_bytes=limit)
+
+
+def load_job(path: str | Path, max_bytes: int | None = None) -> Job:
+    """Read and validate a job file; raises JobError naming each bad field, its value and the allowed range."""
+    return validate_job(read_job_json(path, max_bytes), str(Path(path)))
 
 
 def job_json_schema() -> dict[str, Any]:

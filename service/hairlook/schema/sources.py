@@ -9,13 +9,17 @@ Meshes:
   ``builtin:sphere``, ``file:PATH.obj``, ``file:PATH.usd*[?prim=/Root/Head&max_points=N]`` (USD Mesh)
 
 The query of a file source starts at the LAST '?' of the string. Keys may appear once; unknown keys, bad
-numbers and out-of-range values are rejected with the allowed range. This module has no numpy dependency so
-the job schema can validate sources cheaply.
+numbers and out-of-range values are rejected with the allowed range. ``max_points`` is None unless the source
+names it: the loader then takes the budget's limit (``hairlook.schema.limits.Budget``, HAIRLOOK_MAX_POINTS). A
+builtin groom's strands x (segments + 1) points must not exceed MAX_POINTS_CAP here, and the budget's max_points
+when it is generated. This module has no numpy dependency so the job schema can validate sources cheaply.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+from hairlook.config import DEFAULT_MAX_POINTS, MAX_POINTS_CAP
 
 BUILTIN_GROOMS = ("straight", "wavy", "curly")
 BUILTIN_MESHES = ("sphere",)
@@ -23,9 +27,9 @@ USD_EXTS = (".usd", ".usda", ".usdc", ".usdz")
 HAIR_EXTS = (".hair",)
 MESH_EXTS = (".obj",) + USD_EXTS
 
-# Upper bound of the configurable 'max_points' limit (points of one asset); the default limit is 10 M.
-DEFAULT_MAX_POINTS = 10_000_000
-MAX_POINTS_CAP = 500_000_000
+# Upper bound of the configurable 'max_points' limit (points of one asset); the default limit is 10 M
+# (hairlook.config; a deployment sets its own in HAIRLOOK_MAX_POINTS / HAIRLOOK_MAX_POINTS_CAP).
+__all__ = ["DEFAULT_MAX_POINTS", "MAX_POINTS_CAP", "Source", "parse_groom_source", "parse_mesh_source"]
 
 # key -> (type, default, lower bound, lower inclusive, upper bound or None)
 ParamSpec = tuple[type, object, float, bool, "float | None"]
@@ -39,7 +43,7 @@ GROOM_PARAMS: dict[str, ParamSpec] = {
     "tip_radius_scale": (float, 0.3, 0.0, True, 1.0),
 }
 HAIR_FILE_PARAMS: dict[str, ParamSpec] = {
-    "max_points": (int, DEFAULT_MAX_POINTS, 1, True, MAX_POINTS_CAP),
+    "max_points": (int, None, 1, True, MAX_POINTS_CAP),   # None: the budget's limit (default 10 M)
 }
 USD_GROOM_PARAMS: dict[str, ParamSpec] = {
     "prim": (str, None, 0, True, None),             # absolute prim path of one BasisCurves prim
@@ -48,12 +52,12 @@ USD_GROOM_PARAMS: dict[str, ParamSpec] = {
     "tolerance": (float, None, 0.0, False, 1.0e6),
     "max_subdiv": (int, 64, 1, True, 4096),         # upper bound of polyline segments per cubic span
     "width": (float, 0.01, 0.0, False, 1.0e6),      # diameter used when the prim authors no widths
-    "max_points": (int, DEFAULT_MAX_POINTS, 1, True, MAX_POINTS_CAP),
+    "max_points": (int, None, 1, True, MAX_POINTS_CAP),
 }
 OBJ_PARAMS: dict[str, ParamSpec] = {}
 USD_MESH_PARAMS: dict[str, ParamSpec] = {
     "prim": (str, None, 0, True, None),
-    "max_points": (int, DEFAULT_MAX_POINTS, 1, True, MAX_POINTS_CAP),
+    "max_points": (int, None, 1, True, MAX_POINTS_CAP),
 }
 
 
@@ -94,6 +98,9 @@ def _parse_query(query: str, specs: dict[str, ParamSpec], what: str) -> dict[str
                                  "'/Root/Hair'")
             params[key] = value
             continue
+        if len(value) > 64:
+            raise ValueError(f"{what} parameter {key}: a value of {len(value)} characters is not a valid "
+                             f"{'integer' if typ is int else 'number'} in {_range_text(lo, lo_incl, hi)}")
         try:
             num: float | int = int(value) if typ is int else float(value)
         except ValueError:
@@ -134,7 +141,17 @@ def parse_groom_source(text: str) -> Source:
     name, _, query = rest.partition("?")
     if name not in BUILTIN_GROOMS:
         raise ValueError(f"unknown builtin groom {name!r}; allowed: {', '.join(BUILTIN_GROOMS)}")
-    return Source("builtin", name, _parse_query(query, GROOM_PARAMS, "builtin groom"), "builtin")
+    params = _parse_query(query, GROOM_PARAMS, "builtin groom")
+    points = builtin_points(params)
+    if points > MAX_POINTS_CAP:
+        raise ValueError(f"builtin groom of {params['strands']} strands x {params['segments']} segments has {points} "
+                         f"points (strands x (segments + 1)); at most {MAX_POINTS_CAP} allowed")
+    return Source("builtin", name, params, "builtin")
+
+
+def builtin_points(params: dict) -> int:
+    """Points of a builtin groom: strands x (segments + 1)."""
+    return int(params["strands"]) * (int(params["segments"]) + 1)
 
 
 def parse_mesh_source(text: str) -> Source:

@@ -6,8 +6,10 @@
   ``scene.lights.0.irradiance``); integers index lists and ``*`` means every element; a path starting with
   ``material.`` applies to every groom (``scene.grooms.*.material.``). Values are JSON where they parse
   (``0.5``, ``true``, ``[1, 0.8, 0.6]``, ``null``), else strings; commas inside brackets or quotes do not split;
-* every combination is validated through the job schema before anything renders (an error names the
-  combination and the field);
+* the combinations are counted before any is built: more than ``max_wedge_combinations`` (HAIRLOOK_..., default
+  10 000) is a WedgeError naming the count; then every combination is validated through the job schema before
+  anything renders (an error names the combination and the field), one at a time: a combination's job is built
+  again when it renders instead of all of them being held;
 * renders go to ``DIR/NNN_<label>/`` (render.exr, metrics.json, render.png); ``DIR/contact_sheet.png`` has one
   labelled cell per render (columns: the last ``--set``, rows: the product of the others) and ``DIR/wedge.json``
   maps every combination to its EXR, wall time and metrics.
@@ -18,16 +20,21 @@ from __future__ import annotations
 import copy
 import itertools
 import json
+import math
 import re
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from hairlook.config import settings
 from hairlook.images.contact_sheet import contact_sheet
 from hairlook.images.io import tonemap_preview
 from hairlook.renderer import RenderFailed, render_job, require_hairpt
-from hairlook.schema.job import JobError, load_job, validate_job
+from hairlook.schema.job import MAX_ERRORS, JobError, parse_job_json, read_job_json, validate_job
 
 MATERIAL_ALIAS = ("scene", "grooms", "*", "material")
 
@@ -68,12 +75,20 @@ def split_values(text: str) -> list[str]:
 
 
 def parse_value(text: str) -> Any:
+    """A --set value: JSON where it parses (strictly, as a job file: no NaN, no duplicate keys, bounded digits and
+    nesting), else the string itself ('quoted' strings lose their quotes)."""
     try:
-        return json.loads(text)
+        json.loads(text, parse_constant=lambda c: c)   # only to tell JSON from a plain string
     except json.JSONDecodeError:
         if len(text) >= 2 and text[0] == text[-1] == "'":
             return text[1:-1]
         return text
+    except (RecursionError, ValueError):
+        pass                                         # JSON, but one the strict parser below refuses
+    try:
+        return parse_job_json(text, max_bytes=max(len(text), 1))
+    except JobError as e:
+        raise WedgeError(f"value {text[:60]!r}{'...' if len(text) > 60 else ''}: {e.errors[0]}") from None
 
 
 def parse_set(arg: str) -> WedgeAxis:
@@ -149,62 +164,108 @@ def _slug(settings: dict[str, Any]) -> str:
     return re.sub(r"[^A-Za-z0-9.+-]+", "_", s)[:80].strip("_")
 
 
-def combinations(job_data: dict, axes: list[WedgeAxis], source: str | None = None) -> list[tuple[dict, dict]]:
-    """(settings, job dict) for every combination, each validated through the schema (JobError otherwise)."""
-    out = []
+def count_combinations(axes: list[WedgeAxis], limit: int | None = None) -> int:
+    """The number of combinations; WedgeError when it is above ``limit`` (default the max_wedge_combinations
+    setting), before any combination is built."""
+    limit = settings().max_wedge_combinations if limit is None else limit
+    count = math.prod(len(a.values) for a in axes)
+    if count > limit:
+        sizes = " x ".join(f"{len(a.values)} ({a.path})" for a in axes)
+        raise WedgeError(f"the wedge has {count} combinations ({sizes}); at most {limit} allowed "
+                         "(HAIRLOOK_MAX_WEDGE_COMBINATIONS)")
+    return count
+
+
+def iter_combinations(job_data: dict, axes: list[WedgeAxis], source: str | None = None,
+                      validate: bool = True, limit: int | None = None) -> Iterator[tuple[dict, dict]]:
+    """(settings, job dict) for every combination, built one at a time (counted first, see count_combinations);
+    each validated through the schema when ``validate`` (JobError naming the combination otherwise)."""
+    count_combinations(axes, limit)
     for combo in itertools.product(*[a.values for a in axes]):
-        settings = {a.path: v for a, v in zip(axes, combo, strict=True)}
+        chosen = {a.path: v for a, v in zip(axes, combo, strict=True)}
         data = copy.deepcopy(job_data)
-        for p, v in settings.items():
+        for p, v in chosen.items():
             set_path(data, p, v)
-        try:
-            validate_job(data, source)
-        except JobError as e:
-            raise JobError([f"[wedge {label_of(settings)}] {line}" for line in e.errors], source) from None
-        out.append((settings, data))
-    return out
+        if validate:
+            try:
+                validate_job(data, source)
+            except JobError as e:
+                raise JobError([f"[wedge {label_of(chosen)}] {line}" for line in e.errors[:MAX_ERRORS]], source,
+                               count=e.count) from None
+        yield chosen, data
+
+
+def combinations(job_data: dict, axes: list[WedgeAxis], source: str | None = None,
+                 limit: int | None = None) -> list[tuple[dict, dict]]:
+    """(settings, job dict) for every combination, each validated through the schema (JobError otherwise).
+    Holds every job dict: run_wedge uses iter_combinations instead."""
+    return list(iter_combinations(job_data, axes, source, limit=limit))
+
+
+def validate_combinations(job_data: dict, axes: list[WedgeAxis], source: str | None = None,
+                          limit: int | None = None) -> int:
+    """Validate every combination without keeping them; returns their number."""
+    n = 0
+    for _ in iter_combinations(job_data, axes, source, limit=limit):
+        n += 1
+    return n
 
 
 # ------------------------------------------------------------------------------------------------ running
+SHEET_PIXELS = 64 << 20      # image pixels of all contact-sheet cells together (cells shrink to fit)
+
+
+def thumbnail(img: Any, max_pixels: int) -> Any:
+    """``img`` (uint8[H, W, 3]) averaged over f x f blocks, the smallest integer f with (H/f)(W/f) <= max_pixels
+    (unchanged when it already fits), so a contact sheet of many renders stays bounded."""
+    h, w = img.shape[:2]
+    f = max(1, math.ceil(math.sqrt(h * w / max(max_pixels, 1))))
+    if f == 1:
+        return img
+    hh, ww = max(h // f, 1), max(w // f, 1)
+    block = img[:hh * f, :ww * f].astype(np.float32).reshape(hh, min(f, h), ww, min(f, w), -1)
+    return np.round(block.mean(axis=(1, 3))).astype(np.uint8)
+
+
 def run_wedge(job_path: str | Path, sets: list[str], out_dir: str | Path, device: int | str | None = None,
               exposure: float = 0.0, quiet: bool = False, hairpt: str | None = None) -> dict[str, Any]:
     """Validate every combination, render each through render_job, write the contact sheet and wedge.json;
     returns wedge.json's content. Raises WedgeError / JobError / AssetError for bad input, RendererNotFound, and
     RenderFailed (its message naming the combination) when a render fails."""
     job_path = Path(job_path)
-    load_job(job_path)                                  # the base job itself must be valid
-    base = json.loads(job_path.read_text(encoding="utf-8"))
+    base = read_job_json(job_path)                      # bounded, strict JSON (JobError naming the file)
+    validate_job(base, str(job_path))                   # the base job itself must be valid
     axes = [parse_set(s) for s in sets]
     if not axes:
         raise WedgeError("a wedge needs at least one --set PATH=V1,V2,...")
     paths = [a.path for a in axes]
     if len(set(paths)) != len(paths):
         raise WedgeError(f"a path is set twice: {paths}")
-    combos = combinations(base, axes, str(job_path))
+    n_combos = validate_combinations(base, axes, str(job_path))   # counted first, then validated one by one
     exe = hairpt or require_hairpt()
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     renders, cells = [], []
-    for i, (settings, data) in enumerate(combos):
-        d = out / f"{i:03d}_{_slug(settings)}"
+    for i, (chosen, data) in enumerate(iter_combinations(base, axes, str(job_path), validate=False)):
+        d = out / f"{i:03d}_{_slug(chosen)}"
         d.mkdir(parents=True, exist_ok=True)
         (d / "job.json").write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
         if not quiet:
-            print(f"[{i + 1}/{len(combos)}] {label_of(settings)}", flush=True)
+            print(f"[{i + 1}/{n_combos}] {label_of(chosen)}", flush=True)
         t0 = time.perf_counter()
         try:
             # relative paths resolve against the base job
             r = render_job(validate_job(data, str(job_path)), d, job_path=job_path, device=device,
                            exposure=exposure, exe=exe)
         except RenderFailed as e:
-            raise RenderFailed(e.kind, f"wedge render {label_of(settings)} failed: {e}", exit_code=e.exit_code,
+            raise RenderFailed(e.kind, f"wedge render {label_of(chosen)} failed: {e}", exit_code=e.exit_code,
                                seconds=e.seconds, stderr=e.stderr) from e
         secs = time.perf_counter() - t0
         png = r.denoised_preview or r.preview
-        img = tonemap_preview(r.beauty(), exposure)
-        cells.append((label_of(settings, "\n"), img))
-        renders.append({"index": i, "settings": settings, "label": label_of(settings), "dir": str(d),
+        img = thumbnail(tonemap_preview(r.beauty(), exposure), SHEET_PIXELS // n_combos)
+        cells.append((label_of(chosen, "\n"), img))
+        renders.append({"index": i, "settings": chosen, "label": label_of(chosen), "dir": str(d),
                         "exr": str(r.exr), "png": str(png), "seconds": secs,
                         "denoised": r.denoise is not None,
                         "metrics": {k: r.metrics.get(k) for k in ("device", "geometry_mode", "timings_ms",
@@ -213,7 +274,7 @@ def run_wedge(job_path: str | Path, sets: list[str], out_dir: str | Path, device
     sheet = contact_sheet(cells, cols, out / "contact_sheet.png", title=f"{job_path.name}: " + " x ".join(
         f"{a.path} ({len(a.values)})" for a in axes))
     result = {"job": str(job_path.resolve()), "axes": [{"path": a.path, "values": a.values} for a in axes],
-              "grid": {"rows": len(combos) // cols, "cols": cols}, "contact_sheet": str(sheet),
+              "grid": {"rows": n_combos // cols, "cols": cols}, "contact_sheet": str(sheet),
               "renders": renders}
     (out / "wedge.json").write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
     return result
