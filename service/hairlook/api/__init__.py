@@ -1,0 +1,1 @@
+"""The REST API (FastAPI): routes per resource, the OpenAPI document in api/openapi.json."""

@@ -1,0 +1,1 @@
+"""The store's revisions, oldest first (alembic skips this file)."""
