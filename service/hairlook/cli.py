@@ -257,6 +257,28 @@ def cmd_bsdf_furnace(args: argparse.Namespace) -> int:
 
 
 # ------------------------------------------------------------------------------------------------ main
+def cmd_serve(args: argparse.Namespace) -> int:
+    """The REST API with the embedded worker pool in this process (uvicorn); Ctrl-C / SIGTERM stop the renders
+    (their jobs go back to the queue) and exit."""
+    import logging
+
+    import uvicorn
+
+    from hairlook.api.app import create_app
+    from hairlook.config import Settings
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    app = create_app(Settings(), workers=args.workers)
+    server = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port, log_level="info",
+                                           timeout_graceful_shutdown=5))
+    try:
+        server.run()   # handles SIGINT / SIGTERM itself: lifespan shutdown stops the workers, then re-raises
+    except (KeyboardInterrupt, Terminated):
+        pass
+    _err("hairlook serve: stopped")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hairlook", description="Headless hair path-tracing render service.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -325,6 +347,13 @@ def build_parser() -> argparse.ArgumentParser:
     from hairlook.tools.bench import add_bench_parser
 
     add_bench_parser(sub)
+    sv = sub.add_parser("serve", help="run the REST API and the embedded render workers")
+    sv.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    sv.add_argument("--port", type=int, default=8000, help="port (default 8000; 0: any free port)")
+    sv.add_argument("--workers", type=int, default=None,
+                    help="embedded render workers (default HAIRLOOK_WORKERS, else one per usable device; 0: none)")
+    sv.set_defaults(func=cmd_serve)
+
     d = sub.add_parser("devices", help="list Vulkan devices (hairpt devices --json)")
     d.add_argument("--json", action="store_true", help="print the JSON document (docs/RENDERER.md)")
     d.add_argument("--device", default=None, help="mark this device (index or UUID) as the selected one")

@@ -11,13 +11,20 @@ import os
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 # The budget of one job's inputs (hairlook.schema.limits.Budget reads these): every loader checks it before it
 # allocates or reads, for every source (builtin grooms, .hair, OBJ, USD, environment maps, job files).
 DEFAULT_MAX_POINTS = 10_000_000
 MAX_POINTS_CAP = 500_000_000
+
+
+def default_data_dir() -> Path:
+    """$XDG_DATA_HOME/hairlook, or ~/.local/share/hairlook when XDG_DATA_HOME is unset or not absolute."""
+    xdg = os.environ.get("XDG_DATA_HOME", "")
+    base = Path(xdg) if xdg and os.path.isabs(xdg) else Path.home() / ".local" / "share"
+    return base / "hairlook"
 
 
 def source_checkout() -> Path | None:
@@ -64,6 +71,40 @@ class Settings(BaseSettings):
         None, description="folders asset files (file: sources, environment maps, USD sublayers and references) "
                           "must lie in, after resolving '..' and symbolic links; None = anywhere (a local CLI). "
                           "The environment variable is a JSON list or a os.pathsep-separated list")
+
+    # ---- the render service (hairlook serve: the REST API and its embedded workers)
+    data_dir: Path = Field(default_factory=default_data_dir,
+                           description="the service's files: outputs/, tmp/, assets/ and the default SQLite "
+                                       "database (default $XDG_DATA_HOME/hairlook, else ~/.local/share/hairlook)")
+    database_url: str | None = Field(None, description="the job store (SQLAlchemy URL; default "
+                                                       "sqlite:///<data_dir>/jobs.db)")
+    api_token: Annotated[tuple[SecretStr, ...], NoDecode] = Field(
+        (), description="comma-separated bearer tokens; when set, every write (POST) needs "
+                        "'Authorization: Bearer <token>'. Never logged")
+    workers: int | None = Field(None, ge=0, le=256,
+                                description="embedded render workers of `hairlook serve` (default: one per usable "
+                                            "device; 0: API only)")
+    lease_s: float = Field(60.0, gt=0, le=86400,
+                           description="a worker's lease on a running job; renewed every lease_s / 3, a job "
+                                       "whose lease expires goes back to the queue")
+    max_upload_bytes: int = Field(1 << 30, ge=1, description="bytes of one uploaded asset")
+
+    @field_validator("api_token", mode="before")
+    @classmethod
+    def _split_tokens(cls, v: Any) -> Any:
+        if v is None:
+            return ()
+        if isinstance(v, str | SecretStr):
+            text = v.get_secret_value() if isinstance(v, SecretStr) else v
+            return tuple(t.strip() for t in text.split(",") if t.strip())
+        return v
+
+    def store_url(self) -> str:
+        """The job store's URL: database_url, else SQLite in data_dir."""
+        return self.database_url or f"sqlite:///{Path(self.data_dir).resolve() / 'jobs.db'}"
+
+    def tokens(self) -> tuple[str, ...]:
+        return tuple(t.get_secret_value() for t in self.api_token)
 
     @field_validator("asset_roots", mode="before")
     @classmethod

@@ -1,0 +1,107 @@
+"""create_app(settings): the FastAPI app of the render service. Its lifespan opens the job store and starts the
+embedded worker pool (``start_workers``); shutdown stops the renders (their jobs go back to the queue) and
+closes the store. Every store refusal maps to a 4xx with its one-line reason; nothing a client sends yields 500.
+"""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+import anyio
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from hairlook.api.deps import ServiceState
+from hairlook.api.metrics import ServiceMetrics
+from hairlook.api.routes import jobs, system
+from hairlook.config import Settings
+from hairlook.store import (
+    IdempotencyConflict,
+    InvalidCursor,
+    InvalidTransition,
+    NotFound,
+    StoreError,
+    open_store,
+)
+from hairlook.worker import WorkerPool, data_dirs
+
+log = logging.getLogger("hairlook.api")
+
+API_VERSION = "1"
+
+
+def _error(status: int, detail: str, **extra) -> JSONResponse:
+    return JSONResponse({"detail": detail, **extra}, status_code=status)
+
+
+def _install_errors(app: FastAPI) -> None:
+    @app.exception_handler(NotFound)
+    async def _not_found(request: Request, e: NotFound):
+        return _error(404, str(e))
+
+    @app.exception_handler(InvalidTransition)
+    async def _transition(request: Request, e: InvalidTransition):
+        return _error(409, e.message)
+
+    @app.exception_handler(IdempotencyConflict)
+    async def _idem(request: Request, e: IdempotencyConflict):
+        key = e.key.partition(":")[2] or e.key   # the client's key, without the service's namespace
+        return _error(409, f"Idempotency-Key {key!r} was first used for job {e.job_id} with a different "
+                           f"submission (differs in: {', '.join(e.fields)})", job_id=e.job_id)
+
+    @app.exception_handler(InvalidCursor)
+    async def _cursor(request: Request, e: InvalidCursor):
+        return _error(400, str(e))
+
+    @app.exception_handler(StoreError)
+    async def _store(request: Request, e: StoreError):
+        return _error(409, str(e))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, e: RequestValidationError):
+        errors = []
+        for err in e.errors():
+            where = ".".join(str(p) for p in err.get("loc", ()))
+            errors.append(f"{where}: {err.get('msg')} (got {err.get('input')!r})")
+        return _error(422, "; ".join(errors) or "invalid request", errors=errors)
+
+
+def create_app(settings: Settings | None = None, *, start_workers: bool = True,
+               workers: int | None = None) -> FastAPI:
+    """The service app. ``start_workers`` False: the API only (no embedded pool); ``workers`` overrides
+    settings.workers."""
+    settings = settings or Settings()
+    service = ServiceState(settings=settings)
+    service.metrics = ServiceMetrics(service)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        data_dirs(settings)
+        service.store = await anyio.to_thread.run_sync(open_store, settings.store_url())
+        log.info("job store: %s; data: %s", service.store.url, Path(settings.data_dir))
+        if start_workers:
+            pool = WorkerPool(service.store, settings, count=workers)
+            pool.on_outcome(service.metrics.observe)
+            await anyio.to_thread.run_sync(pool.start)
+            service.pool = pool
+        try:
+            yield
+        finally:
+            if service.pool is not None:
+                log.info("stopping the workers")
+                await anyio.to_thread.run_sync(service.pool.stop)
+            store, service.store = service.store, None
+            store.close()
+
+    app = FastAPI(title="hairlook render service", version=API_VERSION, lifespan=lifespan,
+                  description="Submit hair lookdev jobs (the document `hairlook render` reads), follow them, "
+                              "download their EXR, metrics and previews. Writes need a bearer token when the "
+                              "service has one.")
+    app.state.service = service
+    _install_errors(app)
+    app.include_router(system.router)
+    app.include_router(jobs.router)
+    return app

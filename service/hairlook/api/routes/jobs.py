@@ -1,0 +1,249 @@
+"""/v1/jobs: submit, list, read, cancel, retry, outputs, server-sent events."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Any
+
+import anyio
+from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response
+from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+
+from hairlook.api.deps import client_namespace, get_store, require_writer, state
+from hairlook.schema.job import JobError, validate_job
+from hairlook.store import FINAL_STATES, InvalidCursor, JobRecord, JobStatus, NotFound, Store
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+# The outputs a client may download, by name (never a path): name -> media type.
+OUTPUTS: dict[str, str] = {
+    "render.exr": "image/x-exr",
+    "metrics.json": "application/json",
+    "render.png": "image/png",
+    "render_denoised.png": "image/png",
+}
+SSE_POLL_S = 0.25
+SSE_KEEPALIVE_S = 15.0
+
+_HIDDEN = {"document", "result_dir", "idempotency_key", "lease_owner"}
+
+
+def job_view(rec: JobRecord, *, document: bool = False) -> dict[str, Any]:
+    """The job as the API shows it (no server paths, no idempotency key)."""
+    out = {k: v for k, v in rec.to_json().items() if k not in _HIDDEN}
+    if rec.status is JobStatus.succeeded and rec.result_dir:
+        folder = Path(rec.result_dir)
+        out["outputs"] = {n: f"/v1/jobs/{rec.id}/outputs/{n}" for n in OUTPUTS if (folder / n).is_file()}
+    else:
+        out["outputs"] = {}
+    if document:
+        out["document"] = rec.document
+    return out
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON (numbers must be finite)")
+
+
+async def _read_body(request: Request, limit: int) -> bytes:
+    declared = request.headers.get("content-length")
+    if declared is not None:
+        try:
+            if int(declared) > limit:
+                raise HTTPException(413, f"the job document is {int(declared)} bytes; at most {limit} are accepted")
+        except ValueError:
+            raise HTTPException(400, f"Content-Length {declared!r} is not a number") from None
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise HTTPException(413, f"the job document is over {limit} bytes; at most {limit} are accepted")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def _parse_json(body: bytes) -> Any:
+    if not body.strip():
+        raise HTTPException(400, "the request body is empty; send a job document (JSON object)")
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise HTTPException(400, f"the request body is not UTF-8: {e}") from None
+    try:
+        return json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as e:
+        raise HTTPException(400, f"malformed JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    except ValueError as e:
+        raise HTTPException(400, f"malformed JSON: {e}") from None
+    except RecursionError:
+        raise HTTPException(400, "malformed JSON: nested too deeply") from None
+
+
+_JOB_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "a job document exactly as `hairlook render` reads it (api/job.schema.json)",
+        "content": {"application/json": {"schema": {"type": "object",
+                                                    "externalDocs": {"url": "api/job.schema.json"}}}},
+    },
+}
+
+
+@router.post("", status_code=201, dependencies=[Depends(require_writer)], openapi_extra=_JOB_BODY,
+             responses={200: {"description": "an Idempotency-Key replay: the job first submitted with it"},
+                        400: {"description": "malformed JSON"}, 401: {"description": "no or a bad token"},
+                        409: {"description": "Idempotency-Key reused for a different submission"},
+                        413: {"description": "body over max_job_bytes"},
+                        415: {"description": "not application/json"},
+                        422: {"description": "the job is invalid (one line per field: path, value, allowed)"}})
+async def submit_job(
+    request: Request,
+    priority: Annotated[int, Query(ge=-1_000_000, le=1_000_000, description="higher runs first")] = 0,
+    tag: Annotated[list[str] | None, Query(description="a tag (repeatable)")] = None,
+    requires: Annotated[str | None, Query(max_length=64, description="a capability the worker must offer")] = None,
+    time_limit_s: Annotated[float | None, Query(gt=0, description="seconds one attempt may render")] = None,
+    max_attempts: Annotated[int, Query(ge=1, le=100)] = 3,
+    idempotency_key: Annotated[str | None, Header(min_length=1, max_length=200,
+                                                  description="a repeat with the same key and submission "
+                                                              "returns the first job (200)")] = None,
+) -> Response:
+    st = state(request)
+    ctype = request.headers.get("content-type", "")
+    media = ctype.split(";")[0].strip().lower()
+    if media != "application/json" and not media.endswith("+json"):
+        raise HTTPException(415, f"the job must be sent as application/json, not {ctype or 'no content type'!r}")
+    body = await _read_body(request, st.settings.max_job_bytes)
+    document = _parse_json(body)
+    if time_limit_s is not None and not math.isfinite(time_limit_s):
+        raise HTTPException(422, "time_limit_s must be a finite number of seconds > 0")
+    try:
+        validate_job(document)
+    except JobError as e:
+        return JSONResponse({"detail": f"invalid job: {e.count} error(s)", "errors": e.errors}, status_code=422)
+    store = get_store(request)
+    key = None if idempotency_key is None else f"{client_namespace(request)}:{idempotency_key}"
+    try:
+        rec, created = await anyio.to_thread.run_sync(lambda: store.submit(
+            document, priority=priority, tags=tag or (), requires=requires, time_limit_s=time_limit_s,
+            max_attempts=max_attempts, idempotency_key=key))
+    except (ValueError, TypeError) as e:   # the store's argument checks: one line naming the argument
+        raise HTTPException(422, str(e)) from None
+    if created and st.pool is not None:
+        st.pool.wake()
+    headers = {"Location": f"/v1/jobs/{rec.id}"}
+    if not created:
+        headers["Idempotent-Replayed"] = "true"
+    return JSONResponse(job_view(rec), status_code=201 if created else 200, headers=headers)
+
+
+@router.get("")
+async def list_jobs(
+    request: Request,
+    status: JobStatus | None = None,
+    tag: Annotated[str | None, Query(max_length=128)] = None,
+    batch: Annotated[str | None, Query(max_length=64)] = None,
+    cursor: Annotated[str | None, Query(max_length=512)] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+) -> dict[str, Any]:
+    store = get_store(request)
+    try:
+        records, next_cursor = await anyio.to_thread.run_sync(
+            lambda: store.list_jobs(status=status, tag=tag, batch_id=batch, limit=limit, cursor=cursor))
+    except InvalidCursor as e:
+        raise HTTPException(400, str(e)) from None
+    except ValueError as e:
+        raise HTTPException(422, str(e)) from None
+    return {"jobs": [job_view(r) for r in records], "next_cursor": next_cursor}
+
+
+@router.get("/{job_id}", responses={404: {"description": "no such job"}})
+async def get_job(request: Request, job_id: str) -> dict[str, Any]:
+    store = get_store(request)
+    rec = await anyio.to_thread.run_sync(store.get, job_id)
+    return job_view(rec, document=True)
+
+
+@router.post("/{job_id}/cancel", dependencies=[Depends(require_writer)],
+             responses={404: {"description": "no such job"}, 409: {"description": "the job has succeeded or failed"}})
+async def cancel_job(request: Request, job_id: str) -> dict[str, Any]:
+    store = get_store(request)
+    rec = await anyio.to_thread.run_sync(store.request_cancel, job_id)
+    return job_view(rec)
+
+
+@router.post("/{job_id}/retry", dependencies=[Depends(require_writer)],
+             responses={404: {"description": "no such job"},
+                        409: {"description": "only failed or canceled jobs can be retried"}})
+async def retry_job(request: Request, job_id: str) -> dict[str, Any]:
+    store = get_store(request)
+    rec = await anyio.to_thread.run_sync(store.retry, job_id)
+    pool = state(request).pool
+    if pool is not None:
+        pool.wake()
+    return job_view(rec)
+
+
+@router.get("/{job_id}/outputs/{name}", response_class=FileResponse,
+            responses={404: {"description": "no such job or output, or the job has not succeeded"}})
+async def get_output(request: Request, job_id: str, name: str) -> FileResponse:
+    if name not in OUTPUTS:
+        raise HTTPException(404, f"no output named {name!r}; outputs are {', '.join(OUTPUTS)}")
+    store = get_store(request)
+    rec = await anyio.to_thread.run_sync(store.get, job_id)
+    if rec.status is not JobStatus.succeeded or not rec.result_dir:
+        raise HTTPException(404, f"job {job_id} is {rec.status.value}; its outputs exist once it has succeeded")
+    path = Path(rec.result_dir) / name
+    if not path.is_file():
+        raise HTTPException(404, f"job {job_id} has no {name}"
+                                 + (" (the job did not ask for denoising)" if name == "render_denoised.png" else ""))
+    return FileResponse(path, media_type=OUTPUTS[name], filename=name)
+
+
+def _sse(event: str, data: dict[str, Any]) -> bytes:
+    return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n".encode()
+
+
+def _event_data(rec: JobRecord) -> dict[str, Any]:
+    return {"id": rec.id, "status": rec.status.value, "progress": rec.progress, "attempts": rec.attempts,
+            "error": rec.error, "error_kind": rec.error_kind}
+
+
+@router.get("/{job_id}/events", response_class=StreamingResponse,
+            responses={200: {"content": {"text/event-stream": {}},
+                             "description": "`status` events on every status change, `progress` events while "
+                                            "running; the stream ends after the job's final status"},
+                       404: {"description": "no such job"}})
+async def job_events(request: Request, job_id: str) -> StreamingResponse:
+    store: Store = get_store(request)
+    first = await anyio.to_thread.run_sync(store.get, job_id)   # 404 before the stream starts
+
+    async def stream():
+        rec = first
+        last_status = last_progress = None
+        last_sent = asyncio.get_running_loop().time()
+        while True:
+            now = asyncio.get_running_loop().time()
+            if rec.status != last_status:
+                yield _sse("status", _event_data(rec))
+                last_status, last_sent = rec.status, now
+            if rec.status is JobStatus.running and rec.progress != last_progress:
+                yield _sse("progress", _event_data(rec))
+                last_progress, last_sent = rec.progress, now
+            if rec.status in FINAL_STATES:
+                return
+            if now - last_sent > SSE_KEEPALIVE_S:
+                yield b": keep-alive\n\n"
+                last_sent = now
+            await asyncio.sleep(SSE_POLL_S)
+            if await request.is_disconnected():
+                return
+            try:
+                rec = await anyio.to_thread.run_sync(store.get, job_id)
+            except NotFound:
+                return
+
+    return StreamingResponse(stream(), media_type="text/event-stream",
+                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})

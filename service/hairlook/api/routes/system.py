@@ -1,0 +1,45 @@
+"""/healthz, /metrics and /v1/workers."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import anyio
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from hairlook.api.deps import get_store, state
+
+router = APIRouter()
+
+
+@router.get("/healthz", tags=["system"], responses={503: {"description": "the job store does not answer"}})
+async def healthz(request: Request) -> JSONResponse:
+    st = state(request)
+    if st.store is None:
+        return JSONResponse({"status": "starting"}, status_code=503)
+    try:
+        await anyio.to_thread.run_sync(st.store.counts)
+    except Exception as e:
+        return JSONResponse({"status": "unavailable", "detail": f"the job store does not answer: "
+                                                                f"{type(e).__name__}"}, status_code=503)
+    workers = len(st.pool.workers) if st.pool is not None else 0
+    return JSONResponse({"status": "ok", "store": st.store.backend, "workers": workers})
+
+
+@router.get("/metrics", tags=["system"], response_class=Response,
+            responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format"}})
+async def metrics(request: Request) -> Response:
+    registry = state(request).metrics.registry
+    body = await anyio.to_thread.run_sync(generate_latest, registry)
+    return Response(body, media_type=CONTENT_TYPE_LATEST)
+
+
+@router.get("/v1/workers", tags=["workers"])
+async def list_workers(request: Request) -> dict[str, Any]:
+    store = get_store(request)
+    st = state(request)
+    local = {w["id"] for w in st.pool.snapshot()} if st.pool is not None else set()
+    records = await anyio.to_thread.run_sync(store.list_workers)
+    return {"workers": [{**r.to_json(), "embedded": r.id in local} for r in records]}

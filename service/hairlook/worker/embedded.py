@@ -1,0 +1,363 @@
+"""The embedded worker pool of ``hairlook serve``: one render thread per device, a heartbeat per running job and
+a reaper, all in the API's process.
+
+Each worker loops: claim a job from the store, render it with ``render_job`` into
+``<data_dir>/tmp/<job_id>-<attempt>/`` while a heartbeat thread renews the lease (every lease_s / 3, and soon
+after progress moves), then publish: ``os.replace`` the finished folder to ``<data_dir>/outputs/<job_id>/<attempt>/``
+and ``store.succeed``. A lost lease or a client's cancel sets the cancel Event ``render_job`` watches (hairpt's
+process group is stopped). Bad input (JobError / AssetError) fails the job for good; a RenderFailed fails it with
+the renderer's kind (transient kinds go back to the queue while attempts are left). The renderer runs in its
+own process, so its crash is one failed attempt; every error of a worker thread is caught and logged, a worker
+never dies of a job. Asset files are confined to ``<data_dir>/assets`` and the configured asset roots.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import socket
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hairlook.assets.access import AccessPolicy
+from hairlook.config import Settings
+from hairlook.errors import AssetError
+from hairlook.images.denoise import DenoiseError
+from hairlook.renderer import Progress, RendererNotFound, RenderFailed, list_devices, render_job
+from hairlook.schema.job import JobError, validate_job
+from hairlook.store import JobRecord, JobStatus, Store
+
+log = logging.getLogger("hairlook.worker")
+
+IDLE_POLL_S = 1.0             # how often an idle worker looks for work when nobody wakes it
+IDLE_BEAT_S = 10.0            # how often an idle worker tells the store it is alive
+PROGRESS_HEARTBEAT_S = 0.5    # the soonest a heartbeat follows a progress event
+STOP_GRACE_S = 15.0           # how long stop() waits for the workers to hand their jobs back
+
+# What a job's outcome callback gets: (job, final status or None when the lease was lost, render seconds).
+OutcomeHook = Callable[[JobRecord, JobStatus | None, float], None]
+
+
+def service_policy(settings: Settings) -> AccessPolicy:
+    """The files a job submitted to the service may read: data_dir/assets and the configured asset roots."""
+    return AccessPolicy.within([Path(settings.data_dir) / "assets", *(settings.asset_roots or [])])
+
+
+def data_dirs(settings: Settings) -> dict[str, Path]:
+    base = Path(settings.data_dir)
+    dirs = {"base": base, "tmp": base / "tmp", "outputs": base / "outputs", "assets": base / "assets"}
+    for p in dirs.values():
+        p.mkdir(parents=True, exist_ok=True)
+    return dirs
+
+
+@dataclass
+class DeviceSlot:
+    """What a worker renders on: the device's UUID (None: hairpt's default) and the capabilities it offers."""
+
+    uuid: str | None
+    name: str
+    capabilities: frozenset[str] = field(default_factory=frozenset)
+
+
+def discover_devices(exe: str | None = None) -> list[DeviceSlot]:
+    """The usable (can_trace) devices, by UUID. No renderer: []. A renderer that cannot list its devices:
+    one slot on its default device (its renders will say what is wrong)."""
+    try:
+        devices = list_devices(exe=exe).devices
+    except RendererNotFound as e:
+        log.error("no renderer: %s", e)
+        return []
+    except RenderFailed as e:
+        log.error("cannot list the renderer's devices (%s); one worker on the default device", e)
+        return [DeviceSlot(None, "default")]
+    slots = []
+    for d in devices:
+        if not d.can_trace:
+            log.info("device %s (%s) cannot trace: %s", d.uuid, d.name, d.reason)
+            continue
+        caps = {d.backend, d.type, "gpu" if d.type != "cpu" else "cpu"}
+        if d.native_lss:
+            caps.add("native_lss")
+        slots.append(DeviceSlot(d.uuid, d.name, frozenset(caps)))
+    return slots
+
+
+class _Lease:
+    """The heartbeat of one running job: renews the lease until stopped; sets ``cancel`` when the lease is lost
+    (``lost``) or a client asked to cancel (``requested``)."""
+
+    def __init__(self, store: Store, job: JobRecord, worker_id: str, lease_s: float, cancel: threading.Event):
+        self.store, self.job_id, self.worker_id, self.lease_s = store, job.id, worker_id, lease_s
+        self.cancel = cancel
+        self.lost = threading.Event()
+        self.requested = threading.Event()
+        self.progress: float | None = None
+        self._kick = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"lease-{job.id[:8]}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def on_progress(self, p: Progress) -> None:
+        self.progress = p.fraction
+        self._kick.set()
+
+    def _beat(self) -> None:
+        try:
+            hb = self.store.heartbeat(self.job_id, self.worker_id, self.lease_s, progress=self.progress)
+        except Exception:   # a database hiccup: keep rendering, the next beat may get through
+            log.exception("job %s: heartbeat failed", self.job_id)
+            return
+        try:
+            self.store.worker_heartbeat(self.worker_id, self.job_id)
+        except Exception:
+            log.exception("%s: worker heartbeat failed", self.worker_id)
+        if not hb.held:
+            log.warning("job %s: lease lost; stopping the render", self.job_id)
+            self.lost.set()
+            self.cancel.set()
+        elif hb.cancel_requested and not self.requested.is_set():
+            log.info("job %s: cancel requested; stopping the render", self.job_id)
+            self.requested.set()
+            self.cancel.set()
+
+    def _run(self) -> None:
+        interval = self.lease_s / 3.0
+        last = time.monotonic()
+        while not self._stop.is_set() and not self.lost.is_set():
+            kicked = self._kick.wait(max(0.05, interval - (time.monotonic() - last)))
+            if self._stop.is_set():
+                return
+            if kicked:
+                self._kick.clear()
+                wait = PROGRESS_HEARTBEAT_S - (time.monotonic() - last)
+                if wait > 0 and self._stop.wait(wait):
+                    return
+            self._beat()
+            last = time.monotonic()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._kick.set()
+        self._thread.join(timeout=5)
+
+
+class Worker:
+    """One render thread bound to one device."""
+
+    def __init__(self, pool: WorkerPool, index: int, slot: DeviceSlot):
+        self.pool = pool
+        self.slot = slot
+        self.id = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}-w{index}"
+        self.name = f"embedded worker {index} on {slot.name}"
+        self.current: str | None = None
+        self._cancel: threading.Event | None = None
+        self._thread = threading.Thread(target=self._loop, name=f"worker-{index}", daemon=True)
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        store = self.pool.store
+        store.upsert_worker(self.id, name=self.name, devices=[self.slot.uuid] if self.slot.uuid else [],
+                            queues=sorted(self.slot.capabilities))
+        self._thread.start()
+
+    def interrupt(self) -> None:
+        cancel = self._cancel
+        if cancel is not None:
+            cancel.set()
+
+    def join(self, timeout: float) -> None:
+        self._thread.join(timeout)
+
+    # ------------------------------------------------------------------------------------------ the loop
+    def _loop(self) -> None:
+        pool = self.pool
+        last_beat = time.monotonic()
+        while not pool.stopping.is_set():
+            try:
+                job = pool.store.claim(self.id, self.slot.capabilities, pool.settings.lease_s)
+            except Exception:
+                log.exception("%s: claim failed", self.id)
+                job = None
+            if job is None:
+                if time.monotonic() - last_beat >= IDLE_BEAT_S:
+                    last_beat = time.monotonic()
+                    try:
+                        pool.store.worker_heartbeat(self.id, None)
+                    except Exception:
+                        log.exception("%s: worker heartbeat failed", self.id)
+                pool.wait_for_work()
+                continue
+            try:
+                self._run(job)
+            except Exception:   # never let one job end the worker
+                log.exception("%s: job %s: unexpected error", self.id, job.id)
+            finally:
+                self.current = None
+                self._cancel = None
+                last_beat = 0.0   # say "idle" at once
+
+    def _run(self, job: JobRecord) -> None:
+        pool, store = self.pool, self.pool.store
+        self.current = job.id
+        cancel = threading.Event()
+        self._cancel = cancel
+        if pool.stopping.is_set():
+            cancel.set()
+        try:
+            store.worker_heartbeat(self.id, job.id)
+        except Exception:
+            log.exception("%s: worker heartbeat failed", self.id)
+        tmp_root = pool.dirs["tmp"]
+        for stale in tmp_root.glob(f"{job.id}-*"):   # earlier attempts are over: this worker holds the lease
+            shutil.rmtree(stale, ignore_errors=True)
+        work = tmp_root / f"{job.id}-{job.attempts}"
+        lease = _Lease(store, job, self.id, pool.settings.lease_s, cancel)
+        lease.start()
+        t0 = time.perf_counter()
+        status: JobStatus | None = None
+        log.info("%s: job %s attempt %d on %s", self.id, job.id, job.attempts, self.slot.uuid or "default device")
+        try:
+            try:
+                result = render_job(validate_job(job.document), work, job_path=pool.dirs["assets"] / "job.json",
+                                    device=self.slot.uuid, on_progress=lease.on_progress,
+                                    timeout_s=job.time_limit_s, cancel=cancel, policy=pool.policy)
+            except (JobError, AssetError) as e:
+                status = store.fail(job.id, self.id, str(e), kind="bad_input", transient=False)
+            except RenderFailed as e:
+                status = self._stopped(job, lease, e)
+            except DenoiseError as e:
+                status = store.fail(job.id, self.id, f"the render finished but denoising failed: {e}",
+                                    kind="denoise", transient=False)
+            except RendererNotFound as e:
+                status = store.fail(job.id, self.id, str(e), kind="no_renderer", transient=True)
+            except OSError as e:
+                status = store.fail(job.id, self.id, f"the worker could not write the render: {e}",
+                                    kind="io", transient=True)
+            except Exception as e:
+                log.exception("%s: job %s: render raised", self.id, job.id)
+                status = store.fail(job.id, self.id, f"internal error: {type(e).__name__}: {e}",
+                                    kind="internal", transient=False)
+            else:
+                lease.stop()
+                status = self._publish(job, work, result)
+        finally:
+            lease.stop()
+            shutil.rmtree(work, ignore_errors=True)
+        seconds = time.perf_counter() - t0
+        log.info("%s: job %s -> %s in %.2f s", self.id, job.id, status.value if status else "lease lost", seconds)
+        pool.report(job, status, seconds)
+
+    def _stopped(self, job: JobRecord, lease: _Lease, e: RenderFailed) -> JobStatus | None:
+        store = self.pool.store
+        if lease.lost.is_set():
+            return None
+        if e.kind == "cancelled":
+            if lease.requested.is_set():
+                return JobStatus.canceled if store.canceled(job.id, self.id) else None
+            # the service is stopping: hand the job back (a cancel requested meanwhile makes it canceled)
+            return store.fail(job.id, self.id, "the service stopped during the render", kind="interrupted",
+                              transient=True)
+        return store.fail(job.id, self.id, str(e), kind=e.kind, transient=e.transient)
+
+    def _publish(self, job: JobRecord, work: Path, result: Any) -> JobStatus | None:
+        store = self.pool.store
+        final = self.pool.dirs["outputs"] / job.id / str(job.attempts)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists():
+            shutil.rmtree(final)
+        # the prepared scene (raw arrays as large as the groom) and the run's lock file are not outputs
+        shutil.rmtree(work / "prepared", ignore_errors=True)
+        (work / ".hairlook.lock").unlink(missing_ok=True)
+        os.replace(work, final)
+        timings: dict[str, Any] = {"seconds": dict(result.seconds)}
+        for key in ("timings_ms", "memory_bytes"):
+            if isinstance(result.metrics, dict) and key in result.metrics:
+                timings[key] = result.metrics[key]
+        if store.succeed(job.id, self.id, str(final), timings=timings, device=self.slot.uuid):
+            return JobStatus.succeeded
+        log.warning("job %s: lease lost before publishing; discarding %s", job.id, final)
+        shutil.rmtree(final, ignore_errors=True)
+        return None
+
+
+class WorkerPool:
+    """The embedded workers (one per device slot, or ``count``) and the reaper, on one store."""
+
+    def __init__(self, store: Store, settings: Settings, *, count: int | None = None,
+                 slots: list[DeviceSlot] | None = None):
+        self.store = store
+        self.settings = settings
+        self.count = settings.workers if count is None else count
+        self._slots = slots
+        self.dirs = data_dirs(settings)
+        self.policy = service_policy(settings)
+        self.workers: list[Worker] = []
+        self.stopping = threading.Event()
+        self._work = threading.Event()
+        self._hooks: list[OutcomeHook] = []
+        self._reaper = threading.Thread(target=self._reap, name="reaper", daemon=True)
+
+    def on_outcome(self, hook: OutcomeHook) -> None:
+        self._hooks.append(hook)
+
+    def report(self, job: JobRecord, status: JobStatus | None, seconds: float) -> None:
+        for hook in self._hooks:
+            try:
+                hook(job, status, seconds)
+            except Exception:
+                log.exception("outcome hook failed")
+        if status is JobStatus.queued:
+            self.wake()
+
+    def start(self) -> None:
+        slots = self._slots if self._slots is not None else (discover_devices() if self.count != 0 else [])
+        n = self.count if self.count is not None else len(slots)
+        if n and not slots:
+            slots = [DeviceSlot(None, "default")]
+        for i in range(n):
+            self.workers.append(Worker(self, i, slots[i % len(slots)]))
+        for w in self.workers:
+            w.start()
+        self._reaper.start()
+        log.info("worker pool: %d worker(s) on %s", len(self.workers),
+                 ", ".join(w.slot.uuid or "default" for w in self.workers) or "no device")
+
+    def wake(self) -> None:
+        """New work is queued: idle workers look now instead of at their next poll."""
+        self._work.set()
+
+    def wait_for_work(self) -> None:
+        if self._work.wait(IDLE_POLL_S):
+            self._work.clear()
+
+    def _reap(self) -> None:
+        interval = max(0.5, min(5.0, self.settings.lease_s / 3.0))
+        while not self.stopping.wait(interval):
+            try:
+                if self.store.requeue_expired():
+                    self.wake()
+            except Exception:
+                log.exception("reaper: requeue_expired failed")
+
+    def stop(self, timeout: float = STOP_GRACE_S) -> None:
+        """Stop claiming, stop the renders (their jobs go back to the queue), wait for the threads."""
+        self.stopping.set()
+        self._work.set()
+        for w in self.workers:
+            w.interrupt()
+        deadline = time.monotonic() + timeout
+        for w in self.workers:
+            w.join(max(0.0, deadline - time.monotonic()))
+        self._reaper.join(timeout=1)
+
+    def snapshot(self) -> list[dict[str, Any]]:
+        return [{"id": w.id, "device": w.slot.uuid, "current_job": w.current} for w in self.workers]

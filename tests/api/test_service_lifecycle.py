@@ -1,0 +1,109 @@
+"""The service as a process: bearer tokens, a crashing renderer, kill -9 mid-render then restart, Ctrl-C."""
+
+from __future__ import annotations
+
+import os
+import signal
+import stat
+import sys
+import time
+
+STAND_IN = '''#!{python}
+import json, os, signal, sys
+args = sys.argv[1:]
+if args[0] == "devices":
+    print(json.dumps({{"version": 1, "selected": 0, "devices": [{{
+        "index": 0, "uuid": "00112233-4455-6677-8899-aabbccddeeff", "name": "stand-in gpu", "type": "cpu",
+        "backend": "lavapipe", "driver": {{"name": "x", "info": "y", "id": 13}}, "api_version": "1.3.0",
+        "ray_tracing_pipeline": True, "ray_query": True, "native_lss": False, "can_trace": True,
+        "selected": True, "memory": {{}}, "limits": {{}}}}]}}))
+    sys.exit(0)
+print(json.dumps({{"event": "progress", "batch": 1, "batches": 4, "samples": 1, "spp": 4, "elapsed_s": 0.1}}),
+      flush=True)
+os.kill(os.getpid(), signal.SIGSEGV)
+'''
+
+
+def test_writes_need_the_bearer_token_and_it_is_never_logged(make_server, kit):
+    s = make_server("auth", workers=0, HAIRLOOK_API_TOKEN="s3cret-token-a, s3cret-token-b")
+    c = s.client
+    r = c.post("/v1/jobs", json=kit.tiny_job())
+    assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+    assert "bearer token is required" in r.json()["detail"]
+    r = c.post("/v1/jobs", json=kit.tiny_job(), headers={"Authorization": "Bearer wrong"})
+    assert r.status_code == 401 and r.json()["detail"] == "the bearer token is not valid"
+    r = c.post("/v1/jobs", json=kit.tiny_job(), headers={"Authorization": "Basic s3cret-token-a"})
+    assert r.status_code == 401
+    r = c.post("/v1/jobs", json=kit.tiny_job(), headers={"Authorization": "Bearer s3cret-token-b"})
+    assert r.status_code == 201
+    job_id = r.json()["id"]
+    assert c.post(f"/v1/jobs/{job_id}/cancel").status_code == 401
+    assert c.post(f"/v1/jobs/{job_id}/cancel",
+                  headers={"Authorization": "Bearer s3cret-token-a"}).json()["status"] == "canceled"
+    assert c.post(f"/v1/jobs/{job_id}/retry").status_code == 401
+    assert c.get(f"/v1/jobs/{job_id}").status_code == 200      # reads are open
+    assert c.get("/v1/jobs").status_code == 200
+    # Idempotency-Keys are per client (token): the same key from two clients names two jobs
+    a = c.post("/v1/jobs", json=kit.tiny_job(), headers={"Authorization": "Bearer s3cret-token-a",
+                                                          "Idempotency-Key": "k1"})
+    b = c.post("/v1/jobs", json=kit.tiny_job(), headers={"Authorization": "Bearer s3cret-token-b",
+                                                          "Idempotency-Key": "k1"})
+    assert a.status_code == b.status_code == 201 and a.json()["id"] != b.json()["id"]
+    s.stop()
+    assert "s3cret" not in s.log
+
+
+def test_a_crashing_renderer_fails_the_job_and_the_service_keeps_serving(make_server, kit, tmp_path):
+    exe = tmp_path / "crashing-hairpt"
+    exe.write_text(STAND_IN.format(python=sys.executable))
+    exe.chmod(exe.stat().st_mode | stat.S_IEXEC)
+    s = make_server("crash", HAIRLOOK_HAIRPT=str(exe), HAIRLOOK_LEASE_S="3")
+    first = s.submit(kit.tiny_job(), max_attempts=2)
+    done = s.wait(first["id"], timeout=60)
+    assert done["status"] == "failed", done
+    assert done["error"].startswith("renderer terminated by SIGSEGV"), done["error"]
+    assert done["error_kind"] == "signal" and done["attempts"] == 2
+    assert s.client.get("/healthz").json()["status"] == "ok"
+    second = s.submit(kit.tiny_job(seed=5), max_attempts=1)
+    assert s.wait(second["id"], timeout=60)["status"] == "failed"
+    assert s.proc.poll() is None
+    r = s.client.post(f"/v1/jobs/{first['id']}/retry")
+    assert r.status_code == 200 and r.json()["attempts"] == 0
+
+
+def test_kill_9_mid_render_then_restart_finishes_the_job_exactly_once(make_server, kit):
+    s = make_server("kill9", HAIRLOOK_LEASE_S="2")
+    job = s.submit(kit.tiny_job(width=32, height=32, spp=120))
+    marker = str(s.data_dir / "tmp" / f"{job['id']}-1")
+    s.wait(job["id"], until=lambda j: j["status"] == "running" and kit.processes_mentioning(marker), timeout=60)
+    time.sleep(0.5)
+    s.kill9()
+    for pid in kit.processes_mentioning(marker):   # the orphaned hairpt of the killed server
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    s.start()
+    done = s.wait(job["id"], timeout=90)
+    assert done["status"] == "succeeded", done
+    assert done["attempts"] == 2                     # the killed attempt counted, the second one published
+    assert [p.name for p in (s.data_dir / "outputs" / job["id"]).iterdir()] == ["2"]
+    assert not list((s.data_dir / "tmp").glob(f"{job['id']}-*"))
+    assert s.client.get(f"/v1/jobs/{job['id']}/outputs/render.exr").status_code == 200
+
+
+def test_ctrl_c_during_a_render_stops_the_renderer_and_requeues_the_job(make_server, kit):
+    s = make_server("sigint", HAIRLOOK_LEASE_S="3")
+    job = s.submit(kit.tiny_job(width=32, height=32, spp=100000))
+    marker = str(s.data_dir / "tmp" / f"{job['id']}-")
+    s.wait(job["id"], until=lambda j: j["status"] == "running" and kit.processes_mentioning(marker), timeout=60)
+    t0 = time.monotonic()
+    assert s.stop() == 0
+    assert time.monotonic() - t0 < 20
+    assert not kit.processes_mentioning(marker), "hairpt outlived the service"
+    assert "stopping the workers" in s.log
+    s.start()   # the job was handed back: queued again, with the interrupted attempt counted
+    j = s.client.get(f"/v1/jobs/{job['id']}").json()
+    assert j["status"] in ("queued", "running") and j["attempts"] in (1, 2)
+    assert s.client.post(f"/v1/jobs/{job['id']}/cancel").status_code == 200
+    assert s.wait(job["id"], timeout=30)["status"] == "canceled"
