@@ -38,7 +38,7 @@ endforeach()
 add_custom_target(shaders ALL DEPENDS ${SPV_FILES})
 
 add_executable(hairpt src/main.cpp src/vk_context.cpp src/scene.cpp src/accel.cpp src/renderer.cpp src/output.cpp
-                      src/probes.cpp src/compute.cpp)
+                      src/probes.cpp src/compute.cpp src/limits.cpp)
 target_compile_options(hairpt PRIVATE -Wall -Wextra -Wno-missing-field-initializers)
 target_link_libraries(hairpt PRIVATE Vulkan::Vulkan nlohmann_json::nlohmann_json)
 if(HAIRLOOK_WITH_OIIO)

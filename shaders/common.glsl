@@ -21,6 +21,7 @@ layout(set = 0, binding = B_MESHES, std430) readonly buffer MeshBlock { MeshGpu 
 layout(set = 0, binding = B_LIGHTS, std430) readonly buffer LightBlock { LightGpu lights[]; };
 layout(set = 0, binding = B_ENVMAP, std430) readonly buffer EnvBlock { vec4 env_texels[]; };
 layout(set = 0, binding = B_HAIR_RECT, std430) readonly buffer HairRectBlock { uvec4 hair_rect; };
+layout(set = 0, binding = B_COUNTERS, std430) buffer CountersBlock { RenderCounters counters; };
 
 layout(push_constant) uniform PushBlock { PushConstants pc; };
 
@@ -43,6 +44,9 @@ struct HitPayload {
   vec4 normal_t;    // world shading normal (hair: outward surface normal), hit distance t
   vec4 tangent_u;   // hair: world tangent (smooth or per segment), u along the segment; mesh: geometric normal
   uvec4 ids;        // kind (HIT_*), hair: index into hair_segments / mesh: triangle, groom or mesh index, geometry
+  vec4 position;    // world hit point computed from the primitive (mesh: barycentric interpolation of its vertices;
+                    // round cone / LSS: the tangent sphere's surface point; DOTS: origin + t dir), w: the magnitude
+                    // its float error scales with (ray_offset.glsl)
 };
 
 #define PAYLOAD_RADIANCE 0

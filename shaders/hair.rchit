@@ -49,7 +49,21 @@ void main() {
     vec3 ts = mix(hair_tangents[seg.first_vertex].xyz, hair_tangents[seg.first_vertex + 1u].xyz, u);
     if (dot(ts, ts) > 1e-12) tangent = normalize(ts);
   }
+  // The hit point on the fibre's surface: the touching swept sphere's centre plus radius along the normal (round
+  // cones and LSS), so its error scales with the strand's own coordinates, not with the ray's length; DOTS quads
+  // have no surface to project to (origin + t dir, whose error scales with the ray's length as well).
+  vec3 p_hit;
+  float p_scale;
+  if (geometry == GEOM_DOTS) {
+    p_hit = hit;
+    p_scale = max(max(abs(gl_ObjectRayOriginEXT.x), abs(gl_ObjectRayOriginEXT.y)), abs(gl_ObjectRayOriginEXT.z)) +
+              gl_HitTEXT * length(rd);
+  } else {
+    p_hit = mix(p0.xyz, p1.xyz, u) + n * mix(p0.w, p1.w, u);
+    p_scale = 0.0;
+  }
   mat3 o2w = mat3(gl_ObjectToWorldEXT);
+  payload.position = vec4(gl_ObjectToWorldEXT * vec4(p_hit, 1.0), p_scale);
   payload.normal_t = vec4(normalize(o2w * n), gl_HitTEXT);
   payload.tangent_u = vec4(normalize(o2w * tangent), u);
   payload.ids = uvec4(HIT_HAIR, si, g, geometry);

@@ -7,6 +7,8 @@
 //              or with a box table (range.w != 0) one invocation per box of several segments of a strand;
 //   GEOM_DOTS: two orthogonal quads through the axis, half-widths = the vertex radii (8 vertices, 4 triangles).
 // Native LSS needs nothing: its BLAS reads the vertex cache directly.
+// A groom's outputs may be written in chunks (accel.cpp, when they exceed one storage-buffer binding): item i =
+// extra.y + the invocation index, and the output buffers are bound from the chunk's first item (index `o`).
 #include "host_device.h"
 
 layout(local_size_x = 64) in;
@@ -25,7 +27,8 @@ uint seg_word(uint w) {
 }
 
 void main() {
-  const uint i = gl_GlobalInvocationID.x;
+  const uint o = gl_GlobalInvocationID.x;
+  const uint i = pc.extra.y + o;
   if (i >= pc.range.y) return;
   const uint split = max(pc.extra.x, 1u);
   if (pc.range.z == GEOM_AABB && pc.range.w != 0u && split == 1u) {
@@ -42,8 +45,8 @@ void main() {
       rmax = max(rmax, p.w);
     }
     if (rmax <= 0.0) hi = lo = verts[v0].xyz;   // a dead box: see below
-    aabbs[6u * i + 0u] = lo.x; aabbs[6u * i + 1u] = lo.y; aabbs[6u * i + 2u] = lo.z;
-    aabbs[6u * i + 3u] = hi.x; aabbs[6u * i + 4u] = hi.y; aabbs[6u * i + 5u] = hi.z;
+    aabbs[6u * o + 0u] = lo.x; aabbs[6u * o + 1u] = lo.y; aabbs[6u * o + 2u] = lo.z;
+    aabbs[6u * o + 3u] = hi.x; aabbs[6u * o + 4u] = hi.y; aabbs[6u * o + 5u] = hi.z;
     return;
   }
   // split boxes: box i is k of `split` along its segment, in segment order (i / split) or from the box table
@@ -68,8 +71,8 @@ void main() {
     // round-cone test rejects. (A NaN min.x would make the box inactive per the spec, but lavapipe's builder
     // propagates the NaN into its parents' bounds, which changes what neighbouring live segments' rays find.)
     if (a.w <= 0.0 && b.w <= 0.0) hi = lo = a.xyz;
-    aabbs[6u * i + 0u] = lo.x; aabbs[6u * i + 1u] = lo.y; aabbs[6u * i + 2u] = lo.z;
-    aabbs[6u * i + 3u] = hi.x; aabbs[6u * i + 4u] = hi.y; aabbs[6u * i + 5u] = hi.z;
+    aabbs[6u * o + 0u] = lo.x; aabbs[6u * o + 1u] = lo.y; aabbs[6u * o + 2u] = lo.z;
+    aabbs[6u * o + 3u] = hi.x; aabbs[6u * o + 4u] = hi.y; aabbs[6u * o + 5u] = hi.z;
     return;
   }
   vec3 t = b.xyz - a.xyz;
@@ -84,14 +87,14 @@ void main() {
       const vec4 c = e == 0u ? a : b;
       for (uint k = 0u; k < 2u; ++k) {
         const vec3 p = c.xyz + (k == 0u ? -c.w : c.w) * side;
-        const uint o = 3u * (8u * i + 4u * q + 2u * e + k);
-        dots_verts[o] = p.x; dots_verts[o + 1u] = p.y; dots_verts[o + 2u] = p.z;
+        const uint ov = 3u * (8u * o + 4u * q + 2u * e + k);
+        dots_verts[ov] = p.x; dots_verts[ov + 1u] = p.y; dots_verts[ov + 2u] = p.z;
       }
     }
-    // vertices of quad q: a-, a+, b-, b+
+    // vertices of quad q: a-, a+, b-, b+ (indices into the groom's whole vertex buffer)
     const uint v = 8u * i + 4u * q;
-    const uint o = 12u * i + 6u * q;
-    dots_indices[o] = v; dots_indices[o + 1u] = v + 1u; dots_indices[o + 2u] = v + 3u;
-    dots_indices[o + 3u] = v; dots_indices[o + 4u] = v + 3u; dots_indices[o + 5u] = v + 2u;
+    const uint oi = 12u * o + 6u * q;
+    dots_indices[oi] = v; dots_indices[oi + 1u] = v + 1u; dots_indices[oi + 2u] = v + 3u;
+    dots_indices[oi + 3u] = v; dots_indices[oi + 4u] = v + 3u; dots_indices[oi + 5u] = v + 2u;
   }
 }

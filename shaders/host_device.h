@@ -19,9 +19,11 @@ struct uvec4 { uint32_t x, y, z, w; };
 // ---- descriptor set 0, ray-tracing pipeline -------------------------------------------------------------
 #define B_TLAS            0   // accelerationStructureEXT
 #define B_FRAME           1   // uniform FrameParams
-#define B_ACCUM           2   // vec4 per pixel: sum of beauty rgb, sum of alpha (coverage)
-#define B_AOV_ACCUM       3   // AovAccum per pixel (first-hit albedo, specular albedo, roughness; sums)
-#define B_VIS             4   // Visibility per pixel, written by opaque_primary and hair_primary
+#define B_ACCUM           2   // vec4 per pixel of the tile: sum of beauty rgb, sum of alpha (coverage)
+#define B_AOV_ACCUM       3   // AovAccum per pixel of the tile (first-hit albedo, specular albedo, roughness; sums)
+#define B_VIS             4   // Visibility per pixel of the tile, written by opaque_primary and hair_primary
+// (B_ACCUM, B_AOV_ACCUM and B_VIS hold one tile of rows, PushConstants.batch.w its first row; a frame that fits
+//  the device's limits is one tile. Index of a pixel: gl_LaunchIDEXT.y * width + gl_LaunchIDEXT.x.)
 #define B_HAIR_VERTS      5   // vec4 per strand vertex: model-space position xyz, radius w (global buffer)
 #define B_HAIR_TANGENTS   6   // vec4 per strand vertex: unit tangent xyz, w = parameter along strand [0,1]
 #define B_HAIR_SEGMENTS   7   // SegmentRef per segment in BVH (primitive) order, all grooms concatenated
@@ -34,7 +36,8 @@ struct uvec4 { uint32_t x, y, z, w; };
 #define B_LIGHTS         14   // LightGpu per light
 #define B_ENVMAP         15   // vec4 per texel of the lat-long environment (w unused)
 #define B_HAIR_RECT      16   // uvec4: the hair's screen rectangle (hair_rect.comp): min x, min y, ~max x, ~max y
-#define B_COUNT          17   // number of bindings in the ray-tracing set
+#define B_COUNTERS       17   // RenderCounters: what the passes count (atomically)
+#define B_COUNT          18   // number of bindings in the ray-tracing set
 
 // ---- descriptor set 0, probe compute pipelines (issue tests run the shipped shader code through these) ----
 #define B_PROBE_IN        0   // ProbeRay[]
@@ -66,7 +69,8 @@ struct uvec4 { uint32_t x, y, z, w; };
 // Push constants of the hair compute passes.
 struct HairComputePush {
   uvec4 range;       // skin: strand_count, groom vertex offset, unused, unused; geometry: segment offset, count, mode (GEOM_*), box table first uint (0: none)
-  uvec4 extra;       // geometry: x = boxes per segment (GEOM_AABB; 1 = one box per segment), yzw unused
+  uvec4 extra;       // geometry: x = boxes per segment (GEOM_AABB; 1 = one box per segment), y = first item of this
+                     // chunk (its outputs are bound from that item on), zw unused
 };
 
 // Push constants of hair_rect.comp: the camera of FrameParams and the vertex range.
@@ -138,13 +142,19 @@ struct FrameParams {
   uvec4 counts;      // num_lights, num_grooms, num_meshes, seed
   vec4 env_radiance; // uniform environment radiance rgb (also a multiplier of the lat-long map), w unused
   uvec4 env_info;    // type, width, height, unused
-  vec4 misc;         // x: hair ray-offset fraction of thickness (0.1), y: tiny offset (1e-5 scaled), z: radiance clamp (0 = off), w: env rotation (radians about +z)
+  vec4 misc;         // x: hair ray-offset fraction of thickness (0.1), y: ray offset relative to the hit's own magnitude
+                     // (ray_offset.glsl), z: radiance clamp (0 = off), w: env rotation (radians about +z)
   uvec4 path;        // x: Russian roulette start bounce (ROULETTE_OFF = never), yzw unused
 };
 
 // Push constants of every pass.
 struct PushConstants {
-  uvec4 batch;       // x: index of the first sample of this batch, y: samples in this batch, z: pass-specific, w: unused
+  uvec4 batch;       // x: index of the first sample of this batch, y: samples in this batch, z: pass-specific,
+                     // w: first row of the tile traced (the launch covers rows w .. w + launch height - 1)
+};
+
+struct RenderCounters {
+  uvec4 counts;      // x: path samples whose radiance was NaN or infinite (replaced by 0), yzw unused
 };
 
 struct Visibility {
@@ -235,6 +245,7 @@ struct BsdfProbeOut {
 #ifdef __cplusplus
 static_assert(sizeof(FrameParams) == 176, "FrameParams layout");
 static_assert(sizeof(PushConstants) == 16, "PushConstants layout");
+static_assert(sizeof(RenderCounters) == 16, "RenderCounters layout");
 static_assert(sizeof(Visibility) == 32, "Visibility layout");
 static_assert(sizeof(AovAccum) == 32, "AovAccum layout");
 static_assert(sizeof(SegmentRef) == 16, "SegmentRef layout");

@@ -3,6 +3,9 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <numeric>
+
+#include "limits.h"
 
 namespace hl {
 
@@ -79,6 +82,22 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
   if (words_base + words.size() >= (size_t(1) << 32))
     throw SceneError("too many hair segments for one segment buffer (segments and box tables: under 2^32 words)");
   if (verts.size() >= (1u << 31)) throw SceneError("too many hair vertices for one vertex buffer (under 2^31)");
+  // Every array below is one storage-buffer binding of the ray-tracing pipeline: refused here, before anything is
+  // allocated, when it is larger than the device binds (maxStorageBufferRange) or allocates.
+  const DeviceInfo& dev = ctx.info();
+  const std::string hair_hint = "render fewer hair vertices (lod.strand_fraction, a groom source's max_points) or on a "
+                                "device with a larger limit";
+  auto count_of = [](size_t n, size_t bytes) { return " (" + std::to_string(n) + " x " + std::to_string(bytes) + " B)"; };
+  require_binding("hair vertices" + count_of(verts.size(), sizeof(vec4)), verts.size() * sizeof(vec4), dev, hair_hint);
+  require_binding("hair tangents" + count_of(tangents.size(), sizeof(vec4)), tangents.size() * sizeof(vec4), dev, hair_hint);
+  require_binding("hair segments and box tables" + count_of(segs.size(), sizeof(SegmentRef)), segs.size() * sizeof(SegmentRef),
+                  dev, hair_hint);
+  size_t n_mesh_verts = 0, n_mesh_indices = 0;
+  for (const MeshData& m : scene.meshes) n_mesh_verts += m.positions.size(), n_mesh_indices += m.indices.size();
+  const std::string mesh_hint = "decimate the meshes or render on a device with a larger limit";
+  require_binding("mesh vertices" + count_of(n_mesh_verts, sizeof(vec4)), n_mesh_verts * sizeof(vec4), dev, mesh_hint);
+  require_binding("mesh triangle indices" + count_of(n_mesh_indices, sizeof(uint32_t)), n_mesh_indices * sizeof(uint32_t),
+                  dev, mesh_hint);
   gpu.hair_verts = make_buffer(ctx, verts, kAsInput, "hair vertices");
   gpu.hair_tangents = make_buffer(ctx, tangents, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair tangents");
   gpu.hair_segments = make_buffer(ctx, segs, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair segments");
@@ -149,6 +168,12 @@ static AccelStruct build_as(Context& ctx, VkCommandBuffer cmd, VkAccelerationStr
                                               &primitives, &sz);
   as.size = as.build_size = sz.accelerationStructureSize;
   as.scratch = sz.buildScratchSize;
+  // (a limit, not a lack of memory: refused as the scene it is, before allocating)
+  const std::string as_hint = "render fewer primitives (hair segments, mesh triangles) or on a device with a larger limit";
+  require_allocation(std::string("the ") + kind + " acceleration structure (" + std::to_string(primitives) + " primitives)",
+                     as.size, ctx.info(), as_hint);
+  require_allocation(std::string("the build scratch of the ") + kind + " acceleration structure", as.scratch +
+                     std::max<VkDeviceSize>(ctx.info().min_as_scratch_alignment, 1), ctx.info(), as_hint);
   create_as_object(ctx, as, type);
 
   const VkDeviceSize align = std::max<VkDeviceSize>(ctx.info().min_as_scratch_alignment, 1);
@@ -204,21 +229,76 @@ bool record_skinning(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandB
   return kernel != nullptr;
 }
 
+// The build inputs of one groom are written in chunks whose output ranges each fit one storage-buffer binding (and
+// one dispatch): a chunk binds its part of the output buffers at an offset and gets its first item in extra.y.
+// A groom whose outputs fit is one chunk, bound whole (as before chunking existed).
+namespace {
+struct GeomChunk {
+  uint32_t first = 0, count = 0;
+};
+std::vector<GeomChunk> geometry_chunks(const DeviceInfo& dev, uint32_t n, uint32_t geometry) {
+  const uint64_t strides[2] = {geometry == GEOM_AABB ? sizeof(VkAabbPositionsKHR) : kDotsVertexBytes,
+                               geometry == GEOM_AABB ? 0 : kDotsIndexBytes};
+  const uint64_t range = dev.max_storage_buffer_range;
+  uint64_t per = n;
+  uint64_t unit = 1;  // chunks start at multiples of unit items, so every offset is aligned
+  const uint64_t align = std::max<uint32_t>(dev.min_storage_buffer_offset_alignment, 1);
+  for (uint64_t st : strides) {
+    if (!st) continue;
+    per = std::min<uint64_t>(per, range / st);
+    const uint64_t u = align / std::gcd(st, align);
+    unit = unit / std::gcd(unit, u) * u;
+  }
+  const uint64_t max_items = uint64_t(std::max<uint32_t>(dev.max_compute_wg_count[0], 65535)) * 64;  // one dispatch
+  per = std::min(per, max_items);
+  if (per < n) per = per / unit * unit;
+  if (per == 0)
+    throw SceneError("hair build inputs: one chunk of " + std::to_string(unit) + " primitives does not fit device '" +
+                     dev.name + "' (maxStorageBufferRange " + std::to_string(range) + ", minStorageBufferOffsetAlignment " +
+                     std::to_string(align) + ")");
+  std::vector<GeomChunk> chunks;
+  for (uint64_t f = 0; f < n; f += per) chunks.push_back({uint32_t(f), uint32_t(std::min<uint64_t>(per, n - f))});
+  return chunks;
+}
+}  // namespace
+
 void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, const std::string& dir,
                           BlasInputs& keep) {
   ComputeKernel* kernel = nullptr;
+  const DeviceInfo& dev = ctx.info();
   gpu.hair_inputs.resize(2 * gpu.groom_table.size());
+  // boxes of several segments (box table), boxes of part of a segment (split), or one primitive per segment
+  auto prims_of = [](const GroomGpu& gg) {
+    const uint32_t geometry = gg.info.x, nseg = gg.offsets.z;
+    return geometry == GEOM_AABB && gg.info.z > 0 ? gg.info.z : geometry == GEOM_AABB ? nseg * gg.info.y : nseg;
+  };
+  auto has_inputs = [](const GroomGpu& gg) {
+    return gg.offsets.z > 0 && (gg.info.x == GEOM_AABB || gg.info.x == GEOM_DOTS);
+  };
+  uint32_t sets = 0;
+  for (const GroomGpu& gg : gpu.groom_table) {
+    if (!has_inputs(gg)) continue;
+    const uint32_t nprim = prims_of(gg);
+    const std::string hint = "render fewer hair segments or on a device with a larger limit";
+    if (gg.info.x == GEOM_AABB) {
+      require_allocation("lss_emulated boxes (" + std::to_string(nprim) + " x 24 B)", uint64_t(nprim) * sizeof(VkAabbPositionsKHR),
+                         dev, hint);
+    } else {
+      require_allocation("dots vertices (" + std::to_string(nprim) + " segments x 96 B)", uint64_t(nprim) * kDotsVertexBytes, dev,
+                         hint + " (lss_emulated needs 24 B per segment)");
+      require_allocation("dots indices (" + std::to_string(nprim) + " segments x 48 B)", uint64_t(nprim) * kDotsIndexBytes, dev, hint);
+    }
+    sets += static_cast<uint32_t>(geometry_chunks(dev, nprim, gg.info.x).size());
+  }
   for (uint32_t g = 0; g < gpu.groom_table.size(); ++g) {
     const GroomGpu& gg = gpu.groom_table[g];
-    const uint32_t geometry = gg.info.x, nseg = gg.offsets.z;
-    if (nseg == 0 || (geometry != GEOM_AABB && geometry != GEOM_DOTS)) continue;
-    // boxes of several segments (box table), boxes of part of a segment (split), or one primitive per segment
-    const uint32_t nprim = geometry == GEOM_AABB && gg.info.z > 0 ? gg.info.z : geometry == GEOM_AABB ? nseg * gg.info.y : nseg;
+    if (!has_inputs(gg)) continue;
+    const uint32_t geometry = gg.info.x, nseg = gg.offsets.z, nprim = prims_of(gg);
     if (!kernel) {
       keep.kernels.push_back(std::make_unique<ComputeKernel>(
           ctx, dir, "hair_geometry.comp",
           std::vector<uint32_t>{B_CS_HAIR_VERTS, B_CS_SEGMENTS, B_CS_AABBS, B_CS_DOTS_VERTS, B_CS_DOTS_INDICES},
-          sizeof(HairComputePush), static_cast<uint32_t>(scene.grooms.size())));
+          sizeof(HairComputePush), std::max<uint32_t>(sets, static_cast<uint32_t>(scene.grooms.size()))));
       kernel = keep.kernels.back().get();
     }
     Buffer& a = gpu.hair_inputs[2 * g];
@@ -230,14 +310,24 @@ void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCom
       b = ctx.create_buffer(VkDeviceSize(nseg) * kDotsIndexBytes, kAsInput, MemUse::GpuOnly, "dots indices");
     }
     gpu.input_bytes_hair += a.size + b.size;
-    VkDescriptorSet set = kernel->make_set({{B_CS_HAIR_VERTS, &gpu.hair_verts}, {B_CS_SEGMENTS, &gpu.hair_segments},
-                                            {B_CS_AABBS, geometry == GEOM_AABB ? &a : nullptr},
-                                            {B_CS_DOTS_VERTS, geometry == GEOM_DOTS ? &a : nullptr},
-                                            {B_CS_DOTS_INDICES, geometry == GEOM_DOTS ? &b : nullptr}});
-    // range.w: the box table's first uint (0: one box per segment; a table never starts at 0)
-    HairComputePush push{{gg.offsets.y, nprim, geometry, geometry == GEOM_AABB && gg.info.z > 0 ? gg.info.w : 0u},
-                         {geometry == GEOM_AABB ? gg.info.y : 1u, 0, 0, 0}};
-    kernel->dispatch(cmd, set, &push, nprim);
+    const std::vector<GeomChunk> chunks = geometry_chunks(dev, nprim, geometry);
+    for (const GeomChunk& c : chunks) {
+      auto part = [&](const Buffer& buf, VkDeviceSize stride) {
+        return chunks.size() == 1 ? ComputeKernel::Binding{0, &buf}
+                                  : ComputeKernel::Binding{0, &buf, VkDeviceSize(c.first) * stride, VkDeviceSize(c.count) * stride};
+      };
+      ComputeKernel::Binding out_a = part(a, geometry == GEOM_AABB ? sizeof(VkAabbPositionsKHR) : kDotsVertexBytes);
+      ComputeKernel::Binding out_b = part(b, kDotsIndexBytes);
+      out_a.binding = geometry == GEOM_AABB ? B_CS_AABBS : B_CS_DOTS_VERTS;
+      out_b.binding = B_CS_DOTS_INDICES;
+      std::vector<ComputeKernel::Binding> binds = {{B_CS_HAIR_VERTS, &gpu.hair_verts}, {B_CS_SEGMENTS, &gpu.hair_segments}, out_a};
+      if (geometry == GEOM_DOTS) binds.push_back(out_b);
+      VkDescriptorSet set = kernel->make_set(binds);
+      // range.w: the box table's first uint (0: one box per segment; a table never starts at 0)
+      HairComputePush push{{gg.offsets.y, nprim, geometry, geometry == GEOM_AABB && gg.info.z > 0 ? gg.info.w : 0u},
+                           {geometry == GEOM_AABB ? gg.info.y : 1u, c.first, 0, 0}};
+      kernel->dispatch(cmd, set, &push, c.count);
+    }
   }
   if (kernel) compute_barrier(cmd, VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
                               VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR | VK_ACCESS_SHADER_READ_BIT);

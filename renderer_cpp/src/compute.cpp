@@ -65,7 +65,7 @@ ComputeKernel::~ComputeKernel() {
   ctx_.destroy(dummy_);
 }
 
-VkDescriptorSet ComputeKernel::make_set(const std::vector<std::pair<uint32_t, const Buffer*>>& buffers) {
+VkDescriptorSet ComputeKernel::make_set(const std::vector<Binding>& buffers) {
   VkDescriptorSetAllocateInfo dai{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_ALLOCATE_INFO};
   dai.descriptorPool = pool_;
   dai.descriptorSetCount = 1;
@@ -75,10 +75,9 @@ VkDescriptorSet ComputeKernel::make_set(const std::vector<std::pair<uint32_t, co
   std::vector<VkDescriptorBufferInfo> bi(bindings_.size());
   std::vector<VkWriteDescriptorSet> w(bindings_.size());
   for (size_t i = 0; i < bindings_.size(); ++i) {
-    const Buffer* b = &dummy_;
-    for (auto& [binding, buf] : buffers)
-      if (binding == bindings_[i] && buf && buf->buffer) b = buf;
-    bi[i] = {b->buffer, 0, VK_WHOLE_SIZE};
+    bi[i] = {dummy_.buffer, 0, VK_WHOLE_SIZE};
+    for (const Binding& b : buffers)
+      if (b.binding == bindings_[i] && b.buffer && b.buffer->buffer) bi[i] = {b.buffer->buffer, b.offset, b.range};
     w[i] = {VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET};
     w[i].dstSet = set;
     w[i].dstBinding = bindings_[i];

@@ -20,8 +20,15 @@ class ComputeKernel {
   ComputeKernel(const ComputeKernel&) = delete;
   ComputeKernel& operator=(const ComputeKernel&) = delete;
 
-  // A descriptor set with buffers[i] at binding i of `bindings` (pairs of binding number and buffer).
-  VkDescriptorSet make_set(const std::vector<std::pair<uint32_t, const Buffer*>>& buffers);
+  // One storage-buffer binding of a set: the buffer (null: an unused binding) and, optionally, the part of it
+  // bound (offset a multiple of minStorageBufferOffsetAlignment; VK_WHOLE_SIZE: to its end).
+  struct Binding {
+    uint32_t binding = 0;
+    const Buffer* buffer = nullptr;
+    VkDeviceSize offset = 0, range = VK_WHOLE_SIZE;
+  };
+  // A descriptor set with buffers[i] at binding i of `bindings`.
+  VkDescriptorSet make_set(const std::vector<Binding>& buffers);
   // Binds the kernel and `set`, pushes `push`, dispatches ceil(count / local_size) groups in chunks that stay
   // within maxComputeWorkGroupCount. `base_offset_in_push` >= 0 names the uint slot of `push` that receives each
   // chunk's first index (chunks then cover disjoint ranges); -1 means count must fit one dispatch.

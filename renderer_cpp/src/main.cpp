@@ -5,6 +5,7 @@
 //   hairpt probe-lss RAYS.bin HITS.bin [--device N|UUID]
 //   hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]
 //   hairpt probe-skin SCENE.json VERTICES.f32 [--device N|UUID]
+#include <csignal>
 #include <cstdio>
 #include <cstring>
 #include <filesystem>
@@ -77,9 +78,7 @@ Args parse_args(int argc, char** argv) {
       } else {
         std::string v = has_inline ? inline_value : value(flag);
         if (v.empty()) throw hl::UsageError(flag + " needs a value");
-        if (flag == "--device" && !hl::is_device_spec(v))
-          throw hl::UsageError("--device expects a device index >= 0 or a device UUID (got '" + v +
-                               "'); see `hairpt devices`");
+        if (flag == "--device") hl::check_device_spec(v);
         (flag == "--out" ? a.out : a.device) = v;
       }
     } else {
@@ -133,10 +132,13 @@ int cmd_render(const Args& a) {
     std::cout << j.dump() << std::endl;
   };
   hl::RenderResult r = hl::render(ctx, scene, shader_dir(), progress);
-  const std::string exr = a.out + "/render.exr", metrics = a.out + "/metrics.json";
-  hl::write_exr(exr, scene, r, ctx.info());
-  hl::write_metrics(metrics, scene, r, ctx);
-  std::cout << nlohmann::json({{"event", "done"}, {"exr", exr}, {"metrics", metrics}})
+  // Both files under temporary names, then renamed into place (metrics.json last); `done` only after both renames.
+  const hl::Outputs out = hl::write_outputs(a.out, scene, r, ctx);
+  if (r.counts.count("nonfinite_samples") && r.counts.at("nonfinite_samples") > 0)
+    std::cerr << "hairpt: warning: " << int64_t(r.counts.at("nonfinite_samples"))
+              << " path samples were NaN or infinite and were dropped (counts.nonfinite_samples in metrics.json)"
+              << std::endl;
+  std::cout << nlohmann::json({{"event", "done"}, {"exr", out.exr}, {"metrics", out.metrics}})
                    .dump(-1, ' ', false, nlohmann::json::error_handler_t::replace)
             << std::endl;
   return 0;
@@ -230,6 +232,9 @@ int report_error(hl::ErrorKind kind, const std::string& message) {
 }  // namespace
 
 int main(int argc, char** argv) {
+  // A file-size limit (RLIMIT_FSIZE) makes a write fail with EFBIG, reported as an error, instead of killing the
+  // process half-way through an output (which would stay under its temporary name, never its final one).
+  std::signal(SIGXFSZ, SIG_IGN);
   try {
     Args a = parse_args(argc, argv);
     if (a.help) {

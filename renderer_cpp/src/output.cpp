@@ -4,10 +4,22 @@
 #include <OpenImageIO/imageio.h>
 #endif
 
+#include <fcntl.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cerrno>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <nlohmann/json.hpp>
 
 namespace hl {
+namespace fs = std::filesystem;
+
+const char* rgb_format(const RenderResult& r) { return r.rgb_max > kHalfMax ? "float" : "half"; }
 
 // Depth written where a pixel sees nothing (finite, as compositors expect; documented in the README).
 static constexpr float kBackgroundDepth = 1e10f;
@@ -22,8 +34,8 @@ void write_exr(const std::string& path, const Scene& scene, const RenderResult& 
     std::string name;
     int type;
   };
-  std::vector<Channel> ch = {{"R", Type::HALF}, {"G", Type::HALF}, {"B", Type::HALF},
-                             {"A", Type::HALF}};
+  const int rgb_type = r.rgb_max > kHalfMax ? Type::FLOAT : Type::HALF;
+  std::vector<Channel> ch = {{"R", rgb_type}, {"G", rgb_type}, {"B", rgb_type}, {"A", Type::HALF}};
   const bool albedo = scene.wants_aov("albedo"), spec = scene.wants_aov("specular_albedo"),
              normal = scene.wants_aov("N"), rough = scene.wants_aov("roughness"), depth = scene.wants_aov("Z"),
              prim = scene.wants_aov("hair.primitive_id"), model = scene.wants_aov("hair.model_id");
@@ -36,40 +48,56 @@ void write_exr(const std::string& path, const Scene& scene, const RenderResult& 
   if (prim) ch.push_back({"hair.primitive_id", Type::FLOAT});
   if (model) ch.push_back({"hair.model_id", Type::FLOAT});
 
-  const size_t npix = size_t(r.width) * r.height, nc = ch.size();
-  std::vector<float> px(npix * nc);
-  for (size_t i = 0; i < npix; ++i) {
-    float* p = &px[i * nc];
-    size_t k = 0;
-    const vec4& b = r.beauty[i];
-    p[k++] = b.x, p[k++] = b.y, p[k++] = b.z, p[k++] = b.w;
-    const Visibility& v = r.vis[i];
-    const bool is_hair = v.ids.x == HIT_HAIR, any = v.ids.x != HIT_NONE;
-    if (albedo) {
-      const vec4& a = r.aov[i].albedo_rough;
-      p[k++] = a.x, p[k++] = a.y, p[k++] = a.z;
+  // Converted and written in bands of rows: the frame is never copied whole a second time (16384 x 16384 is
+  // 4 GiB per 4 channels).
+  const size_t nc = ch.size();
+  const uint32_t band = std::max<uint32_t>(1, std::min<uint32_t>(r.height, 64));
+  std::vector<float> px(size_t(band) * r.width * nc);
+  const Visibility miss{};
+  auto fill_band = [&](uint32_t y0, uint32_t y1) {
+    for (size_t i = size_t(y0) * r.width, j = 0; i < size_t(y1) * r.width; ++i, ++j) {
+      float* p = &px[j * nc];
+      size_t k = 0;
+      const vec4& b = r.beauty[i];
+      p[k++] = b.x, p[k++] = b.y, p[k++] = b.z, p[k++] = b.w;
+      const Visibility& v = r.vis.empty() ? miss : r.vis[i];
+      const bool is_hair = v.ids.x == HIT_HAIR, any = v.ids.x != HIT_NONE;
+      if (albedo) {
+        const vec4& a = r.aov[i].albedo_rough;
+        p[k++] = a.x, p[k++] = a.y, p[k++] = a.z;
+      }
+      if (spec) {
+        const vec4& s = r.aov[i].spec_count;
+        p[k++] = s.x, p[k++] = s.y, p[k++] = s.z;
+      }
+      if (normal) p[k++] = v.normal_depth.x, p[k++] = v.normal_depth.y, p[k++] = v.normal_depth.z;
+      if (rough) p[k++] = r.aov[i].albedo_rough.w;
+      if (depth) p[k++] = any ? v.normal_depth.w : kBackgroundDepth;
+      if (prim) p[k++] = is_hair ? float(v.ids.y) : -1.f;
+      if (model) p[k++] = is_hair ? float(v.ids.z) : -1.f;
     }
-    if (spec) {
-      const vec4& s = r.aov[i].spec_count;
-      p[k++] = s.x, p[k++] = s.y, p[k++] = s.z;
-    }
-    if (normal) p[k++] = v.normal_depth.x, p[k++] = v.normal_depth.y, p[k++] = v.normal_depth.z;
-    if (rough) p[k++] = r.aov[i].albedo_rough.w;
-    if (depth) p[k++] = any ? v.normal_depth.w : kBackgroundDepth;
-    if (prim) p[k++] = is_hair ? float(v.ids.y) : -1.f;
-    if (model) p[k++] = is_hair ? float(v.ids.z) : -1.f;
-  }
+  };
 #ifndef HAIRLOOK_WITH_OIIO
   // Built without OpenImageIO (the portable build carried to machines that lack it): raw interleaved float32
   // channels plus a JSON sidecar naming them; `hairlook exr-from-raw` turns them into the EXR.
   (void)dev;
   {
     std::ofstream raw(path + ".f32", std::ios::binary);
-    raw.write(reinterpret_cast<const char*>(px.data()), static_cast<std::streamsize>(px.size() * sizeof(float)));
-    nlohmann::json side = {{"width", r.width}, {"height", r.height}, {"channels", nlohmann::json::array()}};
+    for (uint32_t y = 0; y < r.height && raw; y += band) {
+      const uint32_t y1 = std::min(r.height, y + band);
+      fill_band(y, y1);
+      raw.write(reinterpret_cast<const char*>(px.data()),
+                static_cast<std::streamsize>(size_t(y1 - y) * r.width * nc * sizeof(float)));
+    }
+    raw.close();
+    if (!raw) throw Error("cannot write " + path + ".f32: " + std::strerror(errno));
+    nlohmann::json side = {{"width", r.width}, {"height", r.height}, {"channels", nlohmann::json::array()},
+                           {"rgb_format", rgb_format(r)}};
     for (auto& c : ch) side["channels"].push_back(c.name);
-    std::ofstream(path + ".json") << side.dump(2) << "\n";
-    if (!raw) throw Error("cannot write " + path + ".f32");
+    std::ofstream js(path + ".json");
+    js << side.dump(2) << "\n";
+    js.close();
+    if (!js) throw Error("cannot write " + path + ".json: " + std::strerror(errno));
   }
 #else
   OIIO::ImageSpec spec_out(static_cast<int>(r.width), static_cast<int>(r.height), static_cast<int>(nc), OIIO::TypeDesc::FLOAT);
@@ -87,6 +115,7 @@ void write_exr(const std::string& path, const Scene& scene, const RenderResult& 
   spec_out.attribute("hairlook:max_bounces", static_cast<int>(scene.max_bounces));
   spec_out.attribute("hairlook:max_opaque_bounces", static_cast<int>(scene.max_opaque_bounces));
   spec_out.attribute("hairlook:seed", static_cast<int>(scene.seed));
+  spec_out.attribute("hairlook:rgb_format", rgb_format(r));
   spec_out.attribute("hairlook:device", dev.name);
   spec_out.attribute("hairlook:device_uuid", dev.uuid);
   spec_out.attribute("hairlook:driver", dev.driver_name + " " + dev.driver_info);
@@ -99,11 +128,16 @@ void write_exr(const std::string& path, const Scene& scene, const RenderResult& 
   spec_out.attribute("samplesPerPixel", static_cast<int>(r.spp));
   spec_out.attribute("Software", "hairlook hairpt");
 
-  auto out = OIIO::ImageOutput::create(path);
+  auto out = OIIO::ImageOutput::create("openexr");  // by format: `path` may be a temporary name
   if (!out) throw Error("cannot create EXR writer for " + path + ": " + OIIO::geterror());
   if (!out->open(path, spec_out)) throw Error("cannot open " + path + " for writing: " + out->geterror());
-  if (!out->write_image(OIIO::TypeDesc::FLOAT, px.data())) throw Error("writing " + path + " failed: " + out->geterror());
-  out->close();
+  for (uint32_t y = 0; y < r.height; y += band) {
+    const uint32_t y1 = std::min(r.height, y + band);
+    fill_band(y, y1);
+    if (!out->write_scanlines(static_cast<int>(y), static_cast<int>(y1), 0, OIIO::TypeDesc::FLOAT, px.data()))
+      throw Error("writing " + path + " failed: " + out->geterror());
+  }
+  if (!out->close()) throw Error("writing " + path + " failed: " + out->geterror());
 #endif
 }
 
@@ -121,6 +155,10 @@ void write_metrics(const std::string& path, const Scene& scene, const RenderResu
   j["render"] = {{"width", r.width}, {"height", r.height}, {"spp", r.spp}, {"max_bounces", scene.max_bounces},
                  {"max_opaque_bounces", scene.max_opaque_bounces}, {"seed", scene.seed},
                  {"spp_per_batch", scene.spp_per_batch}, {"aovs", scene.aovs}};
+  j["rgb_format"] = rgb_format(r);
+  j["frame"] = {{"tiles", r.counts.count("frame_tiles") ? r.counts.at("frame_tiles") : 1.0},
+                {"rows_per_tile", r.frame_rows_per_tile},
+                {"limited_by", r.frame_tiles_limited_by.empty() ? nlohmann::json() : nlohmann::json(r.frame_tiles_limited_by)}};
   j["skipped"] = r.skipped;
   if (!r.hair_rect.empty()) j["hair_primary_rect"] = r.hair_rect;
   j["savings"] = nlohmann::json::array();
@@ -138,8 +176,67 @@ void write_metrics(const std::string& path, const Scene& scene, const RenderResu
   j["materials"] = models;
   j["grooms"] = grooms;
   std::ofstream f(path);
-  if (!f) throw Error("cannot write " + path);
+  if (!f) throw Error("cannot write " + path + ": " + std::strerror(errno));
   f << j.dump(2) << "\n";
+  f.close();
+  if (!f) throw Error("cannot write " + path + ": " + std::strerror(errno));
+}
+
+namespace {
+
+// DIR/.NAME.PID.tmp: in the output directory (a rename never crosses file systems), hidden, this process's own.
+std::string temp_path(const std::string& dir, const std::string& name) {
+  return (fs::path(dir) / ("." + name + "." + std::to_string(::getpid()) + ".tmp")).string();
+}
+
+// Flushes a written file (or a directory's entries) to the disk, so that a rename never publishes a file whose
+// data is still only in the page cache.
+void sync_path(const std::string& path, bool directory = false) {
+  const int fd = ::open(path.c_str(), directory ? O_RDONLY | O_DIRECTORY : O_RDONLY);
+  if (fd < 0) throw Error("cannot open " + path + " to flush it: " + std::strerror(errno));
+  const int rc = ::fsync(fd), err = errno;
+  ::close(fd);
+  if (rc != 0 && !(directory && (err == EINVAL || err == EBADF)))
+    throw Error("flushing " + path + " to disk failed: " + std::strerror(err));
+}
+
+// Temporary files that are removed unless committed (renamed into place).
+struct Staged {
+  std::vector<std::pair<std::string, std::string>> files;  // temporary, final
+  bool committed = false;
+  ~Staged() {
+    if (committed) return;
+    std::error_code ec;
+    for (auto& f : files) fs::remove(f.first, ec);
+  }
+  void commit() {
+    for (auto& f : files) sync_path(f.first);
+    for (auto& f : files)
+      if (std::rename(f.first.c_str(), f.second.c_str()) != 0)
+        throw Error("cannot rename " + f.first + " to " + f.second + ": " + std::strerror(errno));
+    committed = true;
+  }
+};
+
+}  // namespace
+
+Outputs write_outputs(const std::string& dir, const Scene& scene, const RenderResult& r, const Context& ctx) {
+  Outputs o{dir + "/render.exr", dir + "/metrics.json"};
+  Staged staged;
+  const std::string exr_tmp = temp_path(dir, "render.exr");
+#ifdef HAIRLOOK_WITH_OIIO
+  staged.files.push_back({exr_tmp, o.exr});
+#else
+  staged.files.push_back({exr_tmp + ".f32", o.exr + ".f32"});
+  staged.files.push_back({exr_tmp + ".json", o.exr + ".json"});
+#endif
+  const std::string metrics_tmp = temp_path(dir, "metrics.json");
+  staged.files.push_back({metrics_tmp, o.metrics});  // last: renamed after the image
+  write_exr(exr_tmp, scene, r, ctx.info());
+  write_metrics(metrics_tmp, scene, r, ctx);
+  staged.commit();
+  sync_path(dir, true);
+  return o;
 }
 
 }  // namespace hl

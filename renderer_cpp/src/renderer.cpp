@@ -10,11 +10,17 @@
 #include <chrono>
 #include <cmath>
 #include <cstdlib>
+#include <cstdio>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
+#include <limits>
 #include <memory>
 
+#include "limits.h"
+
 namespace hl {
+namespace fs = std::filesystem;
 
 using Clock = std::chrono::steady_clock;
 static double ms_since(Clock::time_point t0) {
@@ -85,8 +91,7 @@ struct RtPipeline {
   VkDescriptorSetLayout set_layout = VK_NULL_HANDLE;
   VkPipelineLayout layout = VK_NULL_HANDLE;
   VkPipeline pipeline = VK_NULL_HANDLE;
-  VkDescriptorPool desc_pool = VK_NULL_HANDLE;
-  VkDescriptorSet set = VK_NULL_HANDLE;
+  VkDescriptorPool desc_pool = VK_NULL_HANDLE;  // one set per frame tile (render)
   Buffer sbt;
   VkStridedDeviceAddressRegionKHR raygen[3]{}, miss{}, hit{}, callable{};
 };
@@ -244,23 +249,51 @@ void destroy_pipeline(Context& ctx, RtPipeline& p) {
   vkDestroyDescriptorSetLayout(ctx.device, p.set_layout, nullptr);
 }
 
-std::vector<vec4> load_latlong(const std::string& path, uint32_t& w, uint32_t& h) {
+// The lat-long environment map, checked before anything is allocated: a regular, non-empty image file whose
+// texels fit one storage-buffer binding of `dev` (16 B each), and whose texels are all finite and >= 0 (a NaN
+// texel would give NaN pixels, a negative one negative light). Every failure is bad_scene naming the file.
+std::vector<vec4> load_latlong(const std::string& path, const DeviceInfo& dev, uint32_t& w, uint32_t& h) {
+  const std::string what = "scene.environment.file " + path;
+  std::error_code ec;
+  const fs::file_status st = fs::status(path, ec);
+  if (ec || !fs::exists(st)) throw SceneError(what + ": no such file");
+  if (fs::is_directory(st)) throw SceneError(what + ": is a directory, not an image file");
+  if (!fs::is_regular_file(st))
+    throw SceneError(what + ": is not a regular file (a device, FIFO or socket); the map must be an image file");
+  const auto size = fs::file_size(path, ec);
+  if (ec || size == 0) throw SceneError(what + ": the file is empty");
 #ifndef HAIRLOOK_WITH_OIIO
-  (void)w, (void)h;
-  throw Error("scene.environment.file " + path + ": this hairpt was built without OpenImageIO (lat-long maps need it)");
+  (void)dev, (void)w, (void)h;
+  throw Error(what + ": this hairpt was built without OpenImageIO (lat-long maps need it)");
 #else
   auto in = OIIO::ImageInput::open(path);
-  if (!in) throw SceneError("scene.environment.file: cannot read " + path + ": " + OIIO::geterror());
+  if (!in) throw SceneError(what + ": not an image hairpt can read: " + OIIO::geterror());
   const OIIO::ImageSpec& spec = in->spec();
+  if (spec.width <= 0 || spec.height <= 0 || spec.nchannels <= 0 || spec.depth > 1 || spec.deep)
+    throw SceneError(what + ": not a flat 2D image (" + std::to_string(spec.width) + " x " + std::to_string(spec.height) +
+                     " x " + std::to_string(spec.depth) + ", " + std::to_string(spec.nchannels) + " channels" +
+                     (spec.deep ? ", deep" : "") + ")");
+  const uint64_t texels = uint64_t(spec.width) * uint64_t(spec.height);
+  const std::string dims = std::to_string(spec.width) + " x " + std::to_string(spec.height);
+  require_binding("the environment map " + path + " (" + dims + " texels x 16 B)", texels * sizeof(vec4), dev,
+                  "use a smaller map (" + std::to_string(max_binding_bytes(dev) / sizeof(vec4)) + " texels at most)");
   w = static_cast<uint32_t>(spec.width);
   h = static_cast<uint32_t>(spec.height);
-  const int nc = spec.nchannels;
-  std::vector<float> px(size_t(w) * h * nc);
+  const int nc = std::min(spec.nchannels, 3);  // only rgb is read (a grey map: its one channel)
+  std::vector<float> px(size_t(texels) * nc);
   if (!in->read_image(0, 0, 0, nc, OIIO::TypeDesc::FLOAT, px.data()))
-    throw SceneError("scene.environment.file: cannot decode " + path + ": " + in->geterror());
-  std::vector<vec4> out(size_t(w) * h);
+    throw SceneError(what + ": cannot decode the " + dims + " image: " + in->geterror());
+  std::vector<vec4> out(static_cast<size_t>(texels));
   for (size_t i = 0; i < out.size(); ++i) {
     const float* p = &px[i * nc];
+    for (int c = 0; c < nc; ++c)
+      if (!std::isfinite(p[c]) || p[c] < 0.f) {
+        char v[32];
+        std::snprintf(v, sizeof v, "%g", double(p[c]));
+        throw SceneError(what + ": texel (x " + std::to_string(i % w) + ", y " + std::to_string(i / w) + ") channel " +
+                         std::string(1, "RGB"[c]) + " is " + v + "; an environment map must be finite and >= 0 " +
+                         "(it is radiance)");
+      }
     out[i] = {p[0], nc > 1 ? p[1] : p[0], nc > 2 ? p[2] : p[0], 0.f};
   }
   return out;
@@ -280,6 +313,34 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   const bool hair_in_bvh = geometry != UINT32_MAX && !scene.grooms.empty();
   const bool has_meshes = !scene.meshes.empty();
   const size_t npix = size_t(scene.width) * scene.height;
+  const bool want_aov_accum = scene.wants_aov("albedo") || scene.wants_aov("specular_albedo") || scene.wants_aov("roughness");
+  // The visibility passes only feed the N, Z and hair id AOVs (path tracing traces its own jittered camera rays).
+  const bool want_vis = scene.wants_aov("N") || scene.wants_aov("Z") || scene.wants_aov("hair.primitive_id") ||
+                        scene.wants_aov("hair.model_id");
+
+  // ---- what the frame needs, before anything is allocated (limits.h) ----------------------------------
+  // The environment map first (its file, its size against the binding limit, its texels), then the frame: its
+  // per-pixel buffers in tiles of rows within the device's binding, allocation and dispatch limits, and the memory
+  // of all of them against the device's and the host's. The scene's own arrays are checked as they are uploaded.
+  uint32_t env_w = 0, env_h = 0;
+  std::vector<vec4> env_px;
+  if (scene.env_type == "latlong") env_px = load_latlong(scene.env_file, ctx.info(), env_w, env_h);
+  std::vector<PerPixelBuffer> frame_bufs = {{"accumulation", uint32_t(sizeof(vec4))}};
+  if (want_aov_accum) frame_bufs.push_back({"first-hit AOV", uint32_t(sizeof(AovAccum))});
+  if (want_vis) frame_bufs.push_back({"visibility", uint32_t(sizeof(Visibility))});
+  const FramePlan plan = plan_frame(scene.width, scene.height, frame_bufs, frame_bufs, ctx.info());
+  {
+    uint64_t scene_bytes = env_px.size() * sizeof(vec4);
+    for (const GroomData& g : scene.grooms)
+      scene_bytes += g.vertices.size() * 2 * sizeof(vec4) + g.segs.size() * sizeof(SegmentRef);
+    for (const MeshData& m : scene.meshes)
+      scene_bytes += (m.positions.size() + m.normals.size()) * sizeof(vec4) + m.indices.size() * sizeof(uint32_t);
+    check_frame_memory(scene.width, scene.height, plan, scene_bytes, ctx.info());
+  }
+  const size_t ntiles = plan.tiles.size();
+  res.counts["frame_tiles"] = double(ntiles);
+  res.frame_rows_per_tile = plan.rows_per_tile;
+  res.frame_tiles_limited_by = plan.limited_by;
 
   GpuScene gpu;
   auto t0 = Clock::now();
@@ -287,7 +348,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.timings_ms["upload"] = ms_since(t0);
 
   const uint32_t batches = (scene.spp + scene.spp_per_batch - 1) / scene.spp_per_batch;
-  Timer timer(ctx, 16 + 2 * batches);
+  Timer timer(ctx, static_cast<uint32_t>(16 + 2 * batches + 4 * ntiles));
 
   // ---- acceleration structures -------------------------------------------------------------------------
   BlasInputs keep;
@@ -368,16 +429,27 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   if (!has_meshes) res.skipped.push_back("mesh BLAS and opaque_primary (no meshes)");
 
   // ---- frame buffers ----------------------------------------------------------------------------------
-  // Frame buffers live in device memory (written every batch) and are copied back once at the end.
-  Buffer accum = ctx.create_buffer(npix * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "accum");
-  const bool want_aov_accum = scene.wants_aov("albedo") || scene.wants_aov("specular_albedo") || scene.wants_aov("roughness");
-  Buffer aov = ctx.create_buffer(want_aov_accum ? npix * sizeof(AovAccum) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
-                                 MemUse::GpuOnly, "aov accum");
-  // The visibility passes only feed the N, Z and hair id AOVs (path tracing traces its own jittered camera rays).
-  const bool want_vis = scene.wants_aov("N") || scene.wants_aov("Z") || scene.wants_aov("hair.primitive_id") ||
-                        scene.wants_aov("hair.model_id");
-  Buffer vis = ctx.create_buffer(want_vis ? npix * sizeof(Visibility) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
-                                 MemUse::GpuOnly, "visibility");
+  // Frame buffers live in device memory (written every batch) and are copied back once at the end: one set per
+  // tile of rows (plan_frame), each within one binding and one allocation; a frame within the limits is one tile.
+  struct Tile {
+    FrameTile rows;
+    size_t npix = 0;
+    Buffer accum, aov, vis;
+    VkDescriptorSet set = VK_NULL_HANDLE;
+  };
+  std::vector<Tile> tiles(ntiles);
+  for (size_t t = 0; t < ntiles; ++t) {
+    Tile& tl = tiles[t];
+    tl.rows = plan.tiles[t];
+    tl.npix = size_t(scene.width) * tl.rows.rows;
+    tl.accum = ctx.create_buffer(tl.npix * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "accum");
+    tl.aov = ctx.create_buffer(want_aov_accum ? tl.npix * sizeof(AovAccum) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                               MemUse::GpuOnly, "aov accum");
+    tl.vis = ctx.create_buffer(want_vis ? tl.npix * sizeof(Visibility) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                               MemUse::GpuOnly, "visibility");
+  }
+  Buffer counters = ctx.create_buffer(sizeof(RenderCounters), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly,
+                                      "counters");
   if (!want_aov_accum) {
     res.skipped.push_back("first-hit AOV accumulation (no albedo/specular_albedo/roughness asked)");
     res.savings.push_back({"first-hit AOV accumulation buffer", double(npix * sizeof(AovAccum)), -1});
@@ -408,9 +480,6 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
     rect_set = rect_kernel->make_set({{B_CS_HAIR_VERTS, &gpu.hair_verts}, {B_CS_RECT, &rect}});
   }
 
-  uint32_t env_w = 0, env_h = 0;
-  std::vector<vec4> env_px;
-  if (scene.env_type == "latlong") env_px = load_latlong(scene.env_file, env_w, env_h);
   Buffer envmap = ctx.create_buffer(std::max<size_t>(env_px.size(), 1) * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
                                     MemUse::Upload, "environment");
   ctx.upload(envmap, env_px.data(), env_px.size() * sizeof(vec4));
@@ -432,9 +501,8 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
                static_cast<uint32_t>(scene.meshes.size()), scene.seed};
   fp.env_radiance = {scene.env_radiance[0], scene.env_radiance[1], scene.env_radiance[2], 0};
   fp.env_info = {scene.env_type == "latlong" ? ENV_LATLONG : ENV_UNIFORM, env_w, env_h, 0};
-  // Tiny ray offset: relative to the scene's extent so that offsets survive float rounding far from the origin.
-  const float extent = std::max(1.f, scene.scene_extent());
-  fp.misc = {0.1f, 1e-5f * extent, scene.clamp, scene.env_rotation};
+  // Ray offsets follow each hit's own magnitudes (shaders/ray_offset.glsl): 2^-17 (~64 ulps) of them.
+  fp.misc = {0.1f, 1.f / 131072.f, scene.clamp, scene.env_rotation};
   fp.path = {scene.roulette_start, 0, 0, 0};
   Buffer frame = ctx.create_buffer(sizeof(FrameParams), VK_BUFFER_USAGE_UNIFORM_BUFFER_BIT, MemUse::Upload, "frame");
   ctx.upload(frame, &fp, sizeof(fp));
@@ -443,61 +511,65 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   t0 = Clock::now();
   RtPipeline pl = createRtPipeline(ctx, shader_dir, ctx.lss_enabled());
   res.timings_ms["pipeline_create"] = ms_since(t0);
-  VkDescriptorPoolSize sizes[] = {{VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR, 1},
-                                  {VK_DESCRIPTOR_TYPE_UNIFORM_BUFFER, 1},
-                                  {VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, B_COUNT}};
+  const uint32_t nsets = static_cast<uint32_t>(ntiles);
+  VkDescriptorPoolSize sizes[] = {{VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR, nsets},
+                                  {VK_DESCRIPTOR_TYPE_UNIFORM_BUFFER, nsets},
+                                  {VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, B_COUNT * nsets}};
   VkDescriptorPoolCreateInfo dpi{VK_STRUCTURE_TYPE_DESCRIPTOR_POOL_CREATE_INFO};
-  dpi.maxSets = 1;
+  dpi.maxSets = nsets;
   dpi.poolSizeCount = 3;
   dpi.pPoolSizes = sizes;
   VK_CHECK(vkCreateDescriptorPool(ctx.device, &dpi, nullptr, &pl.desc_pool));
-  VkDescriptorSetAllocateInfo dai{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_ALLOCATE_INFO};
-  dai.descriptorPool = pl.desc_pool;
-  dai.descriptorSetCount = 1;
-  dai.pSetLayouts = &pl.set_layout;
-  VK_CHECK(vkAllocateDescriptorSets(ctx.device, &dai, &pl.set));
-  const Buffer* bufs[B_COUNT] = {};
-  bufs[B_FRAME] = &frame;
-  bufs[B_ACCUM] = &accum;
-  bufs[B_AOV_ACCUM] = &aov;
-  bufs[B_VIS] = &vis;
-  bufs[B_HAIR_VERTS] = &gpu.hair_verts;
-  bufs[B_HAIR_TANGENTS] = &gpu.hair_tangents;
-  bufs[B_HAIR_SEGMENTS] = &gpu.hair_segments;
-  bufs[B_GROOMS] = &gpu.grooms;
-  bufs[B_HAIR_MATERIALS] = &gpu.materials;
-  bufs[B_MESH_VERTS] = &gpu.mesh_verts;
-  bufs[B_MESH_NORMALS] = &gpu.mesh_normals;
-  bufs[B_MESH_INDICES] = &gpu.mesh_indices;
-  bufs[B_MESHES] = &gpu.meshes;
-  bufs[B_LIGHTS] = &gpu.lights;
-  bufs[B_ENVMAP] = &envmap;
-  bufs[B_HAIR_RECT] = &rect;
-  std::vector<VkDescriptorBufferInfo> infos(B_COUNT);
-  std::vector<VkWriteDescriptorSet> writes;
-  VkWriteDescriptorSetAccelerationStructureKHR asw{VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET_ACCELERATION_STRUCTURE_KHR};
-  asw.accelerationStructureCount = 1;
-  asw.pAccelerationStructures = &gpu.tlas.handle;
-  for (uint32_t i = 0; i < B_COUNT; ++i) {
-    VkWriteDescriptorSet w{VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET};
-    w.dstSet = pl.set;
-    w.dstBinding = i;
-    w.descriptorCount = 1;
-    if (i == B_TLAS) {
-      w.descriptorType = VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR;
-      w.pNext = &asw;
-    } else {
-      infos[i] = {bufs[i]->buffer, 0, VK_WHOLE_SIZE};
-      w.descriptorType = i == B_FRAME ? VK_DESCRIPTOR_TYPE_UNIFORM_BUFFER : VK_DESCRIPTOR_TYPE_STORAGE_BUFFER;
-      w.pBufferInfo = &infos[i];
+  for (Tile& tl : tiles) {  // one set per tile: the same scene, the tile's frame buffers
+    VkDescriptorSetAllocateInfo dai{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_ALLOCATE_INFO};
+    dai.descriptorPool = pl.desc_pool;
+    dai.descriptorSetCount = 1;
+    dai.pSetLayouts = &pl.set_layout;
+    VK_CHECK(vkAllocateDescriptorSets(ctx.device, &dai, &tl.set));
+    const Buffer* bufs[B_COUNT] = {};
+    bufs[B_FRAME] = &frame;
+    bufs[B_ACCUM] = &tl.accum;
+    bufs[B_AOV_ACCUM] = &tl.aov;
+    bufs[B_VIS] = &tl.vis;
+    bufs[B_HAIR_VERTS] = &gpu.hair_verts;
+    bufs[B_HAIR_TANGENTS] = &gpu.hair_tangents;
+    bufs[B_HAIR_SEGMENTS] = &gpu.hair_segments;
+    bufs[B_GROOMS] = &gpu.grooms;
+    bufs[B_HAIR_MATERIALS] = &gpu.materials;
+    bufs[B_MESH_VERTS] = &gpu.mesh_verts;
+    bufs[B_MESH_NORMALS] = &gpu.mesh_normals;
+    bufs[B_MESH_INDICES] = &gpu.mesh_indices;
+    bufs[B_MESHES] = &gpu.meshes;
+    bufs[B_LIGHTS] = &gpu.lights;
+    bufs[B_ENVMAP] = &envmap;
+    bufs[B_HAIR_RECT] = &rect;
+    bufs[B_COUNTERS] = &counters;
+    std::vector<VkDescriptorBufferInfo> infos(B_COUNT);
+    std::vector<VkWriteDescriptorSet> writes;
+    VkWriteDescriptorSetAccelerationStructureKHR asw{VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET_ACCELERATION_STRUCTURE_KHR};
+    asw.accelerationStructureCount = 1;
+    asw.pAccelerationStructures = &gpu.tlas.handle;
+    for (uint32_t i = 0; i < B_COUNT; ++i) {
+      VkWriteDescriptorSet w{VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET};
+      w.dstSet = tl.set;
+      w.dstBinding = i;
+      w.descriptorCount = 1;
+      if (i == B_TLAS) {
+        w.descriptorType = VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR;
+        w.pNext = &asw;
+      } else {
+        infos[i] = {bufs[i]->buffer, 0, VK_WHOLE_SIZE};
+        w.descriptorType = i == B_FRAME ? VK_DESCRIPTOR_TYPE_UNIFORM_BUFFER : VK_DESCRIPTOR_TYPE_STORAGE_BUFFER;
+        w.pBufferInfo = &infos[i];
+      }
+      writes.push_back(w);
     }
-    writes.push_back(w);
+    vkUpdateDescriptorSets(ctx.device, static_cast<uint32_t>(writes.size()), writes.data(), 0, nullptr);
   }
-  vkUpdateDescriptorSets(ctx.device, static_cast<uint32_t>(writes.size()), writes.data(), 0, nullptr);
 
-  auto bind = [&](VkCommandBuffer c) {
+  auto bind = [&](VkCommandBuffer c, const Tile& tl) {
     vkCmdBindPipeline(c, VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR, pl.pipeline);
-    vkCmdBindDescriptorSets(c, VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR, pl.layout, 0, 1, &pl.set, 0, nullptr);
+    vkCmdBindDescriptorSets(c, VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR, pl.layout, 0, 1, &tl.set, 0, nullptr);
   };
   auto trace = [&](VkCommandBuffer c, uint32_t raygen, const PushConstants& pc, uint32_t w, uint32_t h) {
     vkCmdPushConstants(c, pl.layout, VK_SHADER_STAGE_RAYGEN_BIT_KHR | VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR |
@@ -510,7 +582,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   // (lavapipe) do not charge the compile to the first timed pass. Its outputs are overwritten below.
   t0 = Clock::now();
   cmd = ctx.begin_commands();
-  bind(cmd);
+  bind(cmd, tiles[0]);
   for (uint32_t rg : {RG_OPAQUE_PRIMARY, RG_HAIR_PRIMARY, RG_PATHTRACE}) {
     trace(cmd, rg, PushConstants{{0, 1, 0, 0}}, 1, 1);
     barrier_rt(cmd);
@@ -541,42 +613,51 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   }
 
   // ---- visibility passes (opaque_primary, then hair_primary culled against the opaque depth) ---------
-  // Poison every output first so that a pixel a pass forgot shows up as NaN in the tests.
+  // Poison every output first so that a pixel a pass forgot shows up as NaN in the tests. Tile by tile.
   cmd = ctx.begin_commands();
-  vkCmdFillBuffer(cmd, accum.buffer, 0, VK_WHOLE_SIZE, 0x7fc00000u);
-  vkCmdFillBuffer(cmd, aov.buffer, 0, VK_WHOLE_SIZE, 0x7fc00000u);
-  if (want_vis && (has_meshes || hair_in_bvh))
-    vkCmdFillBuffer(cmd, vis.buffer, 0, VK_WHOLE_SIZE, 0x7fc00000u);
-  else
-    vkCmdFillBuffer(cmd, vis.buffer, 0, VK_WHOLE_SIZE, 0u);  // nothing to see: every pixel is a miss
-  barrier_rt(cmd);
-  bind(cmd);
-  uint32_t q_opaque = UINT32_MAX, q_hair = UINT32_MAX;
-  if (want_vis && has_meshes) {
-    q_opaque = timer.begin(cmd);
-    trace(cmd, RG_OPAQUE_PRIMARY, PushConstants{}, scene.width, scene.height);
-    timer.end(cmd, q_opaque);
+  std::vector<uint32_t> q_opaque, q_hair;
+  for (size_t t = 0; t < ntiles; ++t) {
+    const Tile& tl = tiles[t];
+    const PushConstants pc_tile{{0, 0, 0, tl.rows.y0}};
+    vkCmdFillBuffer(cmd, tl.accum.buffer, 0, VK_WHOLE_SIZE, 0x7fc00000u);
+    vkCmdFillBuffer(cmd, tl.aov.buffer, 0, VK_WHOLE_SIZE, 0x7fc00000u);
+    if (want_vis && (has_meshes || hair_in_bvh))
+      vkCmdFillBuffer(cmd, tl.vis.buffer, 0, VK_WHOLE_SIZE, 0x7fc00000u);
+    else
+      vkCmdFillBuffer(cmd, tl.vis.buffer, 0, VK_WHOLE_SIZE, 0u);  // nothing to see: every pixel is a miss
+    if (t == 0) vkCmdFillBuffer(cmd, counters.buffer, 0, VK_WHOLE_SIZE, 0u);  // (the warm-up may have counted)
     barrier_rt(cmd);
-  }
-  if (want_vis && hair_in_bvh) {
-    q_hair = timer.begin(cmd);
-    if (rect_kernel) {  // skinned grooms: part of the pass's cost, so inside its timing
-      for (auto [first, count] : rect_gpu_ranges) {
-        const HairRectPush rp = rect_push(first, count);
-        rect_kernel->dispatch(cmd, rect_set, &rp, count, 64, 19);  // uint slot 19 = range.w, the chunk's first index
-      }
-      compute_barrier(cmd, VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR, VK_ACCESS_SHADER_READ_BIT);
-      bind(cmd);
+    bind(cmd, tl);
+    if (want_vis && has_meshes) {
+      q_opaque.push_back(timer.begin(cmd));
+      trace(cmd, RG_OPAQUE_PRIMARY, pc_tile, scene.width, tl.rows.rows);
+      timer.end(cmd, q_opaque.back());
+      barrier_rt(cmd);
     }
-    trace(cmd, RG_HAIR_PRIMARY, PushConstants{}, scene.width, scene.height);
-    timer.end(cmd, q_hair);
-    barrier_rt(cmd);
-  } else if (!hair_in_bvh) {
-    res.skipped.push_back("hair_primary (no hair in the BVH)");
+    if (want_vis && hair_in_bvh) {
+      q_hair.push_back(timer.begin(cmd));
+      if (rect_kernel && t == 0) {  // skinned grooms: part of the pass's cost, so inside its timing (once)
+        for (auto [first, count] : rect_gpu_ranges) {
+          const HairRectPush rp = rect_push(first, count);
+          rect_kernel->dispatch(cmd, rect_set, &rp, count, 64, 19);  // uint slot 19 = range.w, the chunk's first index
+        }
+        compute_barrier(cmd, VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR, VK_ACCESS_SHADER_READ_BIT);
+        bind(cmd, tl);
+      }
+      trace(cmd, RG_HAIR_PRIMARY, pc_tile, scene.width, tl.rows.rows);
+      timer.end(cmd, q_hair.back());
+      barrier_rt(cmd);
+    }
   }
+  if (!hair_in_bvh) res.skipped.push_back("hair_primary (no hair in the BVH)");
   ctx.submit_and_wait(cmd);
-  res.timings_ms["opaque_primary"] = q_opaque != UINT32_MAX ? timer.ms(q_opaque) : 0.0;
-  res.timings_ms["hair_primary"] = q_hair != UINT32_MAX ? timer.ms(q_hair) : 0.0;
+  auto sum_ms = [&timer](const std::vector<uint32_t>& qs) {
+    double ms = 0;
+    for (uint32_t q : qs) ms += timer.ms(q);
+    return ms;
+  };
+  res.timings_ms["opaque_primary"] = sum_ms(q_opaque);
+  res.timings_ms["hair_primary"] = sum_ms(q_hair);
   if (hair_rect) {  // how much of the frame the hair-only pass traced
     uint32_t rc[4];
     ctx.download(rect, rc, sizeof(rc));
@@ -598,9 +679,12 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
     const uint32_t first = b * scene.spp_per_batch;
     const uint32_t count = std::min(scene.spp_per_batch, scene.spp - first);
     cmd = ctx.begin_commands();
-    bind(cmd);
-    const uint32_t q = timer.begin(cmd);
-    trace(cmd, RG_PATHTRACE, PushConstants{{first, count, 0, 0}}, scene.width, scene.height);
+    uint32_t q = 0;
+    for (size_t t = 0; t < ntiles; ++t) {  // every tile in one submit: a batch is still one progress step
+      bind(cmd, tiles[t]);
+      if (t == 0) q = timer.begin(cmd);
+      trace(cmd, RG_PATHTRACE, PushConstants{{first, count, 0, tiles[t].rows.y0}}, scene.width, tiles[t].rows.rows);
+    }
     timer.end(cmd, q);
     ctx.submit_and_wait(cmd);
     const double ms = timer.ms(q);
@@ -612,32 +696,59 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.timings_ms["path_tracing_per_spp"] = pt_ms / scene.spp;
   res.timings_ms["path_tracing_wall"] = ms_since(t_pt);
 
-  // ---- read back ------------------------------------------------------------------------------------
+  // ---- read back, tile by tile, into the whole frame -------------------------------------------------
+  // Nothing non-finite leaves hairpt. NaN or infinite path samples were already dropped by pathtrace.rgen
+  // (counts.nonfinite_samples); a value that is still not finite here (a sum of finite samples that overflowed
+  // float32, an AOV) becomes the largest float of its sign (overflow) or 0 (NaN), counted in counts.nonfinite_values.
   res.beauty.resize(npix);
-  res.vis.resize(npix);
-  ctx.download(accum, res.beauty.data(), npix * sizeof(vec4));
-  if (want_vis) {
-    ctx.download(vis, res.vis.data(), npix * sizeof(Visibility));
-    // pixels whose centre sees hair first: the hair's screen coverage, what the hair-only pass's cost scales with
-    if (hair_in_bvh)
-      res.counts["hair_primary_hits"] = double(std::count_if(res.vis.begin(), res.vis.end(),
-                                                             [](const Visibility& v) { return v.ids.x == HIT_HAIR; }));
+  if (want_vis) res.vis.resize(npix);
+  if (want_aov_accum) res.aov.resize(npix);
+  double frame_bytes = 0;
+  for (const Tile& tl : tiles) {
+    const size_t at = size_t(tl.rows.y0) * scene.width;
+    ctx.download(tl.accum, res.beauty.data() + at, tl.npix * sizeof(vec4));
+    if (want_vis) ctx.download(tl.vis, res.vis.data() + at, tl.npix * sizeof(Visibility));
+    if (want_aov_accum) ctx.download(tl.aov, res.aov.data() + at, tl.npix * sizeof(AovAccum));
+    frame_bytes += double(tl.accum.size + tl.aov.size + tl.vis.size);
   }
+  // pixels whose centre sees hair first: the hair's screen coverage, what the hair-only pass's cost scales with
+  if (want_vis && hair_in_bvh)
+    res.counts["hair_primary_hits"] = double(std::count_if(res.vis.begin(), res.vis.end(),
+                                                           [](const Visibility& v) { return v.ids.x == HIT_HAIR; }));
+  {
+    RenderCounters rc{};
+    ctx.download(counters, &rc, sizeof(rc));
+    res.counts["nonfinite_samples"] = double(rc.counts.x);
+  }
+  uint64_t nonfinite = 0;
+  auto finite = [&nonfinite](float& v) {
+    if (std::isfinite(v)) return;
+    v = std::isnan(v) ? 0.f : std::copysign(std::numeric_limits<float>::max(), v);
+    ++nonfinite;
+  };
+  auto finite4 = [&finite](vec4& v) { finite(v.x), finite(v.y), finite(v.z), finite(v.w); };
   const float inv = 1.f / float(scene.spp);
-  for (vec4& a : res.beauty) a = {a.x * inv, a.y * inv, a.z * inv, a.w * inv};
-  if (want_aov_accum) {
-    res.aov.resize(npix);
-    ctx.download(aov, res.aov.data(), npix * sizeof(AovAccum));
-    for (AovAccum& v : res.aov) {
-      v.albedo_rough = {v.albedo_rough.x * inv, v.albedo_rough.y * inv, v.albedo_rough.z * inv, v.albedo_rough.w * inv};
-      v.spec_count = {v.spec_count.x * inv, v.spec_count.y * inv, v.spec_count.z * inv, v.spec_count.w * inv};
-    }
+  float rgb_max = 0.f;
+  for (vec4& a : res.beauty) {
+    a = {a.x * inv, a.y * inv, a.z * inv, a.w * inv};
+    finite4(a);
+    rgb_max = std::max({rgb_max, std::fabs(a.x), std::fabs(a.y), std::fabs(a.z)});
   }
-  res.memory_bytes["frame_buffers"] = double(accum.size + aov.size + vis.size);
+  res.rgb_max = rgb_max;
+  for (AovAccum& v : res.aov) {
+    v.albedo_rough = {v.albedo_rough.x * inv, v.albedo_rough.y * inv, v.albedo_rough.z * inv, v.albedo_rough.w * inv};
+    v.spec_count = {v.spec_count.x * inv, v.spec_count.y * inv, v.spec_count.z * inv, v.spec_count.w * inv};
+    finite4(v.albedo_rough), finite4(v.spec_count);
+  }
+  for (Visibility& v : res.vis) finite4(v.normal_depth);
+  res.counts["nonfinite_values"] = double(nonfinite);
+  res.memory_bytes["frame_buffers"] = frame_bytes;
   res.memory_bytes["device_peak"] = double(ctx.device_bytes_peak());
   destroy_pipeline(ctx, pl);
   rect_kernel.reset();
-  for (Buffer* b : {&accum, &aov, &vis, &rect, &envmap, &frame}) ctx.destroy(*b);
+  for (Tile& tl : tiles)
+    for (Buffer* b : {&tl.accum, &tl.aov, &tl.vis}) ctx.destroy(*b);
+  for (Buffer* b : {&counters, &rect, &envmap, &frame}) ctx.destroy(*b);
   destroy_gpu_scene(ctx, gpu);
   res.timings_ms["total"] = ms_since(t_total);
   return res;

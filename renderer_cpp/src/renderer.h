@@ -28,6 +28,9 @@ struct RenderResult {
   };
   std::vector<Saving> savings;
   std::string geometry_mode;                  // resolved mode
+  float rgb_max = 0.f;                        // largest |R|, |G|, |B| of the beauty (picks the EXR's rgb format)
+  uint32_t frame_rows_per_tile = 0;           // the frame was traced in tiles of this many rows (limits.h)
+  std::string frame_tiles_limited_by;         // the device limit that made it more than one tile ("" when one)
   std::vector<double> batch_ms;               // GPU time of each path-tracing batch
 };
 

@@ -142,15 +142,6 @@ const char* const kPrepareHint =
 
 bool Scene::wants_aov(const std::string& name) const { return std::find(aovs.begin(), aovs.end(), name) != aovs.end(); }
 
-float Scene::scene_extent() const {
-  float e = std::max({std::fabs(cam_pos[0]), std::fabs(cam_pos[1]), std::fabs(cam_pos[2])});
-  for (auto& g : grooms)
-    for (auto& v : g.vertices) e = std::max({e, std::fabs(v.x), std::fabs(v.y), std::fabs(v.z)});
-  for (auto& m : meshes)
-    for (auto& v : m.positions) e = std::max({e, std::fabs(v.x), std::fabs(v.y), std::fabs(v.z)});
-  return e;
-}
-
 Scene load_scene(const std::string& path) {
   std::ifstream f(path);
   if (!f) throw SceneError("cannot open " + path + " (" + std::strerror(errno) + ")");

@@ -68,7 +68,6 @@ struct Scene {
   bool hair_primary_bounds = false;  // render.hair_primary_bounds: trace hair_primary inside the hair's screen rect
 
   bool wants_aov(const std::string& name) const;
-  float scene_extent() const;  // largest |coordinate| of any vertex or the camera (for ray offsets)
 };
 
 // Reads scene.json and the arrays it names. Every field prepare always writes is required; a missing or mistyped

@@ -2,8 +2,11 @@
 
 #include <algorithm>
 #include <cctype>
+#include <cerrno>
+#include <cstdlib>
 #include <cstring>
 #include <nlohmann/json.hpp>
+#include <type_traits>
 
 namespace hl {
 
@@ -114,6 +117,29 @@ Context::~Context() {
   if (instance) vkDestroyInstance(instance, nullptr);
 }
 
+// Tests lower device limits with HAIRPT_TEST_LIMIT_<NAME>=BYTES (never raise them), so that the limit logic
+// (frame tiles, chunked compute bindings, refusals) runs on small scenes: STORAGE_BUFFER_RANGE,
+// MEMORY_ALLOCATION_SIZE, RAY_DISPATCH_INVOCATIONS. A malformed value is a usage error.
+static void lower_limits_for_tests(DeviceInfo& d) {
+  auto lower = [&d](const char* env, const char* name, auto& limit) {
+    const char* v = std::getenv(env);
+    if (!v || !*v) return;
+    char* end = nullptr;
+    errno = 0;
+    const unsigned long long x = std::strtoull(v, &end, 10);
+    if (errno || *end || !std::isdigit(static_cast<unsigned char>(v[0])) || x == 0)
+      throw UsageError(std::string(env) + " must be a positive integer (got '" + v + "')");
+    using L = std::remove_reference_t<decltype(limit)>;
+    if (limit == 0 || x < static_cast<unsigned long long>(limit)) {
+      limit = static_cast<L>(x);
+      d.lowered_limits.push_back(std::string(name) + "=" + std::to_string(x));
+    }
+  };
+  lower("HAIRPT_TEST_LIMIT_STORAGE_BUFFER_RANGE", "maxStorageBufferRange", d.max_storage_buffer_range);
+  lower("HAIRPT_TEST_LIMIT_MEMORY_ALLOCATION_SIZE", "maxMemoryAllocationSize", d.max_memory_allocation_size);
+  lower("HAIRPT_TEST_LIMIT_RAY_DISPATCH_INVOCATIONS", "maxRayDispatchInvocationCount", d.max_ray_dispatch_invocation_count);
+}
+
 void Context::enumerate() {
   uint32_t n = 0;
   VK_CHECK_OR(vkEnumeratePhysicalDevices(instance, &n, nullptr), ErrorKind::NoDevice);
@@ -206,6 +232,8 @@ void Context::enumerate() {
     d.timestamp_period_ns = p.limits.timestampPeriod;
     d.timestamps = p.limits.timestampComputeAndGraphics;
     for (int k = 0; k < 3; ++k) d.max_compute_wg_count[k] = p.limits.maxComputeWorkGroupCount[k];
+    for (int k = 0; k < 3; ++k) d.max_compute_wg_size[k] = p.limits.maxComputeWorkGroupSize[k];
+    d.min_storage_buffer_offset_alignment = static_cast<uint32_t>(std::max<VkDeviceSize>(p.limits.minStorageBufferOffsetAlignment, 1));
     d.max_storage_buffer_range = p.limits.maxStorageBufferRange;
     d.max_image_dimension_2d = p.limits.maxImageDimension2D;
     d.ray_query = rq_ext && rq.rayQuery;
@@ -223,7 +251,9 @@ void Context::enumerate() {
       d.shader_group_base_alignment = rtprops.shaderGroupBaseAlignment;
       d.shader_group_handle_alignment = rtprops.shaderGroupHandleAlignment;
       d.min_as_scratch_alignment = asprops.minAccelerationStructureScratchOffsetAlignment;
+      d.max_ray_dispatch_invocation_count = rtprops.maxRayDispatchInvocationCount;
     }
+    lower_limits_for_tests(d);
     VkPhysicalDeviceMemoryProperties mp;
     vkGetPhysicalDeviceMemoryProperties(pd, &mp);
     for (uint32_t h = 0; h < mp.memoryHeapCount; ++h)
@@ -259,11 +289,32 @@ static bool parse_uuid(const std::string& s, std::string& canonical) {
   return true;
 }
 
+// A decimal device index: digits only, below 2^31 (-1 when `spec` is not all digits, -2 when it is too large).
+static int64_t parse_index(const std::string& spec) {
+  if (spec.empty() || !std::all_of(spec.begin(), spec.end(), [](char c) { return std::isdigit(static_cast<unsigned char>(c)); }))
+    return -1;
+  int64_t v = 0;
+  for (char c : spec) {
+    v = v * 10 + (c - '0');
+    if (v > INT32_MAX) return -2;
+  }
+  return v;
+}
+
 bool is_device_spec(const std::string& spec) {
   std::string uuid;
-  if (parse_uuid(spec, uuid)) return true;
-  if (spec.empty() || spec.size() > 9) return false;
-  return std::all_of(spec.begin(), spec.end(), [](char c) { return std::isdigit(static_cast<unsigned char>(c)); });
+  return parse_uuid(spec, uuid) || parse_index(spec) >= 0;
+}
+
+void check_device_spec(const std::string& spec) {
+  std::string uuid;
+  if (parse_uuid(spec, uuid)) return;
+  const int64_t i = parse_index(spec);
+  if (i == -2)
+    throw UsageError("--device " + spec + ": a device index must be below 2^31 (" + std::to_string(INT32_MAX) +
+                     "); see `hairpt devices`");
+  if (i < 0)
+    throw UsageError("--device expects a device index >= 0 or a device UUID (got '" + spec + "'); see `hairpt devices`");
 }
 
 int Context::find_device(const std::string& spec) const {
@@ -286,10 +337,9 @@ int Context::find_device(const std::string& spec) const {
              (infos_[i].uuid.empty() ? "(no UUID)" : infos_[i].uuid);
     throw NoDeviceError(msg + "; see `hairpt devices`)");
   }
-  if (!is_device_spec(spec))
-    throw UsageError("--device expects a device index >= 0 or a device UUID (got '" + spec + "'); see `hairpt devices`");
-  const unsigned long i = std::stoul(spec);
-  if (i >= infos_.size())
+  check_device_spec(spec);
+  const int64_t i = parse_index(spec);
+  if (i >= static_cast<int64_t>(infos_.size()))
     throw NoDeviceError("--device " + spec + " out of range: " + std::to_string(infos_.size()) +
                         " device(s) present (see `hairpt devices`)");
   return static_cast<int>(i);
@@ -577,8 +627,11 @@ std::string devices_json(const std::vector<DeviceInfo>& infos, int chosen) {
                    {"max_memory_allocation_size",
                     d.max_memory_allocation_size ? nlohmann::json(d.max_memory_allocation_size) : nlohmann::json()},
                    {"max_image_dimension_2d", d.max_image_dimension_2d},
+                   {"max_ray_dispatch_invocation_count", d.max_ray_dispatch_invocation_count},
+                   {"min_storage_buffer_offset_alignment", d.min_storage_buffer_offset_alignment},
                    {"max_compute_work_group_count",
                     {d.max_compute_wg_count[0], d.max_compute_wg_count[1], d.max_compute_wg_count[2]}}};
+    if (!d.lowered_limits.empty()) j["limits"]["lowered_for_tests"] = d.lowered_limits;
     j["can_trace"] = d.can_trace();
     if (!d.reason.empty()) j["reason"] = d.reason;
     j["selected"] = static_cast<int>(d.index) == chosen;

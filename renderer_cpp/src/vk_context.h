@@ -43,8 +43,12 @@ struct DeviceInfo {
   float timestamp_period_ns = 1.f;
   bool timestamps = false;
   uint32_t max_compute_wg_count[3] = {0, 0, 0};
+  uint32_t max_compute_wg_size[3] = {0, 0, 0};
   uint32_t max_storage_buffer_range = 0, max_image_dimension_2d = 0;
   uint64_t max_memory_allocation_size = 0;  // VkPhysicalDeviceMaintenance3Properties (0: not reported)
+  uint32_t max_ray_dispatch_invocation_count = 0;  // VkPhysicalDeviceRayTracingPipelinePropertiesKHR (0: no RT)
+  uint32_t min_storage_buffer_offset_alignment = 16;
+  std::vector<std::string> lowered_limits;  // limits lowered for tests (HAIRPT_TEST_LIMIT_*), "name=value"
   std::string reason;  // why it cannot trace rays, if it cannot
   bool can_trace() const { return ray_tracing_pipeline; }
 };
@@ -122,6 +126,9 @@ class Context {
 
 // Whether `spec` has the shape of a `--device` value: a decimal index or a UUID (8-4-4-4-12 hex digits, any case).
 bool is_device_spec(const std::string& spec);
+// Checks a `--device` value: a UUID, or a decimal index below 2^31 (any number of digits; no sign, space or
+// prefix). Throws UsageError naming the value otherwise (an index too large to be one is not wrapped around).
+void check_device_spec(const std::string& spec);
 
 // `hairpt devices --json`: {"version": 1, "selected": index or null, "devices": [...]} (docs/RENDERER.md).
 std::string devices_json(const std::vector<DeviceInfo>& infos, int chosen);

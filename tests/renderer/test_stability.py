@@ -51,6 +51,9 @@ def _render(tmp_path: Path, name: str, job: dict) -> dict:
     (d / "job.json").write_text(json.dumps(job))
     res = render_job(d / "job.json", d / "out")
     ch, attrs = read_exr(res["exr"])
+    counts = res["metrics"]["counts"]
+    # hairpt replaces non-finite samples and values before writing; a stability case must need neither
+    assert counts["nonfinite_samples"] == 0 and counts["nonfinite_values"] == 0, (name, counts)
     return {"ch": ch, "attrs": attrs, "metrics": res["metrics"], "job": job}
 
 

@@ -16,7 +16,7 @@ from fastapi.responses import JSONResponse
 
 from hairlook.api.deps import ServiceState
 from hairlook.api.metrics import ServiceMetrics
-from hairlook.api.routes import jobs, system
+from hairlook.api.routes import assets, batches, jobs, system
 from hairlook.config import Settings
 from hairlook.store import (
     IdempotencyConflict,
@@ -104,4 +104,6 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True,
     _install_errors(app)
     app.include_router(system.router)
     app.include_router(jobs.router)
+    app.include_router(assets.router)
+    app.include_router(batches.router)
     return app

@@ -123,12 +123,16 @@ def denoise_exr(exr_path: str | Path, metrics_path: str | Path | None = None, qu
     den = denoise_arrays(color, albedo, normal, quality=quality)
     ms = (time.perf_counter() - t0) * 1e3
 
-    # Rebuild the channel list: everything but old denoised channels, then the new ones (half, like R, G, B).
+    # Rebuild the channel list: everything but old denoised channels, then the new ones in R's format (half, or
+    # float where the beauty exceeds half's range: hairpt's rgb_format).
     keep = [i for i, n in enumerate(names) if n not in DENOISED_CHANNELS]
     formats = list(spec.channelformats) if len(spec.channelformats) == len(names) else [spec.format] * len(names)
     out_px = np.concatenate([px[..., keep], den], axis=-1)
     out_names = [names[i] for i in keep] + list(DENOISED_CHANNELS)
-    out_formats = [formats[i] for i in keep] + [oiio.TypeDesc(oiio.HALF)] * 3
+    rgb_format = formats[names.index("R")]
+    if np.isfinite(den).all() and float(np.abs(den).max(initial=0.0)) > 65504.0:
+        rgb_format = oiio.TypeDesc(oiio.FLOAT)
+    out_formats = [formats[i] for i in keep] + [rgb_format] * 3
 
     out_spec = oiio.ImageSpec(spec.width, spec.height, len(out_names), oiio.FLOAT)
     out_spec.channelnames = tuple(out_names)

@@ -8,7 +8,8 @@ and ``store.succeed``. A lost lease or a client's cancel sets the cancel Event `
 process group is stopped). Bad input (JobError / AssetError) fails the job for good; a RenderFailed fails it with
 the renderer's kind (transient kinds go back to the queue while attempts are left). The renderer runs in its
 own process, so its crash is one failed attempt; every error of a worker thread is caught and logged, a worker
-never dies of a job. Asset files are confined to ``<data_dir>/assets`` and the configured asset roots.
+never dies of a job. A batch's contact sheet is written when its last job ends (batches.py). Asset files
+are confined to ``<data_dir>/assets`` and the configured asset roots.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from hairlook.images.denoise import DenoiseError
 from hairlook.renderer import Progress, RendererNotFound, RenderFailed, list_devices, render_job
 from hairlook.schema.job import JobError, validate_job
 from hairlook.store import JobRecord, JobStatus, Store
+from hairlook.worker.batches import BatchSheetHook
 
 log = logging.getLogger("hairlook.worker")
 
@@ -51,7 +53,8 @@ def service_policy(settings: Settings) -> AccessPolicy:
 
 def data_dirs(settings: Settings) -> dict[str, Path]:
     base = Path(settings.data_dir)
-    dirs = {"base": base, "tmp": base / "tmp", "outputs": base / "outputs", "assets": base / "assets"}
+    dirs = {"base": base, "tmp": base / "tmp", "outputs": base / "outputs", "assets": base / "assets",
+            "batches": base / "batches"}
     for p in dirs.values():
         p.mkdir(parents=True, exist_ok=True)
     return dirs
@@ -303,7 +306,8 @@ class WorkerPool:
         self.workers: list[Worker] = []
         self.stopping = threading.Event()
         self._work = threading.Event()
-        self._hooks: list[OutcomeHook] = []
+        # a batch's contact sheet is written when its last job ends
+        self._hooks: list[OutcomeHook] = [BatchSheetHook(store, settings)]
         self._reaper = threading.Thread(target=self._reap, name="reaper", daemon=True)
 
     def on_outcome(self, hook: OutcomeHook) -> None:

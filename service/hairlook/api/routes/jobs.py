@@ -13,6 +13,7 @@ from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, R
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 
 from hairlook.api.deps import client_namespace, get_store, require_writer, state
+from hairlook.api.routes.assets import rewrite_asset_sources
 from hairlook.schema.job import JobError, validate_job
 from hairlook.store import FINAL_STATES, InvalidCursor, JobRecord, JobStatus, NotFound, Store
 
@@ -119,11 +120,15 @@ async def submit_job(
     document = _parse_json(body)
     if time_limit_s is not None and not math.isfinite(time_limit_s):
         raise HTTPException(422, "time_limit_s must be a finite number of seconds > 0")
+    store = get_store(request)
+    document, asset_errors = await anyio.to_thread.run_sync(rewrite_asset_sources, document, store, st.settings)
+    if asset_errors:   # asset:ID sources that name no upload
+        return JSONResponse({"detail": f"invalid job: {len(asset_errors)} error(s)", "errors": asset_errors},
+                            status_code=422)
     try:
         validate_job(document)
     except JobError as e:
         return JSONResponse({"detail": f"invalid job: {e.count} error(s)", "errors": e.errors}, status_code=422)
-    store = get_store(request)
     key = None if idempotency_key is None else f"{client_namespace(request)}:{idempotency_key}"
     try:
         rec, created = await anyio.to_thread.run_sync(lambda: store.submit(

@@ -1,0 +1,199 @@
+"""/v1/batches: wedges (every combination of a few job settings as one job each) and their contact sheet.
+
+``POST /v1/batches`` takes ``{"job": <job document>, "wedge": [{"path": "render.spp", "values": [1, 2]}, ...]}``
+with the semantics of ``hairlook wedge`` (hairlook.tools.wedge): dotted paths into the job, integers index lists,
+``*`` every element, ``material.X`` every groom's material; the cartesian product of the values, counted first
+(at most max_wedge_combinations), then every combination validated before any job is queued (a 422 names the
+combination and the field). Each combination becomes a job of the batch, tagged ``wedge``, ``wedge:NNN`` and its
+settings label. When the last job ends the batch gets a contact sheet (hairlook.worker.batches).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import anyio
+from fastapi import APIRouter, Depends, HTTPException, Query, Request
+from fastapi.responses import FileResponse, JSONResponse
+
+from hairlook.api.deps import get_store, require_writer, state
+from hairlook.api.routes.assets import rewrite_asset_sources
+from hairlook.api.routes.jobs import _parse_json, _read_body
+from hairlook.schema.job import MAX_ERRORS, JobError, validate_job
+from hairlook.store import FINAL_STATES, BatchRecord, JobRecord, JobStatus
+from hairlook.tools.wedge import WedgeAxis, WedgeError, count_combinations, iter_combinations, label_of
+from hairlook.worker.batches import batch_jobs, combination_index, ensure_contact_sheet, index_tag
+
+router = APIRouter(prefix="/v1/batches", tags=["batches"])
+
+MAX_TAG = 128
+
+_BATCH_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/json": {"schema": {
+            "type": "object", "required": ["job", "wedge"],
+            "properties": {
+                "job": {"type": "object", "description": "a job document (api/job.schema.json); groom and mesh "
+                                                         "sources may name uploads as asset:ID"},
+                "wedge": {"type": "array", "minItems": 1, "items": {
+                    "type": "object", "required": ["path", "values"],
+                    "properties": {"path": {"type": "string", "description": "dotted path into the job, e.g. "
+                                                                             "render.spp or material.melanin"},
+                                   "values": {"type": "array", "minItems": 1}}}},
+            }}}},
+    },
+}
+
+
+def _axes(raw: Any) -> list[WedgeAxis]:
+    if not isinstance(raw, list) or not raw:
+        raise HTTPException(422, "wedge: a non-empty list of {\"path\": ..., \"values\": [...]} is required")
+    axes = []
+    for i, a in enumerate(raw):
+        if not isinstance(a, dict) or set(a) - {"path", "values"}:
+            raise HTTPException(422, f"wedge.{i}: an object with exactly 'path' and 'values' is required")
+        path, values = a.get("path"), a.get("values")
+        if not isinstance(path, str) or not path.strip() or any(not p for p in path.strip().split(".")):
+            raise HTTPException(422, f"wedge.{i}.path: a dotted path without empty parts is required, "
+                                     f"got {path!r}")
+        if not isinstance(values, list) or not values:
+            raise HTTPException(422, f"wedge.{i}.values: a non-empty list is required, got {values!r}")
+        axes.append(WedgeAxis(path.strip(), values))
+    paths = [a.path for a in axes]
+    if len(set(paths)) != len(paths):
+        raise HTTPException(422, f"wedge: a path is set twice: {paths}")
+    return axes
+
+
+def _tag_label(label: str) -> str:
+    return label if len(label) <= MAX_TAG else label[:MAX_TAG - 3] + "..."
+
+
+def _invalid(detail: str, errors: list[str]) -> JSONResponse:
+    return JSONResponse({"detail": detail, "errors": errors[:MAX_ERRORS]}, status_code=422)
+
+
+@router.post("", status_code=201, dependencies=[Depends(require_writer)], openapi_extra=_BATCH_BODY,
+             responses={400: {"description": "malformed JSON"}, 401: {"description": "no or a bad token"},
+                        413: {"description": "body over max_job_bytes"},
+                        415: {"description": "not application/json"},
+                        422: {"description": "the job, the wedge or a combination is invalid (the errors name "
+                                             "the combination and the field)"}})
+async def create_batch(
+    request: Request,
+    priority: Annotated[int, Query(ge=-1_000_000, le=1_000_000, description="higher runs first")] = 0,
+) -> JSONResponse:
+    st = state(request)
+    settings = st.settings
+    ctype = request.headers.get("content-type", "")
+    media = ctype.split(";")[0].strip().lower()
+    if media != "application/json" and not media.endswith("+json"):
+        raise HTTPException(415, f"a batch must be sent as application/json, not {ctype or 'no content type'!r}")
+    body = _parse_json(await _read_body(request, settings.max_job_bytes))
+    if not isinstance(body, dict) or set(body) - {"job", "wedge"}:
+        raise HTTPException(422, "a batch is an object with exactly 'job' and 'wedge'")
+    base = body.get("job")
+    if not isinstance(base, dict):
+        raise HTTPException(422, "job: a job document (JSON object) is required")
+    axes = _axes(body.get("wedge"))
+    store = get_store(request)
+    base, errors = await anyio.to_thread.run_sync(rewrite_asset_sources, base, store, settings)
+    if errors:
+        return _invalid(f"invalid job: {len(errors)} error(s)", [f"job.{e}" for e in errors])
+    limit = settings.max_wedge_combinations
+
+    def check() -> list[dict[str, Any]]:
+        validate_job(base)
+        count_combinations(axes, limit)
+        return [{"index": i, "settings": chosen, "label": label_of(chosen)}
+                for i, (chosen, _) in enumerate(iter_combinations(base, axes, limit=limit))]
+
+    try:
+        combos = await anyio.to_thread.run_sync(check)
+    except WedgeError as e:
+        return _invalid(f"invalid wedge: {e}", [str(e)])
+    except JobError as e:
+        return _invalid(f"invalid job: {e.count} error(s)", list(e.errors))
+    spec = {"job": base, "wedge": [{"path": a.path, "values": a.values} for a in axes], "combinations": combos}
+
+    def submit() -> tuple[BatchRecord, list[str]]:
+        batch = store.create_batch("wedge", spec)
+        ids = []
+        for i, (chosen, data) in enumerate(iter_combinations(base, axes, validate=False, limit=limit)):
+            rec, _ = store.submit(data, priority=priority, batch_id=batch.id,
+                                  tags=["wedge", index_tag(i), _tag_label(label_of(chosen))])
+            ids.append(rec.id)
+        return batch, ids
+
+    try:
+        batch, job_ids = await anyio.to_thread.run_sync(submit)
+    except (ValueError, TypeError) as e:   # the store's argument checks
+        raise HTTPException(422, str(e)) from None
+    if st.pool is not None:
+        st.pool.wake()
+    return JSONResponse({"id": batch.id, "job_ids": job_ids, "count": len(job_ids),
+                         "url": f"/v1/batches/{batch.id}"},
+                        status_code=201, headers={"Location": f"/v1/batches/{batch.id}"})
+
+
+def _summary(batch: BatchRecord, jobs: list[JobRecord], sheet: Path | None) -> dict[str, Any]:
+    spec = batch.spec if isinstance(batch.spec, dict) else {}
+    combos = spec.get("combinations") or []
+    by_index = {combination_index(j): j for j in jobs}
+    counts = {s.value: 0 for s in JobStatus}
+    for j in jobs:
+        counts[j.status.value] += 1
+    rows = []
+    for i, c in enumerate(combos):
+        j = by_index.get(i)
+        rows.append({"index": i, "label": c.get("label"), "settings": c.get("settings"),
+                     "job_id": j.id if j else None, "status": j.status.value if j else None,
+                     "error": j.error if j else None, "url": f"/v1/jobs/{j.id}" if j else None})
+    done = bool(jobs) and all(j.status in FINAL_STATES for j in jobs)
+    return {"id": batch.id, "kind": batch.kind, "created_at": batch.created_at.isoformat(),
+            "wedge": spec.get("wedge"), "count": len(combos), "counts": counts, "done": done, "jobs": rows,
+            "contact_sheet": f"/v1/batches/{batch.id}/contact-sheet.png" if sheet else None}
+
+
+@router.get("")
+async def list_batches(
+    request: Request,
+    cursor: Annotated[str | None, Query(max_length=512)] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+) -> dict[str, Any]:
+    store = get_store(request)
+    records, next_cursor = await anyio.to_thread.run_sync(
+        lambda: store.list_batches(limit=limit, cursor=cursor))
+    return {"batches": [{"id": b.id, "kind": b.kind, "created_at": b.created_at.isoformat(),
+                         "url": f"/v1/batches/{b.id}"} for b in records], "next_cursor": next_cursor}
+
+
+@router.get("/{batch_id}", responses={404: {"description": "no such batch"}})
+async def get_batch(request: Request, batch_id: str) -> dict[str, Any]:
+    store = get_store(request)
+    settings = state(request).settings
+
+    def read() -> dict[str, Any]:
+        batch = store.get_batch(batch_id)
+        jobs = batch_jobs(store, batch_id)
+        # a retried job makes an earlier sheet stale: the link shows again when the batch has ended again
+        done = bool(jobs) and all(j.status in FINAL_STATES for j in jobs)
+        sheet = ensure_contact_sheet(store, settings, batch_id) if done else None
+        return _summary(batch, jobs, sheet)
+
+    return await anyio.to_thread.run_sync(read)
+
+
+@router.get("/{batch_id}/contact-sheet.png", response_class=FileResponse,
+            responses={200: {"content": {"image/png": {}}},
+                       404: {"description": "no such batch, or some of its jobs have not ended"}})
+async def get_contact_sheet(request: Request, batch_id: str) -> FileResponse:
+    store = get_store(request)
+    settings = state(request).settings
+    sheet = await anyio.to_thread.run_sync(ensure_contact_sheet, store, settings, batch_id)
+    if sheet is None:
+        raise HTTPException(404, f"batch {batch_id} has no contact sheet yet: it is written when every job "
+                                 f"of the batch has ended")
+    return FileResponse(sheet, media_type="image/png", filename="contact_sheet.png")
