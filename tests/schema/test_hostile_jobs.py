@@ -332,12 +332,13 @@ _LIMITED = textwrap.dedent("""
     import json, resource, sys
     resource.setrlimit(resource.RLIMIT_AS, ({limit}, {limit}))
     from hairlook.schema.job import JobError, load_job
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss   # the interpreter and its imports
     try:
         load_job(sys.argv[1])
         print(json.dumps({{"result": "loaded"}}))
     except JobError as e:
         print(json.dumps({{"result": "JobError", "lines": e.errors,
-                          "maxrss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}}))
+                          "grown_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base}}))
 """)
 
 
@@ -362,7 +363,8 @@ def test_job_loading_stays_within_a_1gib_address_space(tmp_path, kind):
     assert "MemoryError" not in proc.stderr and "Traceback" not in proc.stderr
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["result"] == "JobError" and len(out["lines"]) == 1, out
-    assert out["maxrss_kib"] < 512 * 1024, f"{out['maxrss_kib'] / 1024:.0f} MiB resident"
+    # refusing the file costs next to nothing beyond the interpreter (the job cap is 16 MiB)
+    assert out["grown_kib"] < 64 * 1024, f"{out['grown_kib'] / 1024:.0f} MiB more resident while refusing it"
 
 
 def test_read_job_json_returns_the_document(tmp_path):
