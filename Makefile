@@ -28,9 +28,14 @@ build: setup
 	cmake -S renderer_cpp -B $(BUILD) -G Ninja -DCMAKE_BUILD_TYPE=Release
 	cmake --build $(BUILD)
 
+# The service demo (scripts/demo.py): hairlook serve on the embedded queue (data in out/demo-service), the demo
+# job and a 2x2 wedge submitted over HTTP with progress, then served until Ctrl-C. DEMO_PORT picks the port (a
+# busy one falls back to a free one); DEMO_EXIT=1 stops once the jobs are done (exit 1 if any did not succeed).
+DEMO_PORT ?= 8000
+DEMO_EXIT ?=
+
 demo: build
-	HAIRLOOK_HAIRPT=$(HAIRPT) $(VENV)/bin/hairlook render examples/demo_job.json --out out/demo
-	@echo "demo: EXR at out/demo/render.exr, preview out/demo/render.png, metrics out/demo/metrics.json"
+	HAIRLOOK_HAIRPT=$(HAIRPT) $(PY) scripts/demo.py --port $(DEMO_PORT) $(if $(filter-out 0,$(DEMO_EXIT)),--exit)
 
 # ruff and the import layering (pyproject.toml [tool.importlinter]) first: a layering break fails the suite.
 lint: venv

@@ -6,12 +6,34 @@ import copy
 import json
 import os
 import subprocess
+import threading
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 VENV_PYTHON = REPO_ROOT / ".venv" / "bin" / "python"
+
+
+def within(fn, seconds: float = 20.0) -> Any:
+    """fn() in a daemon thread; a call that blocks (opening a FIFO for reading) fails the test instead of hanging
+    it. Returns fn's value or raises its exception."""
+    out: dict = {}
+
+    def run():
+        try:
+            out["value"] = fn()
+        except BaseException as e:  # noqa: BLE001 - handed back to the test
+            out["error"] = e
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    t.join(seconds)
+    assert not t.is_alive(), f"the call blocked for more than {seconds} s"
+    if "error" in out:
+        raise out["error"]
+    return out.get("value")
 
 
 # ------------------------------------------------------------------------------------------------------------

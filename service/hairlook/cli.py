@@ -279,6 +279,28 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_worker(args: argparse.Namespace) -> int:
+    """A distributed render worker (Celery, Redis broker) on one device; it talks to the API over HTTP."""
+    import logging
+
+    from hairlook.config import Settings
+    from hairlook.worker.celery_worker import run_worker
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)   # one line per heartbeat otherwise
+    overrides = {k: v for k, v in (("server", args.server), ("broker_url", args.broker)) if v}
+    settings = Settings(**overrides)
+    queues = [q.strip() for q in args.queues.split(",") if q.strip()] if args.queues else None
+    try:
+        return run_worker(settings, device=args.device, queues=queues, loglevel=args.loglevel)
+    except ValueError as e:
+        _err(f"hairlook worker: {e}")
+        return EXIT_BAD_INPUT
+    except RendererNotFound as e:
+        _err(f"hairlook worker: {e}")
+        return EXIT_NO_RENDERER
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hairlook", description="Headless hair path-tracing render service.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -291,6 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = jsub.add_parser("schema", help="print the job JSON Schema")
     s.add_argument("--out", help="write to this file instead of stdout")
     s.set_defaults(func=cmd_job_schema)
+    from hairlook.client.commands import add_client_parsers
+
+    add_client_parsers(sub, jsub)   # submit, jobs; job show, job cancel (HTTP to a running service)
     scene = sub.add_parser("scene", help="prepared scene (scene.json) tools")
     ssub = scene.add_subparsers(dest="scene_command", required=True)
     s = ssub.add_parser("schema", help="print the scene.json JSON Schema (what hairpt reads)")
@@ -353,6 +378,18 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--workers", type=int, default=None,
                     help="embedded render workers (default HAIRLOOK_WORKERS, else one per usable device; 0: none)")
     sv.set_defaults(func=cmd_serve)
+
+    wk = sub.add_parser("worker", help="run a distributed render worker (Celery + Redis; HAIRLOOK_QUEUE=celery "
+                                       "on the API) on one device")
+    wk.add_argument("--device", default=None,
+                    help="hairpt device index or UUID (default: the first that can trace); one worker per GPU")
+    wk.add_argument("--queues", default=None,
+                    help="comma-separated Celery queues (default: hairlook.any and one per capability of the "
+                         "device, e.g. hairlook.gpu, hairlook.native_lss, hairlook.lavapipe)")
+    wk.add_argument("--server", default=None, help="the API's URL (default HAIRLOOK_SERVER)")
+    wk.add_argument("--broker", default=None, help="the broker's URL (default HAIRLOOK_BROKER_URL)")
+    wk.add_argument("--loglevel", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    wk.set_defaults(func=cmd_worker)
 
     d = sub.add_parser("devices", help="list Vulkan devices (hairpt devices --json)")
     d.add_argument("--json", action="store_true", help="print the JSON document (docs/RENDERER.md)")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -88,8 +88,31 @@ class Settings(BaseSettings):
                            description="a worker's lease on a running job; renewed every lease_s / 3, a job "
                                        "whose lease expires goes back to the queue")
     max_upload_bytes: int = Field(1 << 30, ge=1, description="bytes of one uploaded asset")
+    max_time_limit_s: float = Field(
+        86400.0, gt=0, le=30 * 86400,
+        description="the longest time_limit_s a submission may ask for; also the limit of a job that names none "
+                    "on a distributed worker")
 
-    @field_validator("api_token", mode="before")
+    # ---- the distributed queue (HAIRLOOK_QUEUE=celery: `hairlook worker` processes on other machines or GPUs)
+    queue: Literal["embedded", "celery"] = Field(
+        "embedded", description="embedded: `hairlook serve` renders with its own worker threads; celery: it "
+                                "sends each queued job to a Celery queue (Redis broker) that `hairlook worker` "
+                                "processes consume")
+    broker_url: str = Field("redis://127.0.0.1:6379/0", description="the Celery broker (Redis)")
+    worker_token: Annotated[tuple[SecretStr, ...], NoDecode] = Field(
+        (), description="comma-separated bearer tokens of distributed workers (the /v1/internal routes); a "
+                        "worker sends the first. Unset: the api_token tokens are accepted there. Never logged")
+    redispatch_s: float = Field(
+        600.0, gt=0, le=30 * 86400,
+        description="a queued job whose message was sent longer ago than this is sent again (a broker that "
+                    "lost its messages); a duplicate is harmless, the store lets one worker claim the job")
+
+    # ---- the client (hairlook submit, jobs, job show / cancel)
+    server: str = Field("http://127.0.0.1:8000",
+                        description="the service the client commands talk to (default: `hairlook serve`'s "
+                                    "default address)")
+
+    @field_validator("api_token", "worker_token", mode="before")
     @classmethod
     def _split_tokens(cls, v: Any) -> Any:
         if v is None:
@@ -105,6 +128,10 @@ class Settings(BaseSettings):
 
     def tokens(self) -> tuple[str, ...]:
         return tuple(t.get_secret_value() for t in self.api_token)
+
+    def worker_tokens(self) -> tuple[str, ...]:
+        """The tokens /v1/internal accepts: worker_token, else the API's tokens."""
+        return tuple(t.get_secret_value() for t in self.worker_token) or self.tokens()
 
     @field_validator("asset_roots", mode="before")
     @classmethod

@@ -16,7 +16,7 @@ def test_submit_render_and_download_outputs(server, kit, tmp_path):
     assert done["attempts"] == 1 and done["progress"] == 1.0 and done["error"] is None
     assert done["device"] and done["worker"]
     assert done["timings"]["seconds"]["render"] > 0 and "timings_ms" in done["timings"]
-    assert set(done["outputs"]) == {"render.exr", "metrics.json", "render.png"}
+    assert set(done["outputs"]) == {"render.exr", "metrics.json", "render.png", "preview.png"}
     assert done["document"]["render"]["width"] == 24
     assert "result_dir" not in done and "idempotency_key" not in done
 
@@ -207,7 +207,9 @@ def test_health_metrics_workers_docs(server):
     assert "# TYPE hairlook_render_seconds histogram" in text and 'hairlook_workers{activity="idle"}' in text
     workers = c.get("/v1/workers").json()["workers"]
     assert len([w for w in workers if w["embedded"]]) == 1
-    assert workers[0]["devices"] and len(workers[0]["devices"][0]) == 36   # the device's UUID
+    dev = workers[0]["devices"][0]           # as `hairpt devices --json` describes it
+    assert len(dev["uuid"]) == 36 and dev["backend"] == "lavapipe" and dev["native_lss"] is False
+    assert dev["name"] and "memory" in str(sorted(dev))
     assert c.get("/docs").status_code == 200
     assert c.get("/openapi.json").json()["info"]["title"] == "hairlook render service"
 

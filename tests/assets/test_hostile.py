@@ -16,7 +16,6 @@ import struct
 import subprocess
 import sys
 import textwrap
-import threading
 import warnings
 import zipfile
 from pathlib import Path
@@ -34,6 +33,7 @@ from hairlook.assets.meshes import load_mesh, read_obj
 from hairlook.assets.usd import read_usd_curves, read_usd_mesh, write_usd_curves, write_usd_mesh
 from hairlook.errors import AssetError
 from hairlook.schema.limits import Budget
+from support import within
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 GIB = 1 << 30
@@ -45,25 +45,6 @@ def _no_warnings(fn, *a, **kw):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         return fn(*a, **kw)
-
-
-def _within(fn, seconds: float = 20.0):
-    """fn() in a daemon thread; a call that blocks (opening a FIFO for reading) fails instead of hanging."""
-    out: dict = {}
-
-    def run():
-        try:
-            out["value"] = fn()
-        except BaseException as e:  # noqa: BLE001 - handed back to the test
-            out["error"] = e
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    t.join(seconds)
-    assert not t.is_alive(), f"the call blocked for more than {seconds} s"
-    if "error" in out:
-        raise out["error"]
-    return out.get("value")
 
 
 def _hair_header(strands, points, flags, dseg=0, dthick=1.0) -> bytes:
@@ -186,7 +167,7 @@ def test_every_loader_refuses_non_regular_files_without_blocking(tmp_path, loade
     else:
         value = f"nope{ext}"
     with pytest.raises(AssetError) as ei:
-        _within(lambda: LOADERS[loader](value, tmp_path, AccessPolicy()))
+        within(lambda: LOADERS[loader](value, tmp_path, AccessPolicy()))
     assert expect in str(ei.value) and value in str(ei.value)
 
 
@@ -374,7 +355,7 @@ def test_usd_dependencies_inside_the_roots_and_fifo_layers(tree):
     q = _layer(root / "fifo.usda", '(\n    subLayers = [@pipe.usda@]\n)\n')
     for pol in (tree["policy"], AccessPolicy()):
         with pytest.raises(AssetError, match="FIFO"):
-            _within(lambda pol=pol: read_usd_curves(q, policy=pol))
+            within(lambda pol=pol: read_usd_curves(q, policy=pol))
 
 
 def test_usd_layer_bytes_count_together(tree):

@@ -14,7 +14,6 @@ import os
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 import types
 import typing
@@ -36,7 +35,7 @@ from hairlook.schema.job import (
     read_job_json,
     validate_job,
 )
-from support import SMALL_JOB
+from support import SMALL_JOB, within
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 GIB = 1 << 30
@@ -54,25 +53,6 @@ def _load_err(path: Path, **kw) -> str:
     with pytest.raises(JobError) as ei:
         load_job(path, **kw)
     return _one_line(ei.value, path)
-
-
-def _call_with_timeout(fn, seconds: float = 10.0):
-    """fn() in a daemon thread: a call that blocks (a FIFO opened for reading) fails the test instead of hanging."""
-    out: dict = {}
-
-    def run():
-        try:
-            out["value"] = fn()
-        except BaseException as e:  # noqa: BLE001 - handed back to the test
-            out["error"] = e
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    t.join(seconds)
-    assert not t.is_alive(), f"the call blocked for more than {seconds} s"
-    if "error" in out:
-        raise out["error"]
-    return out.get("value")
 
 
 # ------------------------------------------------------------------------------------------------ file kinds
@@ -104,7 +84,7 @@ def test_non_regular_and_oversized_job_files_are_refused_unread(tmp_path, kind, 
             f.truncate(3 * GIB)          # sparse: reading it would take 3 GiB
     t0 = time.perf_counter()
     with pytest.raises(JobError) as ei:
-        _call_with_timeout(lambda: load_job(path))
+        within(lambda: load_job(path), 10.0)
     line = _one_line(ei.value, path)
     assert expect in line and line.startswith("<file>: cannot read job file")
     assert time.perf_counter() - t0 < 5.0

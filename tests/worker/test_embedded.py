@@ -94,7 +94,8 @@ def test_renders_publish_once_into_outputs(service):
     assert out == settings.data_dir / "outputs" / job.id / "1"
     assert (out / "render.exr").is_file() and (out / "metrics.json").is_file() and (out / "render.png").is_file()
     assert done.device == pool.workers[0].slot.uuid
-    assert [w.devices for w in store.list_workers()] == [[pool.workers[0].slot.uuid]]
+    ((dev,),) = [w.devices for w in store.list_workers()]     # as `hairpt devices --json` describes it
+    assert dev["uuid"] == pool.workers[0].slot.uuid and dev["backend"] == "lavapipe" and dev["can_trace"]
     assert not list((settings.data_dir / "tmp").iterdir())
 
 

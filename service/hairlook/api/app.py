@@ -1,5 +1,6 @@
 """create_app(settings): the FastAPI app of the render service. Its lifespan opens the job store and starts the
-embedded worker pool (``start_workers``); shutdown stops the renders (their jobs go back to the queue) and
+embedded worker pool (``start_workers``), or with HAIRLOOK_QUEUE=celery the dispatcher that feeds distributed
+workers (they call /v1/internal); shutdown stops the renders (their jobs go back to the queue) and
 closes the store. Every store refusal maps to a 4xx with its one-line reason; nothing a client sends yields 500.
 """
 
@@ -16,7 +17,7 @@ from fastapi.responses import JSONResponse
 
 from hairlook.api.deps import ServiceState
 from hairlook.api.metrics import ServiceMetrics
-from hairlook.api.routes import assets, batches, jobs, system
+from hairlook.api.routes import assets, batches, internal, jobs, system
 from hairlook.config import Settings
 from hairlook.store import (
     IdempotencyConflict,
@@ -27,6 +28,7 @@ from hairlook.store import (
     open_store,
 )
 from hairlook.worker import WorkerPool, data_dirs
+from hairlook.worker.dispatch import CeleryDispatcher
 
 log = logging.getLogger("hairlook.api")
 
@@ -82,7 +84,13 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True,
         data_dirs(settings)
         service.store = await anyio.to_thread.run_sync(open_store, settings.store_url())
         log.info("job store: %s; data: %s", service.store.url, Path(settings.data_dir))
-        if start_workers:
+        if settings.queue == "celery":
+            # distributed workers (hairlook worker) render; this process dispatches, reaps and publishes
+            pool = CeleryDispatcher(service.store, settings)
+            pool.on_outcome(service.metrics.observe)
+            pool.start()
+            service.pool = pool
+        elif start_workers:
             pool = WorkerPool(service.store, settings, count=workers)
             pool.on_outcome(service.metrics.observe)
             await anyio.to_thread.run_sync(pool.start)
@@ -106,4 +114,5 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True,
     app.include_router(jobs.router)
     app.include_router(assets.router)
     app.include_router(batches.router)
+    app.include_router(internal.router)
     return app

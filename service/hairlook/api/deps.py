@@ -12,13 +12,14 @@ from fastapi import HTTPException, Request
 from hairlook.config import Settings
 from hairlook.store import Store
 from hairlook.worker import WorkerPool
+from hairlook.worker.dispatch import CeleryDispatcher
 
 
 @dataclass
 class ServiceState:
     settings: Settings
     store: Store | None = None
-    pool: WorkerPool | None = None
+    pool: WorkerPool | CeleryDispatcher | None = None   # who renders: embedded threads, or Celery workers
     metrics: Any = None
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -61,3 +62,20 @@ def client_namespace(request: Request) -> str:
         return "public"
     given = request.headers.get("authorization", "").partition(" ")[2].strip()
     return "t" + hashlib.sha256(given.encode()).hexdigest()[:16]
+
+
+def require_worker(request: Request) -> None:
+    """The /v1/internal routes need a worker token (worker_token, else an api_token) when the service has
+    one: 401 otherwise. Compared in constant time, never echoed or logged."""
+    tokens = state(request).settings.worker_tokens()
+    if not tokens:
+        return
+    scheme, _, given = request.headers.get("authorization", "").partition(" ")
+    given = given.strip()
+    ok = False
+    if scheme.lower() == "bearer" and given:
+        for t in tokens:
+            ok |= hmac.compare_digest(given.encode(), t.encode())
+    if not ok:
+        raise HTTPException(401, "a worker token is required for this request (Authorization: Bearer <token>)",
+                            headers={"WWW-Authenticate": "Bearer"})

@@ -6,10 +6,12 @@ text on stderr. ``run_hairpt`` is the only function in the package that starts t
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 from collections import deque
@@ -21,6 +23,35 @@ from hairlook.renderer.locate import require_hairpt
 
 STDERR_KEEP = 200     # last lines of stderr kept for error messages
 TERM_GRACE_S = 5.0    # SIGTERM, then SIGKILL after this long
+_PR_SET_PDEATHSIG = 1
+
+
+def _load_prctl():
+    """libc's prctl, looked up once here: the child between fork and exec may only call it."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_prctl = _load_prctl()
+
+
+def _die_with_parent(parent: int) -> Callable[[], None] | None:
+    """A preexec function: the renderer gets SIGKILL when the process that started it dies (a worker killed
+    with -9 must not leave hairpt rendering for nobody). The spawning thread waits for hairpt, so it outlives
+    it unless the whole process goes."""
+    if _prctl is None:
+        return None
+
+    def setup() -> None:
+        _prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        if os.getppid() != parent:   # the parent died before the request took effect
+            os._exit(1)
+
+    return setup
 
 
 @dataclass(frozen=True)
@@ -88,7 +119,7 @@ def run_hairpt(args: Sequence[str], *, exe: str | None = None, device: int | str
     t0 = time.monotonic()
     try:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
-                                start_new_session=True, env=env)
+                                start_new_session=True, env=env, preexec_fn=_die_with_parent(os.getpid()))
     except OSError as e:
         raise RenderFailed("protocol", f"cannot run the renderer {exe}: {e}", exit_code=None) from e
     err_lines: deque[str] = deque(maxlen=STDERR_KEEP)

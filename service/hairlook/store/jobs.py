@@ -198,6 +198,44 @@ class JobOps:
                     return None
         return None
 
+    def claim_job(self, job_id: str, worker_id: str, capabilities: Iterable[str],
+                  lease_s: float) -> JobRecord | None:
+        """Take one named job (a distributed worker's message names it): queued -> running as ``claim`` does,
+        if the job is still queued and its ``requires`` is among ``capabilities``. None: it is not (already
+        taken, ended, canceled, or needs another capability): the message is stale and must be dropped."""
+        text_arg("job_id", job_id, limit=64)
+        text_arg("worker_id", worker_id)
+        lease = seconds_arg("lease_s", lease_s)
+        caps = sorted({text_arg("capability", c, limit=64) for c in capabilities})
+        check_transition(S.queued, S.running)
+        routable = C.requires.is_(None) if not caps else or_(C.requires.is_(None), C.requires.in_(caps))
+        now = self._now()
+        stmt = (update(JOBS).where(C.id == job_id, C.status == S.queued, routable)
+                .values(status=S.running.value, attempts=C.attempts + 1, lease_owner=worker_id,
+                        lease_expires_at=now + timedelta(seconds=lease), heartbeat_at=now, started_at=now,
+                        finished_at=None, worker=worker_id, device=None, progress=0.0)
+                .returning(*C))
+        row = self._write_one(stmt)
+        return None if row is None else JobRecord.from_row(row)
+
+    def undispatched(self, stale_before: datetime, limit: int = 500) -> list[JobRecord]:
+        """Queued jobs the distributed queue has no message for: never sent since they were (re)queued, or
+        sent before ``stale_before`` (the message may be lost, e.g. a broker restarted without persistence).
+        Highest priority, then oldest, first."""
+        limit = page_size(limit)
+        stmt = (select(JOBS)
+                .where(C.status == S.queued,
+                       or_(C.dispatched_at.is_(None), C.dispatched_at < bound_time(stale_before)))
+                .order_by(C.priority.desc(), C.created_at.asc(), C.id.asc()).limit(limit))
+        with self._engine.connect() as conn:
+            return [JobRecord.from_row(r) for r in conn.execute(stmt).mappings().all()]
+
+    def mark_dispatched(self, job_id: str) -> bool:
+        """The queued job's message was sent now. False: it is no longer queued (nothing changed)."""
+        stmt = (update(JOBS).where(C.id == job_id, C.status == S.queued)
+                .values(dispatched_at=self._now()).returning(C.id))
+        return self._write_one(stmt) is not None
+
     def heartbeat(self, job_id: str, worker_id: str, lease_s: float,
                   progress: float | None = None) -> Heartbeat:
         """Renew the lease for ``lease_s`` seconds from now (and record progress in [0, 1]). The answer is
@@ -249,6 +287,7 @@ class JobOps:
                 .where(C.id == job_id, C.status == S.running, C.lease_owner == worker_id)
                 .values(status=outcome(branches, S.failed, lambda st: literal(st.value)),
                         error=error, error_kind=kind, lease_owner=None, lease_expires_at=None,
+                        dispatched_at=None,
                         finished_at=outcome(branches, S.failed,
                                             lambda st: null() if st is S.queued else bound_time(now)),
                         started_at=outcome(branches, S.failed,
@@ -300,7 +339,7 @@ class JobOps:
                                                lambda st: null() if st is S.queued else C.started_at),
                             progress=outcome(branches, S.failed,
                                              lambda st: literal(0.0) if st is S.queued else C.progress),
-                            lease_owner=None, lease_expires_at=None)
+                            lease_owner=None, lease_expires_at=None, dispatched_at=None)
                     .returning(C.id))
             if self._write_one(stmt) is not None:
                 changed.append(job_id)
@@ -345,7 +384,8 @@ class JobOps:
             done = self._transition(job_id, rec.status, S.queued,
                                     attempts=0, error=None, error_kind=None, progress=0.0, started_at=None,
                                     finished_at=None, lease_owner=None, lease_expires_at=None,
-                                    cancel_requested=False, result_dir=None, timings=None)
+                                    cancel_requested=False, result_dir=None, timings=None,
+                                    dispatched_at=None)
             if done is not None:
                 return done
         raise StoreError(f"job {job_id}: status kept changing while retrying; try again")

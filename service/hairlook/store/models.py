@@ -94,6 +94,9 @@ class Job(Base):
     timings: Mapped[Any | None] = mapped_column(JSON, nullable=True)
     result_dir: Mapped[str | None] = mapped_column(Text)                    # the one published output folder
     cancel_requested: Mapped[bool] = mapped_column(Boolean)
+    # the distributed queue: when this queued attempt's message was last sent (None: not yet; reset to None
+    # whenever the job goes back to queued, so the dispatcher sends it again)
+    dispatched_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
     __table_args__ = (
         CheckConstraint(f"status IN ({STATUS_VALUES_SQL})", name="status"),
@@ -108,6 +111,8 @@ class Job(Base):
         Index(None, "created_at", "id"),
         Index(None, "status", "created_at", "id"),
         Index(None, "batch_id", "created_at", "id"),
+        # the dispatcher: WHERE status = 'queued' AND (dispatched_at IS NULL OR dispatched_at < :stale)
+        Index(None, "status", "dispatched_at"),
     )
 
 

@@ -61,6 +61,7 @@ class JobRecord(_Record):
     timings: Any | None
     result_dir: str | None
     cancel_requested: bool
+    dispatched_at: datetime | None    # the distributed queue's last send of this queued attempt
 
     @classmethod
     def from_row(cls, row: Mapping[str, Any]) -> JobRecord:

@@ -1,8 +1,8 @@
 """The embedded worker pool of ``hairlook serve``: one render thread per device, a heartbeat per running job and
 a reaper, all in the API's process.
 
-Each worker loops: claim a job from the store, render it with ``render_job`` into
-``<data_dir>/tmp/<job_id>-<attempt>/`` while a heartbeat thread renews the lease (every lease_s / 3, and soon
+Each worker loops: claim a job from the store, run one attempt (attempt.run_attempt, shared with the distributed
+workers) rendering into ``<data_dir>/tmp/<job_id>-<attempt>/`` while a heartbeat thread renews the lease (every lease_s / 3, and soon
 after progress moves), then publish: ``os.replace`` the finished folder to ``<data_dir>/outputs/<job_id>/<attempt>/``
 and ``store.succeed``. A lost lease or a client's cancel sets the cancel Event ``render_job`` watches (hairpt's
 process group is stopped). Bad input (JobError / AssetError) fails the job for good; a RenderFailed fails it with
@@ -28,18 +28,15 @@ from typing import Any
 
 from hairlook.assets.access import AccessPolicy
 from hairlook.config import Settings
-from hairlook.errors import AssetError
-from hairlook.images.denoise import DenoiseError
-from hairlook.renderer import Progress, RendererNotFound, RenderFailed, list_devices, render_job
-from hairlook.schema.job import JobError, validate_job
+from hairlook.renderer import RendererNotFound, RenderFailed, list_devices
 from hairlook.store import JobRecord, JobStatus, Store
+from hairlook.worker.attempt import StorePort, run_attempt
 from hairlook.worker.batches import BatchSheetHook
 
 log = logging.getLogger("hairlook.worker")
 
 IDLE_POLL_S = 1.0             # how often an idle worker looks for work when nobody wakes it
 IDLE_BEAT_S = 10.0            # how often an idle worker tells the store it is alive
-PROGRESS_HEARTBEAT_S = 0.5    # the soonest a heartbeat follows a progress event
 STOP_GRACE_S = 15.0           # how long stop() waits for the workers to hand their jobs back
 
 # What a job's outcome callback gets: (job, final status or None when the lease was lost, render seconds).
@@ -67,6 +64,13 @@ class DeviceSlot:
     uuid: str | None
     name: str
     capabilities: frozenset[str] = field(default_factory=frozenset)
+    info: dict[str, Any] | None = None     # the device as `hairpt devices --json` reports it
+
+    def describe(self) -> list[dict[str, Any]]:
+        """The worker's devices for the store (GET /v1/workers): hairpt's own description of each."""
+        if self.info is not None:
+            return [self.info]
+        return [{"uuid": self.uuid, "name": self.name}] if self.uuid else []
 
 
 def discover_devices(exe: str | None = None) -> list[DeviceSlot]:
@@ -88,69 +92,8 @@ def discover_devices(exe: str | None = None) -> list[DeviceSlot]:
         caps = {d.backend, d.type, "gpu" if d.type != "cpu" else "cpu"}
         if d.native_lss:
             caps.add("native_lss")
-        slots.append(DeviceSlot(d.uuid, d.name, frozenset(caps)))
+        slots.append(DeviceSlot(d.uuid, d.name, frozenset(caps), d.model_dump(mode="json")))
     return slots
-
-
-class _Lease:
-    """The heartbeat of one running job: renews the lease until stopped; sets ``cancel`` when the lease is lost
-    (``lost``) or a client asked to cancel (``requested``)."""
-
-    def __init__(self, store: Store, job: JobRecord, worker_id: str, lease_s: float, cancel: threading.Event):
-        self.store, self.job_id, self.worker_id, self.lease_s = store, job.id, worker_id, lease_s
-        self.cancel = cancel
-        self.lost = threading.Event()
-        self.requested = threading.Event()
-        self.progress: float | None = None
-        self._kick = threading.Event()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"lease-{job.id[:8]}", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def on_progress(self, p: Progress) -> None:
-        self.progress = p.fraction
-        self._kick.set()
-
-    def _beat(self) -> None:
-        try:
-            hb = self.store.heartbeat(self.job_id, self.worker_id, self.lease_s, progress=self.progress)
-        except Exception:   # a database hiccup: keep rendering, the next beat may get through
-            log.exception("job %s: heartbeat failed", self.job_id)
-            return
-        try:
-            self.store.worker_heartbeat(self.worker_id, self.job_id)
-        except Exception:
-            log.exception("%s: worker heartbeat failed", self.worker_id)
-        if not hb.held:
-            log.warning("job %s: lease lost; stopping the render", self.job_id)
-            self.lost.set()
-            self.cancel.set()
-        elif hb.cancel_requested and not self.requested.is_set():
-            log.info("job %s: cancel requested; stopping the render", self.job_id)
-            self.requested.set()
-            self.cancel.set()
-
-    def _run(self) -> None:
-        interval = self.lease_s / 3.0
-        last = time.monotonic()
-        while not self._stop.is_set() and not self.lost.is_set():
-            kicked = self._kick.wait(max(0.05, interval - (time.monotonic() - last)))
-            if self._stop.is_set():
-                return
-            if kicked:
-                self._kick.clear()
-                wait = PROGRESS_HEARTBEAT_S - (time.monotonic() - last)
-                if wait > 0 and self._stop.wait(wait):
-                    return
-            self._beat()
-            last = time.monotonic()
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._kick.set()
-        self._thread.join(timeout=5)
 
 
 class Worker:
@@ -168,7 +111,7 @@ class Worker:
     # ------------------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
         store = self.pool.store
-        store.upsert_worker(self.id, name=self.name, devices=[self.slot.uuid] if self.slot.uuid else [],
+        store.upsert_worker(self.id, name=self.name, devices=self.slot.describe(),
                             queues=sorted(self.slot.capabilities))
         self._thread.start()
 
@@ -223,73 +166,17 @@ class Worker:
         for stale in tmp_root.glob(f"{job.id}-*"):   # earlier attempts are over: this worker holds the lease
             shutil.rmtree(stale, ignore_errors=True)
         work = tmp_root / f"{job.id}-{job.attempts}"
-        lease = _Lease(store, job, self.id, pool.settings.lease_s, cancel)
-        lease.start()
         t0 = time.perf_counter()
-        status: JobStatus | None = None
         log.info("%s: job %s attempt %d on %s", self.id, job.id, job.attempts, self.slot.uuid or "default device")
         try:
-            try:
-                result = render_job(validate_job(job.document), work, job_path=pool.dirs["assets"] / "job.json",
-                                    device=self.slot.uuid, on_progress=lease.on_progress,
-                                    timeout_s=job.time_limit_s, cancel=cancel, policy=pool.policy)
-            except (JobError, AssetError) as e:
-                status = store.fail(job.id, self.id, str(e), kind="bad_input", transient=False)
-            except RenderFailed as e:
-                status = self._stopped(job, lease, e)
-            except DenoiseError as e:
-                status = store.fail(job.id, self.id, f"the render finished but denoising failed: {e}",
-                                    kind="denoise", transient=False)
-            except RendererNotFound as e:
-                status = store.fail(job.id, self.id, str(e), kind="no_renderer", transient=True)
-            except OSError as e:
-                status = store.fail(job.id, self.id, f"the worker could not write the render: {e}",
-                                    kind="io", transient=True)
-            except Exception as e:
-                log.exception("%s: job %s: render raised", self.id, job.id)
-                status = store.fail(job.id, self.id, f"internal error: {type(e).__name__}: {e}",
-                                    kind="internal", transient=False)
-            else:
-                lease.stop()
-                status = self._publish(job, work, result)
+            status = run_attempt(job, pool.port, self.id, device=self.slot.uuid, work=work,
+                                 lease_s=pool.settings.lease_s, policy=pool.policy,
+                                 job_path=pool.dirs["assets"] / "job.json", cancel=cancel)
         finally:
-            lease.stop()
             shutil.rmtree(work, ignore_errors=True)
         seconds = time.perf_counter() - t0
         log.info("%s: job %s -> %s in %.2f s", self.id, job.id, status.value if status else "lease lost", seconds)
         pool.report(job, status, seconds)
-
-    def _stopped(self, job: JobRecord, lease: _Lease, e: RenderFailed) -> JobStatus | None:
-        store = self.pool.store
-        if lease.lost.is_set():
-            return None
-        if e.kind == "cancelled":
-            if lease.requested.is_set():
-                return JobStatus.canceled if store.canceled(job.id, self.id) else None
-            # the service is stopping: hand the job back (a cancel requested meanwhile makes it canceled)
-            return store.fail(job.id, self.id, "the service stopped during the render", kind="interrupted",
-                              transient=True)
-        return store.fail(job.id, self.id, str(e), kind=e.kind, transient=e.transient)
-
-    def _publish(self, job: JobRecord, work: Path, result: Any) -> JobStatus | None:
-        store = self.pool.store
-        final = self.pool.dirs["outputs"] / job.id / str(job.attempts)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        if final.exists():
-            shutil.rmtree(final)
-        # the prepared scene (raw arrays as large as the groom) and the run's lock file are not outputs
-        shutil.rmtree(work / "prepared", ignore_errors=True)
-        (work / ".hairlook.lock").unlink(missing_ok=True)
-        os.replace(work, final)
-        timings: dict[str, Any] = {"seconds": dict(result.seconds)}
-        for key in ("timings_ms", "memory_bytes"):
-            if isinstance(result.metrics, dict) and key in result.metrics:
-                timings[key] = result.metrics[key]
-        if store.succeed(job.id, self.id, str(final), timings=timings, device=self.slot.uuid):
-            return JobStatus.succeeded
-        log.warning("job %s: lease lost before publishing; discarding %s", job.id, final)
-        shutil.rmtree(final, ignore_errors=True)
-        return None
 
 
 class WorkerPool:
@@ -303,6 +190,7 @@ class WorkerPool:
         self._slots = slots
         self.dirs = data_dirs(settings)
         self.policy = service_policy(settings)
+        self.port = StorePort(store, self.dirs["outputs"])
         self.workers: list[Worker] = []
         self.stopping = threading.Event()
         self._work = threading.Event()

@@ -26,7 +26,7 @@ from typing import Annotated, Any
 
 import anyio
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import FileResponse, JSONResponse
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from hairlook.api.deps import get_store, require_writer, state
@@ -294,6 +294,19 @@ async def get_asset(request: Request, asset_id: str) -> dict[str, Any]:
     store = get_store(request)
     rec = await anyio.to_thread.run_sync(store.get_asset, asset_id)
     return asset_view(rec)
+
+
+@router.get("/{asset_id}/content", response_class=FileResponse,
+            responses={200: {"content": {"application/octet-stream": {}}},
+                       404: {"description": "no such asset, or its file is missing"}})
+async def get_asset_content(request: Request, asset_id: str) -> FileResponse:
+    """The uploaded bytes (what a distributed worker fetches; their SHA-256 is the id)."""
+    store = get_store(request)
+    rec = await anyio.to_thread.run_sync(store.get_asset, asset_id)
+    path = asset_path(state(request).settings, rec)
+    if not path.is_file():
+        raise HTTPException(404, f"asset {asset_id}: its file is missing on the service")
+    return FileResponse(path, media_type="application/octet-stream", filename=rec.filename)
 
 
 # ------------------------------------------------------------------------------------------------ jobs

@@ -25,11 +25,14 @@ OUTPUTS: dict[str, str] = {
     "metrics.json": "application/json",
     "render.png": "image/png",
     "render_denoised.png": "image/png",
+    "preview.png": "image/png",                # the tonemapped preview: render.png under its role's name
+    "preview_denoised.png": "image/png",
 }
+_FILE_OF = {"preview.png": "render.png", "preview_denoised.png": "render_denoised.png"}
 SSE_POLL_S = 0.25
 SSE_KEEPALIVE_S = 15.0
 
-_HIDDEN = {"document", "result_dir", "idempotency_key", "lease_owner"}
+_HIDDEN = {"document", "result_dir", "idempotency_key", "lease_owner", "dispatched_at"}
 
 
 def job_view(rec: JobRecord, *, document: bool = False) -> dict[str, Any]:
@@ -37,7 +40,8 @@ def job_view(rec: JobRecord, *, document: bool = False) -> dict[str, Any]:
     out = {k: v for k, v in rec.to_json().items() if k not in _HIDDEN}
     if rec.status is JobStatus.succeeded and rec.result_dir:
         folder = Path(rec.result_dir)
-        out["outputs"] = {n: f"/v1/jobs/{rec.id}/outputs/{n}" for n in OUTPUTS if (folder / n).is_file()}
+        out["outputs"] = {n: f"/v1/jobs/{rec.id}/outputs/{n}" for n in OUTPUTS
+                          if (folder / _FILE_OF.get(n, n)).is_file()}
     else:
         out["outputs"] = {}
     if document:
@@ -118,8 +122,10 @@ async def submit_job(
         raise HTTPException(415, f"the job must be sent as application/json, not {ctype or 'no content type'!r}")
     body = await _read_body(request, st.settings.max_job_bytes)
     document = _parse_json(body)
-    if time_limit_s is not None and not math.isfinite(time_limit_s):
-        raise HTTPException(422, "time_limit_s must be a finite number of seconds > 0")
+    if time_limit_s is not None and not (math.isfinite(time_limit_s)
+                                         and time_limit_s <= st.settings.max_time_limit_s):
+        raise HTTPException(422, f"time_limit_s: {time_limit_s!r} is not allowed; a finite number of seconds "
+                                 f"> 0 and at most {st.settings.max_time_limit_s:g} (max_time_limit_s)")
     store = get_store(request)
     document, asset_errors = await anyio.to_thread.run_sync(rewrite_asset_sources, document, store, st.settings)
     if asset_errors:   # asset:ID sources that name no upload
@@ -200,10 +206,10 @@ async def get_output(request: Request, job_id: str, name: str) -> FileResponse:
     rec = await anyio.to_thread.run_sync(store.get, job_id)
     if rec.status is not JobStatus.succeeded or not rec.result_dir:
         raise HTTPException(404, f"job {job_id} is {rec.status.value}; its outputs exist once it has succeeded")
-    path = Path(rec.result_dir) / name
+    path = Path(rec.result_dir) / _FILE_OF.get(name, name)
     if not path.is_file():
-        raise HTTPException(404, f"job {job_id} has no {name}"
-                                 + (" (the job did not ask for denoising)" if name == "render_denoised.png" else ""))
+        raise HTTPException(404, f"job {job_id} has no {name}" + (" (the job did not ask for denoising)"
+                                                                   if "denoised" in name else ""))
     return FileResponse(path, media_type=OUTPUTS[name], filename=name)
 
 

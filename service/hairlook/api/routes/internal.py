@@ -1,0 +1,261 @@
+"""/v1/internal: what distributed workers (``hairlook worker``) call instead of opening the database.
+
+A worker registers (its devices as ``hairpt devices --json`` describes them, its queues), heartbeats, claims the
+job a Celery message names, renews the lease with progress, and reports the outcome: a failure, an
+acknowledged cancel, or its outputs (multipart), which the API stages under ``<data_dir>/tmp`` and publishes
+exactly as an embedded worker's (hairlook.worker.attempt.publish_outputs). Every state change is the store's
+guarded transition, so a stale worker (lease lost, job requeued) is told so and changes nothing. These routes
+need the worker token (HAIRLOOK_WORKER_TOKEN, else an API token) when the service has one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+import uuid
+from pathlib import Path
+from typing import Annotated, Any
+
+import anyio
+from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi import Path as PathParam
+from pydantic import BaseModel, Field
+from starlette.datastructures import UploadFile
+
+from hairlook.api.deps import get_store, require_worker, state
+from hairlook.api.routes.assets import ASSET_PREFIX
+from hairlook.store import JobRecord, JobStatus
+from hairlook.worker import data_dirs
+from hairlook.worker.attempt import publish_outputs
+
+router = APIRouter(prefix="/v1/internal", tags=["internal"], dependencies=[Depends(require_worker)],
+                   responses={401: {"description": "no or a bad worker token"}})
+
+WorkerId = Annotated[str, PathParam(min_length=1, max_length=255, pattern=r"^[A-Za-z0-9@._:-]+$")]
+JobId = Annotated[str, PathParam(min_length=1, max_length=64, pattern=r"^[0-9a-f]{1,64}$")]
+_WORKER_RE = r"^[A-Za-z0-9@._:-]{1,255}$"
+_CAP_RE = r"^[A-Za-z0-9._-]{1,64}$"
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+MAX_OUTPUT_FILES = 256
+_ASSET_FILE = re.compile(r"([0-9a-f]{64})(\.[A-Za-z0-9]{1,8})?")
+
+
+class Registration(BaseModel):
+    name: str = Field(min_length=1, max_length=255)
+    devices: list[dict[str, Any]] = Field(default_factory=list, max_length=64)
+    queues: list[Annotated[str, Field(pattern=_CAP_RE)]] = Field(default_factory=list, max_length=64)
+
+
+class WorkerBeat(BaseModel):
+    current_job: Annotated[str, Field(pattern=r"^[0-9a-f]{1,64}$")] | None = None
+
+
+class Claim(BaseModel):
+    worker_id: Annotated[str, Field(pattern=_WORKER_RE)]
+    capabilities: list[Annotated[str, Field(pattern=_CAP_RE)]] = Field(default_factory=list, max_length=64)
+
+
+class JobBeat(BaseModel):
+    worker_id: Annotated[str, Field(pattern=_WORKER_RE)]
+    progress: float | None = Field(None, ge=0.0, le=1.0)
+
+
+class Failure(BaseModel):
+    worker_id: Annotated[str, Field(pattern=_WORKER_RE)]
+    error: str = Field(max_length=1 << 20)
+    kind: Annotated[str, Field(pattern=_CAP_RE)]
+    transient: bool
+    seconds: float = Field(0.0, ge=0.0, le=1e9)
+
+
+class Ack(BaseModel):
+    worker_id: Annotated[str, Field(pattern=_WORKER_RE)]
+    seconds: float = Field(0.0, ge=0.0, le=1e9)
+
+
+def _report(request: Request, job: JobRecord, status: JobStatus | None, seconds: float) -> None:
+    pool = state(request).pool
+    if pool is not None:
+        pool.report(job, status, seconds)
+
+
+@router.post("/workers/{worker_id}")
+async def register_worker(request: Request, worker_id: WorkerId, body: Registration) -> dict[str, Any]:
+    store = get_store(request)
+    try:
+        rec = await anyio.to_thread.run_sync(lambda: store.upsert_worker(
+            worker_id, name=body.name, devices=body.devices, queues=body.queues))
+    except (ValueError, TypeError) as e:
+        raise HTTPException(422, str(e)) from None
+    return {"id": rec.id, "heartbeat_s": 10.0}
+
+
+@router.post("/workers/{worker_id}/heartbeat", responses={404: {"description": "no such job"}})
+async def worker_heartbeat(request: Request, worker_id: WorkerId, body: WorkerBeat) -> dict[str, Any]:
+    store = get_store(request)
+    known = await anyio.to_thread.run_sync(store.worker_heartbeat, worker_id, body.current_job)
+    return {"known": known}
+
+
+def _remote_document(document: Any, assets_root: Path) -> tuple[Any, list[dict[str, Any]]]:
+    """The stored document with uploaded assets (``file:<data_dir>/assets/ID.ext``, what submission made of
+    ``asset:ID``) named ``asset:ID`` again, for a worker that fetches them itself; and those assets."""
+    if not isinstance(document, dict) or not isinstance(document.get("scene"), dict):
+        return document, []
+    out = json.loads(json.dumps(document))
+    assets: dict[str, dict[str, Any]] = {}
+    prefix = f"file:{assets_root}/"
+    for key in ("grooms", "meshes"):
+        for item in out["scene"].get(key) or []:
+            src = item.get("source") if isinstance(item, dict) else None
+            if not (isinstance(src, str) and src.startswith(prefix)):
+                continue
+            name, sep, query = src[len(prefix):].partition("?")
+            m = _ASSET_FILE.fullmatch(name)
+            if m is None:
+                continue
+            item["source"] = f"{ASSET_PREFIX}{m.group(1)}{sep}{query}"
+            assets[m.group(1)] = {"id": m.group(1), "file": name, "url": f"/v1/assets/{m.group(1)}/content"}
+    return out, list(assets.values())
+
+
+@router.post("/jobs/{job_id}/claim", responses={409: {"description": "the job cannot be claimed (not queued, "
+                                                                    "or it needs another capability)"}})
+async def claim_job(request: Request, job_id: JobId, body: Claim) -> dict[str, Any]:
+    st = state(request)
+    store = get_store(request)
+    lease_s = st.settings.lease_s
+    rec = await anyio.to_thread.run_sync(store.claim_job, job_id, body.worker_id, body.capabilities, lease_s)
+    if rec is None:
+        current = await anyio.to_thread.run_sync(store.get, job_id)   # NotFound -> 404
+        if current.status is JobStatus.queued:
+            why = f"it requires {current.requires!r}, which this worker does not offer"
+        else:
+            why = f"it is {current.status.value}"
+        raise HTTPException(409, f"job {job_id} cannot be claimed: {why}")
+    document, assets = _remote_document(rec.document, data_dirs(st.settings)["assets"].resolve())
+    return {"job": {"id": rec.id, "document": document, "attempts": rec.attempts,
+                    "max_attempts": rec.max_attempts, "time_limit_s": rec.time_limit_s},
+            "lease_s": lease_s, "assets": assets}
+
+
+@router.post("/jobs/{job_id}/heartbeat")
+async def job_heartbeat(request: Request, job_id: JobId, body: JobBeat) -> dict[str, Any]:
+    st = state(request)
+    store = get_store(request)
+    hb = await anyio.to_thread.run_sync(
+        lambda: store.heartbeat(job_id, body.worker_id, st.settings.lease_s, progress=body.progress))
+    return {"held": hb.held, "cancel_requested": hb.cancel_requested, "lease_s": st.settings.lease_s}
+
+
+@router.post("/jobs/{job_id}/fail")
+async def fail_job(request: Request, job_id: JobId, body: Failure) -> dict[str, Any]:
+    store = get_store(request)
+    before = await anyio.to_thread.run_sync(store.get, job_id)
+    status = await anyio.to_thread.run_sync(
+        lambda: store.fail(job_id, body.worker_id, body.error, kind=body.kind, transient=body.transient))
+    if status is not None:
+        await anyio.to_thread.run_sync(_report, request, before, status, body.seconds)
+    return {"status": None if status is None else status.value}
+
+
+@router.post("/jobs/{job_id}/canceled")
+async def job_canceled(request: Request, job_id: JobId, body: Ack) -> dict[str, Any]:
+    store = get_store(request)
+    before = await anyio.to_thread.run_sync(store.get, job_id)
+    done = await anyio.to_thread.run_sync(store.canceled, job_id, body.worker_id)
+    if done:
+        await anyio.to_thread.run_sync(_report, request, before, JobStatus.canceled, body.seconds)
+    return {"status": JobStatus.canceled.value if done else None}
+
+
+def _manifest(text: Any, count: int) -> list[str]:
+    try:
+        names = json.loads(text) if isinstance(text, str) else None
+    except ValueError:
+        names = None
+    if not isinstance(names, list) or len(names) != count:
+        raise HTTPException(422, f"manifest: a JSON list naming each of the {count} uploaded file(s) is required")
+    for n in names:
+        parts = n.split("/") if isinstance(n, str) else []
+        if not parts or len(parts) > 4 or not all(_NAME.fullmatch(p) for p in parts):
+            raise HTTPException(422, f"manifest: {n!r} is not an allowed output name (relative, at most 4 "
+                                     f"levels of [A-Za-z0-9._-], no '..' or hidden parts)")
+    if len(set(names)) != len(names):
+        raise HTTPException(422, "manifest: a file is named twice")
+    return names
+
+
+@router.post("/jobs/{job_id}/result",
+             openapi_extra={"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+                 "type": "object", "required": ["worker_id", "attempt", "manifest", "files"],
+                 "properties": {"worker_id": {"type": "string"}, "attempt": {"type": "integer"},
+                                "manifest": {"type": "string", "description": "JSON list of the files' names"},
+                                "timings": {"type": "string", "description": "JSON object"},
+                                "device": {"type": "string"}, "seconds": {"type": "number"},
+                                "files": {"type": "array", "items": {"type": "string", "format": "binary"}}}}}}}},
+             responses={409: {"description": "the worker does not hold this attempt's lease"},
+                        413: {"description": "the outputs are larger than max_upload_bytes"}})
+async def upload_result(request: Request, job_id: JobId) -> dict[str, Any]:
+    st = state(request)
+    store = get_store(request)
+    ctype = request.headers.get("content-type", "")
+    if not ctype.lower().startswith("multipart/form-data"):
+        raise HTTPException(415, f"a result is sent as multipart/form-data, not {ctype or 'no content type'!r}")
+    try:
+        form = await request.form(max_files=MAX_OUTPUT_FILES, max_fields=16)
+    except Exception as e:   # malformed multipart, too many parts
+        raise HTTPException(400, f"the result is not valid multipart/form-data: {e}") from None
+    try:
+        worker_id = form.get("worker_id")
+        if not isinstance(worker_id, str) or not re.fullmatch(_WORKER_RE, worker_id):
+            raise HTTPException(422, f"worker_id: {worker_id!r} is not a worker id")
+        try:
+            attempt = int(str(form.get("attempt")))
+        except ValueError:
+            raise HTTPException(422, f"attempt: {form.get('attempt')!r} is not an integer") from None
+        try:
+            timings = json.loads(str(form.get("timings") or "{}"))
+            seconds = float(str(form.get("seconds") or 0))
+        except ValueError:
+            raise HTTPException(422, "timings / seconds: a JSON object and a number are required") from None
+        if not isinstance(timings, dict) or not math.isfinite(seconds) or seconds < 0:
+            raise HTTPException(422, "timings / seconds: a JSON object and a finite number >= 0 are required")
+        device = form.get("device")
+        if device is not None and (not isinstance(device, str) or len(device) > 255):
+            raise HTTPException(422, "device: a device UUID of at most 255 characters is required")
+        files = [f for f in form.getlist("files") if isinstance(f, UploadFile)]
+        if not files:
+            raise HTTPException(422, "files: at least one output file is required")
+        names = _manifest(form.get("manifest"), len(files))
+        job = await anyio.to_thread.run_sync(store.get, job_id)
+        if job.status is not JobStatus.running or job.lease_owner != worker_id or job.attempts != attempt:
+            raise HTTPException(409, f"job {job_id}: worker {worker_id} does not hold the lease of attempt "
+                                     f"{attempt} (the job is {job.status.value}, attempt {job.attempts})")
+        limit = st.settings.max_upload_bytes
+        dirs = data_dirs(st.settings)
+        staging = dirs["tmp"] / f"{job_id}-{attempt}-upload-{uuid.uuid4().hex[:8]}"
+        try:
+            total = 0
+            for name, up in zip(names, files, strict=True):
+                dest = staging / name
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                with open(dest, "wb") as out:
+                    while chunk := await up.read(1 << 20):
+                        total += len(chunk)
+                        if total > limit:
+                            raise HTTPException(413, f"the outputs exceed {limit} bytes (max_upload_bytes)")
+                        await anyio.to_thread.run_sync(out.write, chunk)
+            status = await anyio.to_thread.run_sync(
+                lambda: publish_outputs(store, dirs["outputs"], job_id, attempt, worker_id, staging, timings,
+                                        device))
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+    finally:
+        await form.close()
+    if status is not None:
+        await anyio.to_thread.run_sync(_report, request, job, status, seconds)
+    return {"status": None if status is None else status.value}
+

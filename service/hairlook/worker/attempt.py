@@ -1,0 +1,231 @@
+"""One attempt at one job, the same for every kind of worker: render it with ``render_job`` while a lease thread
+renews the job's lease, classify whatever went wrong, report the outcome through a ``JobPort``.
+
+A port is where the job's state lives for this worker. The embedded pool's port is the store itself
+(``StorePort``); a distributed worker's port is the API over HTTP (hairlook.worker.remote), so the database
+stays private to the API. Either way the rules are the same: bad input (JobError / AssetError) fails the job for
+good, a RenderFailed fails it with the renderer's kind (transient kinds go back to the queue while attempts are
+left), a lost lease or a client's cancel stops hairpt, and only the lease holder publishes, once.
+
+``publish_outputs`` is the one place a finished attempt's folder becomes the job's result: moved (``os.replace``)
+to ``<outputs>/<job_id>/<attempt>/`` and recorded by ``store.succeed``; a worker that lost its lease meanwhile
+gets None and the folder is removed, and the folder of an attempt whose process died between its rename and
+its succeed is removed by the next attempt's publish, so a retried or redelivered job never has two results.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import threading
+import time
+from pathlib import Path
+from typing import Any, Protocol
+
+from hairlook.assets.access import AccessPolicy
+from hairlook.errors import AssetError
+from hairlook.images.denoise import DenoiseError
+from hairlook.renderer import Progress, RendererNotFound, RenderFailed, render_job
+from hairlook.schema.job import JobError, validate_job
+from hairlook.store import Heartbeat, JobRecord, JobStatus, Store
+
+log = logging.getLogger("hairlook.worker")
+
+PROGRESS_HEARTBEAT_S = 0.5    # the soonest a heartbeat follows a progress event
+# what a finished attempt's folder holds that is not an output: the prepared scene (raw arrays as large as the
+# groom) and the run's lock file
+NOT_OUTPUTS = ("prepared", ".hairlook.lock")
+
+
+class JobPort(Protocol):
+    """Where a worker reports on the job it holds (the store, or the API over HTTP)."""
+
+    def heartbeat(self, job_id: str, worker_id: str, lease_s: float,
+                  progress: float | None = None) -> Heartbeat: ...
+
+    def worker_heartbeat(self, worker_id: str, current_job: str | None) -> Any: ...
+
+    def fail(self, job_id: str, worker_id: str, error: str, kind: str, transient: bool) -> JobStatus | None: ...
+
+    def canceled(self, job_id: str, worker_id: str) -> bool: ...
+
+    def publish(self, job: JobRecord, worker_id: str, work: Path, timings: dict[str, Any],
+                device: str | None) -> JobStatus | None: ...
+
+
+def strip_non_outputs(work: Path) -> None:
+    for name in NOT_OUTPUTS:
+        p = work / name
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+
+
+def publish_outputs(store: Store, outputs: Path, job_id: str, attempt: int, worker_id: str, work: Path,
+                    timings: dict[str, Any], device: str | None) -> JobStatus | None:
+    """Move the finished folder ``work`` to ``outputs/<job_id>/<attempt>`` and record it as the job's result.
+    None: ``worker_id`` no longer holds the lease; the folder is discarded."""
+    final = outputs / job_id / str(attempt)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    # an earlier attempt's folder is garbage: that attempt's process died between its rename and its succeed
+    # (this worker holds the lease now, so no earlier attempt can still publish)
+    _remove_other_attempts(final)
+    if final.exists():
+        shutil.rmtree(final)
+    strip_non_outputs(work)
+    os.replace(work, final)
+    if store.succeed(job_id, worker_id, str(final), timings=timings, device=device):
+        _remove_other_attempts(final)   # one that a stale worker renamed in meanwhile
+        return JobStatus.succeeded
+    log.warning("job %s: lease lost before publishing; discarding %s", job_id, final)
+    shutil.rmtree(final, ignore_errors=True)
+    return None
+
+
+def _remove_other_attempts(final: Path) -> None:
+    for sibling in final.parent.iterdir():
+        if sibling.name != final.name:
+            shutil.rmtree(sibling, ignore_errors=True)
+
+
+class StorePort:
+    """The embedded pool's port: the store in this process, outputs published in place."""
+
+    def __init__(self, store: Store, outputs: Path):
+        self.store, self.outputs = store, outputs
+
+    def heartbeat(self, job_id, worker_id, lease_s, progress=None):
+        return self.store.heartbeat(job_id, worker_id, lease_s, progress=progress)
+
+    def worker_heartbeat(self, worker_id, current_job):
+        return self.store.worker_heartbeat(worker_id, current_job)
+
+    def fail(self, job_id, worker_id, error, kind, transient):
+        return self.store.fail(job_id, worker_id, error, kind=kind, transient=transient)
+
+    def canceled(self, job_id, worker_id):
+        return self.store.canceled(job_id, worker_id)
+
+    def publish(self, job, worker_id, work, timings, device):
+        return publish_outputs(self.store, self.outputs, job.id, job.attempts, worker_id, work, timings, device)
+
+
+class Lease:
+    """The heartbeat of one running job: renews the lease until stopped; sets ``cancel`` when the lease is lost
+    (``lost``) or a client asked to cancel (``requested``)."""
+
+    def __init__(self, port: JobPort, job: JobRecord, worker_id: str, lease_s: float, cancel: threading.Event):
+        self.port, self.job_id, self.worker_id, self.lease_s = port, job.id, worker_id, lease_s
+        self.cancel = cancel
+        self.lost = threading.Event()
+        self.requested = threading.Event()
+        self.progress: float | None = None
+        self._kick = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"lease-{job.id[:8]}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def on_progress(self, p: Progress) -> None:
+        self.progress = p.fraction
+        self._kick.set()
+
+    def _beat(self) -> None:
+        try:
+            hb = self.port.heartbeat(self.job_id, self.worker_id, self.lease_s, progress=self.progress)
+        except Exception:   # a database or network hiccup: keep rendering, the next beat may get through
+            log.exception("job %s: heartbeat failed", self.job_id)
+            return
+        try:
+            self.port.worker_heartbeat(self.worker_id, self.job_id)
+        except Exception:
+            log.exception("%s: worker heartbeat failed", self.worker_id)
+        if not hb.held:
+            log.warning("job %s: lease lost; stopping the render", self.job_id)
+            self.lost.set()
+            self.cancel.set()
+        elif hb.cancel_requested and not self.requested.is_set():
+            log.info("job %s: cancel requested; stopping the render", self.job_id)
+            self.requested.set()
+            self.cancel.set()
+
+    def _run(self) -> None:
+        interval = self.lease_s / 3.0
+        last = time.monotonic()
+        while not self._stop.is_set() and not self.lost.is_set():
+            kicked = self._kick.wait(max(0.05, interval - (time.monotonic() - last)))
+            if self._stop.is_set():
+                return
+            if kicked:
+                self._kick.clear()
+                wait = PROGRESS_HEARTBEAT_S - (time.monotonic() - last)
+                if wait > 0 and self._stop.wait(wait):
+                    return
+            self._beat()
+            last = time.monotonic()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._kick.set()
+        self._thread.join(timeout=5)
+
+
+def result_timings(result: Any) -> dict[str, Any]:
+    timings: dict[str, Any] = {"seconds": dict(result.seconds)}
+    for key in ("timings_ms", "memory_bytes"):
+        if isinstance(result.metrics, dict) and key in result.metrics:
+            timings[key] = result.metrics[key]
+    return timings
+
+
+def run_attempt(job: JobRecord, port: JobPort, worker_id: str, *, device: str | None, work: Path,
+                lease_s: float, policy: AccessPolicy, job_path: Path, cancel: threading.Event) -> JobStatus | None:
+    """Render ``job`` (already claimed by ``worker_id``) into ``work`` and report its outcome. Returns the job's
+    new status, or None when the lease was lost (nothing was reported). Never raises for a job's own failure."""
+    lease = Lease(port, job, worker_id, lease_s, cancel)
+    lease.start()
+    status: JobStatus | None = None
+    try:
+        try:
+            result = render_job(validate_job(job.document), work, job_path=job_path, device=device,
+                                on_progress=lease.on_progress, timeout_s=job.time_limit_s, cancel=cancel,
+                                policy=policy)
+        except (JobError, AssetError) as e:
+            status = port.fail(job.id, worker_id, str(e), kind="bad_input", transient=False)
+        except RenderFailed as e:
+            status = _stopped(job, port, worker_id, lease, e)
+        except DenoiseError as e:
+            status = port.fail(job.id, worker_id, f"the render finished but denoising failed: {e}",
+                               kind="denoise", transient=False)
+        except RendererNotFound as e:
+            status = port.fail(job.id, worker_id, str(e), kind="no_renderer", transient=True)
+        except OSError as e:
+            status = port.fail(job.id, worker_id, f"the worker could not write the render: {e}",
+                               kind="io", transient=True)
+        except Exception as e:
+            log.exception("%s: job %s: render raised", worker_id, job.id)
+            status = port.fail(job.id, worker_id, f"internal error: {type(e).__name__}: {e}",
+                               kind="internal", transient=False)
+        else:
+            lease.stop()
+            if lease.lost.is_set():
+                return None
+            status = port.publish(job, worker_id, work, result_timings(result), device)
+    finally:
+        lease.stop()
+    return status
+
+
+def _stopped(job: JobRecord, port: JobPort, worker_id: str, lease: Lease, e: RenderFailed) -> JobStatus | None:
+    if lease.lost.is_set():
+        return None
+    if e.kind == "cancelled":
+        if lease.requested.is_set():
+            return JobStatus.canceled if port.canceled(job.id, worker_id) else None
+        # the worker is stopping: hand the job back (a cancel requested meanwhile makes it canceled)
+        return port.fail(job.id, worker_id, "the worker stopped during the render", kind="interrupted",
+                         transient=True)
+    return port.fail(job.id, worker_id, str(e), kind=e.kind, transient=e.transient)

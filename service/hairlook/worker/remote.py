@@ -1,0 +1,222 @@
+"""A distributed worker's view of the service: the API's /v1/internal routes over HTTP (httpx), with the worker
+token. ``ApiPort`` is the JobPort of hairlook.worker.attempt for a job claimed this way; outputs are uploaded
+(multipart) and published by the API, so a worker needs no database and no shared output folder.
+
+Calls that report an outcome are retried for a while when the API does not answer (it may be restarting);
+a heartbeat is not (the next one follows soon, and a lease outlives several missed beats).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from hairlook.store import Heartbeat, JobStatus
+from hairlook.worker.attempt import strip_non_outputs
+
+log = logging.getLogger("hairlook.worker.remote")
+
+REPORT_RETRY_S = 120.0        # how long an outcome report keeps trying to reach the API
+ASSET_PREFIX = "asset:"
+
+
+class ApiUnavailable(RuntimeError):
+    """The API did not answer (or answered 5xx) for longer than the call may wait."""
+
+
+@dataclass(frozen=True)
+class ClaimedJob:
+    """What a worker knows of the job it claimed (the API's claim answer)."""
+
+    id: str
+    document: Any
+    attempts: int
+    max_attempts: int
+    time_limit_s: float | None
+    lease_s: float
+    assets: tuple[dict[str, Any], ...]
+
+
+class ApiClient:
+    def __init__(self, server: str, token: str | None, *, timeout: float = 30.0):
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.server = server.rstrip("/")
+        self.http = httpx.Client(base_url=self.server, headers=headers, timeout=timeout)
+
+    def close(self) -> None:
+        self.http.close()
+
+    # ---- transport
+    def _call(self, method: str, url: str, *, retry_s: float = 0.0, ok=(200,), **kw) -> httpx.Response:
+        deadline = time.monotonic() + retry_s
+        delay = 0.2
+        while True:
+            try:
+                r = self.http.request(method, url, **kw)
+                if r.status_code < 500 or time.monotonic() >= deadline:
+                    if r.status_code >= 500:
+                        raise ApiUnavailable(f"{method} {url}: {r.status_code} {r.text[:300]}")
+                    return r
+            except httpx.TransportError as e:
+                if time.monotonic() >= deadline:
+                    raise ApiUnavailable(f"{method} {self.server}{url}: {type(e).__name__}: {e}") from e
+            time.sleep(delay)
+            delay = min(2.0, delay * 2)
+
+    @staticmethod
+    def _detail(r: httpx.Response) -> str:
+        try:
+            return str(r.json().get("detail", r.text))
+        except ValueError:
+            return r.text[:300]
+
+    # ---- workers
+    def register(self, worker_id: str, *, name: str, devices: list[dict[str, Any]], queues: list[str]) -> None:
+        r = self._call("POST", f"/v1/internal/workers/{worker_id}",
+                       json={"name": name, "devices": devices, "queues": queues})
+        if r.status_code != 200:
+            raise RuntimeError(f"the API refused this worker's registration: {r.status_code} {self._detail(r)}")
+
+    def worker_heartbeat(self, worker_id: str, current_job: str | None) -> bool:
+        r = self._call("POST", f"/v1/internal/workers/{worker_id}/heartbeat", json={"current_job": current_job})
+        return r.status_code == 200 and bool(r.json().get("known"))
+
+    # ---- jobs
+    def claim(self, job_id: str, worker_id: str, capabilities: list[str]) -> ClaimedJob | None:
+        """The job, leased to ``worker_id``; None when it cannot be claimed (a stale or duplicate message)."""
+        r = self._call("POST", f"/v1/internal/jobs/{job_id}/claim", retry_s=REPORT_RETRY_S,
+                       json={"worker_id": worker_id, "capabilities": capabilities})
+        if r.status_code in (404, 409):
+            log.info("job %s not claimed: %s", job_id, self._detail(r))
+            return None
+        if r.status_code != 200:
+            raise RuntimeError(f"claim of job {job_id}: {r.status_code} {self._detail(r)}")
+        body = r.json()
+        j = body["job"]
+        return ClaimedJob(j["id"], j["document"], j["attempts"], j["max_attempts"], j.get("time_limit_s"),
+                          float(body["lease_s"]), tuple(body.get("assets") or ()))
+
+    def heartbeat(self, job_id: str, worker_id: str, lease_s: float, progress: float | None = None) -> Heartbeat:
+        r = self._call("POST", f"/v1/internal/jobs/{job_id}/heartbeat",
+                       json={"worker_id": worker_id, "progress": progress})
+        if r.status_code != 200:
+            raise ApiUnavailable(f"heartbeat of job {job_id}: {r.status_code} {self._detail(r)}")
+        body = r.json()
+        return Heartbeat(held=bool(body["held"]), cancel_requested=bool(body.get("cancel_requested")))
+
+    def _status(self, r: httpx.Response, what: str) -> JobStatus | None:
+        if r.status_code != 200:
+            raise RuntimeError(f"{what}: {r.status_code} {self._detail(r)}")
+        s = r.json().get("status")
+        return None if s is None else JobStatus(s)
+
+    def fail(self, job_id: str, worker_id: str, error: str, kind: str, transient: bool,
+             seconds: float = 0.0) -> JobStatus | None:
+        r = self._call("POST", f"/v1/internal/jobs/{job_id}/fail", retry_s=REPORT_RETRY_S,
+                       json={"worker_id": worker_id, "error": error, "kind": kind, "transient": transient,
+                             "seconds": seconds})
+        return self._status(r, f"failure report of job {job_id}")
+
+    def canceled(self, job_id: str, worker_id: str, seconds: float = 0.0) -> bool:
+        r = self._call("POST", f"/v1/internal/jobs/{job_id}/canceled", retry_s=REPORT_RETRY_S,
+                       json={"worker_id": worker_id, "seconds": seconds})
+        return self._status(r, f"cancel report of job {job_id}") is JobStatus.canceled
+
+    def upload_result(self, job_id: str, attempt: int, worker_id: str, work: Path, timings: dict[str, Any],
+                      device: str | None, seconds: float) -> JobStatus | None:
+        """Upload every file under ``work`` and publish them as the job's result."""
+        files = sorted(p for p in work.rglob("*") if p.is_file())
+        names = [p.relative_to(work).as_posix() for p in files]
+        data = {"worker_id": worker_id, "attempt": str(attempt), "timings": json.dumps(timings),
+                "manifest": json.dumps(names), "seconds": repr(float(seconds))}
+        if device:
+            data["device"] = device
+        deadline = time.monotonic() + REPORT_RETRY_S
+        while True:
+            handles = [open(p, "rb") for p in files]
+            try:
+                r = self._call("POST", f"/v1/internal/jobs/{job_id}/result", data=data,
+                               files=[("files", (n, h, "application/octet-stream"))
+                                      for n, h in zip(names, handles, strict=True)])
+            except ApiUnavailable:
+                if time.monotonic() >= deadline:
+                    raise
+                time.sleep(1.0)
+                continue
+            finally:
+                for h in handles:
+                    h.close()
+            return self._status(r, f"result of job {job_id}")
+
+    def fetch_asset(self, asset: dict[str, Any], cache: Path) -> Path:
+        """The uploaded asset in the worker's cache (downloaded once; its SHA-256 is its id)."""
+        ident, filename = asset["id"], asset["file"]
+        if "/" in filename or filename.startswith(".") or not filename.startswith(ident):
+            raise RuntimeError(f"asset {ident}: unexpected file name {filename!r}")
+        dest = cache / filename
+        if dest.is_file():
+            return dest
+        cache.mkdir(parents=True, exist_ok=True)
+        part = cache / f".{filename}.{os.getpid()}.part"
+        digest = hashlib.sha256()
+        with self.http.stream("GET", f"/v1/assets/{ident}/content") as r:
+            if r.status_code != 200:
+                raise RuntimeError(f"asset {ident}: {r.status_code} {r.read()[:300]!r}")
+            with open(part, "wb") as f:
+                for chunk in r.iter_bytes(1 << 20):
+                    digest.update(chunk)
+                    f.write(chunk)
+        if digest.hexdigest() != ident:
+            part.unlink(missing_ok=True)
+            raise RuntimeError(f"asset {ident}: the download's SHA-256 is {digest.hexdigest()}")
+        os.replace(part, dest)
+        return dest
+
+
+def localize_assets(document: Any, files: dict[str, Path]) -> Any:
+    """``asset:ID[?query]`` groom and mesh sources -> ``file:<cached file>[?query]``."""
+    if not isinstance(document, dict) or not isinstance(document.get("scene"), dict):
+        return document
+    out = json.loads(json.dumps(document))
+    for key in ("grooms", "meshes"):
+        for item in out["scene"].get(key) or []:
+            src = item.get("source") if isinstance(item, dict) else None
+            if isinstance(src, str) and src.startswith(ASSET_PREFIX):
+                ident, sep, query = src[len(ASSET_PREFIX):].partition("?")
+                if ident in files:
+                    item["source"] = f"file:{files[ident]}{sep}{query}"
+    return out
+
+
+class ApiPort:
+    """hairlook.worker.attempt.JobPort over the API, for one claimed job."""
+
+    def __init__(self, client: ApiClient, started: float):
+        self.client, self.started = client, started
+
+    def _seconds(self) -> float:
+        return time.perf_counter() - self.started
+
+    def heartbeat(self, job_id, worker_id, lease_s, progress=None):
+        return self.client.heartbeat(job_id, worker_id, lease_s, progress)
+
+    def worker_heartbeat(self, worker_id, current_job):
+        return self.client.worker_heartbeat(worker_id, current_job)
+
+    def fail(self, job_id, worker_id, error, kind, transient):
+        return self.client.fail(job_id, worker_id, error, kind, transient, self._seconds())
+
+    def canceled(self, job_id, worker_id):
+        return self.client.canceled(job_id, worker_id, self._seconds())
+
+    def publish(self, job, worker_id, work, timings, device):
+        strip_non_outputs(work)
+        return self.client.upload_result(job.id, job.attempts, worker_id, work, timings, device, self._seconds())

@@ -1,0 +1,82 @@
+"""The client tests run `python -m hairlook submit|jobs|job ...` as a subprocess against a real service: the
+Server of tests/api/conftest.py (`hairlook serve` on a free port, data in tmp_path, the real hairpt)."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+from support import REPO_ROOT, VENV_PYTHON, hairpt_env
+
+
+def _load_api_conftest():
+    """tests/api/conftest.py as a module of its own (conftest modules are not importable by name)."""
+    path = Path(__file__).resolve().parents[1] / "api" / "conftest.py"
+    spec = importlib.util.spec_from_file_location("hairlook_client_tests_api_support", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+api = _load_api_conftest()
+Server = api.Server
+TOKEN = "tok-client-7f3a9c"
+
+
+def cli_env(**extra: str) -> dict:
+    """The CLI's environment: none of the caller's HAIRLOOK_SERVER / HAIRLOOK_API_TOKEN, plus ``extra``."""
+    env = hairpt_env()
+    for k in ("HAIRLOOK_SERVER", "HAIRLOOK_API_TOKEN"):
+        env.pop(k, None)
+    env.update(extra)
+    return env
+
+
+def run_cli(*args: str, cwd: Path | None = None, env: dict | None = None, timeout: float = 180.0):
+    """`python -m hairlook ARGS` -> CompletedProcess (text); the token never appears in its output."""
+    proc = subprocess.run([str(VENV_PYTHON), "-m", "hairlook", *map(str, args)], cwd=cwd or REPO_ROOT,
+                          env=env if env is not None else cli_env(), capture_output=True, text=True,
+                          timeout=timeout)
+    assert TOKEN not in proc.stdout + proc.stderr, "the token was printed"
+    return proc
+
+
+def start_cli(*args: str, cwd: Path | None = None, env: dict | None = None) -> subprocess.Popen:
+    return subprocess.Popen([str(VENV_PYTHON), "-m", "hairlook", *map(str, args)], cwd=cwd or REPO_ROOT,
+                            env=env if env is not None else cli_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+@pytest.fixture(scope="session")
+def ck():
+    """What the client tests share (conftest modules are not importable by name)."""
+    return SimpleNamespace(api=api, Server=Server, tiny_job=api.tiny_job, free_port=api.free_port, TOKEN=TOKEN,
+                           run=run_cli, start=start_cli, env=cli_env)
+
+
+@pytest.fixture(scope="module")
+def auth_server(tmp_path_factory):
+    """A service with one worker whose writes need a bearer token (TOKEN is the second of two)."""
+    s = Server(tmp_path_factory.mktemp("client") / "svc", workers=1, HAIRLOOK_API_TOKEN=f"other-token,{TOKEN}")
+    s.start()
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="module")
+def queue_server(tmp_path_factory):
+    """A service without workers (jobs stay queued) and without tokens."""
+    s = Server(tmp_path_factory.mktemp("client-queue") / "svc", workers=0)
+    s.start()
+    yield s
+    s.stop()
+
+
+@pytest.fixture
+def url():
+    return lambda server: f"http://127.0.0.1:{server.port}"
+
