@@ -7,8 +7,9 @@
 // One closest-hit for every hair geometry: DOTS triangles, emulated LSS boxes and native LSS. Segment data comes
 // from our own buffers, so no GLSL LSS built-ins are needed (the shader runs on devices without the extension).
 layout(location = PAYLOAD_RADIANCE) rayPayloadInEXT HitPayload payload;
-hitAttributeEXT vec2 attribs;  // LSS and emulated LSS: x = u along the segment (emulated boxes of several
-                               // segments: y = segment offset in the box); DOTS: triangle barycentrics
+hitAttributeEXT vec2 attribs;  // emulated LSS: x = u along the segment (boxes of several segments: y = segment
+                               // offset in the box); DOTS: triangle barycentrics; native LSS: not read (u is
+                               // recomputed from the geometry)
 
 void main() {
   const uint g = gl_InstanceCustomIndexEXT;
@@ -22,6 +23,9 @@ void main() {
   } else if (geometry == GEOM_AABB && groom.info.z > 0u) {
     // lss_emulated boxes of several segments (round_cone.rint): the box's first segment + the offset in y
     local = seg_word(groom.info.w + local) + uint(attribs.y + 0.5);
+  } else if (geometry == GEOM_LSS && groom.info.z > 0u) {
+    // native LSS with dead (zero-radius) segments left out of the BLAS: primitive -> segment table (accel.cpp)
+    local = seg_word(groom.info.w + local);
   }
   const uint si = groom.offsets.y + local;
   SegmentRef seg = hair_segments[si];
@@ -41,7 +45,10 @@ void main() {
     vec3 v = -rd - dot(-rd, t_seg) * t_seg;
     n = dot(v, v) > 1e-20 ? normalize(v) : normalize(cross(t_seg, abs(t_seg.x) < 0.9 ? vec3(1, 0, 0) : vec3(0, 1, 0)));
   } else {
-    u = clamp(attribs.x, 0.0, 1.0);
+    // Emulated LSS: the u the intersection found. Native LSS: u from the hit point and the segment's two spheres
+    // (the tangency parameter, as the emulation computes it), not from the hit attribute, whose meaning along
+    // a tapered segment is the hardware's; the normal follows from u either way.
+    u = geometry == GEOM_LSS ? round_cone_u_at(hit, p0, p1) : clamp(attribs.x, 0.0, 1.0);
     n = round_cone_normal(hit, p0, p1, u);
   }
   vec3 tangent = t_seg;

@@ -120,6 +120,8 @@ HL_CONST FLAG_HAIR_IN_BVH     = 2u;
 HL_CONST FLAG_HAS_MESHES      = 4u;
 HL_CONST FLAG_WRITE_AOVS      = 8u;
 HL_CONST FLAG_HAIR_RECT       = 16u;  // hair_primary traces only inside B_HAIR_RECT
+HL_CONST FLAG_END_CAPS_NONE   = 32u;  // geometry.end_caps "none": lss_emulated round cones without their end
+                                      // spheres (open cones), as native LSS END_CAPS_MODE_NONE; clear: "chained"
 
 // ---- environment types (FrameParams.env_info.x) --------------------------------------------------------
 HL_CONST ENV_UNIFORM = 0u;
@@ -185,6 +187,9 @@ struct SegmentRef {
 struct GroomGpu {
   uvec4 offsets;     // vertex_offset, segment_offset (into B_HAIR_SEGMENTS), segment_count, material index
   uvec4 info;        // geometry (GEOM_*), boxes per segment (lss_emulated split boxes, else 1), box table count, box table first uint
+                     // native LSS (GEOM_LSS): z = live primitive count when some segments are dead (radius 0 at both
+                     // ends, left out of the BLAS), w = first uint of the primitive -> segment table (one uint per
+                     // primitive: the segment, local to the groom); z = 0: primitive = segment
 };
 
 // Lookdev controls (hair_material.glsl turns a record into per-strand HairParams at hit time):
@@ -221,8 +226,16 @@ struct ProbeRay {
 };
 
 struct ProbeHit {
-  vec4 result;       // x: t, y: u, z: 1 if hit else 0, w unused
+  vec4 result;       // x: t, y: u, z: 1 if hit else 0, w: u recomputed from the hit point and the two spheres
+                     // (round_cone_u_at, what hair.rchit uses for native LSS hits); all 0 on a miss
   vec4 normal;       // unit surface normal at the hit xyz, w unused
+};
+
+// Push constants of lss_probe.comp.
+struct ProbePush {
+  uint count;        // rays
+  uint flags;        // FLAG_END_CAPS_NONE: intersect open cones (geometry.end_caps "none")
+  uint pad0, pad1;
 };
 
 // Probe of the hair BSDF (bsdf_hair.glsl, the code hair.rchit uses): one query per element.
@@ -258,6 +271,7 @@ static_assert(sizeof(MeshGpu) == 32, "MeshGpu layout");
 static_assert(sizeof(LightGpu) == 32, "LightGpu layout");
 static_assert(sizeof(ProbeRay) == 64, "ProbeRay layout");
 static_assert(sizeof(ProbeHit) == 32, "ProbeHit layout");
+static_assert(sizeof(ProbePush) == 16, "ProbePush layout");
 static_assert(sizeof(BsdfProbeIn) == 64, "BsdfProbeIn layout");
 static_assert(sizeof(BsdfProbeOut) == 64, "BsdfProbeOut layout");
 }  // namespace hl

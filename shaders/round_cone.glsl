@@ -28,6 +28,13 @@
 // convex, the entry is the smallest root, over the whole line, of all the surface pieces; it is reported when
 // tmin < t < tmax. A ray whose origin is inside (entry behind it) therefore reports no hit.
 //
+// End caps (geometry.end_caps, matching the native API's modes): with caps (END_CAPS_MODE_CHAINED_NV: every strand
+// vertex's sphere belongs to one of its segments, so the union over a strand is the union of these capped round
+// cones) the solid is the whole hull. Without (END_CAPS_MODE_NONE_NV) the segment is the open cone between its two
+// tangency circles: a ray whose entry into the hull lies on a cap sphere misses (it would enter through a missing
+// cap; its other crossings are exits from inside, which LSS does not report either), and a hull that is one
+// sphere (zero length, one sphere holding the other) has no surface at all.
+//
 // Robustness: the ray origin is first moved along the ray to its closest approach to the axis (or the projection
 // of the segment midpoint when that is ill-defined or beyond the ends), the
 // direction is normalised, quadratics use the q = -(B + sign(B) sqrt(disc)) form, sphere discriminants use the
@@ -71,7 +78,8 @@ int rc_sphere_roots(vec3 oc, vec3 dir, float r, out float t0, out float t1)
     return 2;
 }
 
-bool round_cone_intersect(vec3 ro, vec3 rd, float tmin, float tmax, vec4 p0, vec4 p1, out float t, out float u)
+bool round_cone_intersect(vec3 ro, vec3 rd, float tmin, float tmax, vec4 p0, vec4 p1, bool caps, out float t,
+                          out float u)
 {
     t = 0.0;
     u = 0.0;
@@ -112,12 +120,15 @@ bool round_cone_intersect(vec3 ro, vec3 rd, float tmin, float tmax, vec4 p0, vec
     float best = 3.0e38;
     float best_u = 0.0;
     bool found = false;
+    bool best_cap = false;                // the nearest root lies on an end sphere
     float ta, tb;
 
     float drn = (L > 0.0) ? dr / L : 1.0;
     float g = 1.0 - drn * drn;            // g / |d|^2; <= 0 when one sphere contains the other
     if (L <= 1e-6 * rmax || g <= 1e-6) {
-        // Zero-length segment or one sphere inside the other: the hull is the larger sphere.
+        // Zero-length segment or one sphere inside the other: the hull is the larger sphere (no cone: nothing
+        // without caps).
+        if (!caps) return false;
         bool use0 = r0 >= r1;
         int n = rc_sphere_roots(use0 ? w0 : w1, dir, rmax, ta, tb);
         if (n == 0) return false;
@@ -150,6 +161,7 @@ bool round_cone_intersect(vec3 ro, vec3 rd, float tmin, float tmax, vec4 p0, vec
                 best = tc;
                 best_u = clamp(k / gL, 0.0, 1.0);
                 found = true;
+                best_cap = false;
             }
         }
 
@@ -162,6 +174,7 @@ bool round_cone_intersect(vec3 ro, vec3 rd, float tmin, float tmax, vec4 p0, vec
                     best = ts;
                     best_u = 0.0;
                     found = true;
+                    best_cap = true;
                 }
             }
         }
@@ -175,16 +188,35 @@ bool round_cone_intersect(vec3 ro, vec3 rd, float tmin, float tmax, vec4 p0, vec
                     best = ts;
                     best_u = 1.0;
                     found = true;
+                    best_cap = true;
                 }
             }
         }
     }
-    if (!found) return false;
+    if (!found || (best_cap && !caps)) return false;
     float t_hit = (best + t_shift) * inv_len;
     if (!(t_hit > tmin && t_hit < tmax)) return false;
     t = t_hit;
     u = best_u;
     return true;
+}
+
+// u of a point on the surface, from the point and the two spheres alone (hair.rchit, for native LSS hits, whose
+// reported attribute is not relied on): the tangency parameter s(x) of the header, clamped to [0, 1] (0 or 1 on
+// the caps), written like round_cone_intersect's (unit axis, radii difference per unit length), and the larger
+// sphere's end where the hull is one sphere.
+float round_cone_u_at(vec3 x, vec4 p0, vec4 p1)
+{
+    float r0 = max(p0.w, 0.0);
+    float r1 = max(p1.w, 0.0);
+    vec3 axis = p1.xyz - p0.xyz;
+    float L = length(axis);
+    float rmax = max(r0, r1);
+    float drn = (L > 0.0) ? (r1 - r0) / L : 1.0;
+    float g = 1.0 - drn * drn;
+    if (L <= 1e-6 * rmax || g <= 1e-6 || !(L > 0.0)) return r0 >= r1 ? 0.0 : 1.0;
+    float k = dot(x - p0.xyz, axis / L) + r0 * drn;   // = s(x) * g * L
+    return clamp(k / (g * L), 0.0, 1.0);
 }
 
 // Unit outward normal at a hit with parameter u: away from the centre of the swept sphere that touches the hit.

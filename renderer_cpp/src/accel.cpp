@@ -19,6 +19,27 @@ static Buffer make_buffer(Context& ctx, const std::vector<T>& data, VkBufferUsag
   return b;
 }
 
+LssGeometry lss_geometry(const GroomData& d, bool end_caps_none) {
+  LssGeometry l;
+  l.end_caps = end_caps_none ? VK_RAY_TRACING_LSS_PRIMITIVE_END_CAPS_MODE_NONE_NV
+                             : VK_RAY_TRACING_LSS_PRIMITIVE_END_CAPS_MODE_CHAINED_NV;
+  const size_t nv = d.vertices.size();
+  l.index.reserve(d.segs.size());
+  l.segment.reserve(d.segs.size());
+  for (uint32_t s = 0; s < d.segs.size(); ++s) {
+    const uint32_t v = d.segs[s].first_vertex;
+    // (radii are never negative in a prepared scene; NaN cannot be either: both count as dead here)
+    const bool live = v + 1 < nv && (d.vertices[v].w > 0.f || d.vertices[v + 1].w > 0.f);
+    if (!live) {
+      ++l.dead;
+      continue;
+    }
+    l.index.push_back(v);
+    l.segment.push_back(s);
+  }
+  return l;
+}
+
 void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene& gpu) {
   std::vector<vec4> verts, tangents;
   std::vector<SegmentRef> segs;
@@ -76,6 +97,16 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
     }
     words.push_back(n);
     gg.info.z = boxes;
+  }
+  // Native LSS with dead segments (left out of the BLAS, lss_geometry): the primitive -> segment table, one uint per
+  // primitive, in the same appended words (GroomGpu.info.z = primitives, info.w = the table's first uint).
+  for (uint32_t g = 0; geometry == GEOM_LSS && g < scene.grooms.size(); ++g) {
+    const LssGeometry l = lss_geometry(scene.grooms[g], scene.end_caps_none());
+    if (l.dead == 0 || l.segment.empty()) continue;
+    GroomGpu& gg = gpu.groom_table[g];
+    gg.info.w = static_cast<uint32_t>(words_base + words.size());
+    gg.info.z = static_cast<uint32_t>(l.segment.size());
+    words.insert(words.end(), l.segment.begin(), l.segment.end());
   }
   while (words.size() % 4) words.push_back(0);
   for (size_t w = 0; w < words.size(); w += 4) segs.push_back({words[w], words[w + 1], words[w + 2], words[w + 3]});
@@ -370,9 +401,14 @@ void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkComm
       const uint32_t nbox = gg.info.z > 0 ? gg.info.z : nseg * gg.info.y;
       gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, nbox,
                                        "lss_emulated", gpu, keep));
-    } else {  // native LSS: float4 (position, radius) per vertex, SUCCESSIVE indexing, no end caps
-      std::vector<uint32_t> idx(nseg);
-      for (uint32_t s = 0; s < nseg; ++s) idx[s] = d.segs[s].first_vertex;
+    } else {  // native LSS: float4 (position, radius) per vertex, SUCCESSIVE indexing, live segments only,
+              // end caps from geometry.end_caps (lss_geometry)
+      const LssGeometry l = lss_geometry(d, scene.end_caps_none());
+      if (l.index.empty()) {  // every segment dead: nothing to build (the TLAS skips the groom)
+        gpu.hair_blas.push_back(AccelStruct{});
+        continue;
+      }
+      const std::vector<uint32_t>& idx = l.index;
       Buffer ib = make_buffer(ctx, idx, kAsInput, "lss indices");
       gpu.input_bytes_hair += ib.size + d.vertices.size() * sizeof(vec4);
       const VkDeviceAddress vaddr = gpu.hair_verts.address + VkDeviceAddress(gg.offsets.x) * sizeof(vec4);
@@ -386,12 +422,12 @@ void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkComm
       lss.indexData.deviceAddress = ib.address;
       lss.indexStride = sizeof(uint32_t);
       lss.indexingMode = VK_RAY_TRACING_LSS_INDEXING_MODE_SUCCESSIVE_NV;
-      lss.endCapsMode = VK_RAY_TRACING_LSS_PRIMITIVE_END_CAPS_MODE_NONE_NV;
+      lss.endCapsMode = l.end_caps;
       geom.geometryType = VK_GEOMETRY_TYPE_LINEAR_SWEPT_SPHERES_NV;
       geom.pNext = &lss;
       keep.buffers.push_back(ib);
-      gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, nseg, "lss",
-                                       gpu, keep));
+      gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom,
+                                       static_cast<uint32_t>(idx.size()), "lss", gpu, keep));
     }
   }
   uint32_t first_index = 0, first_vertex = 0;

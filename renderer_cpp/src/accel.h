@@ -43,6 +43,20 @@ struct GpuScene {
   VkDeviceSize scratch_peak = 0;
 };
 
+// What one groom's native LSS geometry holds (VkAccelerationStructureGeometryLinearSweptSpheresDataNV), built on
+// the host from the prepared segments alone (no device needed: `hairpt probe-lss-geometry` prints it for tests).
+// SUCCESSIVE indexing: primitive k is the segment from vertex index[k] to index[k] + 1 (local to the groom);
+// segments dead under LOD (radius 0 at both ends: degenerate for native LSS) are left out, and then segment[k]
+// maps primitive k back to its segment (GroomGpu.info.z/w, hair.rchit). CHAINED end caps (every vertex's sphere
+// once: the emulation's capped round cones) or NONE (open cones) from geometry.end_caps.
+struct LssGeometry {
+  std::vector<uint32_t> index;    // first vertex of each primitive's segment
+  std::vector<uint32_t> segment;  // the segment (in segs order) of each primitive
+  uint32_t dead = 0;              // segments left out
+  VkRayTracingLssPrimitiveEndCapsModeNV end_caps = VK_RAY_TRACING_LSS_PRIMITIVE_END_CAPS_MODE_CHAINED_NV;
+};
+LssGeometry lss_geometry(const GroomData& groom, bool end_caps_none);
+
 // Uploads the scene's buffers; `geometry` is GEOM_* for hair, or UINT32_MAX for hair not in the BVH.
 void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene& gpu);
 

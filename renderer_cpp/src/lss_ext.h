@@ -68,6 +68,11 @@ typedef struct VkPipelineCreateFlags2CreateInfoKHR {
 } VkPipelineCreateFlags2CreateInfoKHR;
 #endif
 
+// Format feature (VkFormatProperties3::bufferFeatures) a radius format of an LSS geometry needs (bit 51 of
+// VkFormatFeatureFlagBits2, VK_FORMAT_FEATURE_2_ACCELERATION_STRUCTURE_RADIUS_BUFFER_BIT_NV).
+static constexpr VkFormatFeatureFlags2 HL_FORMAT_FEATURE_2_AS_RADIUS_BUFFER_BIT_NV = 0x8000000000000ULL;
+static_assert(HL_FORMAT_FEATURE_2_AS_RADIUS_BUFFER_BIT_NV == (1ULL << 51), "radius buffer format feature bit");
+
 // Pipeline flag that lets a ray-tracing pipeline see sphere and LSS geometry (Flags2 only).
 static constexpr VkPipelineCreateFlags2KHR HL_PIPELINE_CREATE_2_ALLOW_SPHERES_AND_LSS_BIT_NV = 0x200000000ULL;
 // VK_PIPELINE_CREATE_2_RAY_TRACING_SKIP_... etc. are not used. Ray-tracing pipeline flags we need in Flags2 form:

@@ -2,7 +2,8 @@
 // the command-line contract (commands, stdout events, error kinds and exit codes) is docs/RENDERER.md.
 //   hairpt devices [--json] [--device N|UUID]
 //   hairpt render SCENE.json --out DIR [--device N|UUID]
-//   hairpt probe-lss RAYS.bin HITS.bin [--device N|UUID]
+//   hairpt probe-lss RAYS.bin HITS.bin [--end-caps chained|none] [--device N|UUID]
+//   hairpt probe-lss-geometry SCENE.json OUT.json
 //   hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]
 //   hairpt probe-skin SCENE.json VERTICES.f32 [--device N|UUID]
 #include <csignal>
@@ -29,7 +30,8 @@ namespace {
 const char* const kUsage =
     "usage: hairpt devices [--json] [--device N|UUID]\n"
     "       hairpt render SCENE.json --out DIR [--device N|UUID]\n"
-    "       hairpt probe-lss RAYS.bin HITS.bin [--device N|UUID]\n"
+    "       hairpt probe-lss RAYS.bin HITS.bin [--end-caps chained|none] [--device N|UUID]\n"
+    "       hairpt probe-lss-geometry SCENE.json OUT.json\n"
     "       hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]\n"
     "       hairpt probe-skin SCENE.json VERTICES.f32 [--device N|UUID]\n"
     "SCENE.json is a prepared scene (hairlook prepare JOB --out DIR); see docs/RENDERER.md.\n";
@@ -39,6 +41,7 @@ struct Args {
   std::vector<std::string> positional;
   std::string out;
   std::string device;  // index or UUID; empty: the best device
+  std::string end_caps = "chained";  // probe-lss --end-caps
   bool json = false;
   bool help = false;
 };
@@ -46,17 +49,22 @@ struct Args {
 Args parse_args(int argc, char** argv) {
   Args a;
   if (argc < 2)
-    throw hl::UsageError("no command given (devices, render, probe-lss, probe-bsdf, probe-skin); try hairpt --help");
+    throw hl::UsageError("no command given (devices, render, probe-lss, probe-lss-geometry, probe-bsdf, probe-skin); "
+                         "try hairpt --help");
   a.command = argv[1];
   if (a.command == "--help" || a.command == "-h" || a.command == "help") {
     a.help = true;
     return a;
   }
-  static const std::set<std::string> commands = {"devices", "render", "probe-lss", "probe-bsdf", "probe-skin"};
+  static const std::set<std::string> commands = {"devices", "render", "probe-lss", "probe-lss-geometry", "probe-bsdf",
+                                                 "probe-skin"};
   if (!commands.count(a.command))
-    throw hl::UsageError("unknown command '" + a.command + "' (devices, render, probe-lss, probe-bsdf, probe-skin)");
+    throw hl::UsageError("unknown command '" + a.command +
+                         "' (devices, render, probe-lss, probe-lss-geometry, probe-bsdf, probe-skin)");
   const std::set<std::string> allowed = a.command == "devices"  ? std::set<std::string>{"--json", "--device"}
                                         : a.command == "render" ? std::set<std::string>{"--out", "--device"}
+                                        : a.command == "probe-lss" ? std::set<std::string>{"--end-caps", "--device"}
+                                        : a.command == "probe-lss-geometry" ? std::set<std::string>{}
                                                                 : std::set<std::string>{"--device"};
   for (int i = 2; i < argc; ++i) {
     std::string s = argv[i];
@@ -79,7 +87,9 @@ Args parse_args(int argc, char** argv) {
         std::string v = has_inline ? inline_value : value(flag);
         if (v.empty()) throw hl::UsageError(flag + " needs a value");
         if (flag == "--device") hl::check_device_spec(v);
-        (flag == "--out" ? a.out : a.device) = v;
+        if (flag == "--end-caps" && v != "chained" && v != "none")
+          throw hl::UsageError("--end-caps takes chained or none (got '" + v + "')");
+        (flag == "--out" ? a.out : flag == "--end-caps" ? a.end_caps : a.device) = v;
       }
     } else {
       a.positional.push_back(s);
@@ -183,9 +193,28 @@ int cmd_probe_lss(const Args& a) {
   f.read(reinterpret_cast<char*>(rays.data()), static_cast<std::streamsize>(bytes));
   hl::Context ctx;
   ctx.open_device(a.device, false);
-  std::vector<hl::ProbeHit> hits = hl::probe_lss(ctx, rays, shader_dir());
+  std::vector<hl::ProbeHit> hits = hl::probe_lss(ctx, rays, shader_dir(), a.end_caps == "none");
   std::ofstream o(a.positional[1], std::ios::binary);
   o.write(reinterpret_cast<const char*>(hits.data()), static_cast<std::streamsize>(hits.size() * sizeof(hl::ProbeHit)));
+  if (!o) throw hl::Error("cannot write " + a.positional[1]);
+  return 0;
+}
+
+// The native LSS geometry hairpt would build for each groom of a prepared scene (lss_geometry: live segments only,
+// the end-caps mode), as JSON, without a device: tests check it where no device has native LSS.
+int cmd_probe_lss_geometry(const Args& a) {
+  if (a.positional.size() != 2) throw hl::UsageError("usage: hairpt probe-lss-geometry SCENE.json OUT.json");
+  const hl::Scene scene = hl::load_scene(a.positional[0]);
+  nlohmann::json grooms = nlohmann::json::array();
+  for (const hl::GroomData& d : scene.grooms) {
+    const hl::LssGeometry l = hl::lss_geometry(d, scene.end_caps_none());
+    grooms.push_back({{"segments_emitted", d.segs.size()}, {"primitives", l.index.size()}, {"dead", l.dead},
+                      {"index", l.index}, {"segment", l.segment},
+                      {"indexing_mode", "successive"},
+                      {"end_caps_mode", l.end_caps == VK_RAY_TRACING_LSS_PRIMITIVE_END_CAPS_MODE_NONE_NV ? "none" : "chained"}});
+  }
+  std::ofstream o(a.positional[1]);
+  o << nlohmann::json({{"end_caps", scene.end_caps}, {"grooms", grooms}}).dump() << "\n";
   if (!o) throw hl::Error("cannot write " + a.positional[1]);
   return 0;
 }
@@ -245,6 +274,7 @@ int main(int argc, char** argv) {
     if (a.command == "render") return cmd_render(a);
     if (a.command == "probe-lss") return cmd_probe_lss(a);
     if (a.command == "probe-skin") return cmd_probe_skin(a);
+    if (a.command == "probe-lss-geometry") return cmd_probe_lss_geometry(a);
     return cmd_probe_bsdf(a);
   } catch (const hl::Error& e) {
     return report_error(e.kind, e.what());

@@ -148,6 +148,7 @@ void write_metrics(const std::string& path, const Scene& scene, const RenderResu
                  {"native_lss", d.native_lss}, {"index", d.index}, {"uuid", d.uuid}, {"type", d.type}};
   j["geometry_mode"] = r.geometry_mode;
   j["requested_geometry_mode"] = scene.geometry_mode;
+  j["end_caps"] = scene.end_caps;
   j["counts"] = r.counts;
   j["timings_ms"] = r.timings_ms;
   j["timings_ms"]["path_tracing_batches"] = r.batch_ms;

@@ -13,17 +13,18 @@ static Buffer upload_array(Context& ctx, const std::vector<T>& v, const char* na
   return b;
 }
 
-std::vector<ProbeHit> probe_lss(Context& ctx, const std::vector<ProbeRay>& rays, const std::string& dir) {
+std::vector<ProbeHit> probe_lss(Context& ctx, const std::vector<ProbeRay>& rays, const std::string& dir,
+                                bool end_caps_none) {
   std::vector<ProbeHit> out(rays.size());
   if (rays.empty()) return out;
   Buffer in = upload_array(ctx, rays, "probe rays");
   Buffer res = ctx.create_buffer(out.size() * sizeof(ProbeHit), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::Readback, "probe hits");
   {
-    ComputeKernel k(ctx, dir, "lss_probe.comp", {B_PROBE_IN, B_PROBE_OUT}, sizeof(uint32_t), 1);
+    ComputeKernel k(ctx, dir, "lss_probe.comp", {B_PROBE_IN, B_PROBE_OUT}, sizeof(ProbePush), 1);
     VkDescriptorSet set = k.make_set({{B_PROBE_IN, &in}, {B_PROBE_OUT, &res}});
-    const uint32_t n = static_cast<uint32_t>(rays.size());
+    const ProbePush push{static_cast<uint32_t>(rays.size()), end_caps_none ? FLAG_END_CAPS_NONE : 0u, 0, 0};
     VkCommandBuffer cmd = ctx.begin_commands();
-    k.dispatch(cmd, set, &n, n);
+    k.dispatch(cmd, set, &push, push.count);
     ctx.submit_and_wait(cmd);
   }
   std::memcpy(out.data(), res.mapped, out.size() * sizeof(ProbeHit));

@@ -9,8 +9,9 @@
 
 namespace hl {
 
-// Runs the round-cone (emulated LSS) intersection on `rays`.
-std::vector<ProbeHit> probe_lss(Context& ctx, const std::vector<ProbeRay>& rays, const std::string& shader_dir);
+// Runs the round-cone (emulated LSS) intersection on `rays`, with the end spheres or (end_caps_none) without.
+std::vector<ProbeHit> probe_lss(Context& ctx, const std::vector<ProbeRay>& rays, const std::string& shader_dir,
+                                bool end_caps_none = false);
 
 // Runs bsdf_probe.comp on `queries`; query i uses materials[min(queries[i].mode.y, size - 1)] (usually a single
 // material). Dispatches in chunks within maxComputeWorkGroupCount.

@@ -32,7 +32,9 @@ std::string resolve_geometry_mode(const std::string& requested, const Context& c
   if (requested == "lss" && !ctx.lss_enabled())
     throw NoDeviceError(
         "geometry.mode 'lss' needs native linear swept spheres (VK_NV_ray_tracing_linear_swept_spheres); device '" +
-        ctx.info().name + "' does not expose them: use 'auto' or 'lss_emulated'");
+        ctx.info().name + "' does not offer them (" +
+        (ctx.info().native_lss ? std::string("not enabled") : ctx.info().native_lss_reason) +
+        "): use 'auto' or 'lss_emulated'");
   if (requested != "lss" && requested != "lss_emulated" && requested != "dots" && requested != "off")
     throw SceneError("geometry.mode '" + requested + "' is not one of auto, dots, lss, lss_emulated, off");
   return requested;
@@ -424,6 +426,9 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.counts["grooms"] = double(scene.grooms.size());
   res.counts["meshes"] = double(scene.meshes.size());
   res.counts["hair_blas"] = double(gpu.hair_blas.size());
+  double hair_prims = 0;  // BLAS primitives of the hair: boxes, DOTS triangles or native LSS segments (live only)
+  for (auto& a : gpu.hair_blas) hair_prims += double(a.primitives);
+  res.counts["hair_blas_primitives"] = hair_prims;
   res.memory_bytes["hair_blas_per_segment"] = segments > 0 ? hair_blas / segments : 0;
   if (!hair_in_bvh) res.skipped.push_back("hair BLAS (geometry.mode off or no grooms)");
   if (!has_meshes) res.skipped.push_back("mesh BLAS and opaque_primary (no meshes)");
@@ -496,6 +501,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   if (has_meshes) flags |= FLAG_HAS_MESHES;
   if (want_aov_accum) flags |= FLAG_WRITE_AOVS;
   if (hair_rect) flags |= FLAG_HAIR_RECT;
+  if (scene.end_caps_none()) flags |= FLAG_END_CAPS_NONE;
   fp.config = {scene.spp_per_batch, scene.max_bounces, scene.max_opaque_bounces, flags};
   fp.counts = {static_cast<uint32_t>(scene.lights.size()), static_cast<uint32_t>(scene.grooms.size()),
                static_cast<uint32_t>(scene.meshes.size()), scene.seed};

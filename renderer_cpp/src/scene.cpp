@@ -314,6 +314,7 @@ Scene load_scene(const std::string& path) {
     const Node g = root.at("geometry");
     s.geometry_mode = g.at("mode").one_of({"auto", "dots", "lss", "lss_emulated", "off"});
     s.smooth_tangents = g.at("smooth_tangents").boolean();
+    s.end_caps = g.at("end_caps").one_of({"chained", "none"});
   } catch (const json::exception& e) {  // not expected (every read above checks its type first)
     throw SceneError(path + ": malformed prepared scene: " + e.what());
   }

@@ -13,7 +13,7 @@ namespace hl {
 // scene.json's "format" and the one "version" this hairpt reads (hairlook.schema.scene SCENE_FORMAT / SCENE_VERSION;
 // docs/RENDERER.md has the versioning rule).
 inline constexpr const char* kSceneFormat = "hairlook-prepared";
-inline constexpr int kSceneVersion = 1;
+inline constexpr int kSceneVersion = 2;
 
 struct GroomData {
   std::string name, source;
@@ -64,6 +64,10 @@ struct Scene {
   uint32_t roulette_start = ROULETTE_OFF;  // unless the prepared scene names a start bounce
   std::vector<std::string> aovs;
   std::string geometry_mode;
+  // lss / lss_emulated shape (geometry.end_caps): "chained" = every strand vertex's sphere (native
+  // END_CAPS_MODE_CHAINED with SUCCESSIVE indexing; the emulation's capped round cones), "none" = open cones.
+  std::string end_caps = "chained";
+  bool end_caps_none() const { return end_caps == "none"; }
   bool smooth_tangents = true;
   bool hair_primary_bounds = false;  // render.hair_primary_bounds: trace hair_primary inside the hair's screen rect
 

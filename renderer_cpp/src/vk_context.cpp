@@ -162,7 +162,6 @@ void Context::enumerate() {
                   has_ext(exts, VK_KHR_ACCELERATION_STRUCTURE_EXTENSION_NAME) &&
                   has_ext(exts, VK_KHR_DEFERRED_HOST_OPERATIONS_EXTENSION_NAME);
     d.lss_extension = has_ext(exts, VK_NV_RAY_TRACING_LINEAR_SWEPT_SPHERES_EXTENSION_NAME);
-    d.maintenance5 = has_ext(exts, VK_KHR_MAINTENANCE_5_EXTENSION_NAME);
     bool rq_ext = has_ext(exts, VK_KHR_RAY_QUERY_EXTENSION_NAME);
 
     VkPhysicalDeviceRayTracingLinearSweptSpheresFeaturesNV lss{
@@ -177,11 +176,19 @@ void Context::enumerate() {
     v12.pNext = rt_ext ? static_cast<void*>(&rtp) : nullptr;
     rtp.pNext = &asf;
     asf.pNext = rq_ext ? static_cast<void*>(&rq) : nullptr;
+    VkPhysicalDeviceMaintenance5FeaturesKHR m5{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_MAINTENANCE_5_FEATURES_KHR};
     if (d.lss_extension) {
       lss.pNext = f2.pNext;
       f2.pNext = &lss;
     }
+    const bool m5_ext = has_ext(exts, VK_KHR_MAINTENANCE_5_EXTENSION_NAME);
+    if (m5_ext) {
+      m5.pNext = f2.pNext;
+      f2.pNext = &m5;
+    }
     vkGetPhysicalDeviceFeatures2(pd, &f2);
+    d.lss_feature = d.lss_extension && lss.linearSweptSpheres;
+    d.maintenance5 = m5_ext && m5.maintenance5;
 
     VkPhysicalDeviceRayTracingPipelinePropertiesKHR rtprops{
         VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_TRACING_PIPELINE_PROPERTIES_KHR};
@@ -243,7 +250,39 @@ void Context::enumerate() {
       d.reason = "no VK_KHR_ray_tracing_pipeline/VK_KHR_acceleration_structure (Mesa lavapipe needs >= 24.3)";
     else if (!d.ray_tracing_pipeline)
       d.reason = "ray-tracing features, buffer device address or scalar block layout not supported";
-    d.native_lss = d.ray_tracing_pipeline && d.lss_extension && lss.linearSweptSpheres && d.maintenance5;
+    // The formats the LSS geometry uses (accel.cpp: float3 positions and float radii, in the float4 vertices):
+    // VkFormatProperties3 (Vulkan 1.3 or VK_KHR_format_feature_flags2) carries the radius-buffer bit. Asked only of
+    // a device that lists the extension (the bit means nothing elsewhere).
+    if (d.lss_extension && (core.apiVersion >= VK_API_VERSION_1_3 ||
+                            has_ext(exts, VK_KHR_FORMAT_FEATURE_FLAGS_2_EXTENSION_NAME))) {
+      auto buffer_features = [pd](VkFormat f) {
+        VkFormatProperties3 f3{VK_STRUCTURE_TYPE_FORMAT_PROPERTIES_3};
+        VkFormatProperties2 fp2{VK_STRUCTURE_TYPE_FORMAT_PROPERTIES_2};
+        fp2.pNext = &f3;
+        vkGetPhysicalDeviceFormatProperties2(pd, f, &fp2);
+        return f3.bufferFeatures;
+      };
+      d.lss_radius_format = (buffer_features(VK_FORMAT_R32_SFLOAT) & HL_FORMAT_FEATURE_2_AS_RADIUS_BUFFER_BIT_NV) != 0;
+      d.lss_vertex_format =
+          (buffer_features(VK_FORMAT_R32G32B32_SFLOAT) & VK_FORMAT_FEATURE_2_ACCELERATION_STRUCTURE_VERTEX_BUFFER_BIT_KHR) != 0;
+    }
+    // Native LSS is offered only with every part it uses; else the first missing part is the reason (auto then
+    // renders lss_emulated, and geometry.mode lss fails naming it).
+    if (!d.ray_tracing_pipeline)
+      d.native_lss_reason = "no ray tracing";
+    else if (!d.lss_extension)
+      d.native_lss_reason = "VK_NV_ray_tracing_linear_swept_spheres is not exposed";
+    else if (!d.lss_feature)
+      d.native_lss_reason = "VK_NV_ray_tracing_linear_swept_spheres is listed but its linearSweptSpheres feature is off";
+    else if (!d.maintenance5)
+      d.native_lss_reason = "VK_KHR_maintenance5 (its maintenance5 feature) is missing: the LSS pipeline flag is a Flags2 "
+                            "flag";
+    else if (!d.lss_radius_format)
+      d.native_lss_reason = "VK_FORMAT_R32_SFLOAT lacks ACCELERATION_STRUCTURE_RADIUS_BUFFER_BIT_NV (or "
+                            "VkFormatProperties3 cannot be queried): no LSS radius format";
+    else if (!d.lss_vertex_format)
+      d.native_lss_reason = "VK_FORMAT_R32G32B32_SFLOAT lacks ACCELERATION_STRUCTURE_VERTEX_BUFFER_BIT_KHR";
+    d.native_lss = d.native_lss_reason.empty();
     if (rt_ext) {
       d.max_ray_hit_attribute_size = rtprops.maxRayHitAttributeSize;
       d.max_ray_recursion_depth = rtprops.maxRayRecursionDepth;
@@ -618,6 +657,10 @@ std::string devices_json(const std::vector<DeviceInfo>& infos, int chosen) {
     j["native_lss"] = d.native_lss;
     j["lss_extension"] = d.lss_extension;
     j["maintenance5"] = d.maintenance5;
+    j["lss_feature"] = d.lss_feature;
+    j["lss_radius_format"] = d.lss_radius_format;
+    j["lss_vertex_format"] = d.lss_vertex_format;
+    if (!d.native_lss) j["native_lss_reason"] = d.native_lss_reason;
     j["memory"] = {{"device_local_bytes", d.device_local_bytes}, {"host_visible_bytes", d.host_visible_bytes}};
     j["limits"] = {{"max_ray_hit_attribute_size", d.max_ray_hit_attribute_size},
                    {"max_ray_recursion_depth", d.max_ray_recursion_depth},

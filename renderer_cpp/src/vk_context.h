@@ -33,9 +33,13 @@ struct DeviceInfo {
   uint32_t api_version = 0, vendor_id = 0, device_id = 0, driver_id = 0;
   bool ray_tracing_pipeline = false;  // VK_KHR_ray_tracing_pipeline + acceleration_structure + features
   bool ray_query = false;
-  bool native_lss = false;            // VK_NV_ray_tracing_linear_swept_spheres with linearSweptSpheres
-  bool lss_extension = false;         // extension listed (feature may still be off)
-  bool maintenance5 = false;
+  bool native_lss = false;            // everything native LSS needs (below), with ray tracing: geometry.mode lss
+  bool lss_extension = false;         // VK_NV_ray_tracing_linear_swept_spheres listed (features may still be off)
+  bool lss_feature = false;           // ...RayTracingLinearSweptSpheresFeaturesNV::linearSweptSpheres
+  bool maintenance5 = false;          // VK_KHR_maintenance5 listed and its maintenance5 feature on (Flags2 pipelines)
+  bool lss_radius_format = false;     // R32_SFLOAT has ACCELERATION_STRUCTURE_RADIUS_BUFFER_BIT_NV (buffer features)
+  bool lss_vertex_format = false;     // R32G32B32_SFLOAT has ACCELERATION_STRUCTURE_VERTEX_BUFFER_BIT_KHR
+  std::string native_lss_reason;      // why native_lss is false (empty when true)
   uint64_t device_local_bytes = 0, host_visible_bytes = 0;
   uint32_t max_ray_hit_attribute_size = 0, max_ray_recursion_depth = 0;
   uint32_t shader_group_handle_size = 0, shader_group_base_alignment = 0, shader_group_handle_alignment = 0;

@@ -23,7 +23,7 @@ def test_scene_json_fields_and_files(demo_job_path, tmp_path):
     path = prepare(demo_job_path, tmp_path / "p")
     assert path == tmp_path / "p" / "scene.json"
     d = json.loads(path.read_text())
-    assert d["format"] == "hairlook-prepared" and d["version"] == 1
+    assert d["format"] == "hairlook-prepared" and d["version"] == 2
     assert d["job_path"] == str(demo_job_path.resolve())
     assert d["job"] == load_job(demo_job_path).model_dump(mode="json")
     assert d["job"]["render"]["aovs"] and d["job"]["scene"]["grooms"][0]["material"]["r_mult"] == 1.0
@@ -74,7 +74,7 @@ def test_scene_json_fields_and_files(demo_job_path, tmp_path):
     assert d["environment"] == {"type": "uniform", "radiance": [0.5, 0.5, 0.5], "file": None, "rotation_rad": 0.0}
     # 16 spp at 256 x 256: 16 batches would be 65 536 pixel samples each, below MIN_BATCH_SAMPLES (2^18): 4 spp
     assert d["render"]["spp_per_batch"] == 4 and d["render"]["seed"] == 1
-    assert d["geometry"] == {"mode": "auto", "smooth_tangents": True}
+    assert d["geometry"] == {"mode": "auto", "smooth_tangents": True, "end_caps": "chained"}
 
 
 def test_segment_ids_map_back_to_original_points(tmp_path, write_job):

@@ -38,6 +38,12 @@ def test_empty_job_has_defaults():
     ({"scene": {"grooms": [{"source": "builtin:straight", "materail": {}}]}}, "scene.grooms.0.materail"),
     ({"scene": {"camera": {"fov": 30}}}, "scene.camera.fov"),
     ({"scene": {"lights": [{"type": "directional", "power": 1}]}}, "scene.lights.0.power"),
+    # names that look like pydantic's union tags are still the field's own name
+    ({"my-field": 1}, "my-field"),
+    ({"render": {"int": 1}}, "render.int"),
+    ({"float": 1}, "float"),
+    ({"scene": {"camera": {"a[0]": 1}}}, "scene.camera.a[0]"),
+    ({"geometry": {"f(x)": 1}}, "geometry.f(x)"),
 ])
 def test_unknown_keys_rejected(data, path):
     msg = _err(data)
@@ -211,3 +217,14 @@ def test_cli_schema_document(demo_job_path, capsys):
     bad["render"]["width"] = 0
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(bad, doc)
+
+
+def test_geometry_end_caps_default_choices_and_errors():
+    # the default is the shape every lss_emulated render had before the option existed (capped round cones)
+    assert validate_job({}).geometry.end_caps == "chained"
+    assert validate_job({"geometry": {"end_caps": "none"}}).geometry.end_caps == "none"
+    msg = _err({"geometry": {"end_caps": "open"}})
+    assert "geometry.end_caps" in msg or "end_caps" in msg
+    schema = job_json_schema()
+    prop = schema["$defs"]["Geometry"]["properties"]["end_caps"]
+    assert prop["enum"] == ["chained", "none"] and prop["default"] == "chained"

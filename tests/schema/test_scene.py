@@ -47,3 +47,16 @@ def test_float32_overflow_is_an_asset_error_not_infinity(tmp_path, write_job):
             prepare(job, tmp_path / "p")
     assert str(e.value).startswith(f"{obj}:2: coordinate 1e+39 exceeds the float32 range")
     assert not (tmp_path / "p" / "scene.json").exists()
+
+
+def test_geometry_end_caps_is_required_and_written(demo_job_path, tmp_path):
+    """geometry.end_caps (added in version 2) is a required field: hairpt reads it to shape lss and lss_emulated."""
+    s = scene_json_schema()
+    geo = s["$defs"]["SceneGeometry"]
+    assert "end_caps" in geo["required"] and geo["properties"]["end_caps"]["enum"] == ["chained", "none"]
+    assert SCENE_VERSION == 2
+    data = json.loads(prepare(demo_job_path, tmp_path / "p").read_text())
+    assert data["geometry"]["end_caps"] == "chained"
+    del data["geometry"]["end_caps"]
+    with pytest.raises(ValueError):
+        PreparedScene.model_validate(data)

@@ -39,8 +39,9 @@ N_RAYS = 3000
 
 
 # ---------------------------------------------------------------------------------------------- probe plumbing
-def probe(tmp_path: Path, ro, rd, tmin, tmax, p0, r0, p1, r1) -> dict:
-    """Run the shipped GLSL intersection on the Vulkan device. Inputs broadcast like ref.intersect.
+def probe(tmp_path: Path, ro, rd, tmin, tmax, p0, r0, p1, r1, end_caps: str = "chained") -> dict:
+    """Run the shipped GLSL intersection on the Vulkan device. Inputs broadcast like ref.intersect; `end_caps`
+    is geometry.end_caps ("none": open cones).
 
     Returns float64 arrays of the float32 inputs actually used (ro, rd, p0, p1, r0, r1, tmin, tmax) and the
     device results (hit bool, t, u, n[...,3])."""
@@ -59,7 +60,7 @@ def probe(tmp_path: Path, ro, rd, tmin, tmax, p0, r0, p1, r1) -> dict:
     rays = rays.reshape(-1, 16)
     fin, fout = tmp_path / "rays.bin", tmp_path / "hits.bin"
     rays.tofile(fin)
-    run_hairpt("probe-lss", fin, fout, check=True)
+    run_hairpt("probe-lss", fin, fout, "--end-caps", end_caps, check=True)
     hits = np.fromfile(fout, np.float32)
     assert hits.size == rays.shape[0] * 8, "probe-lss must write one 32-byte ProbeHit per ray"
     hits = hits.reshape(-1, 8).astype(np.float64)
@@ -506,3 +507,196 @@ def test_property_round_cone_matches_reference(tmp_path, hairpt_path, scale, off
     ro, rd = rays_at_segments(rng, p0, r0, p1, np.maximum(r1, 0.0))
     d = probe(tmp_path, ro, rd, 0.0, 1e30, p0, r0, p1, np.maximum(r1, 0.0))
     compare_with_reference(d, min_hits=1, max_grazing_fraction=0.05, label="hypothesis")
+
+
+# ------------------------------------------------------------------------------------------------ end caps
+# geometry.end_caps (the native API's VkRayTracingLssPrimitiveEndCapsModeNV, emulated alike): "chained" keeps each
+# segment's round cone whole (the union over a strand is the native CHAINED shape, where each vertex's sphere is
+# owned by one segment), "none" is the open cone between the two tangency circles (native NONE): a ray whose entry
+# into the hull lies on an end sphere misses, and so does every ray at a hull that is a single sphere.
+def reference_open_cone(d: dict) -> dict:
+    """The float64 reference for end_caps "none", from the capped reference: the entry point is kept only where
+    it lies on the lateral surface, i.e. between the tangency planes z_a = -r0 k and z_b = L - r1 k along the
+    axis (k = (r1 - r0) / L; tests/reference/round_cone_ref.py's frame). `seam`: entries within the shader's seam
+    overlap of a tangency plane (either piece may be reported there), to be treated as ambiguous."""
+    hit_c, t_c, u_c = ref.intersect(d["ro"], d["rd"], d["tmin"], d["tmax"], d["p0"], d["r0"], d["p1"], d["r1"])
+    axis = d["p1"] - d["p0"]
+    L = np.linalg.norm(axis, axis=1)
+    dr = d["r1"] - d["r0"]
+    rmax = np.maximum(d["r0"], d["r1"])
+    one_sphere = (L == 0) | (np.abs(dr) >= L)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        n = axis / np.where(L > 0, L, 1.0)[:, None]
+        k = np.where(L > 0, dr / np.where(L > 0, L, 1.0), 0.0)
+    x = d["ro"] + t_c[:, None] * d["rd"]
+    z = np.einsum("ij,ij->i", x - d["p0"], n)
+    z_a, z_b = -d["r0"] * k, L - d["r1"] * k
+    lateral = (z >= z_a) & (z <= z_b) & ~one_sphere
+    band = 1e-6 * L + 2e-4 * rmax + 64.0 * error_scale(d)
+    seam = hit_c & ~one_sphere & ((np.abs(z - z_a) <= band) | (np.abs(z - z_b) <= band))
+    hit = hit_c & lateral
+    return {"hit": hit, "t": np.where(hit, t_c, 0.0), "u": np.where(hit, u_c, 0.0), "seam": seam,
+            "capped_hit": hit_c, "cap_entry": hit_c & ~lateral}
+
+
+def compare_open_cone(d: dict, capped: dict, label: str, min_cap_entries: int = 50) -> dict:
+    """end_caps "none" on the device against reference_open_cone, and against the capped run of the same rays:
+    an open-cone hit is the capped hit itself (same t, u, normal, bit for bit: the same roots, only cap entries
+    are dropped), and no ray that misses the capped solid hits the open cone."""
+    r = reference_open_cone(d)
+    margin = closest_approach(d)
+    E = error_scale(d)
+    rmax = np.maximum(d["r0"], d["r1"])
+    grazing = np.abs(margin) <= 2.0 * E + 1e-6 * rmax
+    rd_len = np.linalg.norm(d["rd"], axis=1)
+    t_world = r["t"] * rd_len
+    near_bounds = r["capped_hit"] & ((np.abs(t_world - d["tmin"] * rd_len) <= 16 * E) |
+                                     (np.abs(t_world - d["tmax"] * rd_len) <= 16 * E))
+    ambiguous = grazing | near_bounds | r["seam"]
+    bad = (r["hit"] != d["hit"]) & ~ambiguous
+    assert not bad.any(), (f"{label}: {bad.sum()} of {bad.size} rays disagree with the open-cone reference; first: "
+                           f"ray {np.flatnonzero(bad)[0]} ref hit={r['hit'][bad][0]} device hit={d['hit'][bad][0]} "
+                           f"cap entry={r['cap_entry'][bad][0]}")
+    assert r["cap_entry"].sum() >= min_cap_entries, f"{label}: the set must aim at the caps"
+    assert not d["hit"][r["cap_entry"] & ~ambiguous].any(), f"{label}: a ray entering through a missing cap hit"
+    # a subset of the capped run, with identical values
+    assert not (d["hit"] & ~capped["hit"]).any(), f"{label}: the open cone hit where the capped solid is missed"
+    both = d["hit"]
+    for key in ("t", "u", "n", "w"):
+        assert np.array_equal(d[key][both], capped[key][both]), f"{label}: open-cone {key} differs from capped"
+    miss = ~d["hit"]
+    assert (d["t"][miss] == 0).all() and (d["u"][miss] == 0).all() and (d["n"][miss] == 0).all()
+    return r
+
+
+@pytest.mark.parametrize("radii", ["tapered", "equal", "zero_end"])
+def test_end_caps_none_rays_at_caps_and_bodies(tmp_path, radii):
+    """Rays aimed along and beyond the segment (s in [-0.6, 1.6]: many enter through a cap): with end caps the
+    round cone as before; without, only lateral entries, each the capped hit itself."""
+    rng = np.random.default_rng({"tapered": 81, "equal": 82, "zero_end": 83}[radii])
+    p0, r0, p1, r1 = random_segments(rng, N_RAYS, radii=radii)
+    ro, rd = rays_at_segments(rng, p0, r0, p1, r1, s_range=(-0.6, 1.6))
+    capped = probe(tmp_path, ro, rd, 0.0, 1e30, p0, r0, p1, r1, end_caps="chained")
+    res = compare_with_reference(capped, min_hits=N_RAYS // 4, label=f"chained {radii}")
+    u = res["u"][res["hit"]]
+    assert (u == 0).sum() > 50 and (u == 1).sum() > 50  # the set aims at both caps
+    d = probe(tmp_path, ro, rd, 0.0, 1e30, p0, r0, p1, r1, end_caps="none")
+    r = compare_open_cone(d, capped, f"none {radii}")
+    assert r["hit"].sum() > N_RAYS // 8
+
+
+def test_end_caps_none_parallel_rays_and_single_spheres(tmp_path):
+    """Rays along the axis inside the smaller radius enter through a cap: without caps they miss; a hull that is
+    one sphere (zero length, one sphere inside the other) has no open surface: every ray misses."""
+    rng = np.random.default_rng(84)
+    n = N_RAYS
+    p0, r0, p1, r1 = random_segments(rng, n)
+    axis = _unit(p1 - p0)
+    forward = rng.uniform(size=n) < 0.5
+    rd = np.where(forward[:, None], axis, -axis)
+    side = _unit(np.cross(axis, _random_dirs(rng, n)))
+    rmax = np.maximum(r0, r1)
+    lateral = rng.uniform(0.0, 1.3, n) * rmax
+    start = np.where(forward[:, None], p0 - axis * (rmax + 0.5)[:, None], p1 + axis * (rmax + 0.5)[:, None])
+    ro = start + side * lateral[:, None]
+    capped = probe(tmp_path, ro, rd, 0.0, 1e30, p0, r0, p1, r1, end_caps="chained")
+    compare_with_reference(capped, min_hits=n // 3, label="parallel chained")
+    d = probe(tmp_path, ro, rd, 0.0, 1e30, p0, r0, p1, r1, end_caps="none")
+    compare_open_cone(d, capped, "parallel none")
+    # inside both tangency circles (radius r sqrt(1 - k^2), k = dr / L): the entry is on the facing cap
+    k = (r1 - r0) / np.linalg.norm(p1 - p0, axis=1)
+    inner = lateral < 0.95 * np.minimum(r0, r1) * np.sqrt(1.0 - k * k)
+    assert inner.sum() > n // 10 and capped["hit"][inner].all() and not d["hit"][inner].any()
+
+    # zero-length segments and contained spheres: hits with caps, none without
+    p0 = rng.uniform(-1, 1, (n, 3))
+    big = rng.uniform(0.2, 0.6, n)
+    L = np.where(rng.uniform(size=n) < 0.5, 0.0, big * rng.uniform(0.0, 0.4, n))
+    p1 = p0 + _random_dirs(rng, n) * L[:, None]
+    r0, r1 = big, big * rng.uniform(0.0, 0.5, n)
+    ro, rd = rays_at_segments(rng, p0, r0, p1, r1)
+    capped = probe(tmp_path, ro, rd, 0.0, 1e30, p0, r0, p1, r1, end_caps="chained")
+    compare_with_reference(capped, min_hits=n // 4, label="one sphere chained")
+    d = probe(tmp_path, ro, rd, 0.0, 1e30, p0, r0, p1, r1, end_caps="none")
+    assert not d["hit"].any(), f"{d['hit'].sum()} hits on single-sphere hulls without end caps"
+
+
+def _strand_hits(d: dict, n: int, k: int):
+    """Nearest hit over the k segments of each of n strands (probe rows are segment-major: row j * n + i)."""
+    t = np.where(d["hit"], d["t"], np.inf).reshape(k, n)
+    j = np.argmin(t, axis=0)
+    return np.isfinite(t.min(axis=0)), t.min(axis=0), j
+
+
+@pytest.mark.parametrize("end_caps", ["chained", "none"])
+def test_joints_of_a_bent_strand(tmp_path, end_caps):
+    """Two segments meeting at a vertex at 20..70 degrees, rays aimed at the joint sphere from all sides (within
+    0.8 of its radius of the vertex: well inside the strand). Each segment agrees with its own reference in the
+    mode's shape; the strand (nearest over both segments) then is: chained -- every such ray hits (the joint is
+    closed by the vertex's sphere; with one owner in native CHAINED the union is the same), and the hit is the
+    reference's nearest over both capped segments; none -- the open cones leave a wedge on the outer side of the
+    bend that rays go through (native NONE: "chain boundaries have no influence"), so some rays miss there."""
+    rng = np.random.default_rng(91 if end_caps == "chained" else 92)
+    n = 1500
+    joint = rng.uniform(-1, 1, (n, 3))
+    a_dir = _random_dirs(rng, n)
+    perp = _unit(np.cross(a_dir, _random_dirs(rng, n)))
+    bend = np.radians(rng.uniform(20, 70, n))
+    b_dir = np.cos(bend)[:, None] * a_dir + np.sin(bend)[:, None] * perp
+    la, lb = rng.uniform(0.4, 1.0, n), rng.uniform(0.4, 1.0, n)
+    r_j = rng.uniform(0.03, 0.1, n)
+    ra = r_j * rng.uniform(1.0, 1.3, n)   # a root-to-tip taper across the joint
+    rb = r_j * rng.uniform(0.7, 1.0, n)
+    q0, q1, q2 = joint - a_dir * la[:, None], joint, joint + b_dir * lb[:, None]
+    aim = joint + _random_dirs(rng, n) * (rng.uniform(0.0, 0.8, n) * r_j)[:, None]
+    # from outside, biased towards the outer side of the bend (where open cones leave their gap)
+    outer = _unit(a_dir - b_dir)
+    ro = aim + _unit(_random_dirs(rng, n) + 1.5 * outer) * rng.uniform(1.5, 3.0, n)[:, None]
+    rd = _unit(aim - ro)
+    # rows: segment a for every strand, then segment b
+    P0, P1 = np.concatenate([q0, q1]), np.concatenate([q1, q2])
+    R0, R1 = np.concatenate([ra, r_j]), np.concatenate([r_j, rb])
+    RO, RD = np.concatenate([ro, ro]), np.concatenate([rd, rd])
+    capped = probe(tmp_path, RO, RD, 0.0, 1e30, P0, R0, P1, R1, end_caps="chained")
+    res = compare_with_reference(capped, min_hits=n // 2, label="joint chained", max_grazing_fraction=0.01)
+    hit_s, t_s, _ = _strand_hits(capped, n, 2)
+    if end_caps == "chained":
+        assert hit_s.all(), f"{(~hit_s).sum()} of {n} rays through the joint sphere miss the chained strand"
+        t_ref = np.where(res["hit"], res["t"], np.inf).reshape(2, n).min(axis=0)
+        E = error_scale(capped).reshape(2, n).max(axis=0)
+        assert np.all(np.abs(t_s - t_ref) <= 16 * E + 1e-6), "strand hit differs from the reference's nearest"
+        return
+    d = probe(tmp_path, RO, RD, 0.0, 1e30, P0, R0, P1, R1, end_caps="none")
+    r = compare_open_cone(d, capped, "joint none", min_cap_entries=n // 4)
+    hit_o, _, _ = _strand_hits(d, n, 2)
+    ref_hit = r["hit"].reshape(2, n).any(axis=0)
+    amb = r["seam"].reshape(2, n).any(axis=0)
+    assert np.array_equal(hit_o[~amb], ref_hit[~amb])
+    gap = ~hit_o & ~amb
+    assert gap.sum() > 10, "open cones at a bend must leave the native NONE gap"
+    assert hit_o.sum() > n // 4
+
+
+def test_u_from_the_hit_point_matches_the_intersection(tmp_path):
+    """hair.rchit recomputes u of a native LSS hit from the hit point and the two spheres (round_cone_u_at;
+    ProbeHit.result.w runs it on the probe's own hit point): it must agree with the u the intersection reports,
+    within the u error model of compare_with_reference (32 E / (L g)), on the body and exactly 0 / 1 on the caps
+    away from the seams. Emulated hits keep the intersection's own u (images unchanged)."""
+    rng = np.random.default_rng(93)
+    p0, r0, p1, r1 = random_segments(rng, N_RAYS)
+    ro, rd = rays_at_segments(rng, p0, r0, p1, r1, s_range=(-0.4, 1.4), scale_rd=True)
+    d = probe(tmp_path, ro, rd, 0.0, 1e30, p0, r0, p1, r1)
+    res = compare_with_reference(d, min_hits=N_RAYS // 4, label="u from geometry")
+    h = d["hit"]
+    L = np.linalg.norm(d["p1"] - d["p0"], axis=1)
+    g = 1.0 - ((d["r1"] - d["r0"]) / L) ** 2
+    tol = 32.0 * res["E"] / (L * g) + 1e-6
+    assert ((d["w"][h] >= 0) & (d["w"][h] <= 1)).all()
+    du = np.abs(d["w"] - d["u"])
+    assert np.all(du[h] <= tol[h]), f"worst |u_geom - u| / tol = {np.max(du[h] / tol[h]):.3g}"
+    op = reference_open_cone(d)
+    cap = h & op["cap_entry"] & ~op["seam"]
+    assert cap.sum() > 50 and np.array_equal(d["w"][cap], d["u"][cap])
+    # and against the reference's u, for deep hits (the same bound)
+    deep = res["deep"] & h
+    assert np.all(np.abs(d["w"] - res["u"])[deep] <= tol[deep])

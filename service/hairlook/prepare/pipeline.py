@@ -513,7 +513,8 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path, *, policy: 
                    "aovs": list(r.aovs), "clamp": r.clamp,
                    "roulette_start": -1 if r.roulette_start is None else r.roulette_start,
                    "hair_primary_bounds": r.hair_primary_bounds},
-        "geometry": {"mode": job.geometry.mode, "smooth_tangents": job.geometry.smooth_tangents},
+        "geometry": {"mode": job.geometry.mode, "smooth_tangents": job.geometry.smooth_tangents,
+                     "end_caps": job.geometry.end_caps},
     }
     try:
         text = scene_json_text(PreparedScene.model_validate(scene))

@@ -339,6 +339,12 @@ class Geometry(_Model):
     boxes_per_segment: SInt = Field(
         1, ge=1, le=4, description="lss_emulated: boxes per segment, split along it (tighter boxes for long "
                                    "diagonal segments, a bigger BLAS). Not with segments_per_box > 1.")
+    end_caps: Literal["chained", "none"] = Field(
+        "chained", description="Shape of lss and lss_emulated strands (the native API's end-caps modes, rendered "
+                               "alike by both): chained (every strand vertex's sphere once: joints closed, both "
+                               "strand ends rounded; the round cones as rendered before this option existed) or "
+                               "none (open cones only: a ray meeting only a cap sphere misses, the outer side of "
+                               "a bend shows a thin gap; no cost either way).")
 
     @model_validator(mode="after")
     def _one_box_grouping(self) -> Geometry:
@@ -571,7 +577,12 @@ def _is_union_tag(part: Any) -> bool:
 def format_validation_error(err: ValidationError) -> list[str]:
     errors = err.errors(include_url=False)
     for e in errors:
-        e["loc"] = tuple(p for p in e["loc"] if not _is_union_tag(p))
+        loc = tuple(e["loc"])
+        # an unknown field's own name is the last part, whatever it looks like ("my-field", "int", "a[0]"):
+        # only the parts above it can be union tags
+        named = e["type"] == "extra_forbidden" and bool(loc)
+        body = loc[:-1] if named else loc
+        e["loc"] = tuple(p for p in body if not _is_union_tag(p)) + (loc[-1:] if named else ())
     # For unions (e.g. irradiance: float or RGB), keep the error of the member that matched the input's kind.
     # A type error is shadowed when another kind of error lies at or below its location (one pass over the
     # locations' prefixes, so a job with many errors costs linear time).
@@ -584,7 +595,7 @@ def format_validation_error(err: ValidationError) -> list[str]:
         msg = e["msg"]
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
-        if e["type"] == "extra_forbidden":
+        if e["type"] == "extra_forbidden" and loc:
             msg = f"unknown field '{loc[-1]}' (extra inputs are not permitted)"
         elif e["type"] in ("greater_than", "greater_than_equal", "less_than", "less_than_equal", "int_type",
                            "float_type", "int_parsing", "float_parsing", "int_from_float"):

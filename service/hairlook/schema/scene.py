@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from hairlook.schema.job import Job
 
 SCENE_FORMAT = "hairlook-prepared"
-SCENE_VERSION = 1
+SCENE_VERSION = 2
 
 Vec3 = tuple[float, float, float]
 Bounds = tuple[Vec3, Vec3]
@@ -141,11 +141,15 @@ class SceneRender(_Record):
 class SceneGeometry(_Record):
     mode: Literal["auto", "dots", "lss", "lss_emulated", "off"]
     smooth_tangents: bool
+    # lss and lss_emulated shape (job geometry.end_caps): "chained" = every vertex's sphere (the native
+    # VK_RAY_TRACING_LSS_PRIMITIVE_END_CAPS_MODE_CHAINED_NV), "none" = open cones (END_CAPS_MODE_NONE_NV).
+    # Added in version 2.
+    end_caps: Literal["chained", "none"]
 
 
 class PreparedScene(_Record):
     format: Literal["hairlook-prepared"] = SCENE_FORMAT
-    version: Literal[1] = SCENE_VERSION
+    version: Literal[2] = SCENE_VERSION
     job: Job                         # the validated job it came from (with every default filled in)
     job_path: str
     grooms: list[SceneGroom]
