@@ -118,11 +118,12 @@ def test_file_sources_outside_the_asset_roots_are_refused(server, kit, tmp_path)
     outside.write_bytes(b"HAIR" + b"\0" * 124)
     job = kit.tiny_job()
     job["scene"]["grooms"][0]["source"] = f"file:{outside}"
-    rec = server.submit(job)
-    done = server.wait(rec["id"])
-    assert done["status"] == "failed" and done["error_kind"] == "bad_input", done
-    assert str(outside) in done["error"] and "allowed" in done["error"]
-    assert done["attempts"] == 1
+    before = len(server.client.get("/v1/jobs", params={"limit": 500}).json()["jobs"])
+    r = server.client.post("/v1/jobs", json=job)
+    assert r.status_code == 422, r.text                    # refused at submission, naming the field
+    (line,) = r.json()["errors"]
+    assert line.startswith("scene.grooms.0.source = ") and str(outside) in line and "allowed" in line
+    assert len(server.client.get("/v1/jobs", params={"limit": 500}).json()["jobs"]) == before   # none queued
 
 
 def test_idempotency_key(server, kit):

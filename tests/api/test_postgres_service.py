@@ -141,9 +141,10 @@ def test_cancel_queued_jobs_and_list_them_by_pages_status_and_tag(pg_service, ki
     assert c.post(f"/v1/jobs/{ids[0]}/cancel").status_code == 200   # canceling again changes nothing
 
 
-def test_retry_a_failed_job_once_its_file_exists(pg_service, kit):
+def test_retry_a_failed_job_once_its_file_is_whole(pg_service, kit):
     s, c = pg_service, pg_service.client
     hair = s.assets / "arrives-later.hair"
+    hair.write_bytes(b"HAIR" + b"\0" * 12)       # there at submission (checked then), but cut short
     job = kit.tiny_job()
     job["scene"]["grooms"][0]["source"] = f"file:{hair}"
     rec = s.submit(job)

@@ -1,28 +1,17 @@
 """The client tests run `python -m hairlook submit|jobs|job ...` as a subprocess against a real service: the
-Server of tests/api/conftest.py (`hairlook serve` on a free port, data in tmp_path, the real hairpt)."""
+Server of tests/servicekit.py (`hairlook serve` on a free port, data in tmp_path, the real hairpt)."""
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 
+import servicekit as api
 from support import REPO_ROOT, VENV_PYTHON, hairpt_env
 
-
-def _load_api_conftest():
-    """tests/api/conftest.py as a module of its own (conftest modules are not importable by name)."""
-    path = Path(__file__).resolve().parents[1] / "api" / "conftest.py"
-    spec = importlib.util.spec_from_file_location("hairlook_client_tests_api_support", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-api = _load_api_conftest()
 Server = api.Server
 TOKEN = "tok-client-7f3a9c"
 

@@ -23,7 +23,7 @@ from hairlook.store.migrate import MIGRATIONS_DIR, alembic_config, current_revis
 from hairlook.store.models import Base
 
 REPO = Path(__file__).resolve().parents[2]
-TABLES = {"jobs", "batches", "assets", "workers"}
+TABLES = {"jobs", "batches", "assets", "workers", "bench_runs", "bench_results", "job_budgets"}
 
 
 def test_migration_equals_models(db_url):
@@ -55,7 +55,7 @@ def test_check_constraints_are_in_the_database(store):
 def test_open_twice_is_at_head_and_a_noop(db_url):
     open_store(db_url).close()
     with open_store(db_url) as store:
-        assert current_revision(store.engine) == head_revision() == "0002"
+        assert current_revision(store.engine) == head_revision() == "0003"
         with store.engine.connect() as conn:
             assert conn.execute(text("SELECT count(*) FROM alembic_version")).scalar() == 1
 

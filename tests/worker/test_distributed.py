@@ -111,3 +111,19 @@ def test_a_stale_worker_publishes_nothing(store, tmp_path):
     assert publish_outputs(store, tmp_path / "outputs", rec.id, 1, "w1", work, {}, None) is None
     assert list((tmp_path / "outputs" / rec.id).iterdir()) == []
     assert store.get(rec.id).status is JobStatus.queued
+
+
+def test_idle_queues_are_those_of_live_workers_without_recent_work(store):
+    now = datetime.now(UTC)
+    store.upsert_worker("idle", name="a", queues=["hairlook.any", "hairlook.lavapipe"])
+    store.upsert_worker("busy", name="b", queues=["hairlook.any", "hairlook.gpu"])
+    store.upsert_worker("recent", name="c", queues=["hairlook.native_lss"])
+    rec, _ = store.submit({"k": 5})
+    store.claim_job(rec.id, "busy", [], lease_s=30)
+    store.worker_heartbeat("busy", rec.id)
+    other, _ = store.submit({"k": 6})
+    store.claim_job(other.id, "recent", [], lease_s=30)              # just started a job (and is idle again)
+    store.fail(other.id, "recent", "x", kind="bad_input", transient=False)
+    queues = store.idle_queues(seen_since=now - timedelta(seconds=30), idle_since=now - timedelta(seconds=10))
+    assert queues == {"hairlook.any", "hairlook.lavapipe"}
+    assert store.idle_queues(seen_since=now + timedelta(seconds=60), idle_since=now) == set()   # none alive

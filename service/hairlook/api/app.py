@@ -7,6 +7,7 @@ closes the store. Every store refusal maps to a 4xx with its one-line reason; no
 from __future__ import annotations
 
 import logging
+import re
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -14,10 +15,13 @@ import anyio
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from hairlook.api.deps import ServiceState
 from hairlook.api.metrics import ServiceMetrics
-from hairlook.api.routes import assets, batches, internal, jobs, system
+from hairlook.api.routes import assets, batches, benchmarks, internal, jobs, system
+from hairlook.api.web import router as web_router
+from hairlook.api.web.dashboard import router as dashboard_router
 from hairlook.config import Settings
 from hairlook.store import (
     IdempotencyConflict,
@@ -37,6 +41,18 @@ API_VERSION = "1"
 
 def _error(status: int, detail: str, **extra) -> JSONResponse:
     return JSONResponse({"detail": detail, **extra}, status_code=status)
+
+
+def _documented_methods(app: FastAPI, path: str) -> set[str]:
+    """The methods the OpenAPI document lists for the paths that match ``path``."""
+    table = getattr(app.state, "method_table", None)
+    if table is None:
+        table = []
+        for template, item in app.openapi().get("paths", {}).items():
+            pattern = re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template))
+            table.append((re.compile(f"^{pattern}$"), {m.upper() for m in item}))
+        app.state.method_table = table
+    return set().union(*(m for rx, m in table if rx.match(path)))
 
 
 def _install_errors(app: FastAPI) -> None:
@@ -62,6 +78,16 @@ def _install_errors(app: FastAPI) -> None:
     async def _store(request: Request, e: StoreError):
         return _error(409, str(e))
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, e: StarletteHTTPException):
+        headers = dict(e.headers or {})
+        if e.status_code == 405:   # Allow: every method of the path, not only those of the first route matched
+            methods = _documented_methods(app, request.url.path)
+            if methods:
+                headers = {k: v for k, v in headers.items() if k.lower() != "allow"}
+                headers["Allow"] = ", ".join(sorted(methods))
+        return JSONResponse({"detail": e.detail}, status_code=e.status_code, headers=headers)
+
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, e: RequestValidationError):
         errors = []
@@ -69,6 +95,48 @@ def _install_errors(app: FastAPI) -> None:
             where = ".".join(str(p) for p in err.get("loc", ()))
             errors.append(f"{where}: {err.get('msg')} (got {err.get('input')!r})")
         return _error(422, "; ".join(errors) or "invalid request", errors=errors)
+
+
+ERROR_SCHEMA = {
+    "title": "Error", "type": "object", "required": ["detail"],
+    "properties": {"detail": {"type": "string", "description": "one line: what was refused and why"},
+                   "errors": {"type": "array", "items": {"type": "string"},
+                              "description": "invalid requests and jobs: one line per field (path, value, "
+                                             "what is allowed)"}},
+}
+
+
+def _document_errors(app: FastAPI) -> None:
+    """The OpenAPI document says what the handlers above send: every 4xx body is ERROR_SCHEMA (not FastAPI's
+    default 422 body), writes may be 401, a cursor may be 400, a JSON body may be 400 (malformed)."""
+    base = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        doc = base()
+        schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+        schemas["HTTPValidationError"] = ERROR_SCHEMA
+        schemas.pop("ValidationError", None)
+        for path, item in doc.get("paths", {}).items():
+            for method, op in item.items():
+                responses = op.setdefault("responses", {})
+                if method != "get" and not path.startswith("/v1/internal"):
+                    responses.setdefault("401", {"description": "no or a bad bearer token (when the service "
+                                                                "has HAIRLOOK_API_TOKEN)"})
+                if any(p.get("name") == "cursor" for p in op.get("parameters", ())):
+                    responses.setdefault("400", {"description": "a cursor that is not a next_cursor of this "
+                                                                "listing"})
+                if "application/json" in op.get("requestBody", {}).get("content", {}):
+                    responses.setdefault("400", {"description": "a body that is not JSON"})
+                for status, r in responses.items():
+                    if status.startswith("4") and status != "422":
+                        r.setdefault("content", {"application/json": {
+                            "schema": {"$ref": "#/components/schemas/HTTPValidationError"}}})
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi
 
 
 def create_app(settings: Settings | None = None, *, start_workers: bool = True,
@@ -115,4 +183,8 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True,
     app.include_router(assets.router)
     app.include_router(batches.router)
     app.include_router(internal.router)
+    app.include_router(benchmarks.router)
+    app.include_router(dashboard_router)   # the CI performance dashboard (/dashboard) and its SVG plots
+    app.include_router(web_router)   # the artist pages (/, /jobs/{id}) and their /v1 previews
+    _document_errors(app)
     return app

@@ -247,6 +247,18 @@ def _select_prim(stage, path: Path, prim_path: str | None, schema, kind: str):
     return found[0]
 
 
+def _open_prim(path: Path, prim: str | None, schema: str, max_points: int | None, budget: Budget,
+               policy: AccessPolicy | None):
+    """What every reader starts with: the point limit, the stage opened through the access policy and the
+    budget, the one prim of ``schema`` (a UsdGeom class name) chosen. Returns (stage, approved layers, prim,
+    its name for messages, the point limit)."""
+    policy = policy_or_default(policy)
+    max_points = budget.point_limit(max_points, str(path))
+    stage, approved, _layers = _open_stage(path, policy, budget, 4 * max_points)
+    p = _select_prim(stage, path, prim, getattr(_pxr()[1], schema), schema)
+    return stage, approved, p, f"{path}:{p.GetPath()}", max_points
+
+
 def _as_array(value, dtype, attr: str, cols: int | None = None, where: str = "") -> np.ndarray:
     """An attribute's value as a numeric numpy array (rows of ``cols``); AssetError when it is not one."""
     if value is None:
@@ -357,13 +369,8 @@ def read_usd_curves(path: str | Path, prim: str | None = None, tolerance: float 
     (``_open_stage``)."""
     path = Path(path)
     budget = budget_or_default(budget)
-    policy = policy_or_default(policy)
-    max_points = budget.point_limit(max_points, str(path))
-    _, UsdGeom = _pxr()
-    stage, approved, _layers = _open_stage(path, policy, budget, 4 * max_points)
-    p = _select_prim(stage, path, prim, UsdGeom.BasisCurves, "BasisCurves")
-    name = f"{path}:{p.GetPath()}"
-    curves = UsdGeom.BasisCurves(p)
+    stage, approved, p, name, max_points = _open_prim(path, prim, "BasisCurves", max_points, budget, policy)
+    curves = _pxr()[1].BasisCurves(p)
 
     counts = _as_array(curves.GetCurveVertexCountsAttr().Get(), np.int64, "curveVertexCounts", where=name)
     pts_val = curves.GetPointsAttr().Get()
@@ -546,12 +553,8 @@ def read_usd_mesh(path: str | Path, prim: str | None = None, max_points: int | N
 
     path = Path(path)
     budget = budget_or_default(budget)
-    policy = policy_or_default(policy)
-    max_points = budget.point_limit(max_points, str(path))
-    _, UsdGeom = _pxr()
-    stage, approved, _layers = _open_stage(path, policy, budget, 4 * max_points)
-    p = _select_prim(stage, path, prim, UsdGeom.Mesh, "Mesh")
-    name = f"{path}:{p.GetPath()}"
+    stage, approved, p, name, max_points = _open_prim(path, prim, "Mesh", max_points, budget, policy)
+    UsdGeom = _pxr()[1]
     mesh = UsdGeom.Mesh(p)
     fvc = _as_array(mesh.GetFaceVertexCountsAttr().Get(), np.int64, "faceVertexCounts", where=name)
     fvi = _as_array(mesh.GetFaceVertexIndicesAttr().Get(), np.int64, "faceVertexIndices", where=name)

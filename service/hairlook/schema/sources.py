@@ -123,6 +123,11 @@ def _split_file(text: str) -> tuple[str, str]:
     return path, query
 
 
+def split_file_source(text: str) -> str:
+    """The path of a ``file:PATH[?query]`` source."""
+    return _split_file(text)[0]
+
+
 def parse_groom_source(text: str) -> Source:
     """Parse and validate a groom source string; raises ValueError with a clear message."""
     if text.startswith("file:"):

@@ -13,8 +13,9 @@ Alembic migrations). SQLite in WAL mode by default, PostgreSQL by URL.
 
 Layout: status.py (JobStatus and THE transition table), models.py (tables), migrations/ (Alembic, run by
 migrate.upgrade), jobs.py (every job state change, each one guarded SQL statement), catalog.py (batches,
-assets, workers), records.py (the frozen dataclasses handed out), cursor.py (pagination), db.py (engines,
-open_store), errors.py (what the API maps to 404 / 409 / 400).
+assets, workers), benchmarks.py (benchmark runs of the performance dashboard, job time budgets), records.py
+(the frozen dataclasses handed out), cursor.py (pagination), db.py (engines, open_store), errors.py (what the
+API maps to 404 / 409 / 400).
 
 Choices:
 * attempts count claims: claim does attempts += 1, so a killed worker's attempt is counted without any report;
@@ -33,6 +34,7 @@ Choices:
 Imports nothing of hairlook above schema / config / errors (pyproject's import-linter layers).
 """
 
+from hairlook.store.benchmarks import BenchRunRecord, HistoryPoint, JobBudgetRecord
 from hairlook.store.catalog import content_id
 from hairlook.store.db import create_store_engine, open_store
 from hairlook.store.errors import IdempotencyConflict, InvalidCursor, InvalidTransition, NotFound, StoreError
@@ -44,7 +46,7 @@ from hairlook.store.store import Store
 
 __all__ = [
     "BATCH_KINDS", "FINAL_STATES", "LEASE_LOST_ERROR", "LEASE_LOST_KIND", "RETRYABLE", "TRANSITIONS",
-    "AssetRecord", "BatchRecord", "Heartbeat", "IdempotencyConflict", "InvalidCursor", "InvalidTransition",
-    "JobRecord", "JobStatus", "NotFound", "Store", "StoreError", "WorkerRecord", "check_transition",
-    "content_id", "create_store_engine", "open_store",
+    "AssetRecord", "BatchRecord", "BenchRunRecord", "Heartbeat", "HistoryPoint", "IdempotencyConflict",
+    "InvalidCursor", "InvalidTransition", "JobBudgetRecord", "JobRecord", "JobStatus", "NotFound", "Store",
+    "StoreError", "WorkerRecord", "check_transition", "content_id", "create_store_engine", "open_store",
 ]

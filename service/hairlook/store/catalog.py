@@ -158,6 +158,17 @@ class CatalogOps:
             raise NotFound("worker", worker_id)
         return WorkerRecord.from_row(row)
 
+    def idle_queues(self, seen_since: datetime, idle_since: datetime) -> set[str]:
+        """The queues of workers that are alive (a heartbeat at or after ``seen_since``) and have been idle since
+        ``idle_since`` at least: no current job, and no job of theirs started or ended after it."""
+        w, j = WORKERS.c, JOBS.c
+        since = bound_time(idle_since)
+        busy = (select(j.id).where(j.worker == w.id, (j.started_at >= since) | (j.finished_at >= since))
+                .exists())
+        stmt = select(w.queues).where(w.heartbeat_at >= bound_time(seen_since), w.current_job.is_(None), ~busy)
+        with self._engine.connect() as conn:
+            return {q for (queues,) in conn.execute(stmt).all() for q in (queues or ())}
+
     def list_workers(self, seen_since: datetime | None = None) -> list[WorkerRecord]:
         """Every worker (by id), or those whose last heartbeat is at or after ``seen_since``."""
         stmt = select(WORKERS).order_by(WORKERS.c.id)

@@ -1,5 +1,5 @@
-"""The store's tables (SQLAlchemy 2 declarative). The initial migration (migrations/versions/0001_initial.py)
-creates exactly this schema; tests/store/test_migrations.py compares the two.
+"""The store's tables (SQLAlchemy 2 declarative). The migrations (migrations/versions/: 0001_initial.py, then
+each later revision) create exactly this schema; tests/store/test_migrations.py compares the two.
 
 The store reads and writes these tables through Core statements (hairlook.store.jobs, catalog); no ORM object
 ever leaves the package (callers get hairlook.store.records).
@@ -146,7 +146,68 @@ class Worker(Base):
     current_job: Mapped[str | None] = mapped_column(String(32), ForeignKey("jobs.id"))
 
 
+class BenchRun(Base):
+    """One posted benchmark result (BMF JSON of `hairlook bench` / `hairlook trade`): where and when it ran."""
+
+    __tablename__ = "bench_runs"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)           # uuid4 hex
+    time: Mapped[datetime] = mapped_column(UTCDateTime())                   # when it was measured
+    received_at: Mapped[datetime] = mapped_column(UTCDateTime())            # when the service stored it
+    commit: Mapped[str] = mapped_column(String(64))
+    branch: Mapped[str] = mapped_column(String(255))
+    device: Mapped[str] = mapped_column(String(255))                        # the device's name
+    device_class: Mapped[str] = mapped_column(String(64))                   # hairpt's backend: lavapipe, nvidia
+    has_table: Mapped[bool] = mapped_column(Boolean)                        # holds table/<mode> benchmarks
+    has_trade: Mapped[bool] = mapped_column(Boolean)                        # holds trade/<setting> benchmarks
+    settings: Mapped[Any | None] = mapped_column(JSON, nullable=True)       # trade rows: benchmark -> knobs
+    meta: Mapped[Any | None] = mapped_column(JSON, nullable=True)           # free-form (scene, runs, ...)
+
+    __table_args__ = (
+        Index(None, "time", "id"),
+        Index(None, "device", "branch", "time"),
+        Index(None, "device_class", "has_trade", "time"),
+    )
+
+
+class BenchResult(Base):
+    """One measure of one benchmark of a run: BMF's {value, lower_value, upper_value}."""
+
+    __tablename__ = "bench_results"
+
+    run_id: Mapped[str] = mapped_column(String(32), ForeignKey("bench_runs.id", ondelete="CASCADE"),
+                                        primary_key=True)
+    benchmark: Mapped[str] = mapped_column(String(255), primary_key=True)
+    measure: Mapped[str] = mapped_column(String(255), primary_key=True)
+    value: Mapped[float] = mapped_column(Double())
+    lower_value: Mapped[float | None] = mapped_column(Double())
+    upper_value: Mapped[float | None] = mapped_column(Double())
+
+    __table_args__ = (
+        Index(None, "benchmark", "measure"),
+    )
+
+
+class JobBudget(Base):
+    """The quality setting a job's time budget chose from a trade table (POST /v1/jobs?time_budget_ms=)."""
+
+    __tablename__ = "job_budgets"
+
+    job_id: Mapped[str] = mapped_column(String(32), ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
+    budget_ms: Mapped[float] = mapped_column(Double())
+    device_class: Mapped[str] = mapped_column(String(64))
+    trade_run: Mapped[str] = mapped_column(String(32), ForeignKey("bench_runs.id"))
+    chosen: Mapped[str] = mapped_column(String(255))                        # the trade row's setting name
+    settings: Mapped[Any] = mapped_column(JSON, nullable=False)             # the knobs applied to the document
+    predicted_ms: Mapped[float] = mapped_column(Double())
+    predicted_error: Mapped[float] = mapped_column(Double())                # the row's rel_mse
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime())
+
+
 JOBS = Job.__table__
 BATCHES = Batch.__table__
 ASSETS = Asset.__table__
 WORKERS = Worker.__table__
+BENCH_RUNS = BenchRun.__table__
+BENCH_RESULTS = BenchResult.__table__
+JOB_BUDGETS = JobBudget.__table__

@@ -7,6 +7,7 @@ from datetime import UTC, datetime
 
 from sqlalchemy.engine import Engine
 
+from hairlook.store.benchmarks import BenchmarkOps
 from hairlook.store.catalog import CatalogOps
 from hairlook.store.jobs import JobOps
 
@@ -15,8 +16,9 @@ def system_clock() -> datetime:
     return datetime.now(UTC)
 
 
-class Store(JobOps, CatalogOps):
-    """Jobs (JobOps), batches, assets and workers (CatalogOps) in one SQL database.
+class Store(JobOps, CatalogOps, BenchmarkOps):
+    """Jobs (JobOps), batches, assets and workers (CatalogOps), benchmark runs and job budgets (BenchmarkOps)
+    in one SQL database.
 
     Thread-safe: each call takes a pooled connection for its own short transaction and returns plain records
     (hairlook.store.records), so one Store serves every thread of a process. Build it with ``open_store``.

@@ -1,4 +1,5 @@
-"""Benchmarks of the renderer (numbers, not pass/fail): `hairlook bench table|scaling|peer` (peer: peer.py).
+"""Benchmarks of the renderer (numbers, not pass/fail): `hairlook bench table|scaling|peer` (peer: peer.py);
+`hairlook bench post` sends a result to the service's performance dashboard (bench_post.py).
 
 Every figure is a median over `--runs` renders of one prepared scene, with min/max as bounds, measured in one
 process on one device, and written as Bencher Metric Format (BMF) JSON:
@@ -236,6 +237,9 @@ def add_bench_parser(sub) -> None:
     from hairlook.tools.peer import add_peer_parser
 
     add_peer_parser(bsub)
+    from hairlook.tools.bench_post import add_post_parser
+
+    add_post_parser(bsub)
 
 
 def _geometry_args(p) -> None:

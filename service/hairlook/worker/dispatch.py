@@ -3,7 +3,8 @@ every queued job to its Celery queue and puts the jobs of dead workers back.
 
 Each round (every DISPATCH_POLL_S, or at once when a route calls ``wake``): ``requeue_expired`` (a distributed
 worker that stopped heartbeating loses its job, exactly as an embedded one does), then every queued job without
-a live message (never sent since it was queued, or sent more than ``redispatch_s`` ago) is sent and marked.
+a live message is sent and marked: never sent since it was queued, sent more than ``redispatch_s`` ago, or
+waiting while a worker of its queue has sat idle for LOST_AFTER_S (the message died with a killed worker).
 A broker that does not answer is logged and tried again next round; the jobs stay queued in the database.
 The outcomes that distributed workers report through the API reach the same hooks as the embedded pool's
 (``report``: batch contact sheets, metrics).
@@ -26,6 +27,8 @@ log = logging.getLogger("hairlook.dispatch")
 
 DISPATCH_POLL_S = 1.0
 BROKER_RETRY_S = 5.0
+LOST_AFTER_S = 10.0       # a serving worker idle this long while a message waits: the message is lost
+WORKER_SEEN_S = 30.0      # a worker heartbeats every 10 s while idle
 
 
 class CeleryDispatcher:
@@ -93,12 +96,30 @@ class CeleryDispatcher:
                 log.exception("dispatcher: round failed")
                 self.stopping.wait(BROKER_RETRY_S)
 
+    def _lost(self, now: datetime) -> list[JobRecord]:
+        """Queued jobs whose message must be lost although redispatch_s has not passed: a worker consuming the
+        job's queue has been idle for LOST_AFTER_S while the message was waiting (a live message would have
+        reached it within a moment). Covers the message a worker held when it was killed: with acks_late it
+        stays with the dead worker until the broker's visibility timeout."""
+        idle = self.store.idle_queues(seen_since=now - timedelta(seconds=WORKER_SEEN_S),
+                                      idle_since=now - timedelta(seconds=LOST_AFTER_S))
+        if not idle:
+            return []
+        waiting = self.store.undispatched(now - timedelta(seconds=LOST_AFTER_S), limit=200)
+        return [j for j in waiting if queue_for(j.requires) in idle]
+
     def dispatch_once(self) -> int:
         """Send every queued job without a live message; returns how many were sent."""
-        stale = datetime.now(UTC) - timedelta(seconds=self.settings.redispatch_s)
+        now = datetime.now(UTC)
+        stale = now - timedelta(seconds=self.settings.redispatch_s)
         sent = 0
+        lost = self._lost(now)
+        if lost:
+            log.warning("%d queued job(s) waited while a worker of their queue was idle: their messages are "
+                        "lost; sending them again", len(lost))
         while True:
-            jobs = self.store.undispatched(stale, limit=200)
+            jobs = lost or self.store.undispatched(stale, limit=200)
+            lost = []
             if not jobs:
                 break
             for job in jobs:

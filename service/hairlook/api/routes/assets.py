@@ -30,8 +30,11 @@ from fastapi.responses import FileResponse, JSONResponse
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from hairlook.api.deps import get_store, require_writer, state
+from hairlook.assets.access import resolve_asset_path
 from hairlook.config import Settings
 from hairlook.errors import AssetError
+from hairlook.schema.job import Job
+from hairlook.schema.sources import split_file_source
 from hairlook.store import AssetRecord, NotFound, Store
 from hairlook.worker import service_policy
 
@@ -352,3 +355,27 @@ def rewrite_asset_sources(document: Any, store: Store, settings: Settings) -> tu
                 out["scene"][key][i]["source"] = _rewrite_one(item["source"], f"scene.{key}.{i}.source", store,
                                                               settings, errors)
     return (document if out is None else out), errors
+
+
+def file_source_errors(job: Job, settings: Settings) -> list[str]:
+    """One line per file a job names (``file:`` groom and mesh sources, the environment map) that a service
+    job may not read: outside data_dir/assets and the asset roots (absolute paths, '..', symbolic links out
+    of a root), missing, not a regular file (a device, a FIFO), or over max_asset_bytes. Checked at submission
+    so the client hears it at once as a 422 naming the field; the worker checks again when it loads."""
+    policy = service_policy(settings)
+    base = assets_dir(settings)
+    wanted: list[tuple[str, str]] = []
+    for key, items in (("grooms", job.scene.grooms), ("meshes", job.scene.meshes)):
+        for i, item in enumerate(items):
+            if item.source.startswith("file:"):
+                wanted.append((f"scene.{key}.{i}.source", split_file_source(item.source)))
+    env = job.scene.environment
+    if env.file:
+        wanted.append(("scene.environment.file", env.file))
+    errors = []
+    for field, path in wanted:
+        try:
+            resolve_asset_path(path, base, policy, field=field, max_bytes=settings.max_asset_bytes)
+        except AssetError as e:
+            errors.append(str(e))
+    return errors

@@ -28,9 +28,10 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import FileResponse, JSONResponse
 
 from hairlook.api.deps import get_store, require_writer, state
-from hairlook.api.routes.assets import rewrite_asset_sources
+from hairlook.api.routes.assets import file_source_errors, rewrite_asset_sources
 from hairlook.api.routes.jobs import _parse_json, _read_body
-from hairlook.schema.job import MAX_ERRORS, JobError, validate_job
+from hairlook.config import Settings
+from hairlook.schema.job import MAX_ERRORS, Job, JobError, validate_job
 from hairlook.store import FINAL_STATES, BatchRecord, JobRecord, JobStatus
 from hairlook.tools.turntable import (
     TurntableError,
@@ -68,8 +69,8 @@ _TURNTABLE = {
                     "description": "the whole turn (non-zero; negative turns clockwise about the axis)"},
         "axis": {"type": "string", "enum": ["up", "x", "y", "z"], "default": "up",
                  "description": "up: the camera's up vector; x, y, z: a world axis"},
-        "light": {"type": "integer", "minimum": 0, "description": "the light to turn (orbit light only; "
-                                                                  "default 0)"},
+        "light": {"type": ["integer", "null"], "minimum": 0,
+                  "description": "the light to turn (orbit light only; null or absent: light 0)"},
         "fps": {"type": "integer", "minimum": 1, "maximum": 50, "default": 24,
                 "description": "frames per second of the animation"},
     },
@@ -168,10 +169,14 @@ async def create_batch(
     limit = settings.max_wedge_combinations
 
     def check() -> list[dict[str, Any]]:
-        validate_job(base)
+        _readable(validate_job(base), settings, "job")
         count_combinations(axes, limit)
-        return [{"index": i, "settings": chosen, "label": label_of(chosen)}
-                for i, (chosen, _) in enumerate(iter_combinations(base, axes, limit=limit))]
+        combos = []
+        for i, (chosen, data) in enumerate(iter_combinations(base, axes, limit=limit)):
+            if any(a.path.endswith((".source", ".file")) for a in axes):   # a wedge over the files themselves
+                _readable(validate_job(data), settings, f"[{label_of(chosen)}] job")
+            combos.append({"index": i, "settings": chosen, "label": label_of(chosen)})
+        return combos
 
     try:
         combos = await anyio.to_thread.run_sync(check)
@@ -191,6 +196,14 @@ async def create_batch(
         return batch, ids
 
     return await _submitted(request, submit)
+
+
+def _readable(job: Job, settings: Settings, where: str) -> Job:
+    """``job`` when every file it names may be read by a service job; else JobError naming each field."""
+    errors = file_source_errors(job, settings)
+    if errors:
+        raise JobError([f"{where}.{e}" for e in errors])
+    return job
 
 
 async def _submitted(request: Request, submit: Any) -> JSONResponse:
@@ -215,7 +228,7 @@ async def _create_turntable(request: Request, base: dict[str, Any], turntable: T
         return _invalid(f"invalid job: {len(errors)} error(s)", [f"job.{e}" for e in errors])
 
     def check() -> list[dict[str, Any]]:
-        check_job(turntable, validate_job(base))
+        check_job(turntable, _readable(validate_job(base), settings, "job"))
         combos = []
         for k, angle, data in iter_frames(base, turntable):
             try:

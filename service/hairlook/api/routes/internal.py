@@ -21,7 +21,7 @@ from typing import Annotated, Any
 import anyio
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi import Path as PathParam
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from starlette.datastructures import UploadFile
 
 from hairlook.api.deps import get_store, require_worker, state
@@ -32,6 +32,7 @@ from hairlook.worker.attempt import publish_outputs
 
 router = APIRouter(prefix="/v1/internal", tags=["internal"], dependencies=[Depends(require_worker)],
                    responses={401: {"description": "no or a bad worker token"}})
+_NO_JOB = {404: {"description": "no such job"}}
 
 WorkerId = Annotated[str, PathParam(min_length=1, max_length=255, pattern=r"^[A-Za-z0-9@._:-]+$")]
 JobId = Annotated[str, PathParam(min_length=1, max_length=64, pattern=r"^[0-9a-f]{1,64}$")]
@@ -42,27 +43,33 @@ MAX_OUTPUT_FILES = 256
 _ASSET_FILE = re.compile(r"([0-9a-f]{64})(\.[A-Za-z0-9]{1,8})?")
 
 
-class Registration(BaseModel):
+class _Strict(BaseModel):
+    """A worker's report: exact JSON types (no "1" for 1, no false for 0), no unknown fields."""
+
+    model_config = ConfigDict(strict=True, extra="forbid")
+
+
+class Registration(_Strict):
     name: str = Field(min_length=1, max_length=255)
     devices: list[dict[str, Any]] = Field(default_factory=list, max_length=64)
     queues: list[Annotated[str, Field(pattern=_CAP_RE)]] = Field(default_factory=list, max_length=64)
 
 
-class WorkerBeat(BaseModel):
+class WorkerBeat(_Strict):
     current_job: Annotated[str, Field(pattern=r"^[0-9a-f]{1,64}$")] | None = None
 
 
-class Claim(BaseModel):
+class Claim(_Strict):
     worker_id: Annotated[str, Field(pattern=_WORKER_RE)]
     capabilities: list[Annotated[str, Field(pattern=_CAP_RE)]] = Field(default_factory=list, max_length=64)
 
 
-class JobBeat(BaseModel):
+class JobBeat(_Strict):
     worker_id: Annotated[str, Field(pattern=_WORKER_RE)]
     progress: float | None = Field(None, ge=0.0, le=1.0)
 
 
-class Failure(BaseModel):
+class Failure(_Strict):
     worker_id: Annotated[str, Field(pattern=_WORKER_RE)]
     error: str = Field(max_length=1 << 20)
     kind: Annotated[str, Field(pattern=_CAP_RE)]
@@ -70,7 +77,7 @@ class Failure(BaseModel):
     seconds: float = Field(0.0, ge=0.0, le=1e9)
 
 
-class Ack(BaseModel):
+class Ack(_Strict):
     worker_id: Annotated[str, Field(pattern=_WORKER_RE)]
     seconds: float = Field(0.0, ge=0.0, le=1e9)
 
@@ -121,8 +128,9 @@ def _remote_document(document: Any, assets_root: Path) -> tuple[Any, list[dict[s
     return out, list(assets.values())
 
 
-@router.post("/jobs/{job_id}/claim", responses={409: {"description": "the job cannot be claimed (not queued, "
-                                                                    "or it needs another capability)"}})
+@router.post("/jobs/{job_id}/claim", responses={**_NO_JOB, 409: {"description": "the job cannot be claimed (not "
+                                                                               "queued, or it needs another "
+                                                                               "capability)"}})
 async def claim_job(request: Request, job_id: JobId, body: Claim) -> dict[str, Any]:
     st = state(request)
     store = get_store(request)
@@ -150,7 +158,7 @@ async def job_heartbeat(request: Request, job_id: JobId, body: JobBeat) -> dict[
     return {"held": hb.held, "cancel_requested": hb.cancel_requested, "lease_s": st.settings.lease_s}
 
 
-@router.post("/jobs/{job_id}/fail")
+@router.post("/jobs/{job_id}/fail", responses=_NO_JOB)
 async def fail_job(request: Request, job_id: JobId, body: Failure) -> dict[str, Any]:
     store = get_store(request)
     before = await anyio.to_thread.run_sync(store.get, job_id)
@@ -161,7 +169,7 @@ async def fail_job(request: Request, job_id: JobId, body: Failure) -> dict[str, 
     return {"status": None if status is None else status.value}
 
 
-@router.post("/jobs/{job_id}/canceled")
+@router.post("/jobs/{job_id}/canceled", responses=_NO_JOB)
 async def job_canceled(request: Request, job_id: JobId, body: Ack) -> dict[str, Any]:
     store = get_store(request)
     before = await anyio.to_thread.run_sync(store.get, job_id)
@@ -196,8 +204,10 @@ def _manifest(text: Any, count: int) -> list[str]:
                                 "timings": {"type": "string", "description": "JSON object"},
                                 "device": {"type": "string"}, "seconds": {"type": "number"},
                                 "files": {"type": "array", "items": {"type": "string", "format": "binary"}}}}}}}},
-             responses={409: {"description": "the worker does not hold this attempt's lease"},
-                        413: {"description": "the outputs are larger than max_upload_bytes"}})
+             responses={**_NO_JOB, 400: {"description": "not valid multipart/form-data"},
+                        409: {"description": "the worker does not hold this attempt's lease"},
+                        413: {"description": "the outputs are larger than max_upload_bytes"},
+                        415: {"description": "not multipart/form-data"}})
 async def upload_result(request: Request, job_id: JobId) -> dict[str, Any]:
     st = state(request)
     store = get_store(request)

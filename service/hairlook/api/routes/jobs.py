@@ -13,7 +13,8 @@ from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, R
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 
 from hairlook.api.deps import client_namespace, get_store, require_writer, state
-from hairlook.api.routes.assets import rewrite_asset_sources
+from hairlook.api.routes.assets import file_source_errors, rewrite_asset_sources
+from hairlook.api.routes.benchmarks import budget_view, choose_budget, record_budget
 from hairlook.schema.job import JobError, validate_job
 from hairlook.store import FINAL_STATES, InvalidCursor, JobRecord, JobStatus, NotFound, Store
 
@@ -111,6 +112,10 @@ async def submit_job(
     requires: Annotated[str | None, Query(max_length=64, description="a capability the worker must offer")] = None,
     time_limit_s: Annotated[float | None, Query(gt=0, description="seconds one attempt may render")] = None,
     max_attempts: Annotated[int, Query(ge=1, le=100)] = 3,
+    time_budget_ms: Annotated[float | None, Query(gt=0, description="pick the quality knobs: the most accurate "
+                                                  "Pareto setting of the latest trade table that fits")] = None,
+    device_class: Annotated[str | None, Query(max_length=64, description="the trade table's device class "
+                                              "(hairpt backend); default: the workers' one")] = None,
     idempotency_key: Annotated[str | None, Header(min_length=1, max_length=200,
                                                   description="a repeat with the same key and submission "
                                                               "returns the first job (200)")] = None,
@@ -131,10 +136,19 @@ async def submit_job(
     if asset_errors:   # asset:ID sources that name no upload
         return JSONResponse({"detail": f"invalid job: {len(asset_errors)} error(s)", "errors": asset_errors},
                             status_code=422)
+    budget = None
     try:
-        validate_job(document)
+        job = validate_job(document)
+        if time_budget_ms is not None:   # knobs from the latest trade table (422 when none or nothing fits)
+            document, *budget = await anyio.to_thread.run_sync(choose_budget, store, document, time_budget_ms,
+                                                               device_class)
+            job = validate_job(document)
     except JobError as e:
         return JSONResponse({"detail": f"invalid job: {e.count} error(s)", "errors": e.errors}, status_code=422)
+    file_errors = await anyio.to_thread.run_sync(file_source_errors, job, st.settings)
+    if file_errors:   # files a service job may not read (outside the asset roots, missing, devices ...)
+        return JSONResponse({"detail": f"invalid job: {len(file_errors)} error(s)", "errors": file_errors},
+                            status_code=422)
     key = None if idempotency_key is None else f"{client_namespace(request)}:{idempotency_key}"
     try:
         rec, created = await anyio.to_thread.run_sync(lambda: store.submit(
@@ -142,12 +156,16 @@ async def submit_job(
             max_attempts=max_attempts, idempotency_key=key))
     except (ValueError, TypeError) as e:   # the store's argument checks: one line naming the argument
         raise HTTPException(422, str(e)) from None
+    view = job_view(rec)
+    if budget:
+        await anyio.to_thread.run_sync(lambda: record_budget(store, rec.id, *budget))
+        view["budget"] = await anyio.to_thread.run_sync(budget_view, store, rec)
     if created and st.pool is not None:
         st.pool.wake()
     headers = {"Location": f"/v1/jobs/{rec.id}"}
     if not created:
         headers["Idempotent-Replayed"] = "true"
-    return JSONResponse(job_view(rec), status_code=201 if created else 200, headers=headers)
+    return JSONResponse(view, status_code=201 if created else 200, headers=headers)
 
 
 @router.get("")
@@ -174,7 +192,7 @@ async def list_jobs(
 async def get_job(request: Request, job_id: str) -> dict[str, Any]:
     store = get_store(request)
     rec = await anyio.to_thread.run_sync(store.get, job_id)
-    return job_view(rec, document=True)
+    return {**job_view(rec, document=True), "budget": await anyio.to_thread.run_sync(budget_view, store, rec)}
 
 
 @router.post("/{job_id}/cancel", dependencies=[Depends(require_writer)],

@@ -1,0 +1,723 @@
+/* The lookdev page: one job, a wedge or a turntable from a form built from the job schema; the job list. */
+"use strict";
+
+(() => {
+  const { api, el, toast, fmt, FINAL } = HL;
+  const readJSON = (id) => JSON.parse(document.getElementById(id).textContent);
+  const schema = readJSON("job-schema");
+  const groomSources = readJSON("groom-sources");
+  const turntableSchema = readJSON("turntable-schema");
+  const limits = readJSON("service-limits");
+  const R = SchemaForm.makeResolver(schema);
+  const $ = (id) => document.getElementById(id);
+  const form = $("job-form");
+  const FIELDS = new Map();          // path -> field (job fields, pseudo fields for groom params, wedge, options)
+  const JOB_FIELDS = [];             // fields whose path is a job document path
+
+  const G = "scene.grooms.0";
+  const M = "scene.meshes.0";
+  const L = "scene.lights.0";
+
+  function register(field, container, isJob) {
+    if (!field) return null;
+    FIELDS.set(field.path, field);
+    for (const a of field.aliases) FIELDS.set(a, field);
+    if (isJob) JOB_FIELDS.push(field);
+    container.append(field.el);
+    return field;
+  }
+
+  function jobField(path, container, opts) {
+    const node = R.at(path);
+    if (!node) return null;
+    return register(SchemaForm.makeField(path, node, R.deref, opts), container, true);
+  }
+
+  /* every property of the object at `base` not in `skip`, in schema order */
+  function remaining(base, skip) {
+    const node = R.at(base);
+    return Object.keys((node && node.properties) || {}).filter((k) => !skip.includes(k));
+  }
+
+  // ---------------------------------------------------------------------------------------------- groom
+  const BUILTIN_PARAMS = {};
+  for (const [key, spec] of Object.entries(groomSources.params)) {
+    const node = Object.assign({ title: key.replace(/_/g, " ") }, spec,
+      { description: `builtin groom parameter '${key}' (in the source string)` });
+    const f = SchemaForm.makeField("groom." + key, node, (n) => n, { label: key.replace(/_/g, " ") });
+    register(f, $("groom-builtin"), false);
+    BUILTIN_PARAMS[key] = f;
+  }
+  const groomKind = $("groom-kind");
+  const groomHelp = $("groom-source-help");
+  groomHelp.textContent = (R.at(G + ".source") || {}).description || "";
+
+  function showGroomKind() {
+    const k = groomKind.value;
+    $("groom-builtin").hidden = !k.startsWith("builtin:");
+    $("groom-asset").hidden = k !== "asset";
+    $("groom-custom").hidden = k !== "custom";
+  }
+  groomKind.addEventListener("change", showGroomKind);
+
+  function groomSource() {
+    const k = groomKind.value;
+    if (k.startsWith("builtin:")) {
+      const q = [];
+      for (const [key, f] of Object.entries(BUILTIN_PARAMS)) {
+        const v = f.value();
+        if (v !== undefined && v !== null) q.push(`${key}=${v}`);
+      }
+      return k + (q.length ? "?" + q.join("&") : "");
+    }
+    if (k === "asset") {
+      const id = $("groom-asset-select").value;
+      if (!id) throw new SchemaForm.ClientError(`${G}.source: pick an uploaded groom or upload one`);
+      const q = $("groom-asset-query").value.trim().replace(/^\?/, "");
+      return "asset:" + id + (q ? "?" + q : "");
+    }
+    const s = $("groom-custom-source").value.trim();
+    if (!s) throw new SchemaForm.ClientError(`${G}.source: enter a source string`);
+    return s;
+  }
+
+  const ASSET_FILE = /^file:.*\/assets\/([0-9a-f]{64})\.[A-Za-z]+(?:\?(.*))?$/;
+
+  function setGroomSource(src) {
+    Object.values(BUILTIN_PARAMS).forEach((f) => f.reset());
+    $("groom-asset-query").value = "";
+    const m = /^(builtin:[a-z]+)(?:\?(.*))?$/.exec(src || "");
+    const a = ASSET_FILE.exec(src || "") || /^asset:([0-9a-f]{64})(?:\?(.*))?$/.exec(src || "");
+    if (!src) {
+      groomKind.value = "builtin:" + groomSources.names[0];
+    } else if (m && [...groomKind.options].some((o) => o.value === m[1])) {
+      groomKind.value = m[1];
+      for (const item of (m[2] || "").split("&").filter(Boolean)) {
+        const [k, v] = item.split("=");
+        if (BUILTIN_PARAMS[k]) BUILTIN_PARAMS[k].set(Number(v));
+      }
+    } else if (a) {
+      groomKind.value = "asset";
+      ensureAssetOption($("groom-asset-select"), a[1], a[1].slice(0, 12));
+      $("groom-asset-select").value = a[1];
+      $("groom-asset-query").value = a[2] || "";
+    } else {
+      groomKind.value = "custom";
+      $("groom-custom-source").value = src;
+    }
+    showGroomKind();
+  }
+
+  const transformBox = el("div", { class: "grid" });
+  $("groom-fields").append(el("details", {}, el("summary", { text: "Groom transform" }), transformBox));
+  jobField(G + ".transform.scale", transformBox);
+  jobField(G + ".transform.translate", transformBox);
+
+  // ---------------------------------------------------------------------------------------------- mesh
+  const meshKind = $("mesh-kind");
+  function showMeshKind() {
+    $("mesh-asset").hidden = meshKind.value !== "asset";
+    $("mesh-fields").hidden = meshKind.value === "none";
+  }
+  meshKind.addEventListener("change", showMeshKind);
+  for (const k of ["radius", "center", "albedo"]) jobField(`${M}.${k}`, $("mesh-fields"));
+
+  function meshSource() {
+    if (meshKind.value === "none") return null;
+    if (meshKind.value === "asset") {
+      const id = $("mesh-asset-select").value;
+      if (!id) throw new SchemaForm.ClientError(`${M}.source: pick an uploaded mesh or upload one`);
+      return "asset:" + id;
+    }
+    return meshKind.value;
+  }
+
+  // ---------------------------------------------------------------------------------------------- material
+  const MAT = G + ".material";
+  const MATERIAL_MAIN = ["model", "melanin", "melanin_redness", "longitudinal_roughness", "azimuthal_roughness",
+                         "cuticle_tilt_deg", "ior"];
+  const LOOKDEV = ["melanin_randomize", "roughness_randomize", "tip_melanin", "tint", "coat"];
+  MATERIAL_MAIN.forEach((k) => jobField(`${MAT}.${k}`, $("material-fields")));
+  LOOKDEV.forEach((k) => jobField(`${MAT}.${k}`, $("lookdev-fields")));
+  remaining(MAT, [...MATERIAL_MAIN, ...LOOKDEV]).forEach((k) => jobField(`${MAT}.${k}`, $("material-more")));
+
+  // ---------------------------------------------------------------------------------------------- render
+  const RENDER_MAIN = ["width", "height", "spp", "max_bounces", "max_opaque_bounces", "denoise"];
+  RENDER_MAIN.forEach((k) => jobField("render." + k, $("render-fields")));
+  remaining("render", RENDER_MAIN).forEach((k) => jobField("render." + k, $("render-more")));
+
+  // ---------------------------------------------------------------------------------------------- geometry, LOD
+  jobField("geometry.mode", $("geometry-fields"));
+  remaining("geometry", ["mode"]).forEach((k) => jobField("geometry." + k, $("geometry-more")));
+  const LOD_MAIN = ["strand_fraction", "max_strands", "segment_budget", "thickness_compensation"];
+  LOD_MAIN.forEach((k) => jobField("lod." + k, $("lod-fields")));
+  remaining("lod", LOD_MAIN).forEach((k) => jobField("lod." + k, $("lod-more")));
+
+  // ---------------------------------------------------------------------------------------------- camera, light, env
+  remaining("scene.camera", []).forEach((k) => jobField("scene.camera." + k, $("camera-fields"), { label: "camera " + k.replace(/_/g, " ") }));
+  remaining(L, ["type"]).forEach((k) => jobField(`${L}.${k}`, $("light-fields"), { label: "key light " + k.replace(/_/g, " ") }));
+  remaining("scene.environment", []).forEach((k) => jobField("scene.environment." + k, $("environment-fields"), { label: "environment " + k.replace(/_/g, " ") }));
+
+  // ---------------------------------------------------------------------------------------------- submission options
+  const OPTIONS = {
+    priority: { type: "integer", default: 0, minimum: -1000000, maximum: 1000000, title: "Priority", description: "higher runs first" },
+    tags: { type: "string", title: "Tags", description: "comma-separated tags for the job list filter" },
+    time_limit_s: { anyOf: [{ type: "number", exclusiveMinimum: 0 }, { type: "null" }], default: null, title: "Time limit (s)", description: "seconds one attempt may render" },
+    max_attempts: { type: "integer", default: 3, minimum: 1, maximum: 100, title: "Max attempts", description: "attempts before the job fails (transient errors are retried)" },
+    time_budget_ms: { anyOf: [{ type: "number", exclusiveMinimum: 0 }, { type: "null" }], default: null, title: "Time budget (ms per frame)",
+                      description: "the service picks LOD, geometry and sample settings from its latest measured trade table to fit this time, and answers with what it chose" },
+  };
+  const OPT = {};
+  for (const [k, node] of Object.entries(OPTIONS)) {
+    const f = SchemaForm.makeField("query." + k, node, (n) => n, { aliases: [k] });
+    OPT[k] = register(f, $("submit-fields"), false);
+  }
+  OPT.time_budget_ms.el.id = "time-budget-field";
+
+  // ---------------------------------------------------------------------------------------------- wedge
+  const WEDGE_CHOICES = [];
+  for (const f of JOB_FIELDS) {
+    if (!["enum", "bool", "int", "number", "vec", "numOrVec"].includes(f.info.kind)) continue;
+    const wedgePath = f.path.startsWith(MAT + ".") ? "material." + f.path.slice(MAT.length + 1) : f.path;
+    WEDGE_CHOICES.push({ path: wedgePath, label: f.label, field: f });
+  }
+  const wedgeAxes = [];
+  function wedgeAxis(i) {
+    const pathSel = el("select", { id: `wedge-${i}-path`, "aria-label": `wedge axis ${i + 1} field` },
+      i > 0 ? el("option", { value: "", text: "(none)" }) : null,
+      WEDGE_CHOICES.map((c) => el("option", { value: c.path, text: `${c.label} — ${c.path}` })),
+      el("option", { value: "custom", text: "other path…" }));
+    const custom = el("input", { id: `wedge-${i}-custom`, type: "text", placeholder: "dotted path, e.g. scene.lights.0.irradiance", hidden: true, spellcheck: "false" });
+    const values = el("input", { id: `wedge-${i}-values`, type: "text", placeholder: "values, e.g. 0.2, 0.5, 0.8", spellcheck: "false" });
+    const hint = el("p", { class: "help" });
+    const err = el("div", { class: "error-text", dataset: { errorFor: `wedge.${i}` } });
+    const wrap = el("div", { class: "field wedge-axis", dataset: { path: `wedge.${i}` } },
+      el("label", { for: `wedge-${i}-path`, text: `Axis ${i + 1}` + (i === 0 ? "" : " (optional)") },
+         el("span", { class: "range", text: i === 0 ? " rows × columns: the last axis is the columns" : "" })),
+      el("div", { class: "control" }, pathSel, custom, values), err, hint);
+    const update = () => {
+      custom.hidden = pathSel.value !== "custom";
+      const c = WEDGE_CHOICES.find((x) => x.path === pathSel.value);
+      hint.textContent = c ? ((c.field.info.options ? "one of " + c.field.info.options.join(", ") + ". " : "") +
+        (SchemaForm.rangeText(c.field.info) ? "allowed " + SchemaForm.rangeText(c.field.info) + ". " : "") + c.field.info.description) : "";
+      countCombos();
+    };
+    pathSel.addEventListener("change", update);
+    values.addEventListener("input", countCombos);
+    const axis = {
+      path() { return pathSel.value === "custom" ? custom.value.trim() : pathSel.value; },
+      values() { return splitValues(values.value); },
+      set(path, vals) { pathSel.value = path; values.value = vals; update(); },
+    };
+    const pseudo = {
+      path: `wedge.${i}`, aliases: [`wedge.${i}.path`, `wedge.${i}.values`], el: wrap,
+      showError(t) { wrap.classList.add("has-error"); err.textContent = err.textContent ? err.textContent + "\n" + t : t; },
+      clearError() { wrap.classList.remove("has-error"); err.textContent = ""; },
+      focus() { values.focus(); },
+    };
+    FIELDS.set(pseudo.path, pseudo);
+    pseudo.aliases.forEach((a) => FIELDS.set(a, pseudo));
+    $("wedge-axes").append(wrap);
+    update();
+    return axis;
+  }
+
+  /* comma-separated values, commas inside [...] kept; JSON where it parses (as `hairlook wedge --set`) */
+  function splitValues(text) {
+    const out = [];
+    let depth = 0, cur = "";
+    for (const ch of text) {
+      if (ch === "[" || ch === "{") depth++;
+      if (ch === "]" || ch === "}") depth--;
+      if (ch === "," && depth <= 0) { out.push(cur); cur = ""; } else cur += ch;
+    }
+    out.push(cur);
+    return out.map((s) => s.trim()).filter((s) => s !== "").map((s) => { try { return JSON.parse(s); } catch (e) { return s; } });
+  }
+  const comboCount = el("p", { class: "muted", id: "wedge-count" });
+  function countCombos() {
+    if (!wedgeAxes.length) return;
+    const used = wedgeAxes.filter((a) => a.path());
+    const n = used.reduce((acc, a) => acc * a.values().length, used.length ? 1 : 0);
+    comboCount.textContent = `${n} combination(s)` + (n > limits.max_wedge_combinations ? ` — over the service's limit of ${limits.max_wedge_combinations}` : "");
+    comboCount.className = n > limits.max_wedge_combinations ? "warn" : "muted";
+  }
+  wedgeAxes.push(wedgeAxis(0), wedgeAxis(1));
+  $("wedge-axes").append(comboCount);
+  wedgeAxes[0].set("material.melanin", "0.2, 0.5, 0.8");
+  countCombos();
+
+  // ---------------------------------------------------------------------------------------------- turntable
+  const TT = {};
+  for (const [k, node] of Object.entries(turntableSchema.properties)) {
+    const f = register(SchemaForm.makeField("turntable." + k, node, (n) => n, { label: k, aliases: [k] }), $("turntable-fields"), false);
+    if (f) TT[k] = f;
+  }
+  if (TT.frames) TT.frames.set(12);
+
+  // ---------------------------------------------------------------------------------------------- kind switch
+  const kind = () => form.querySelector("input[name=submit-kind]:checked").value;
+  function showKind() {
+    const k = kind();
+    document.querySelectorAll("fieldset[data-kind]").forEach((fs) => { fs.hidden = fs.dataset.kind !== k; });
+    for (const name of ["tags", "time_limit_s", "max_attempts", "time_budget_ms"]) OPT[name].el.hidden = k !== "job";
+    $("submit-button").textContent = k === "job" ? "Render" : k === "wedge" ? "Render wedge" : "Render turntable";
+  }
+  form.querySelectorAll("input[name=submit-kind]").forEach((r) => r.addEventListener("change", showKind));
+
+  // ---------------------------------------------------------------------------------------------- document
+  function setPath(doc, path, value) {
+    const parts = path.split(".");
+    let node = doc;
+    parts.forEach((p, i) => {
+      const key = /^\d+$/.test(p) ? +p : p;
+      if (i === parts.length - 1) { node[key] = value; return; }
+      if (node[key] === undefined) node[key] = /^\d+$/.test(parts[i + 1]) ? [] : {};
+      node = node[key];
+    });
+  }
+  function getPath(doc, path) {
+    let node = doc;
+    for (const p of path.split(".")) {
+      if (node === null || typeof node !== "object") return undefined;
+      node = node[/^\d+$/.test(p) ? +p : p];
+    }
+    return node;
+  }
+
+  /* the job document of the form: only what differs from the schema's defaults, plus the sources */
+  function buildDocument() {
+    const doc = { scene: { grooms: [{ source: groomSource() }] } };
+    const mesh = meshSource();
+    if (mesh) doc.scene.meshes = [{ source: mesh }];
+    for (const f of JOB_FIELDS) {
+      if (!mesh && f.path.startsWith(M + ".")) continue;
+      const v = f.value();
+      if (v !== undefined) setPath(doc, f.path, v);
+    }
+    return doc;
+  }
+
+  function loadDocument(doc) {
+    JOB_FIELDS.forEach((f) => f.set(getPath(doc, f.path)));
+    setGroomSource(getPath(doc, G + ".source"));
+    const ms = getPath(doc, M + ".source");
+    if (!ms) meshKind.value = "none";
+    else if (ms.startsWith("builtin:")) meshKind.value = ms;
+    else {
+      const a = ASSET_FILE.exec(ms) || /^asset:([0-9a-f]{64})/.exec(ms);
+      meshKind.value = "asset";
+      if (a) { ensureAssetOption($("mesh-asset-select"), a[1], a[1].slice(0, 12)); $("mesh-asset-select").value = a[1]; }
+    }
+    showMeshKind();
+  }
+
+  function resetForm() {
+    JOB_FIELDS.forEach((f) => f.reset());
+    Object.values(OPT).forEach((f) => f.reset());
+    setGroomSource(null);
+    meshKind.value = "builtin:sphere";
+    showMeshKind();
+    clearErrors();
+  }
+
+  // ---------------------------------------------------------------------------------------------- errors
+  function clearErrors() {
+    new Set(FIELDS.values()).forEach((f) => f.clearError && f.clearError());
+    document.querySelectorAll("[data-error-for]").forEach((e) => { e.textContent = ""; });
+    $("form-errors").hidden = true;
+    $("form-errors").replaceChildren();
+  }
+
+  /* the dotted path an API error line names: "render.spp: ... (got -1)", "[wedge 001 ...] render.spp: ...",
+     "job.scene.grooms.0.source: ...", "query.time_budget_ms: ..." */
+  function errorPath(line) {
+    let s = line.trim();
+    while (s.startsWith("[")) { const end = s.indexOf("] "); if (end < 0) break; s = s.slice(end + 2); }
+    const m = /^([A-Za-z_][\w.*-]*):\s/.exec(s);
+    if (!m) return null;
+    let p = m[1];
+    if (p.startsWith("job.")) p = p.slice(4);
+    if (p.startsWith("body.")) p = p.slice(5);
+    return p;
+  }
+
+  function fieldFor(path) {
+    if (!path) return null;
+    const parts = path.split(".");
+    for (let k = parts.length; k > 0; k--) {
+      const f = FIELDS.get(parts.slice(0, k).join("."));
+      if (f) return f;
+    }
+    return null;
+  }
+
+  function showErrors(lines, status) {
+    clearErrors();
+    const unplaced = [];
+    let first = null;
+    for (const line of lines) {
+      const path = errorPath(line);
+      let f = fieldFor(path);
+      if (f && path === G + ".source") {   // a builtin parameter out of range: mark that parameter too
+        const pm = /parameter (\w+)/.exec(line);
+        if (pm && BUILTIN_PARAMS[pm[1]]) BUILTIN_PARAMS[pm[1]].showError(line);
+      }
+      if (!f && kind() === "turntable") f = FIELDS.get("turntable." + (path || "").split(".")[0]);
+      if (f) { f.showError(line); first = first || f; } else unplaced.push(line);
+    }
+    const box = $("form-errors");
+    box.hidden = false;
+    const placed = lines.length - unplaced.length;
+    box.append(el("b", { text: `${status ? status + ": " : ""}${lines.length} error(s)` + (placed ? `, ${placed} shown at their fields` : "") }));
+    if (unplaced.length) box.append(el("ul", {}, unplaced.map((l) => el("li", { text: l }))));
+    if (first) { first.el.closest("details") && (first.el.closest("details").open = true); first.el.scrollIntoView({ block: "center" }); first.focus(); }
+  }
+
+  // ---------------------------------------------------------------------------------------------- submit
+  function query(params) {
+    const q = new URLSearchParams();
+    for (const [k, v] of Object.entries(params)) {
+      if (v === undefined || v === null || v === "") continue;
+      if (Array.isArray(v)) v.forEach((x) => q.append(k, x)); else q.append(k, v);
+    }
+    const s = q.toString();
+    return s ? "?" + s : "";
+  }
+
+  async function submit(ev) {
+    ev.preventDefault();
+    clearErrors();
+    $("budget-result").hidden = true;
+    let doc;
+    try {
+      doc = buildDocument();
+    } catch (e) {
+      if (e instanceof SchemaForm.ClientError) { showErrors([e.message], "not sent"); return; }
+      throw e;
+    }
+    const k = kind();
+    const btn = $("submit-button");
+    btn.disabled = true;
+    $("submit-state").textContent = "submitting…";
+    try {
+      if (k === "job") {
+        const params = {};
+        for (const name of ["priority", "time_limit_s", "max_attempts", "time_budget_ms"]) {
+          const v = OPT[name].get();
+          if (v !== undefined && v !== null && !(name === "priority" && v === 0) && !(name === "max_attempts" && v === 3)) params[name] = v;
+        }
+        const tags = (OPT.tags.get() || "").split(",").map((t) => t.trim()).filter(Boolean);
+        if (tags.length) params.tag = tags;
+        const job = await api("POST", "/v1/jobs" + query(params), doc);
+        toast(`Job ${job.id.slice(0, 8)} queued`, "ok");
+        $("submit-state").textContent = `job ${job.id.slice(0, 8)} ${job.status}`;
+        HL.renderBudget($("budget-result"), job.budget);
+        if (params.time_budget_ms !== undefined && !job.budget) {
+          const b = $("budget-result");
+          b.hidden = false;
+          b.replaceChildren(el("p", { class: "muted", text: "The service did not report a time-budget choice for this job (its answer has no 'budget' field)." }));
+        }
+        saveLast(doc);
+        pollJobs(true);
+      } else {
+        const body = { job: doc };
+        if (k === "wedge") {
+          body.wedge = wedgeAxes.filter((a) => a.path()).map((a) => ({ path: a.path(), values: a.values() }));
+        } else {
+          const tt = {};
+          for (const [name, f] of Object.entries(TT)) { const v = f.value(); if (v !== undefined && v !== null) tt[name] = v; }
+          if (tt.frames === undefined) tt.frames = TT.frames.get();
+          body.turntable = tt;
+        }
+        const prio = OPT.priority.get();
+        const batch = await api("POST", "/v1/batches" + query({ priority: prio || undefined }), body);
+        toast(`${batch.kind} of ${batch.count} job(s) queued`, "ok");
+        $("submit-state").textContent = `${batch.kind} ${batch.id.slice(0, 8)}: ${batch.count} job(s)`;
+        saveLast(doc);
+        followBatch(batch.id);
+        pollJobs(true);
+      }
+    } catch (e) {
+      if (!(e instanceof HL.ApiError)) throw e;
+      $("submit-state").textContent = `refused (${e.status || "no answer"})`;
+      if (e.status === 401) { $("submit-state").textContent = "401: the service needs a valid API token"; }
+      else showErrors(e.errors.length ? e.errors : [e.message], e.status);
+    } finally {
+      btn.disabled = false;
+    }
+  }
+  form.addEventListener("submit", submit);
+  $("reset-button").addEventListener("click", resetForm);
+  $("json-button").addEventListener("click", () => {
+    const pre = $("job-json");
+    if (!pre.hidden) { pre.hidden = true; return; }
+    try { pre.textContent = JSON.stringify(buildDocument(), null, 2); } catch (e) { pre.textContent = e.message; }
+    pre.hidden = false;
+  });
+
+  const LAST_KEY = "hairlook.lastJob";
+  function saveLast(doc) { try { localStorage.setItem(LAST_KEY, JSON.stringify(doc)); } catch (e) { /* ignore */ } }
+
+  // ---------------------------------------------------------------------------------------------- assets
+  function ensureAssetOption(sel, id, label) {
+    if (![...sel.options].some((o) => o.value === id)) sel.append(el("option", { value: id, text: label }));
+  }
+  async function loadAssets() {
+    try {
+      const r = await api("GET", "/v1/assets?limit=200");
+      for (const a of r.assets) {
+        const label = `${a.filename} (${a.id.slice(0, 8)}, ${fmt.mb(a.size)})`;
+        const target = a.kind === "obj" ? [$("mesh-asset-select")] : a.kind === "hair" ? [$("groom-asset-select")]
+          : [$("groom-asset-select"), $("mesh-asset-select")];
+        target.forEach((s) => ensureAssetOption(s, a.id, label));
+      }
+    } catch (e) { /* the list is a convenience */ }
+  }
+  function uploader(inputId, selectId, stateId) {
+    $(inputId).addEventListener("change", async () => {
+      const file = $(inputId).files[0];
+      if (!file) return;
+      const state = $(stateId);
+      state.className = "upload-state muted";
+      state.textContent = `uploading ${file.name} (${fmt.mb(file.size)})…`;
+      const fd = new FormData();
+      fd.append("file", file, file.name);
+      try {
+        const a = await api("POST", "/v1/assets", fd);
+        ensureAssetOption($(selectId), a.id, `${a.filename} (${a.id.slice(0, 8)}, ${fmt.mb(a.size)})`);
+        $(selectId).value = a.id;
+        state.className = "upload-state ok";
+        state.textContent = `uploaded: ${a.source}`;
+      } catch (e) {
+        if (!(e instanceof HL.ApiError)) throw e;
+        state.className = "upload-state error-text";
+        state.textContent = `${e.status || ""} ${e.message}`;
+      }
+      $(inputId).value = "";
+    });
+  }
+  uploader("groom-upload", "groom-asset-select", "groom-upload-state");
+  uploader("mesh-upload", "mesh-asset-select", "mesh-upload-state");
+
+  // ---------------------------------------------------------------------------------------------- job list
+  const rows = new Map();
+  let nextCursor = null, pollTimer = null, polling = false;
+  const picked = { a: null, b: null };
+
+  function jobLabel(j) {
+    const doc = j.tags.find((t) => !/^(wedge|turntable|frame:\d+|wedge:\d+)$/.test(t));
+    return doc || "";
+  }
+
+  function makeRow(j) {
+    const tr = el("tr", { dataset: { jobId: j.id }, class: "job-row" });
+    const a = el("input", { type: "radio", name: "pick-a", "aria-label": "compare A", onchange: () => { picked.a = j.id; updateCompare(); } });
+    const b = el("input", { type: "radio", name: "pick-b", "aria-label": "compare B", onchange: () => { picked.b = j.id; updateCompare(); } });
+    const thumb = el("div", { class: "thumb" });
+    const info = el("td", { class: "job-info" });
+    const status = el("td", { class: "job-status" });
+    const bar = el("div", { class: "bar" });
+    const pct = el("span", { class: "pct" });
+    const prog = el("td", {}, el("div", { class: "progress", role: "progressbar", "aria-valuemin": "0", "aria-valuemax": "100" }, bar, pct));
+    const actions = el("td", { class: "actions" });
+    tr.append(el("td", {}, a), el("td", {}, b), el("td", {}, el("a", { href: "/jobs/" + j.id }, thumb)), info, status, prog, actions);
+    const row = { tr, a, b, thumb, info, status, bar, pct, prog: prog.firstChild, actions, key: "" };
+    rows.set(j.id, row);
+    return row;
+  }
+
+  function updateRow(row, j) {
+    const key = [j.status, j.progress, j.attempts, j.error, Object.keys(j.outputs).length, j.cancel_requested].join("|");
+    row.job = j;
+    row.tr.dataset.status = j.status;
+    const p = j.status === "succeeded" ? 1 : (j.progress || 0);
+    row.bar.style.width = (p * 100).toFixed(1) + "%";
+    row.pct.textContent = fmt.pct(p);
+    row.prog.setAttribute("aria-valuenow", String(Math.round(p * 100)));
+    row.prog.className = "progress " + j.status;
+    if (key === row.key) { return; }
+    row.key = key;
+    row.a.disabled = row.b.disabled = j.status !== "succeeded";
+    if (j.outputs["preview.png"] && !row.thumb.querySelector("img")) {
+      row.thumb.replaceChildren(el("img", { src: j.outputs["preview.png"], alt: "preview " + j.id.slice(0, 8) }));
+    } else if (!j.outputs["preview.png"]) {
+      row.thumb.replaceChildren(el("span", { class: "thumb-empty " + j.status }));
+    }
+    const label = jobLabel(j);
+    HL.fill(row.info,
+      el("a", { href: "/jobs/" + j.id, class: "job-link" }, el("code", { text: j.id.slice(0, 8) })),
+      label ? el("span", { class: "tag", text: label }) : null,
+      j.batch_id ? el("span", { class: "tag batch", text: j.tags.find((t) => t === "wedge" || t === "turntable") || "batch" }) : null,
+      el("div", { class: "muted small", text: [fmt.ago(j.created_at), j.device, j.attempts > 1 ? `attempt ${j.attempts}/${j.max_attempts}` : "",
+        j.finished_at && j.started_at ? fmt.duration(j.started_at, j.finished_at) : ""].filter(Boolean).join(" · ") }),
+      j.error ? el("div", { class: "error-text job-error", text: (j.error_kind ? j.error_kind + ": " : "") + j.error }) : null);
+    row.status.replaceChildren(HL.statusBadge(j.cancel_requested && !FINAL.has(j.status) ? "canceling" : j.status));
+    const acts = [];
+    if (!FINAL.has(j.status)) acts.push(el("button", { type: "button", class: "cancel", text: "Cancel", onclick: () => act(j.id, "cancel") }));
+    if (j.status === "failed" || j.status === "canceled") acts.push(el("button", { type: "button", class: "retry", text: "Retry", onclick: () => act(j.id, "retry") }));
+    acts.push(el("button", { type: "button", class: "edit", text: "Edit", title: "load this job into the form", onclick: () => editJob(j.id) }));
+    row.actions.replaceChildren(...acts);
+  }
+
+  async function act(id, what) {
+    try {
+      await api("POST", `/v1/jobs/${id}/${what}`);
+      toast(`${what === "cancel" ? "Cancel requested for" : "Retrying"} ${id.slice(0, 8)}`, "ok");
+    } catch (e) {
+      if (!(e instanceof HL.ApiError)) throw e;
+      if (e.status !== 401) toast(`${what} ${id.slice(0, 8)}: ${e.status} ${e.message}`, "error");
+    }
+    pollJobs(true);
+  }
+
+  async function editJob(id) {
+    try {
+      const j = await api("GET", "/v1/jobs/" + id);
+      loadDocument(j.document || {});
+      toast(`Loaded job ${id.slice(0, 8)} into the form`);
+      form.scrollIntoView({ block: "start" });
+    } catch (e) { if (e instanceof HL.ApiError) toast(e.message, "error"); else throw e; }
+  }
+
+  function updateCompare() {
+    const btn = $("compare-button");
+    btn.disabled = !(picked.a && picked.b && picked.a !== picked.b);
+  }
+  $("compare-button").addEventListener("click", () => {
+    if (picked.a && picked.b) location.href = `/jobs/${picked.a}?compare=${picked.b}`;
+  });
+
+  async function pollJobs(now) {
+    if (polling) return;
+    clearTimeout(pollTimer);
+    polling = true;
+    let active = false;
+    try {
+      const r = await api("GET", "/v1/jobs" + query({ limit: 50, status: $("filter-status").value, tag: $("filter-tag").value.trim() }));
+      const body = $("jobs-body");
+      const seen = new Set();
+      r.jobs.forEach((j, i) => {
+        seen.add(j.id);
+        const row = rows.get(j.id) || makeRow(j);
+        updateRow(row, j);
+        if (body.children[i] !== row.tr) body.insertBefore(row.tr, body.children[i] || null);
+        if (!FINAL.has(j.status)) active = true;
+      });
+      for (const [id, row] of rows) if (!seen.has(id) && !row.older) { row.tr.remove(); rows.delete(id); }
+      nextCursor = r.next_cursor;
+      $("jobs-more").hidden = !nextCursor;
+      $("jobs-empty").hidden = r.jobs.length > 0;
+    } catch (e) {
+      if (!(e instanceof HL.ApiError)) throw e;
+    } finally {
+      polling = false;
+      pollTimer = setTimeout(pollJobs, active ? 700 : 3000);
+    }
+    void now;
+  }
+  $("filter-status").addEventListener("change", () => { rows.forEach((r) => r.tr.remove()); rows.clear(); pollJobs(true); });
+  $("filter-tag").addEventListener("change", () => { rows.forEach((r) => r.tr.remove()); rows.clear(); pollJobs(true); });
+  $("jobs-more").addEventListener("click", async () => {
+    if (!nextCursor) return;
+    const r = await api("GET", "/v1/jobs" + query({ limit: 50, cursor: nextCursor, status: $("filter-status").value, tag: $("filter-tag").value.trim() }));
+    for (const j of r.jobs) {
+      if (rows.has(j.id)) continue;
+      const row = makeRow(j);
+      row.older = true;
+      updateRow(row, j);
+      $("jobs-body").append(row.tr);
+    }
+    nextCursor = r.next_cursor;
+    $("jobs-more").hidden = !nextCursor;
+  });
+
+  // ---------------------------------------------------------------------------------------------- batches
+  const BATCH_KEY = "hairlook.lastBatch";
+  let batchTimer = null, player = null;
+
+  function followBatch(id) {
+    try { localStorage.setItem(BATCH_KEY, id); } catch (e) { /* ignore */ }
+    clearTimeout(batchTimer);
+    if (player) { clearInterval(player.timer); player = null; }
+    $("batch-card").hidden = false;
+    $("batch-card").dataset.batchId = id;
+    $("batch-result").replaceChildren();
+    pollBatch(id);
+  }
+
+  async function pollBatch(id) {
+    let b;
+    try { b = await api("GET", "/v1/batches/" + id); } catch (e) {
+      if (!(e instanceof HL.ApiError)) throw e;
+      if (e.status === 404) { $("batch-card").hidden = true; try { localStorage.removeItem(BATCH_KEY); } catch (x) { /* ignore */ } return; }
+      batchTimer = setTimeout(() => pollBatch(id), 2000);
+      return;
+    }
+    if ($("batch-card").dataset.batchId !== id) return;
+    const ended = b.counts.succeeded + b.counts.failed + b.counts.canceled;
+    $("batch-title").textContent = `${b.kind === "wedge" ? "Wedge" : "Turntable"} ${id.slice(0, 8)}`;
+    $("batch-state").textContent = `${ended} / ${b.count} ended` + (b.counts.failed ? `, ${b.counts.failed} failed` : "") + (b.done ? " — done" : "");
+    $("batch-bar").style.width = (100 * ended / Math.max(1, b.count)).toFixed(1) + "%";
+    $("batch-jobs").replaceChildren(...b.jobs.map((j) => el("a", { href: j.url ? "/jobs/" + j.job_id : "#", class: "chip " + (j.status || ""), title: j.error || j.status || "" },
+      el("span", { text: j.label || `#${j.index}` }), el("span", { class: "muted", text: " " + (j.status || "") }))));
+    if (!b.done) { batchTimer = setTimeout(() => pollBatch(id), 800); return; }
+    showBatchResult(b);
+  }
+
+  function showBatchResult(b) {
+    const box = $("batch-result");
+    if (box.dataset.shown === b.id) return;
+    box.dataset.shown = b.id;
+    const parts = [];
+    if (b.contact_sheet) {
+      parts.push(el("h3", { text: "Contact sheet" }),
+        el("a", { href: b.contact_sheet, target: "_blank" }, el("img", { id: "contact-sheet", class: "sheet", src: b.contact_sheet + "?t=" + Date.now(), alt: "contact sheet of batch " + b.id,
+          onload: (e) => { const im = e.target; if (im.naturalWidth < 480) im.style.width = Math.min(2 * im.naturalWidth, 960) + "px"; } })));
+    }
+    if (b.kind === "turntable") {
+      const frames = b.jobs.map((j) => j.status === "succeeded" ? `/v1/jobs/${j.job_id}/outputs/preview.png` : null);
+      const fps = (b.turntable && b.turntable.fps) || 24;
+      const img = el("img", { id: "turntable-frame", class: "frame", alt: "turntable frame" });
+      const scrub = el("input", { type: "range", id: "turntable-scrub", min: 0, max: frames.length - 1, value: 0, "aria-label": "frame" });
+      const label = el("span", { id: "turntable-label", class: "muted" });
+      const play = el("button", { type: "button", id: "turntable-play", text: "Pause" });
+      const cache = frames.map((src) => { if (!src) return null; const im = new Image(); im.src = src; return im; });
+      player = { i: 0, timer: null };
+      const show = (i) => {
+        player.i = i;
+        scrub.value = i;
+        const job = b.jobs[i];
+        label.textContent = `frame ${i + 1}/${frames.length}` + (job.angle !== undefined ? ` · ${(+job.angle).toFixed(1)}°` : "") + (frames[i] ? "" : ` · ${job.status}`);
+        if (frames[i]) { img.src = cache[i].src; img.classList.remove("missing"); } else { img.removeAttribute("src"); img.classList.add("missing"); }
+        img.dataset.frame = String(i);
+      };
+      const start = () => { player.timer = setInterval(() => show((player.i + 1) % frames.length), 1000 / fps); play.textContent = "Pause"; };
+      const stop = () => { clearInterval(player.timer); player.timer = null; play.textContent = "Play"; };
+      play.addEventListener("click", () => (player.timer ? stop() : start()));
+      scrub.addEventListener("input", () => { stop(); show(+scrub.value); });
+      show(0);
+      start();
+      parts.push(el("h3", { text: "Turntable" }), el("div", { class: "player" }, img),
+        el("div", { class: "player-controls" }, play, scrub, label),
+        el("div", { class: "downloads" },
+          b.animation ? el("a", { id: "turntable-gif", class: "button", href: b.animation, download: "turntable.gif" }, "Download GIF") : el("span", { class: "muted", text: "no GIF" }),
+          b.animation_webp ? el("a", { class: "button", href: b.animation_webp, download: "turntable.webp" }, "Download WebP") : null));
+    }
+    box.replaceChildren(...parts);
+  }
+
+  // ---------------------------------------------------------------------------------------------- start
+  resetForm();
+  showKind();
+  showGroomKind();
+  loadAssets();
+  const from = new URLSearchParams(location.search).get("from");
+  if (from) editJob(from);
+  else {
+    try { const last = localStorage.getItem(LAST_KEY); if (last) loadDocument(JSON.parse(last)); } catch (e) { /* ignore */ }
+  }
+  try { const lastBatch = localStorage.getItem(BATCH_KEY); if (lastBatch) followBatch(lastBatch); } catch (e) { /* ignore */ }
+  pollJobs(true);
+  window.hairlookForm = { buildDocument, loadDocument, fields: FIELDS };
+})();

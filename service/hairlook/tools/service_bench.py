@@ -1,0 +1,364 @@
+"""Benchmarks of the render service (numbers, not pass/fail): `hairlook bench service`.
+
+Two measurements, each against a real `hairlook serve` that this tool starts as a subprocess on a free port with
+its own temporary data folder (SQLite store), talking to it over HTTP only:
+
+* queue overhead: one small job rendered ``runs`` times directly (``render_job``, what `hairlook render` does) and
+  submitted to `hairlook serve --workers 1`, timed from the POST to the client seeing ``succeeded`` (polling
+  GET /v1/jobs/{id} every ``poll_ms``). Direct and service runs alternate (one warm-up of each first), so drift of
+  a shared machine hits both alike. overhead = median(service) - median(direct); its bounds are the smallest and
+  largest difference of a direct run and the service run after it. The service's own timestamps split a service
+  run into queue wait (created -> started), render (render_job's wall time in the worker) and the rest.
+* API latency: `hairlook serve --workers 0` (jobs stay queued), ``queued`` jobs submitted by ``clients``
+  concurrent clients (submit latency), then every client issues ``requests`` requests to each of GET /v1/jobs/{id}
+  (a random queued job), GET /v1/jobs?limit=50 and GET /healthz, in random order. Latency per request is from
+  sending it to having read the whole response, in the client (httpx AsyncClient, one connection per client).
+
+Results are Bencher Metric Format (BMF) JSON, as in bench.py:
+    {"<benchmark>": {"<measure>": {"value": x, "lower_value": lo, "upper_value": hi}}}
+Timings are wall clock, milliseconds. Latency measures: value = the percentile, bounds = the fastest and slowest
+request of that route.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import random
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from hairlook.renderer import render_job
+
+OVERHEAD_GOAL_MS = 100.0
+READ_P99_GOAL_MS = 50.0
+READ_ROUTES = ("get_job", "list_jobs", "healthz")
+START_TIMEOUT_S = 60.0
+JOB_TIMEOUT_S = 120.0
+# The service's environment that would point it somewhere other than its own temporary data folder.
+_SERVICE_ENV = ("HAIRLOOK_DATABASE_URL", "HAIRLOOK_API_TOKEN", "HAIRLOOK_WORKERS", "HAIRLOOK_ASSET_ROOTS",
+                "HAIRLOOK_BROKER_URL")
+
+
+def small_job(width: int = 32, height: int = 32, spp: int = 2) -> dict[str, Any]:
+    """A job that renders in a fraction of a second on lavapipe: 300 wavy strands x 8 segments on a sphere."""
+    return {
+        "scene": {
+            "grooms": [{"source": "builtin:wavy?strands=300&segments=8&seed=3",
+                        "material": {"model": "far_field", "melanin": 0.4}}],
+            "meshes": [{"source": "builtin:sphere", "radius": 1.0}],
+            "lights": [{"type": "directional", "direction_to_light": [1, -1, 2], "irradiance": 3.0}],
+        },
+        "geometry": {"mode": "lss_emulated"},
+        "render": {"width": width, "height": height, "spp": spp, "max_bounces": 2, "max_opaque_bounces": 1,
+                   "seed": 1},
+    }
+
+
+# ------------------------------------------------------------------------------------------------ the service
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Service:
+    """`hairlook serve` in a subprocess: its data in ``data_dir``, its log in ``data_dir/../serve.log``."""
+
+    def __init__(self, data_dir: Path, workers: int):
+        self.data_dir, self.workers = data_dir, workers
+        self.log_path = data_dir.parent / f"{data_dir.name}-serve.log"
+        self.proc: subprocess.Popen | None = None
+        self.port = 0
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def log_tail(self, n: int = 3000) -> str:
+        return self.log_path.read_text(errors="replace")[-n:] if self.log_path.exists() else ""
+
+    def __enter__(self) -> Service:
+        env = {k: v for k, v in os.environ.items() if k not in _SERVICE_ENV}
+        env["HAIRLOOK_DATA_DIR"] = str(self.data_dir)
+        self.port = _free_port()
+        cmd = [sys.executable, "-m", "hairlook", "serve", "--host", "127.0.0.1", "--port", str(self.port),
+               "--workers", str(self.workers)]
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + START_TIMEOUT_S
+        with httpx.Client(base_url=self.url, timeout=5.0) as c:
+            while True:
+                if self.proc.poll() is not None:
+                    raise RuntimeError(f"hairlook serve exited with {self.proc.returncode}:\n{self.log_tail()}")
+                try:
+                    if c.get("/healthz").status_code == 200:
+                        return self
+                except httpx.TransportError:
+                    pass
+                if time.monotonic() > deadline:
+                    self.__exit__()
+                    raise RuntimeError(f"hairlook serve did not answer in {START_TIMEOUT_S:.0f} s:\n{self.log_tail()}")
+                time.sleep(0.1)
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+# ------------------------------------------------------------------------------------------------ statistics
+def _stats(values: list[float]) -> dict[str, float]:
+    return {"value": statistics.median(values), "lower_value": min(values), "upper_value": max(values)}
+
+
+def percentile(values: list[float], q: float) -> float:
+    """The q-th percentile (0-100), linear between the closest ranks."""
+    xs = sorted(values)
+    if len(xs) == 1:
+        return xs[0]
+    k = (len(xs) - 1) * q / 100.0
+    lo = math.floor(k)
+    hi = min(lo + 1, len(xs) - 1)
+    return xs[lo] + (xs[hi] - xs[lo]) * (k - lo)
+
+
+def _latency(values_ms: list[float]) -> dict[str, dict[str, float]]:
+    lo, hi = min(values_ms), max(values_ms)
+    return {"p50_ms": {"value": percentile(values_ms, 50), "lower_value": lo, "upper_value": hi},
+            "p99_ms": {"value": percentile(values_ms, 99), "lower_value": lo, "upper_value": hi},
+            "requests": {"value": float(len(values_ms)), "lower_value": float(len(values_ms)),
+                         "upper_value": float(len(values_ms))}}
+
+
+def _iso(text: str | None) -> float | None:
+    return datetime.fromisoformat(text).timestamp() if text else None
+
+
+# ------------------------------------------------------------------------------------------------ (a) overhead
+def _service_run(c: httpx.Client, job: dict, poll_s: float) -> dict[str, float]:
+    t0 = time.perf_counter()
+    r = c.post("/v1/jobs", json=job)
+    if r.status_code != 201:
+        raise RuntimeError(f"POST /v1/jobs: {r.status_code} {r.text[:500]}")
+    job_id = r.json()["id"]
+    deadline = t0 + JOB_TIMEOUT_S
+    while True:
+        j = c.get(f"/v1/jobs/{job_id}").json()
+        if j["status"] == "succeeded":
+            total = time.perf_counter() - t0
+            break
+        if j["status"] in ("failed", "canceled"):
+            raise RuntimeError(f"job {job_id} {j['status']}: {j.get('error')}")
+        if time.perf_counter() > deadline:
+            raise RuntimeError(f"job {job_id} still {j['status']} after {JOB_TIMEOUT_S:.0f} s")
+        time.sleep(poll_s)
+    created, started, finished = (_iso(j.get(k)) for k in ("created_at", "started_at", "finished_at"))
+    render_s = ((j.get("timings") or {}).get("seconds") or {}).get("total")
+    out = {"service_ms": total * 1e3}
+    if created is not None and started is not None and finished is not None:
+        out["queue_wait_ms"] = (started - created) * 1e3
+        out["in_worker_ms"] = (finished - started) * 1e3
+        if render_s is not None:
+            out["worker_render_ms"] = render_s * 1e3
+            out["worker_other_ms"] = (finished - started - render_s) * 1e3
+        out["client_other_ms"] = total * 1e3 - (finished - created) * 1e3
+    return out
+
+
+def run_overhead(runs: int, work: Path, poll_ms: float = 10.0, job: dict | None = None) -> dict[str, Any]:
+    job = job or small_job()
+    job_path = work / "job.json"
+    job_path.write_text(json.dumps(job))
+    direct: list[float] = []
+    service: list[dict[str, float]] = []
+    with Service(work / "svc-overhead", workers=1) as svc, httpx.Client(base_url=svc.url, timeout=30.0) as c:
+        for i in range(runs + 1):   # run 0 warms both up (driver caches, imports) and is not kept
+            t0 = time.perf_counter()
+            render_job(job, work / "direct", job_path=job_path)
+            d_ms = (time.perf_counter() - t0) * 1e3
+            s = _service_run(c, job, poll_ms / 1e3)
+            if i:
+                direct.append(d_ms)
+                service.append(s)
+    service_ms = [s["service_ms"] for s in service]
+    diffs = [s - d for s, d in zip(service_ms, direct, strict=True)]
+    overhead = statistics.median(service_ms) - statistics.median(direct)
+    bmf: dict[str, dict] = {
+        "direct_ms": _stats(direct), "service_ms": _stats(service_ms),
+        "overhead_ms": {"value": overhead, "lower_value": min(min(diffs), overhead),
+                        "upper_value": max(max(diffs), overhead)},
+    }
+    for key in ("queue_wait_ms", "in_worker_ms", "worker_render_ms", "worker_other_ms", "client_other_ms"):
+        values = [s[key] for s in service if key in s]
+        if len(values) == len(service):
+            bmf[key] = _stats(values)
+    return {"runs": runs, "poll_ms": poll_ms, "job": job, "bmf": bmf, "goal_ms": OVERHEAD_GOAL_MS,
+            "goal_met": overhead <= OVERHEAD_GOAL_MS}
+
+
+# ------------------------------------------------------------------------------------------------ (b) latency
+async def _timed(client: httpx.AsyncClient, method: str, url: str, **kw) -> tuple[float, httpx.Response]:
+    t0 = time.perf_counter()
+    r = await client.request(method, url, **kw)
+    await r.aread()
+    return (time.perf_counter() - t0) * 1e3, r
+
+
+async def _latency_async(base_url: str, queued: int, clients: int, requests: int, job: dict,
+                         seed: int) -> dict[str, list[float]]:
+    limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
+    pool = [httpx.AsyncClient(base_url=base_url, timeout=60.0, limits=limits) for _ in range(clients)]
+    samples: dict[str, list[float]] = {"submit": [], **{r: [] for r in READ_ROUTES}}
+    ids: list[str] = []
+    errors: list[str] = []
+    try:
+        todo = iter(range(queued))
+
+        async def submitter(c: httpx.AsyncClient) -> None:
+            for _ in todo:   # one shared iterator: the clients take the submissions between them
+                ms, r = await _timed(c, "POST", "/v1/jobs", json=job)
+                if r.status_code != 201:
+                    errors.append(f"POST /v1/jobs: {r.status_code} {r.text[:200]}")
+                    return
+                samples["submit"].append(ms)
+                ids.append(r.json()["id"])
+
+        await asyncio.gather(*(submitter(c) for c in pool))
+        if errors:
+            raise RuntimeError(errors[0])
+
+        async def reader(c: httpx.AsyncClient, rng: random.Random) -> None:
+            plan = [route for route in READ_ROUTES for _ in range(requests)]
+            rng.shuffle(plan)
+            for route in plan:
+                if route == "get_job":
+                    ms, r = await _timed(c, "GET", f"/v1/jobs/{rng.choice(ids)}")
+                elif route == "list_jobs":
+                    ms, r = await _timed(c, "GET", "/v1/jobs", params={"limit": 50})
+                else:
+                    ms, r = await _timed(c, "GET", "/healthz")
+                if r.status_code != 200:
+                    errors.append(f"{route}: {r.status_code} {r.text[:200]}")
+                    return
+                samples[route].append(ms)
+
+        t0 = time.perf_counter()
+        await asyncio.gather(*(reader(c, random.Random(seed + i)) for i, c in enumerate(pool)))
+        samples["_read_wall_s"] = [time.perf_counter() - t0]
+        if errors:
+            raise RuntimeError(errors[0])
+    finally:
+        await asyncio.gather(*(c.aclose() for c in pool))
+    return samples
+
+
+def run_latency(queued: int, clients: int, requests: int, work: Path, job: dict | None = None,
+                seed: int = 1) -> dict[str, Any]:
+    job = job or small_job()
+    with Service(work / "svc-latency", workers=0) as svc:
+        samples = asyncio.run(_latency_async(svc.url, queued, clients, requests, job, seed))
+    wall = samples.pop("_read_wall_s")[0]
+    reads = sum(len(samples[r]) for r in READ_ROUTES)
+    bmf = {route: _latency(values) for route, values in samples.items()}
+    p99 = {route: bmf[route]["p99_ms"]["value"] for route in READ_ROUTES}
+    return {"queued": queued, "clients": clients, "requests_per_route_per_client": requests,
+            "read_throughput_rps": reads / wall if wall > 0 else math.nan, "bmf": bmf,
+            "goal_ms": READ_P99_GOAL_MS, "goal_met": all(v <= READ_P99_GOAL_MS for v in p99.values())}
+
+
+# ------------------------------------------------------------------------------------------------ both
+def run_service_bench(runs: int = 10, queued: int = 200, clients: int = 50, requests: int = 20,
+                      poll_ms: float = 10.0, overhead: bool = True, latency: bool = True,
+                      work: Path | None = None) -> dict[str, Any]:
+    tmp = tempfile.TemporaryDirectory(prefix="hairlook-service-bench-") if work is None else None
+    work = Path(tmp.name) if tmp else Path(work)
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        res: dict[str, Any] = {"bmf": {}}
+        if overhead:
+            res["overhead"] = run_overhead(runs, work, poll_ms)
+            res["bmf"]["service/queue_overhead"] = res["overhead"]["bmf"]
+        if latency:
+            res["latency"] = run_latency(queued, clients, requests, work)
+            for route, m in res["latency"]["bmf"].items():
+                res["bmf"][f"service/latency/{route}"] = m
+            res["bmf"]["service/latency/reads"] = {"throughput_rps": {
+                "value": res["latency"]["read_throughput_rps"], "lower_value": res["latency"]["read_throughput_rps"],
+                "upper_value": res["latency"]["read_throughput_rps"]}}
+        return res
+    finally:
+        if tmp:
+            tmp.cleanup()
+
+
+def format_service_table(res: dict[str, Any]) -> str:
+    lines = []
+    if "overhead" in res:
+        o = res["overhead"]
+        lines.append(f"queue overhead: {o['runs']} runs of one job (direct render_job vs POST -> succeeded, "
+                     f"polled every {o['poll_ms']:g} ms); median [min, max], ms")
+        for key, v in o["bmf"].items():
+            lines.append(f"  {key:18s} {v['value']:9.1f}  [{v['lower_value']:.1f}, {v['upper_value']:.1f}]")
+        lines.append(f"  goal overhead <= {o['goal_ms']:g} ms: {'met' if o['goal_met'] else 'NOT met'}")
+    if "latency" in res:
+        lat = res["latency"]
+        lines.append(f"API latency: {lat['queued']} queued jobs, {lat['clients']} concurrent clients, "
+                     f"{lat['requests_per_route_per_client']} requests per route per client; ms")
+        lines.append(f"  {'route':10s} {'requests':>8s} {'p50':>8s} {'p99':>8s} {'max':>8s}")
+        for route, m in lat["bmf"].items():
+            lines.append(f"  {route:10s} {m['requests']['value']:8.0f} {m['p50_ms']['value']:8.1f} "
+                         f"{m['p99_ms']['value']:8.1f} {m['p99_ms']['upper_value']:8.1f}")
+        lines.append(f"  reads: {lat['read_throughput_rps']:.0f} requests/s; goal read p99 <= {lat['goal_ms']:g} ms: "
+                     f"{'met' if lat['goal_met'] else 'NOT met'}")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def add_service_bench_parser(bench_parser) -> None:
+    """Adds `service` to the subcommands of `hairlook bench` (``bench_parser``: its argparse parser)."""
+    import argparse
+
+    bsub = next(a for a in bench_parser._actions if isinstance(a, argparse._SubParsersAction))
+    s = bsub.add_parser("service", help="the render service: queue overhead per job, API latency under load")
+    s.add_argument("--runs", type=int, default=10, help="renders of the job each way (default 10)")
+    s.add_argument("--queued", type=int, default=200, help="jobs queued for the latency run (default 200)")
+    s.add_argument("--clients", type=int, default=50, help="concurrent clients (default 50)")
+    s.add_argument("--requests", type=int, default=20,
+                   help="requests per read route per client (default 20)")
+    s.add_argument("--poll-ms", type=float, default=10.0, help="the client's polling interval (default 10)")
+    s.add_argument("--only", choices=("overhead", "latency"), default=None, help="run one of the two")
+    s.add_argument("--json", type=Path, default=None, metavar="PATH", help="write BMF JSON here")
+    s.add_argument("--out", type=Path, default=None, help="also write the full result JSON here")
+    s.set_defaults(func=_cmd_service)
+
+
+def _cmd_service(args) -> int:
+    for name in ("runs", "queued", "clients", "requests"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"--{name}: must be at least 1, got {getattr(args, name)}")
+    res = run_service_bench(args.runs, args.queued, args.clients, args.requests, args.poll_ms,
+                            overhead=args.only in (None, "overhead"), latency=args.only in (None, "latency"))
+    for path, doc in ((args.json, res["bmf"]), (args.out, res)):
+        if path:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(doc, indent=1))
+    print(format_service_table(res))
+    return 0

@@ -1,0 +1,121 @@
+"""A real service for the tests that talk HTTP (api/, client/, web/): `python -m hairlook serve` in a subprocess on
+a free port, its data in a temporary folder, the real hairpt (lavapipe on CI); started when /healthz answers,
+stopped (SIGINT) by its owner."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from support import REPO_ROOT, VENV_PYTHON, build_job, hairpt_env
+
+FINAL = {"succeeded", "failed", "canceled"}
+
+
+def tiny_job(**render) -> dict:
+    """A render of a few seconds at most on lavapipe: 24x24 pixels, 2 spp unless told."""
+    return build_job(render={"width": 24, "height": 24, "spp": 2, **render})
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """Pids of processes whose command line contains ``text`` (a job's tmp folder names its hairpt)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd:
+            pids.append(int(entry.name))
+    return pids
+
+
+class Server:
+    def __init__(self, data_dir: Path, *, workers: int | None = 1, **env: str):
+        self.data_dir = data_dir
+        self.workers = workers
+        self.env = hairpt_env(HAIRLOOK_DATA_DIR=str(data_dir), **env)
+        for k in ("HAIRLOOK_DATABASE_URL", "HAIRLOOK_API_TOKEN", "HAIRLOOK_WORKERS", "HAIRLOOK_ASSET_ROOTS"):
+            if k not in env:
+                self.env.pop(k, None)
+        self.proc: subprocess.Popen | None = None
+        self.log_path = data_dir.parent / f"{data_dir.name}-server.log"
+        self.client: httpx.Client | None = None
+
+    @property
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def start(self, timeout: float = 60.0) -> Server:
+        self.port = free_port()
+        args = [str(VENV_PYTHON), "-m", "hairlook", "serve", "--port", str(self.port)]
+        if self.workers is not None:
+            args += ["--workers", str(self.workers)]
+        log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen(args, cwd=REPO_ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        log.close()
+        self.client = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=30.0)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                pytest.fail(f"hairlook serve exited with {self.proc.returncode}:\n{self.log[-4000:]}")
+            try:
+                if self.client.get("/healthz").status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        pytest.fail(f"hairlook serve did not answer /healthz in {timeout} s:\n{self.log[-4000:]}")
+
+    def stop(self, timeout: float = 30.0) -> int | None:
+        """Ctrl-C (SIGINT); returns the exit code (SIGKILL after ``timeout``: then a failure is raised)."""
+        if self.client is not None:
+            self.client.close()
+        if self.proc is None or self.proc.poll() is not None:
+            return None if self.proc is None else self.proc.returncode
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            raise AssertionError(f"hairlook serve did not stop within {timeout} s of SIGINT:\n"
+                                 f"{self.log[-4000:]}") from None
+
+    def kill9(self) -> None:
+        assert self.proc is not None
+        os.kill(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+        if self.client is not None:
+            self.client.close()
+
+    # ------------------------------------------------------------------------------------------ helpers
+    def submit(self, job: dict, **params) -> dict:
+        r = self.client.post("/v1/jobs", json=job, params=params)
+        assert r.status_code == 201, r.text
+        return r.json()
+
+    def wait(self, job_id: str, until=lambda j: j["status"] in FINAL, timeout: float = 90.0) -> dict:
+        deadline = time.monotonic() + timeout
+        while True:
+            j = self.client.get(f"/v1/jobs/{job_id}").json()
+            if until(j):
+                return j
+            if time.monotonic() > deadline:
+                raise AssertionError(f"job {job_id} still {j['status']} after {timeout} s: {j}\n{self.log[-3000:]}")
+            time.sleep(0.1)
