@@ -187,8 +187,9 @@ def test_hair_hits_lie_on_their_segment(mode_render):
     """Geometric check of hair.primitive_id + Z: the camera ray through a hair pixel's centre, at distance Z,
     lands on the segment that primitive_id names (asset order), within its radius."""
     mode, r = mode_render
-    if mode == "off":
-        pytest.skip("no hair in the BVH")
+    if mode == "off":   # no hair in the BVH: no pixel may name a hair segment
+        assert (r.ch["hair.primitive_id"] < 0).all()
+        return
     g = r.scene["grooms"][0]
     verts = np.fromfile(r.out / "prepared" / g["vertices_file"], "<f4").reshape(-1, 4).astype(np.float64)
     segs = np.fromfile(r.out / "prepared" / g["segments_file"], "<u4").reshape(-1, 4)
