@@ -70,17 +70,21 @@ class Server:
         self.proc = subprocess.Popen(args, cwd=REPO_ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT)
         log.close()
         self.client = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=30.0)
+        return self.wait_healthy("hairlook serve", timeout)
+
+    def wait_healthy(self, what: str, timeout: float) -> Server:
+        """Until /healthz answers 200; a failure naming ``what`` with the log when it exits or times out."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                pytest.fail(f"hairlook serve exited with {self.proc.returncode}:\n{self.log[-4000:]}")
+                pytest.fail(f"{what} exited with {self.proc.returncode}:\n{self.log[-4000:]}")
             try:
                 if self.client.get("/healthz").status_code == 200:
                     return self
             except httpx.TransportError:
                 pass
             time.sleep(0.1)
-        pytest.fail(f"hairlook serve did not answer /healthz in {timeout} s:\n{self.log[-4000:]}")
+        pytest.fail(f"{what} did not answer /healthz in {timeout} s:\n{self.log[-4000:]}")
 
     def stop(self, timeout: float = 30.0) -> int | None:
         """Ctrl-C (SIGINT); returns the exit code (SIGKILL after ``timeout``: then a failure is raised)."""

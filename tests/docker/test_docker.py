@@ -596,17 +596,7 @@ class ImageCommandServer(Server):
             self.proc = subprocess.Popen(args, cwd=self.data_dir.parent, env=self.env, stdout=log,
                                          stderr=subprocess.STDOUT)
         self.client = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=30.0)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                pytest.fail(f"{' '.join(args)} exited with {self.proc.returncode}:\n{self.log[-4000:]}")
-            try:
-                if self.client.get("/healthz").status_code == 200:
-                    return self
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        pytest.fail(f"{' '.join(args)} did not answer /healthz in {timeout} s:\n{self.log[-4000:]}")
+        return self.wait_healthy(" ".join(args), timeout)
 
 
 class ImageCommandWorker(celery_helpers.CeleryWorker):

@@ -20,6 +20,7 @@ import os
 import shutil
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -36,6 +37,28 @@ PROGRESS_HEARTBEAT_S = 0.5    # the soonest a heartbeat follows a progress event
 # what a finished attempt's folder holds that is not an output: the prepared scene (raw arrays as large as the
 # groom) and the run's lock file
 NOT_OUTPUTS = ("prepared", ".hairlook.lock")
+
+
+class OutcomeHooks:
+    """What the embedded pool and the Celery dispatcher share: the hooks every attempt's outcome goes to
+    (a batch's contact sheet when its last job ends, metrics), and a wake-up when a job went back to queued."""
+
+    _hooks: list[Callable[[JobRecord, JobStatus | None, float], None]]
+
+    def wake(self) -> None:
+        raise NotImplementedError
+
+    def on_outcome(self, hook: Callable[[JobRecord, JobStatus | None, float], None]) -> None:
+        self._hooks.append(hook)
+
+    def report(self, job: JobRecord, status: JobStatus | None, seconds: float) -> None:
+        for hook in self._hooks:
+            try:
+                hook(job, status, seconds)
+            except Exception:
+                log.exception("outcome hook failed")
+        if status is JobStatus.queued:
+            self.wake()
 
 
 class JobPort(Protocol):

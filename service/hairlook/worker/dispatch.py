@@ -19,7 +19,8 @@ from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from hairlook.config import Settings
-from hairlook.store import JobRecord, JobStatus, Store
+from hairlook.store import JobRecord, Store
+from hairlook.worker.attempt import OutcomeHooks
 from hairlook.worker.batches import BatchSheetHook
 from hairlook.worker.distributed import TASK_NAME, broker_priority, make_celery, queue_for
 
@@ -31,7 +32,7 @@ LOST_AFTER_S = 10.0       # a serving worker idle this long while a message wait
 WORKER_SEEN_S = 30.0      # a worker heartbeats every 10 s while idle
 
 
-class CeleryDispatcher:
+class CeleryDispatcher(OutcomeHooks):
     """Sends queued jobs to Celery; the reaper of distributed workers' leases. Offers the worker pool's
     interface to the routes (wake, report, on_outcome, snapshot; it has no local workers)."""
 
@@ -47,18 +48,6 @@ class CeleryDispatcher:
         self.broker_ok: bool | None = None
 
     # ---- the worker pool's interface
-    def on_outcome(self, hook) -> None:
-        self._hooks.append(hook)
-
-    def report(self, job: JobRecord, status: JobStatus | None, seconds: float) -> None:
-        for hook in self._hooks:
-            try:
-                hook(job, status, seconds)
-            except Exception:
-                log.exception("outcome hook failed")
-        if status is JobStatus.queued:
-            self.wake()
-
     def snapshot(self) -> list[dict[str, Any]]:
         return []
 

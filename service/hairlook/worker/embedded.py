@@ -30,7 +30,7 @@ from hairlook.assets.access import AccessPolicy
 from hairlook.config import Settings
 from hairlook.renderer import RendererNotFound, RenderFailed, list_devices
 from hairlook.store import JobRecord, JobStatus, Store
-from hairlook.worker.attempt import StorePort, run_attempt
+from hairlook.worker.attempt import OutcomeHooks, StorePort, run_attempt
 from hairlook.worker.batches import BatchSheetHook
 
 log = logging.getLogger("hairlook.worker")
@@ -179,7 +179,7 @@ class Worker:
         pool.report(job, status, seconds)
 
 
-class WorkerPool:
+class WorkerPool(OutcomeHooks):
     """The embedded workers (one per device slot, or ``count``) and the reaper, on one store."""
 
     def __init__(self, store: Store, settings: Settings, *, count: int | None = None,
@@ -197,18 +197,6 @@ class WorkerPool:
         # a batch's contact sheet is written when its last job ends
         self._hooks: list[OutcomeHook] = [BatchSheetHook(store, settings)]
         self._reaper = threading.Thread(target=self._reap, name="reaper", daemon=True)
-
-    def on_outcome(self, hook: OutcomeHook) -> None:
-        self._hooks.append(hook)
-
-    def report(self, job: JobRecord, status: JobStatus | None, seconds: float) -> None:
-        for hook in self._hooks:
-            try:
-                hook(job, status, seconds)
-            except Exception:
-                log.exception("outcome hook failed")
-        if status is JobStatus.queued:
-            self.wake()
 
     def start(self) -> None:
         slots = self._slots if self._slots is not None else (discover_devices() if self.count != 0 else [])
