@@ -19,10 +19,38 @@ Both whole processes are timed (`hairlook render JOB` for ours: preparation, BVH
 image output; the Blender script for Cycles: bpy import, scene construction, BVH, rendering and EXR output),
 interleaved A B A B, median of N runs; the ratio is ours / Cycles. Both images are written side by side
 (`peer_side_by_side.png`, same sRGB preview transform) for a visual check.
+
+Time to equal quality (:func:`run_quality`, on by default, ``--no-quality`` skips it): the user-facing comparison,
+each renderer at its own best settings and judged against its own converged image.
+
+* references: each renderer renders the same scene at ``--reference-spp`` samples (default 16 x the largest sweep
+  spp), as two halves with independent seeds; their mean is the reference and rel_mse(half, mean) its own noise.
+  Cached under ``OUT/cache/peer_reference/<renderer>-<key>/`` (``--cache``), the key covering the scene, the spp and
+  the renderer version (hairpt binary + shaders as in ``hairlook trade``; bpy version + the Blender script) and the
+  hairlook version. The rel-MSE between the two references is the bias between the renderers;
+* sweep: ``--quality-spp`` (default 1,2,4,8,16,32), four variants: ours with its defaults (Russian roulette from
+  bounce 3, the schema default) and with ``render.denoise`` (OIDN through pyoidn on the beauty alone: our N AOV
+  as a guide makes OIDN worse on hair, :func:`ours_quality_job`);
+  Cycles with adaptive sampling (Blender's threshold 0.01, the spp as its maximum) and with its OpenImageDenoise
+  denoiser (albedo + normal guides; the bpy 5.0.1 wheel has OIDN: ``_cycles.with_openimagedenoise``). Whole
+  processes as above, median of ``--runs``, ours and Cycles interleaved; rel-MSE (``trade.rel_mse``) and FLIP
+  (``trade.flip_error``) of each image against its renderer's reference;
+* target: ``--target-rel-mse``, default the rel-MSE ours reaches un-denoised at ``--spp`` (the equal-samples run's
+  image: "how long does each renderer need for the quality of our 16-spp image"). The time to reach it is
+  interpolated log-log between the two sweep points (in spp order) that bracket it; never extrapolated ("not
+  reached within the sweep"; a target met by the first point reports that point's time, an upper bound). Ratios
+  ours / Cycles: un-denoised, denoised and best variant of each.
+
+Outputs: ``peer.json`` (the equal-samples result plus ``quality``), BMF (``--json``; ``peer/*`` and
+``peer_quality/<variant>`` with ``time_to_target_s``, ``wall_s_spp<N>``, ``rel_mse_spp<N>``, ``flip_spp<N>``,
+``peer_quality/ratio``, ``peer_quality/reference``) and ``peer_quality.png`` (rel-MSE vs wall time, log-log).
+``--quick``: a tiny scene (400 strands x 8 segments, 48 x 48, 4 bounces), 1,2,4,8 spp, one run.
 """
 
 from __future__ import annotations
 
+import copy
+import hashlib
 import json
 import math
 import os
@@ -37,9 +65,13 @@ from typing import Any
 
 import numpy as np
 
+import hairlook
 from hairlook.config import settings, source_checkout
+from hairlook.images.denoise import read_denoised
+from hairlook.images.io import read_beauty
 from hairlook.prepare.pipeline import prepare
 from hairlook.renderer import require_hairpt
+from hairlook.tools.trade import _renderer_fingerprint, flip_error, rel_mse  # one rel-MSE / FLIP / cache key
 
 BPY_VERSION = "5.0.1"
 
@@ -167,8 +199,16 @@ c = scene.cycles
 c.device = "CPU"
 r = cfg["render"]
 c.samples = r["spp"]
-c.use_adaptive_sampling = False
-c.use_denoising = False
+c.use_adaptive_sampling = bool(r.get("adaptive", False))   # the equal-samples run: off; the quality sweep: on
+if c.use_adaptive_sampling and r.get("adaptive_threshold"):
+    c.adaptive_threshold = r["adaptive_threshold"]
+c.use_denoising = bool(r.get("denoise", False))
+if c.use_denoising:
+    import _cycles
+    if not _cycles.with_openimagedenoise:
+        sys.exit("this Cycles build has no OpenImageDenoise")
+    c.denoiser = "OPENIMAGEDENOISE"        # Blender's defaults: albedo + normal guides, accurate prefilter, high
+    c.denoising_input_passes = "RGB_ALBEDO_NORMAL"
 for k in ("max_bounces", "diffuse_bounces", "glossy_bounces", "transmission_bounces", "volume_bounces",
           "transparent_max_bounces"):
     setattr(c, k, r["bounces"])
@@ -371,36 +411,482 @@ def run_peer(strands: int, segments: int, width: int, height: int, spp: int, bou
 
 
 def add_peer_parser(bsub) -> None:
-    p = bsub.add_parser("peer", help="whole-process time of ours vs Blender Cycles (bpy, own venv) on one scene")
-    p.add_argument("--strands", type=int, default=10000)
-    p.add_argument("--segments", type=int, default=32, help="segments per strand")
-    p.add_argument("--width", type=int, default=256)
-    p.add_argument("--height", type=int, default=256)
-    p.add_argument("--spp", type=int, default=16)
-    p.add_argument("--bounces", type=int, default=8)
-    p.add_argument("--runs", type=int, default=3)
+    p = bsub.add_parser("peer", help="ours vs Blender Cycles (bpy, own venv) on one scene: whole-process time at "
+                                     "equal samples, and time to equal quality (rel-MSE against own references)")
+    p.add_argument("--strands", type=int, default=None, help="default 10000 (--quick: 400)")
+    p.add_argument("--segments", type=int, default=None, help="segments per strand; default 32 (--quick: 8)")
+    p.add_argument("--width", type=int, default=None, help="default 256 (--quick: 48)")
+    p.add_argument("--height", type=int, default=None, help="default 256 (--quick: 48)")
+    p.add_argument("--spp", type=int, default=16, help="samples of the equal-samples run")
+    p.add_argument("--bounces", type=int, default=None, help="default 8 (--quick: 4)")
+    p.add_argument("--runs", type=int, default=None, help="interleaved runs per point; default 3 (--quick: 1)")
     p.add_argument("--device", type=int, default=None)
+    p.add_argument("--quality-spp", type=_spp_list, default=None,
+                   help="spp of the time-to-equal-quality sweep, comma separated; default 1,2,4,8,16,32 "
+                        "(--quick: 1,2,4,8)")
+    p.add_argument("--reference-spp", type=int, default=None,
+                   help=f"samples of each renderer's reference; default {REFERENCE_SPP_FACTOR} x the largest "
+                        "sweep spp")
+    p.add_argument("--target-rel-mse", type=float, default=None,
+                   help="quality target; default the rel-MSE ours reaches un-denoised at --spp samples (the "
+                        "middle sweep point when --spp is not in the sweep)")
+    p.add_argument("--no-quality", action="store_true", help="only the equal-samples timing")
+    p.add_argument("--no-equal-samples", action="store_true", help="only the time-to-equal-quality sweep")
+    p.add_argument("--quick", action="store_true", help="a tiny scene and a short sweep (tests, smoke runs)")
+    p.add_argument("--cache", type=Path, default=None,
+                   help="folder of the cached references (default OUT/cache/peer_reference)")
+    p.add_argument("--refresh-reference", action="store_true", help="render the references again")
     p.add_argument("--out", type=Path, default=Path("out/bench"), help="folder of the images and the result JSON")
     p.add_argument("--json", action="store_true", help="print BMF JSON")
     p.set_defaults(func=_cmd_peer)
 
 
+def _spp_list(text: str) -> list[int]:
+    try:
+        out = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"not a comma-separated list of integers: {text!r}") from None
+    if not out or min(out) < 1:
+        raise ValueError("sample counts must be positive")
+    return out
+
+
 def _cmd_peer(args) -> int:
-    res = run_peer(args.strands, args.segments, args.width, args.height, args.spp, args.bounces, args.runs,
-                   args.out, args.device)
+    scene = dict(QUICK_SCENE) if args.quick else {"strands": 10000, "segments": 32, "width": 256, "height": 256,
+                                                  "bounces": 8}
+    for k in scene:
+        if getattr(args, k) is not None:
+            scene[k] = getattr(args, k)
+    runs = args.runs if args.runs is not None else (1 if args.quick else 3)
+    qspp = args.quality_spp or list(QUICK_QUALITY_SPP if args.quick else QUALITY_SPP)
+    res: dict[str, Any] = {}
+    if not args.no_equal_samples:
+        res = run_peer(scene["strands"], scene["segments"], scene["width"], scene["height"], args.spp,
+                       scene["bounces"], runs, args.out, args.device)
+    else:
+        res = {"bmf": {}}
+    if not args.no_quality:
+        q = run_quality(scene["strands"], scene["segments"], scene["width"], scene["height"], scene["bounces"],
+                        args.out, quality_spp=qspp, reference_spp=args.reference_spp, runs=runs,
+                        target_rel_mse=args.target_rel_mse, target_spp=args.spp, device=args.device,
+                        cache_dir=args.cache, refresh_reference=args.refresh_reference, progress=not args.json)
+        res["bmf"] = {**res["bmf"], **q["bmf"]}
+        res["quality"] = q
+    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "peer.json").write_text(json.dumps(res, indent=1))
     if args.json:
         print(json.dumps(res["bmf"], indent=1))
         return 0
-    s = res["scene"]
-    print(f"scene: {s['strands']} strands, {s['segments']} segments, {s['width']}x{s['height']}, {s['spp']} spp, "
-          f"{s['bounces']} bounces; median of {res['runs']} interleaved runs (whole processes)")
-    o, c, r = res["ours"]["wall_s"], res["cycles"]["wall_s"], res["ratio_ours_over_cycles"]
-    print(f"ours   ({res['ours']['device']['name']}, {res['ours']['geometry_mode']}): {o['value']:8.2f} s "
-          f"[{o['lower_value']:.2f}, {o['upper_value']:.2f}]")
-    print(f"cycles (bpy {BPY_VERSION}, CPU):       {c['value']:8.2f} s [{c['lower_value']:.2f}, {c['upper_value']:.2f}]")
-    print(f"ours / cycles: {r['value']:.2f}x [{r['lower_value']:.2f}, {r['upper_value']:.2f}]")
-    im = res["images"]
-    print(f"images: {res['image']} (mean ours {im['mean_ours']:.4f}, cycles {im['mean_cycles']:.4f}, "
-          f"8x8-block rel. L1 {im['rel_l1_of_8x8_block_means']:.3f})")
+    if not args.no_equal_samples:
+        print(format_equal_samples(res))
+    if "quality" in res:
+        print(format_quality(res["quality"]))
     return 0
+
+
+def format_equal_samples(res: dict) -> str:
+    s = res["scene"]
+    o, c, r = res["ours"]["wall_s"], res["cycles"]["wall_s"], res["ratio_ours_over_cycles"]
+    im = res["images"]
+    return "\n".join([
+        f"equal samples: {s['strands']} strands, {s['segments']} segments, {s['width']}x{s['height']}, "
+        f"{s['spp']} spp, {s['bounces']} bounces; median of {res['runs']} interleaved runs (whole processes)",
+        f"ours   ({res['ours']['device']['name']}, {res['ours']['geometry_mode']}): {o['value']:8.2f} s "
+        f"[{o['lower_value']:.2f}, {o['upper_value']:.2f}]",
+        f"cycles (bpy {BPY_VERSION}, CPU):       {c['value']:8.2f} s [{c['lower_value']:.2f}, "
+        f"{c['upper_value']:.2f}]",
+        f"ours / cycles: {r['value']:.2f}x [{r['lower_value']:.2f}, {r['upper_value']:.2f}]",
+        f"images: {res['image']} (mean ours {im['mean_ours']:.4f}, cycles {im['mean_cycles']:.4f}, "
+        f"8x8-block rel. L1 {im['rel_l1_of_8x8_block_means']:.3f})"])
+
+
+# ------------------------------------------------------------------------------------------------ time to equal quality
+# The user-facing comparison: how long each renderer, at its own best settings, takes to reach one image quality.
+# Quality = rel-MSE (hairlook.tools.trade.rel_mse, the same function as `hairlook trade`) of a render against the
+# renderer's own high-spp reference of the same scene; FLIP (trade.flip_error) is reported beside it.
+QUALITY_SPP = (1, 2, 4, 8, 16, 32)
+VARIANTS = ("ours", "ours_denoised", "cycles", "cycles_denoised")
+VARIANT_LABELS = {"ours": "ours", "ours_denoised": "ours + OIDN", "cycles": "Cycles (adaptive)",
+                  "cycles_denoised": "Cycles (adaptive) + OIDN"}
+REFERENCE_SPP_FACTOR = 16          # default reference: 16 x the largest sweep spp (its noise ~1/16 of that point's)
+QUICK_SCENE = {"strands": 400, "segments": 8, "width": 48, "height": 48, "bounces": 4}
+QUICK_QUALITY_SPP = (1, 2, 4, 8)
+SWEEP_SEED = 1
+REFERENCE_SEEDS = (7_000_001, 7_000_002)   # the two halves of a reference; never a sweep seed
+
+
+def ours_quality_job(base: dict, spp: int, denoise: bool, seed: int = SWEEP_SEED) -> dict:
+    """Ours at its own best settings: the schema defaults (Russian roulette from bounce 3: the peer job's
+    ``roulette_start`` 1, there to match Cycles' rule, is removed), no AOVs, and when denoised OIDN on the beauty
+    alone. No guides: on hair our N AOV makes OIDN worse as the samples grow (default peer scene, rel-MSE at 1 / 4 /
+    8 spp: colour only 0.0109 / 0.0080 / 0.0068, + albedo 0.0120 / 0.0085 / 0.0069, + albedo + N 0.0130 / 0.0165 /
+    0.0168), and the albedo guide gains nothing while its AOV costs time."""
+    j = copy.deepcopy(base)
+    r = j["render"]
+    r.pop("roulette_start", None)
+    r.update({"spp": int(spp), "seed": int(seed), "denoise": bool(denoise),
+              "aovs": []})
+    return j
+
+
+def cycles_quality_cfg(base_cfg: Path, name: str, spp: int, denoise: bool, adaptive: bool, seed: int,
+                       image: Path) -> Path:
+    """A copy of the exported Cycles scene (same arrays, same folder) with its own samples, adaptive sampling
+    (Blender's default threshold 0.01 and automatic minimum), OIDN denoiser and output image."""
+    cfg = json.loads(base_cfg.read_text())
+    cfg["render"].update({"spp": int(spp), "seed": int(seed), "adaptive": bool(adaptive), "denoise": bool(denoise)})
+    cfg["output"] = str(image)
+    path = base_cfg.parent / f"peer_{name}.json"
+    path.write_text(json.dumps(cfg, indent=1))
+    return path
+
+
+def cycles_capabilities(py: Path) -> dict[str, Any]:
+    """What the bpy wheel's Cycles has (OIDN, Embree), asked from the peer python."""
+    code = ("import json, sys, bpy, _cycles; sys.stdout.write(json.dumps({'bpy': bpy.app.version_string, "
+            "'oidn': bool(_cycles.with_openimagedenoise), 'embree': bool(_cycles.with_embree)}))")
+    r = subprocess.run([str(py), "-c", code], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"cannot query Cycles in {py}: {(r.stderr or r.stdout).strip()[-1000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def time_to_target(times: list[float], errors: list[float], target: float) -> dict[str, Any]:
+    """Wall time at which the sweep (points in spp order) first reaches ``target`` rel-MSE.
+
+    Between the two sweep points that bracket the target the time is interpolated linearly in log(time) against
+    log(rel-MSE). Never extrapolated: a target above the first point's error gives the first point's time
+    (status "first_point", an upper bound), one below every point "not_reached" (time None)."""
+    pts = [(t, e) for t, e in zip(times, errors, strict=True)
+           if math.isfinite(t) and math.isfinite(e) and t > 0 and e > 0]
+    if not pts or target <= 0:
+        return {"time_s": None, "status": "not_reached", "between_spp_index": None}
+    if pts[0][1] <= target:
+        return {"time_s": pts[0][0], "status": "first_point", "between_spp_index": [0, 0]}
+    for i in range(len(pts) - 1):
+        (t0, e0), (t1, e1) = pts[i], pts[i + 1]
+        if e0 > target >= e1:
+            f = (math.log(target) - math.log(e0)) / (math.log(e1) - math.log(e0))
+            return {"time_s": math.exp(math.log(t0) + f * (math.log(t1) - math.log(t0))), "status": "interpolated",
+                    "between_spp_index": [i, i + 1]}
+    return {"time_s": None, "status": "not_reached", "between_spp_index": None}
+
+
+def _reference_noise(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
+    """(mean, noise) of two independent half references: rel_mse(a, mean) estimates the mean's own rel-MSE
+    against the converged image (E (a - m)^2 = var(a) / 2 = var(m))."""
+    m = 0.5 * (a + b)
+    return m, rel_mse(a, m)
+
+
+def reference_key(renderer: str, base_job: dict, ref_spp: int, hairpt: str | None = None) -> str:
+    """Cache key of a reference: the scene (the peer job, spp and seed left out), the reference spp and the
+    renderer version (hairpt: its binary and shaders, trade's fingerprint; Cycles: the bpy version and the
+    Blender script), plus the hairlook version (prepare and the export)."""
+    j = copy.deepcopy(base_job)
+    for k in ("spp", "seed", "roulette_start", "denoise", "aovs"):
+        j["render"].pop(k, None)
+    if renderer == "ours":
+        version = _renderer_fingerprint(hairpt or require_hairpt())
+    else:
+        version = BPY_VERSION + hashlib.sha256(BLENDER_SCRIPT.encode()).hexdigest()
+    text = json.dumps({"renderer": renderer, "job": j, "spp": int(ref_spp), "version": version,
+                       "hairlook": hairlook.__version__, "seeds": REFERENCE_SEEDS}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def get_reference(renderer: str, key: str, cache_root: Path, ref_spp: int, render_half, refresh: bool = False,
+                  progress: bool = True) -> dict[str, Any]:
+    """The renderer's reference of ``ref_spp`` samples, cached under ``cache_root/<renderer>-<key>/``: rendered
+    as two halves of ref_spp / 2 samples with independent seeds (``render_half(spp, seed, exr)`` renders one),
+    whose mean is the reference and whose difference estimates its own noise."""
+    d = cache_root / f"{renderer}-{key}"
+    npy, meta_path = d / "reference.npy", d / "reference.json"
+    if npy.is_file() and meta_path.is_file() and not refresh:
+        meta = json.loads(meta_path.read_text())
+        return {**meta, "rgb": np.load(npy).astype(np.float64), "dir": str(d), "cached": True,
+                "seconds_this_run": 0.0}
+    d.mkdir(parents=True, exist_ok=True)
+    half = max(1, (int(ref_spp) + 1) // 2)
+    if progress:
+        print(f"peer: rendering the {renderer} reference (2 x {half} spp) into {d}", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    halves = []
+    for i, seed in enumerate(REFERENCE_SEEDS):
+        exr = d / f"half{i}.exr"
+        render_half(half, seed, exr)
+        halves.append(np.asarray(read_beauty(exr), np.float64))
+    secs = time.perf_counter() - t0
+    m, noise = _reference_noise(*halves)
+    np.save(npy, m.astype(np.float32))
+    meta = {"renderer": renderer, "key": key, "spp": 2 * half, "halves_spp": half, "seeds": list(REFERENCE_SEEDS),
+            "noise_rel_mse": noise, "render_s": secs}
+    meta_path.write_text(json.dumps(meta, indent=1))
+    return {**meta, "rgb": m, "dir": str(d), "cached": False, "seconds_this_run": secs}
+
+
+def run_quality(strands: int, segments: int, width: int, height: int, bounces: int, out_dir: Path,
+                quality_spp: list[int] | tuple[int, ...] = QUALITY_SPP, reference_spp: int | None = None,
+                runs: int = 3, target_rel_mse: float | None = None, target_spp: int = 16,
+                device: int | None = None, cache_dir: Path | None = None, refresh_reference: bool = False,
+                progress: bool = True) -> dict[str, Any]:
+    """Time to equal quality: both renderers swept over ``quality_spp`` (each denoised and not), rel-MSE of each
+    render against the renderer's own cached reference, whole-process wall time (median of ``runs``, ours and
+    Cycles interleaved), and the time each needs to reach ``target_rel_mse`` (default: the rel-MSE that ours
+    reaches un-denoised at ``target_spp``, the equal-samples run's quality)."""
+    spps = sorted({int(s) for s in quality_spp})
+    if not spps or spps[0] < 1:
+        raise SystemExit("hairlook bench peer: --quality-spp needs positive sample counts")
+    ref_spp = int(reference_spp) if reference_spp else REFERENCE_SPP_FACTOR * spps[-1]
+    if ref_spp < 2 * spps[-1]:
+        raise SystemExit(f"hairlook bench peer: --reference-spp {ref_spp} is not well above the sweep's "
+                         f"{spps[-1]} spp")
+    py = peer_python()
+    hairpt = require_hairpt()
+    caps = cycles_capabilities(py)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cache_root = Path(cache_dir) if cache_dir is not None else out_dir / "cache" / "peer_reference"
+    base = peer_job(strands, segments, width, height, 1, bounces)
+    env = dict(os.environ, HAIRLOOK_HAIRPT=hairpt)
+    with tempfile.TemporaryDirectory(prefix="hairlook-peerq-") as tmp:
+        work = Path(tmp)
+        base_job = work / "base_job.json"
+        base_job.write_text(json.dumps(base))
+        scene_json = prepare(base_job, work / "prepared")
+        base_cfg = export_prepared(scene_json, work / "peer", work / "unused.exr")
+        script = work / "peer" / "cycles_peer.py"
+        script.write_text(BLENDER_SCRIPT)
+
+        def ours_cmd(job: dict, name: str) -> tuple[list[str], Path]:
+            jp = work / f"job_{name}.json"
+            jp.write_text(json.dumps(job))
+            cmd = [sys.executable, "-m", "hairlook", "render", str(jp), "--out", str(work / name), "--quiet"]
+            if device is not None:
+                cmd += ["--device", str(device)]
+            return cmd, work / name / "render.exr"
+
+        def cycles_cmd(name: str, spp: int, denoise: bool, adaptive: bool, seed: int,
+                       image: Path) -> list[str]:
+            return [str(py), str(script), str(cycles_quality_cfg(base_cfg, name, spp, denoise, adaptive, seed, image))]
+
+        def ours_half(spp: int, seed: int, exr: Path) -> None:
+            cmd, made = ours_cmd(ours_quality_job(base, spp, False, seed), f"ref_ours_{seed}")
+            _timed(cmd, env)
+            shutil.copy(made, exr)
+
+        def cycles_half(spp: int, seed: int, exr: Path) -> None:  # no adaptive sampling, no denoiser
+            _timed(cycles_cmd(f"ref_{seed}", spp, False, False, seed, exr))
+
+        refs = {
+            "ours": get_reference("ours", reference_key("ours", base, ref_spp, hairpt), cache_root, ref_spp,
+                                  ours_half, refresh_reference, progress),
+            "cycles": get_reference("cycles", reference_key("cycles", base, ref_spp), cache_root, ref_spp,
+                                    cycles_half, refresh_reference, progress),
+        }
+        walls: dict[str, dict[int, list[float]]] = {v: {s: [] for s in spps} for v in VARIANTS}
+        errs: dict[str, dict[int, float]] = {v: {} for v in VARIANTS}
+        flips: dict[str, dict[int, float]] = {v: {} for v in VARIANTS}
+        for run in range(runs):                # interleaved: ours, Cycles, ours, Cycles ... over the whole sweep
+            for spp in spps:
+                for dn in (False, True):
+                    name = "ours_denoised" if dn else "ours"
+                    cmd, exr = ours_cmd(ours_quality_job(base, spp, dn), f"{name}_{spp}")
+                    walls[name][spp].append(_timed(cmd, env))
+                    if run == 0:
+                        img = np.asarray(read_denoised(exr) if dn else read_beauty(exr), np.float64)
+                        errs[name][spp] = rel_mse(img, refs["ours"]["rgb"])
+                        flips[name][spp] = flip_error(img, refs["ours"]["rgb"])
+                    cname = "cycles_denoised" if dn else "cycles"
+                    cexr = work / f"{cname}_{spp}.exr"
+                    walls[cname][spp].append(_timed(cycles_cmd(f"{cname}_{spp}", spp, dn, True, SWEEP_SEED, cexr)))
+                    if run == 0:
+                        img = np.asarray(read_beauty(cexr), np.float64)
+                        errs[cname][spp] = rel_mse(img, refs["cycles"]["rgb"])
+                        flips[cname][spp] = flip_error(img, refs["cycles"]["rgb"])
+                    if progress:
+                        print(f"peer quality: run {run + 1}/{runs} {spp:4d} spp {'denoised' if dn else 'raw':8s} "
+                              f"ours {walls[name][spp][-1]:6.2f} s rel-MSE {errs[name][spp]:.3g} | cycles "
+                              f"{walls[cname][spp][-1]:6.2f} s rel-MSE {errs[cname][spp]:.3g}",
+                              file=sys.stderr, flush=True)
+        shutil.copy(script, out_dir / "cycles_peer.py")
+
+    if target_rel_mse is not None:
+        target, target_from = float(target_rel_mse), "--target-rel-mse"
+    else:
+        ts = target_spp if target_spp in spps else spps[len(spps) // 2]
+        target, target_from = errs["ours"][ts], f"ours un-denoised at {ts} spp"
+    ref_noise = {k: refs[k]["noise_rel_mse"] for k in refs}
+    bias = rel_mse(refs["ours"]["rgb"], refs["cycles"]["rgb"])
+    res: dict[str, Any] = {
+        "scene": {"strands": strands, "segments_per_strand": segments, "width": width, "height": height,
+                  "bounces": bounces},
+        "quality_spp": spps, "runs": runs, "cycles": caps,
+        "settings": {"ours": "schema defaults (roulette_start 3), no AOVs; denoised: OIDN (pyoidn) on the beauty, "
+                             "no guides",
+                     "cycles": "adaptive sampling (threshold 0.01, automatic minimum), samples = spp as the "
+                               "maximum; denoised: OpenImageDenoise, albedo + normal guides"},
+        "references": {k: {kk: refs[k][kk] for kk in ("spp", "noise_rel_mse", "dir", "cached", "render_s",
+                                                       "seconds_this_run")} for k in refs},
+        "reference_bias_rel_mse": bias,
+        "reference_bias_minus_noise": max(0.0, bias - ref_noise["ours"] - ref_noise["cycles"]),
+        "variants": {v: {"label": VARIANT_LABELS[v], "spp": spps, "wall_s": [_stats(walls[v][s]) for s in spps],
+                         "rel_mse": [errs[v][s] for s in spps], "flip": [flips[v][s] for s in spps]}
+                     for v in VARIANTS},
+    }
+    apply_target(res, target, target_from)
+    png = out_dir / "peer_quality.png"
+    plot_quality(res, png)
+    res["plot"] = str(png)
+    return res
+
+
+def apply_target(res: dict, target: float, target_from: str = "--target-rel-mse") -> dict:
+    """Sets (in place, and returns) the time to ``target`` rel-MSE of every variant, the ours / Cycles ratios
+    (un-denoised, denoised, and the best variant of each), a warning when the target is near a reference's own
+    noise, and the BMF; a finished sweep can be judged against another target without rendering again."""
+    res["target_rel_mse"], res["target_from"] = float(target), target_from
+    variants = res["variants"]
+    for d in variants.values():
+        ttt = time_to_target([w["value"] for w in d["wall_s"]], d["rel_mse"], float(target))
+        d["time_to_target_s"], d["time_to_target_status"] = ttt["time_s"], ttt["status"]
+
+    def ratio(a: float | None, b: float | None) -> float | None:
+        return a / b if a is not None and b is not None and b > 0 else None
+
+    def best(names: tuple[str, ...]) -> tuple[str | None, float | None]:
+        got = [(variants[n]["time_to_target_s"], n) for n in names if variants[n]["time_to_target_s"] is not None]
+        return (min(got)[1], min(got)[0]) if got else (None, None)
+
+    best_ours, best_ours_t = best(("ours", "ours_denoised"))
+    best_cyc, best_cyc_t = best(("cycles", "cycles_denoised"))
+    res["ratio_time_to_target_ours_over_cycles"] = {
+        "raw": ratio(variants["ours"]["time_to_target_s"], variants["cycles"]["time_to_target_s"]),
+        "denoised": ratio(variants["ours_denoised"]["time_to_target_s"],
+                          variants["cycles_denoised"]["time_to_target_s"]),
+        "best": ratio(best_ours_t, best_cyc_t), "best_ours": best_ours, "best_cycles": best_cyc}
+    bounded = {k: [n for n in pair if variants[n]["time_to_target_status"] == "first_point"]
+               for k, pair in (("raw", ("ours", "cycles")), ("denoised", ("ours_denoised", "cycles_denoised")),
+                               ("best", (best_ours, best_cyc)) if best_ours and best_cyc else ("best", ()))}
+    # a time met at the first sweep point is an upper bound: a ratio of such times is only indicative
+    res["ratio_time_to_target_ours_over_cycles"]["upper_bound_terms"] = bounded
+    noise = max(r["noise_rel_mse"] for r in res["references"].values())
+    res.pop("warning", None)
+    if target < 3.0 * noise:
+        res["warning"] = (f"the target rel-MSE {target:.3g} is within 3x of a reference's own noise ({noise:.3g}): "
+                          "raise --reference-spp")
+    res["bmf"] = quality_bmf(res)
+    return res
+
+
+def quality_bmf(res: dict) -> dict:
+    """Bencher Metric Format of the quality sweep: per variant ``peer_quality/<variant>`` with time_to_target_s
+    (only when reached: BMF values are numbers) and wall_s / rel_mse / flip per spp; the ratios; the references."""
+    out: dict[str, dict] = {}
+    for v, d in res["variants"].items():
+        m: dict[str, dict] = {}
+        if d["time_to_target_s"] is not None:
+            m["time_to_target_s"] = {"value": d["time_to_target_s"]}
+        for i, s in enumerate(d["spp"]):
+            m[f"wall_s_spp{s}"] = d["wall_s"][i]
+            m[f"rel_mse_spp{s}"] = {"value": d["rel_mse"][i]}
+            if math.isfinite(d["flip"][i]):
+                m[f"flip_spp{s}"] = {"value": d["flip"][i]}
+        out[f"peer_quality/{v}"] = m
+    r = res["ratio_time_to_target_ours_over_cycles"]
+    out["peer_quality/ratio"] = {f"time_to_target_ours_over_cycles_{k}": {"value": r[k]}
+                                 for k in ("raw", "denoised", "best") if r[k] is not None}
+    out["peer_quality/reference"] = {
+        "target_rel_mse": {"value": res["target_rel_mse"]},
+        "bias_rel_mse_ours_vs_cycles": {"value": res["reference_bias_rel_mse"]},
+        "ours_noise_rel_mse": {"value": res["references"]["ours"]["noise_rel_mse"]},
+        "cycles_noise_rel_mse": {"value": res["references"]["cycles"]["noise_rel_mse"]}}
+    return out
+
+
+def plot_quality(res: dict, path: Path) -> None:
+    """rel-MSE against wall time (log-log), both renderers, denoised and not, the target and where it is met."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    style = {"ours": ("#1f77b4", "-", "o"), "ours_denoised": ("#1f77b4", "--", "s"),
+             "cycles": ("#d62728", "-", "o"), "cycles_denoised": ("#d62728", "--", "s")}
+    fig, ax = plt.subplots(figsize=(8, 5.5), dpi=110)
+    for v, d in res["variants"].items():
+        col, ls, mk = style[v]
+        t = [w["value"] for w in d["wall_s"]]
+        e = [max(x, 1e-12) for x in d["rel_mse"]]
+        ax.plot(t, e, color=col, ls=ls, marker=mk, ms=4, lw=1.3, label=d["label"])
+        for ti, ei, s in zip(t, e, d["spp"], strict=True):
+            ax.annotate(str(s), (ti, ei), fontsize=6.5, xytext=(3, 3), textcoords="offset points", color=col)
+        if d["time_to_target_status"] == "interpolated":      # where the target is met
+            ax.plot([d["time_to_target_s"]], [res["target_rel_mse"]], marker="x", color=col, ms=9, mew=2)
+        elif d["time_to_target_status"] == "first_point":     # met already by the first point: circle it
+            ax.plot([t[0]], [e[0]], marker="o", mfc="none", color=col, ms=11, mew=1.5)
+    ax.axhline(res["target_rel_mse"], color="#555555", lw=0.9, ls=":",
+               label=f"target rel-MSE {res['target_rel_mse']:.3g} ({res['target_from']})")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("wall time per frame [s] (whole process, median)")
+    ax.set_ylabel("relative MSE vs the renderer's own reference")
+    s = res["scene"]
+    ax.set_title(f"hairlook bench peer: time to equal quality ({s['strands']} strands x {s['segments_per_strand']}, "
+                 f"{s['width']}x{s['height']}, {s['bounces']} bounces; labels = spp)", fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def format_quality(res: dict) -> str:
+    """The readable table of the quality sweep."""
+    v = res["variants"]
+    lines = []
+    refs = res["references"]
+    lines.append(f"time to equal quality: target rel-MSE {res['target_rel_mse']:.4g} ({res['target_from']}); "
+                 f"median of {res['runs']} interleaved runs (whole processes)")
+    for k, name in (("ours", "ours"), ("cycles", "Cycles")):
+        r = refs[k]
+        how = "cached" if r["cached"] else f"rendered in {r['render_s']:.1f} s"
+        lines.append(f"  reference {name:6s}: {r['spp']} spp, own noise rel-MSE {r['noise_rel_mse']:.3g} ({how})")
+    lines.append(f"  references ours vs Cycles: rel-MSE {res['reference_bias_rel_mse']:.4g} "
+                 f"(minus both references' noise: {res['reference_bias_minus_noise']:.4g})")
+    head = f"{'spp':>5s} | " + " | ".join(f"{v[n]['label']:>26s}" for n in VARIANTS)
+    sub = f"{'':>5s} | " + " | ".join(f"{'wall s':>8s} {'rel-MSE':>9s} {'FLIP':>7s}" for _ in VARIANTS)
+    lines += [head, sub, "-" * len(head)]
+    for i, s in enumerate(res["quality_spp"]):
+        cells = []
+        for n in VARIANTS:
+            d = v[n]
+            cells.append(f"{d['wall_s'][i]['value']:8.2f} {d['rel_mse'][i]:9.3g} {d['flip'][i]:7.4f}")
+        lines.append(f"{s:5d} | " + " | ".join(cells))
+    ttt = []
+    for n in VARIANTS:
+        d = v[n]
+        if d["time_to_target_s"] is None:
+            ttt.append(f"{d['label']}: not reached within the sweep")
+        else:
+            note = " (at the first point, an upper bound)" if d["time_to_target_status"] == "first_point" else ""
+            ttt.append(f"{d['label']}: {d['time_to_target_s']:.2f} s{note}")
+    lines.append("time to target: " + "; ".join(ttt))
+    r = res["ratio_time_to_target_ours_over_cycles"]
+
+    def fmt(x: float | None) -> str:
+        return f"{x:.2f}x" if x is not None else "n/a"
+
+    ub = r.get("upper_bound_terms", {})
+
+    def mark(k: str) -> str:
+        return "*" if ub.get(k) else ""
+
+    lines.append(f"ours / Cycles (time to target): raw {fmt(r['raw'])}{mark('raw')}, denoised "
+                 f"{fmt(r['denoised'])}{mark('denoised')}, best of each {fmt(r['best'])}{mark('best')} "
+                 f"({r['best_ours']} vs {r['best_cycles']})")
+    if any(ub.values()):
+        lines.append("  * a term met at the first sweep point (an upper bound): lower the target or the first spp")
+    if "warning" in res:
+        lines.append("warning: " + res["warning"])
+    lines.append(f"plot: {res['plot']}")
+    return "\n".join(lines)
