@@ -15,7 +15,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from hairlook.assets.meshes import Mesh
 
@@ -23,12 +22,16 @@ from hairlook.assets.meshes import Mesh
 def euler_matrix(rotate_deg) -> np.ndarray:
     """Rotation matrix [3, 3] for XYZ Euler degrees: R = Rz @ Ry @ Rx (x applied first, each about the fixed
     world axis, right-handed: +90 about z maps x to y)."""
+    from scipy.spatial.transform import Rotation  # here, not at import: scipy.spatial costs 0.3-0.7 s to load
+
     # scipy's lower-case "xyz" is extrinsic: rotations about the fixed x, y, z axes in that order = Rz Ry Rx
     return Rotation.from_euler("xyz", [float(a) for a in rotate_deg], degrees=True).as_matrix()
 
 
 def axis_angle_matrices(axis, angles_rad: np.ndarray) -> np.ndarray:
     """Rotation matrices [n, 3, 3] about one axis (normalised here), right-handed, one per angle."""
+    from scipy.spatial.transform import Rotation
+
     k = np.asarray(axis, np.float64)
     k = k / np.linalg.norm(k)
     angles = np.asarray(angles_rad, np.float64).reshape(-1)

@@ -36,9 +36,10 @@ import tempfile
 import time
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import httpx
+if TYPE_CHECKING:  # loaded where used: the CLI builds this parser for every command
+    import httpx
 
 from hairlook.renderer import render_job
 
@@ -98,6 +99,8 @@ class Service:
                "--workers", str(self.workers)]
         with open(self.log_path, "ab") as log:
             self.proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+        import httpx
+
         deadline = time.monotonic() + START_TIMEOUT_S
         with httpx.Client(base_url=self.url, timeout=5.0) as c:
             while True:
@@ -184,6 +187,8 @@ def _service_run(c: httpx.Client, job: dict, poll_s: float) -> dict[str, float]:
 
 
 def run_overhead(runs: int, work: Path, poll_ms: float = 10.0, job: dict | None = None) -> dict[str, Any]:
+    import httpx
+
     job = job or small_job()
     job_path = work / "job.json"
     job_path.write_text(json.dumps(job))
@@ -224,6 +229,8 @@ async def _timed(client: httpx.AsyncClient, method: str, url: str, **kw) -> tupl
 
 async def _latency_async(base_url: str, queued: int, clients: int, requests: int, job: dict,
                          seed: int) -> dict[str, list[float]]:
+    import httpx
+
     limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
     pool = [httpx.AsyncClient(base_url=base_url, timeout=60.0, limits=limits) for _ in range(clients)]
     samples: dict[str, list[float]] = {"submit": [], **{r: [] for r in READ_ROUTES}}
