@@ -12,10 +12,12 @@ namespace hl {
 static constexpr VkBufferUsageFlags kAsInput =
     VK_BUFFER_USAGE_ACCELERATION_STRUCTURE_BUILD_INPUT_READ_ONLY_BIT_KHR | VK_BUFFER_USAGE_STORAGE_BUFFER_BIT;
 
+// A device-local buffer holding `data`, filled by `up`'s batched staging copies (visible after up.flush()).
 template <class T>
-static Buffer make_buffer(Context& ctx, const std::vector<T>& data, VkBufferUsageFlags usage, const char* name) {
-  Buffer b = ctx.create_buffer(data.size() * sizeof(T), usage, MemUse::Upload, name);
-  ctx.upload(b, data.data(), data.size() * sizeof(T));
+static Buffer make_buffer(Context& ctx, Uploader& up, const std::vector<T>& data, VkBufferUsageFlags usage,
+                          const char* name) {
+  Buffer b = ctx.create_buffer(data.size() * sizeof(T), usage, MemUse::GpuOnly, name);
+  up.upload(b, data.data(), data.size() * sizeof(T));
   return b;
 }
 
@@ -129,11 +131,20 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
   require_binding("mesh vertices" + count_of(n_mesh_verts, sizeof(vec4)), n_mesh_verts * sizeof(vec4), dev, mesh_hint);
   require_binding("mesh triangle indices" + count_of(n_mesh_indices, sizeof(uint32_t)), n_mesh_indices * sizeof(uint32_t),
                   dev, mesh_hint);
-  gpu.hair_verts = make_buffer(ctx, verts, kAsInput, "hair vertices");
-  gpu.hair_tangents = make_buffer(ctx, tangents, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair tangents");
-  gpu.hair_segments = make_buffer(ctx, segs, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair segments");
-  gpu.grooms = make_buffer(ctx, gpu.groom_table, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "grooms");
-  gpu.materials = make_buffer(ctx, mats, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair materials");
+  // Every scene buffer device-local, filled by staging copies batched into as few submits as the staging budget
+  // allows (one for a scene under it).
+  size_t n_mesh_normals = 0;
+  for (const MeshData& m : scene.meshes) n_mesh_normals += m.normals.size();
+  const VkDeviceSize expected = (verts.size() + tangents.size() + n_mesh_verts + n_mesh_normals) * sizeof(vec4) +
+                                segs.size() * sizeof(SegmentRef) + n_mesh_indices * sizeof(uint32_t) +
+                                gpu.groom_table.size() * sizeof(GroomGpu) + mats.size() * sizeof(HairMaterialGpu) +
+                                scene.meshes.size() * sizeof(MeshGpu) + scene.lights.size() * sizeof(LightGpu) + 16 * 10;
+  Uploader up(ctx, expected);
+  gpu.hair_verts = make_buffer(ctx, up, verts, kAsInput, "hair vertices");
+  gpu.hair_tangents = make_buffer(ctx, up, tangents, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair tangents");
+  gpu.hair_segments = make_buffer(ctx, up, segs, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair segments");
+  gpu.grooms = make_buffer(ctx, up, gpu.groom_table, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "grooms");
+  gpu.materials = make_buffer(ctx, up, mats, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair materials");
 
   std::vector<vec4> mv, mn;
   std::vector<uint32_t> mi;
@@ -148,12 +159,14 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
     mn.insert(mn.end(), m.normals.begin(), m.normals.end());
     mt.push_back(g);
   }
-  gpu.mesh_verts = make_buffer(ctx, mv, kAsInput, "mesh vertices");
-  gpu.mesh_normals = make_buffer(ctx, mn, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "mesh normals");
-  gpu.mesh_indices = make_buffer(ctx, mi, kAsInput, "mesh indices");
-  gpu.meshes = make_buffer(ctx, mt, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "meshes");
+  gpu.mesh_verts = make_buffer(ctx, up, mv, kAsInput, "mesh vertices");
+  gpu.mesh_normals = make_buffer(ctx, up, mn, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "mesh normals");
+  gpu.mesh_indices = make_buffer(ctx, up, mi, kAsInput, "mesh indices");
+  gpu.meshes = make_buffer(ctx, up, mt, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "meshes");
   std::vector<LightGpu> lights = scene.lights;
-  gpu.lights = make_buffer(ctx, lights, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "lights");
+  gpu.lights = make_buffer(ctx, up, lights, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "lights");
+  up.flush();
+  gpu.upload_submits += up.submits();
 }
 
 // Orders acceleration-structure builds and copies recorded so far before the ones (or the reads) that follow.
@@ -180,13 +193,20 @@ static void create_as_object(Context& ctx, AccelStruct& as, VkAccelerationStruct
   as.address = ctx.vkGetAccelerationStructureDeviceAddressKHR(ctx.device, &ai);
 }
 
-// Creates the AS object for a geometry description, sized by the build-size query, and records its build.
-static AccelStruct build_as(Context& ctx, VkCommandBuffer cmd, VkAccelerationStructureTypeKHR type,
-                            const VkAccelerationStructureGeometryKHR& geom, uint32_t primitives, const char* kind,
-                            GpuScene& gpu, BlasInputs& keep) {
-  AccelStruct as;
-  as.kind = kind;
-  as.primitives = primitives;
+// One acceleration-structure build to record: its geometry (a native LSS geometry's data kept alongside; pNext is
+// pointed at it when used, so a build may be copied), primitive count, kind and where its AccelStruct goes.
+struct AsBuild {
+  VkAccelerationStructureGeometryKHR geom{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_KHR};
+  VkAccelerationStructureGeometryLinearSweptSpheresDataNV lss{
+      VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_LINEAR_SWEPT_SPHERES_DATA_NV};
+  bool is_lss = false;
+  uint32_t primitives = 0;
+  const char* kind = "";
+  AccelStruct* target = nullptr;
+};
+
+static VkAccelerationStructureBuildGeometryInfoKHR build_info(VkAccelerationStructureTypeKHR type,
+                                                              const VkAccelerationStructureGeometryKHR& geom) {
   VkAccelerationStructureBuildGeometryInfoKHR bi{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_BUILD_GEOMETRY_INFO_KHR};
   bi.type = type;
   bi.flags = VK_BUILD_ACCELERATION_STRUCTURE_PREFER_FAST_TRACE_BIT_KHR;
@@ -194,31 +214,58 @@ static AccelStruct build_as(Context& ctx, VkCommandBuffer cmd, VkAccelerationStr
   bi.mode = VK_BUILD_ACCELERATION_STRUCTURE_MODE_BUILD_KHR;
   bi.geometryCount = 1;
   bi.pGeometries = &geom;
-  VkAccelerationStructureBuildSizesInfoKHR sz{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_BUILD_SIZES_INFO_KHR};
-  ctx.vkGetAccelerationStructureBuildSizesKHR(ctx.device, VK_ACCELERATION_STRUCTURE_BUILD_TYPE_DEVICE_KHR, &bi,
-                                              &primitives, &sz);
-  as.size = as.build_size = sz.accelerationStructureSize;
-  as.scratch = sz.buildScratchSize;
-  // (a limit, not a lack of memory: refused as the scene it is, before allocating)
-  const std::string as_hint = "render fewer primitives (hair segments, mesh triangles) or on a device with a larger limit";
-  require_allocation(std::string("the ") + kind + " acceleration structure (" + std::to_string(primitives) + " primitives)",
-                     as.size, ctx.info(), as_hint);
-  require_allocation(std::string("the build scratch of the ") + kind + " acceleration structure", as.scratch +
-                     std::max<VkDeviceSize>(ctx.info().min_as_scratch_alignment, 1), ctx.info(), as_hint);
-  create_as_object(ctx, as, type);
+  return bi;
+}
 
+// Sizes every build (the build-size query, checked against the allocation limit), creates their AS objects, then
+// records them all with ONE scratch buffer, sized to the largest build's scratch (each build's scratch address a
+// multiple of minAccelerationStructureScratchOffsetAlignment), as nvpro's BLAS builder does. Builds that share the
+// scratch are ordered by an acceleration-structure barrier (build writes before the next build's reads and writes
+// of the scratch); the last one is followed by one too (the size queries, compaction copies and the TLAS build
+// read the results). The scratch goes into `keep` (freed once `cmd` has run).
+static void record_builds(Context& ctx, VkCommandBuffer cmd, VkAccelerationStructureTypeKHR type,
+                          std::vector<AsBuild>& builds, GpuScene& gpu, BlasInputs& keep) {
+  if (builds.empty()) return;
   const VkDeviceSize align = std::max<VkDeviceSize>(ctx.info().min_as_scratch_alignment, 1);
-  Buffer scratch = ctx.create_buffer(as.scratch + align, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "AS scratch");
-  gpu.scratch_peak = std::max(gpu.scratch_peak, as.scratch);
-  bi.dstAccelerationStructure = as.handle;
-  bi.scratchData.deviceAddress = (scratch.address + align - 1) / align * align;
-  VkAccelerationStructureBuildRangeInfoKHR range{primitives, 0, 0, 0};
-  const VkAccelerationStructureBuildRangeInfoKHR* pr = &range;
-  ctx.vkCmdBuildAccelerationStructuresKHR(cmd, 1, &bi, &pr);
+  const std::string as_hint = "render fewer primitives (hair segments, mesh triangles) or on a device with a larger limit";
+  VkDeviceSize scratch_max = 0;
+  for (AsBuild& b : builds) {
+    b.geom.pNext = b.is_lss ? &b.lss : nullptr;
+    AccelStruct& as = *b.target;
+    as = AccelStruct{};
+    as.kind = b.kind;
+    as.primitives = b.primitives;
+    const VkAccelerationStructureBuildGeometryInfoKHR bi = build_info(type, b.geom);
+    VkAccelerationStructureBuildSizesInfoKHR sz{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_BUILD_SIZES_INFO_KHR};
+    ctx.vkGetAccelerationStructureBuildSizesKHR(ctx.device, VK_ACCELERATION_STRUCTURE_BUILD_TYPE_DEVICE_KHR, &bi,
+                                                &b.primitives, &sz);
+    as.size = as.build_size = sz.accelerationStructureSize;
+    as.scratch = sz.buildScratchSize;
+    // (a limit, not a lack of memory: refused as the scene it is, before allocating)
+    require_allocation(std::string("the ") + b.kind + " acceleration structure (" + std::to_string(b.primitives) +
+                       " primitives)", as.size, ctx.info(), as_hint);
+    require_allocation(std::string("the build scratch of the ") + b.kind + " acceleration structure",
+                       as.scratch + align, ctx.info(), as_hint);
+    scratch_max = std::max(scratch_max, as.scratch);
+  }
+  for (AsBuild& b : builds) create_as_object(ctx, *b.target, type);
+  Buffer scratch = ctx.create_buffer(scratch_max + align, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "AS scratch");
   keep.buffers.push_back(scratch);
-  // Builds in one command buffer may share nothing but must be ordered against the size queries and the TLAS.
-  as_barrier(cmd);
-  return as;
+  gpu.scratch_peak = std::max(gpu.scratch_peak, scratch_max);
+  ++gpu.scratch_buffers;
+  for (const AsBuild& b : builds) gpu.scratch_shared += b.target->scratch;
+  gpu.scratch_shared -= scratch_max;  // (what one scratch buffer per build would have added)
+  const VkDeviceAddress scratch_address = (scratch.address + align - 1) / align * align;
+  for (AsBuild& b : builds) {
+    b.geom.pNext = b.is_lss ? &b.lss : nullptr;
+    VkAccelerationStructureBuildGeometryInfoKHR bi = build_info(type, b.geom);
+    bi.dstAccelerationStructure = b.target->handle;
+    bi.scratchData.deviceAddress = scratch_address;
+    VkAccelerationStructureBuildRangeInfoKHR range{b.primitives, 0, 0, 0};
+    const VkAccelerationStructureBuildRangeInfoKHR* pr = &range;
+    ctx.vkCmdBuildAccelerationStructuresKHR(cmd, 1, &bi, &pr);
+    as_barrier(cmd);  // the next build reuses the scratch; the size queries and the TLAS read this one
+  }
 }
 
 static constexpr VkDeviceSize kDotsVertexBytes = 8 * 3 * sizeof(float), kDotsIndexBytes = 12 * sizeof(uint32_t);
@@ -226,6 +273,7 @@ static constexpr VkDeviceSize kDotsVertexBytes = 8 * 3 * sizeof(float), kDotsInd
 bool record_skinning(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, const std::string& dir,
                      BlasInputs& keep) {
   ComputeKernel* kernel = nullptr;
+  Uploader up(ctx);  // the rest pose and skinning inputs of every skinned groom, flushed before `cmd` is submitted
   for (uint32_t g = 0; g < gpu.groom_table.size(); ++g) {
     const GroomData& d = scene.grooms[g];
     if (d.skin_mesh < 0 || d.skin.empty()) continue;
@@ -240,13 +288,13 @@ bool record_skinning(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandB
     const MeshData& m = scene.meshes[d.skin_mesh];
     const std::vector<vec4>& rest_pos = m.rest_positions.empty() ? m.positions : m.rest_positions;
     const VkBufferUsageFlags use = VK_BUFFER_USAGE_STORAGE_BUFFER_BIT;
-    Buffer rest = make_buffer(ctx, d.vertices, use, "rest hair vertices");
-    Buffer rest_t = make_buffer(ctx, d.tangents, use, "rest hair tangents");
-    Buffer strands = make_buffer(ctx, d.strand_first, use, "strand offsets");
-    Buffer skin = make_buffer(ctx, d.skin, use, "root skinning");
-    Buffer mrest = make_buffer(ctx, rest_pos, use, "skin mesh rest");
-    Buffer mdef = make_buffer(ctx, m.positions, use, "skin mesh deformed");
-    Buffer midx = make_buffer(ctx, m.indices, use, "skin mesh indices");
+    Buffer rest = make_buffer(ctx, up, d.vertices, use, "rest hair vertices");
+    Buffer rest_t = make_buffer(ctx, up, d.tangents, use, "rest hair tangents");
+    Buffer strands = make_buffer(ctx, up, d.strand_first, use, "strand offsets");
+    Buffer skin = make_buffer(ctx, up, d.skin, use, "root skinning");
+    Buffer mrest = make_buffer(ctx, up, rest_pos, use, "skin mesh rest");
+    Buffer mdef = make_buffer(ctx, up, m.positions, use, "skin mesh deformed");
+    Buffer midx = make_buffer(ctx, up, m.indices, use, "skin mesh indices");
     keep.buffers.insert(keep.buffers.end(), {rest, rest_t, strands, skin, mrest, mdef, midx});
     VkDescriptorSet set = kernel->make_set({{B_CS_HAIR_VERTS, &gpu.hair_verts}, {B_CS_HAIR_TANGENTS, &gpu.hair_tangents},
                                             {B_CS_REST_VERTS, &rest}, {B_CS_REST_TANGENTS, &rest_t},
@@ -255,6 +303,8 @@ bool record_skinning(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandB
     HairComputePush push{{static_cast<uint32_t>(d.skin.size()), gpu.groom_table[g].offsets.x, 0, 0}, {0, 0, 0, 0}};
     kernel->dispatch(cmd, set, &push, push.range.x);
   }
+  up.flush();
+  gpu.upload_submits += up.submits();
   if (kernel) compute_barrier(cmd, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT | VK_PIPELINE_STAGE_ACCELERATION_STRUCTURE_BUILD_BIT_KHR,
                               VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_ACCELERATION_STRUCTURE_READ_BIT_KHR);
   return kernel != nullptr;
@@ -365,19 +415,23 @@ void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCom
 }
 
 void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep) {
+  // Every BLAS is described first, then sized and recorded together with one shared scratch (record_builds).
+  // Slots in hair_blas / mesh_blas are made first so that the builds can point at them.
+  gpu.hair_blas.assign(gpu.groom_table.size(), AccelStruct{});
+  gpu.mesh_blas.assign(scene.meshes.size(), AccelStruct{});
+  std::vector<AsBuild> builds;
+  builds.reserve(gpu.groom_table.size() + scene.meshes.size());
+  Uploader up(ctx);  // the native-LSS index buffers, flushed before `cmd` is submitted
   for (uint32_t g = 0; g < gpu.groom_table.size(); ++g) {
     const GroomData& d = scene.grooms[g];
     const uint32_t geometry = gpu.groom_table[g].info.x;
     const GroomGpu& gg = gpu.groom_table[g];
-    VkAccelerationStructureGeometryKHR geom{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_KHR};
-    geom.flags = VK_GEOMETRY_OPAQUE_BIT_KHR;
     const uint32_t nseg = static_cast<uint32_t>(d.segs.size());
-    if (nseg == 0) {
-      gpu.hair_blas.push_back(AccelStruct{});
-      continue;
-    }
-    VkAccelerationStructureGeometryLinearSweptSpheresDataNV lss{
-        VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_LINEAR_SWEPT_SPHERES_DATA_NV};
+    if (nseg == 0) continue;  // (an empty slot: the TLAS skips the groom)
+    AsBuild b;
+    b.target = &gpu.hair_blas[g];
+    VkAccelerationStructureGeometryKHR& geom = b.geom;
+    geom.flags = VK_GEOMETRY_OPAQUE_BIT_KHR;
     if (geometry == GEOM_DOTS) {
       const Buffer& vb = gpu.hair_inputs[2 * g];
       const Buffer& ib = gpu.hair_inputs[2 * g + 1];
@@ -390,28 +444,25 @@ void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkComm
       tri.maxVertex = nseg * 8 - 1;
       tri.indexType = VK_INDEX_TYPE_UINT32;
       tri.indexData.deviceAddress = ib.address;
-      gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, nseg * 4,
-                                       "dots", gpu, keep));
+      b.primitives = nseg * 4;
+      b.kind = "dots";
     } else if (geometry == GEOM_AABB) {
       const Buffer& bb = gpu.hair_inputs[2 * g];
       geom.geometryType = VK_GEOMETRY_TYPE_AABBS_KHR;
       geom.geometry.aabbs.sType = VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_AABBS_DATA_KHR;
       geom.geometry.aabbs.data.deviceAddress = bb.address;
       geom.geometry.aabbs.stride = sizeof(VkAabbPositionsKHR);
-      const uint32_t nbox = gg.info.z > 0 ? gg.info.z : nseg * gg.info.y;
-      gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, nbox,
-                                       "lss_emulated", gpu, keep));
+      b.primitives = gg.info.z > 0 ? gg.info.z : nseg * gg.info.y;
+      b.kind = "lss_emulated";
     } else {  // native LSS: float4 (position, radius) per vertex, SUCCESSIVE indexing, live segments only,
               // end caps from geometry.end_caps (lss_geometry)
       const LssGeometry l = lss_geometry(d, scene.end_caps_none());
-      if (l.index.empty()) {  // every segment dead: nothing to build (the TLAS skips the groom)
-        gpu.hair_blas.push_back(AccelStruct{});
-        continue;
-      }
+      if (l.index.empty()) continue;  // every segment dead: nothing to build (the TLAS skips the groom)
       const std::vector<uint32_t>& idx = l.index;
-      Buffer ib = make_buffer(ctx, idx, kAsInput, "lss indices");
+      Buffer ib = make_buffer(ctx, up, idx, kAsInput, "lss indices");
       gpu.input_bytes_hair += ib.size + d.vertices.size() * sizeof(vec4);
       const VkDeviceAddress vaddr = gpu.hair_verts.address + VkDeviceAddress(gg.offsets.x) * sizeof(vec4);
+      VkAccelerationStructureGeometryLinearSweptSpheresDataNV& lss = b.lss;
       lss.vertexFormat = VK_FORMAT_R32G32B32_SFLOAT;
       lss.vertexData.deviceAddress = vaddr;
       lss.vertexStride = sizeof(vec4);
@@ -424,15 +475,19 @@ void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkComm
       lss.indexingMode = VK_RAY_TRACING_LSS_INDEXING_MODE_SUCCESSIVE_NV;
       lss.endCapsMode = l.end_caps;
       geom.geometryType = VK_GEOMETRY_TYPE_LINEAR_SWEPT_SPHERES_NV;
-      geom.pNext = &lss;
+      b.is_lss = true;
       keep.buffers.push_back(ib);
-      gpu.hair_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom,
-                                       static_cast<uint32_t>(idx.size()), "lss", gpu, keep));
+      b.primitives = static_cast<uint32_t>(idx.size());
+      b.kind = "lss";
     }
+    builds.push_back(b);
   }
   uint32_t first_index = 0, first_vertex = 0;
-  for (const MeshData& m : scene.meshes) {
-    VkAccelerationStructureGeometryKHR geom{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_KHR};
+  for (uint32_t k = 0; k < scene.meshes.size(); ++k) {
+    const MeshData& m = scene.meshes[k];
+    AsBuild b;
+    b.target = &gpu.mesh_blas[k];
+    VkAccelerationStructureGeometryKHR& geom = b.geom;
     geom.flags = VK_GEOMETRY_OPAQUE_BIT_KHR;
     geom.geometryType = VK_GEOMETRY_TYPE_TRIANGLES_KHR;
     auto& tri = geom.geometry.triangles;
@@ -443,11 +498,15 @@ void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkComm
     tri.maxVertex = static_cast<uint32_t>(m.positions.size()) - 1;
     tri.indexType = VK_INDEX_TYPE_UINT32;
     tri.indexData.deviceAddress = gpu.mesh_indices.address + VkDeviceAddress(first_index) * sizeof(uint32_t);
-    const uint32_t ntri = static_cast<uint32_t>(m.indices.size() / 3);
-    gpu.mesh_blas.push_back(build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, geom, ntri, "mesh", gpu, keep));
+    b.primitives = static_cast<uint32_t>(m.indices.size() / 3);
+    b.kind = "mesh";
+    builds.push_back(b);
     first_index += static_cast<uint32_t>(m.indices.size());
     first_vertex += static_cast<uint32_t>(m.positions.size());
   }
+  up.flush();
+  gpu.upload_submits += up.submits();
+  record_builds(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_BOTTOM_LEVEL_KHR, builds, gpu, keep);
 }
 
 uint32_t record_blas_size_queries(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, VkQueryPool pool) {
@@ -513,13 +572,21 @@ void createTopLevelAS(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, BlasInpu
     i.accelerationStructureReference = gpu.mesh_blas[m].address;
     inst.push_back(i);
   }
-  gpu.instances = make_buffer(ctx, inst, kAsInput, "TLAS instances");
-  VkAccelerationStructureGeometryKHR geom{VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_KHR};
+  {
+    Uploader up(ctx);
+    gpu.instances = make_buffer(ctx, up, inst, kAsInput, "TLAS instances");
+    up.flush();
+    gpu.upload_submits += up.submits();
+  }
+  std::vector<AsBuild> builds(1);
+  VkAccelerationStructureGeometryKHR& geom = builds[0].geom;
   geom.geometryType = VK_GEOMETRY_TYPE_INSTANCES_KHR;
   geom.geometry.instances.sType = VK_STRUCTURE_TYPE_ACCELERATION_STRUCTURE_GEOMETRY_INSTANCES_DATA_KHR;
   geom.geometry.instances.data.deviceAddress = gpu.instances.address;
-  gpu.tlas = build_as(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_TOP_LEVEL_KHR, geom, static_cast<uint32_t>(inst.size()),
-                      "tlas", gpu, keep);
+  builds[0].primitives = static_cast<uint32_t>(inst.size());
+  builds[0].kind = "tlas";
+  builds[0].target = &gpu.tlas;
+  record_builds(ctx, cmd, VK_ACCELERATION_STRUCTURE_TYPE_TOP_LEVEL_KHR, builds, gpu, keep);
 }
 
 void destroy_as(Context& ctx, AccelStruct& a) {

@@ -40,7 +40,10 @@ struct GpuScene {
   AccelStruct tlas;
   Buffer instances;
   uint64_t input_bytes_hair = 0;  // build-input bytes (vertices/indices/boxes) of the hair BLAS
-  VkDeviceSize scratch_peak = 0;
+  VkDeviceSize scratch_peak = 0;  // the largest build scratch buffer (one shared by all BLAS builds; the TLAS's)
+  uint32_t scratch_buffers = 0;   // scratch buffers allocated (one for all BLAS builds, one for the TLAS)
+  VkDeviceSize scratch_shared = 0;  // scratch bytes not allocated because builds shared one buffer
+  uint32_t upload_submits = 0;    // staging submits of the scene uploads
 };
 
 // What one groom's native LSS geometry holds (VkAccelerationStructureGeometryLinearSweptSpheresDataNV), built on
@@ -66,7 +69,9 @@ bool record_skinning(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandB
 // Records the compute pass that writes the BLAS inputs of DOTS and emulated-LSS grooms from the vertex cache.
 void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd,
                           const std::string& shader_dir, BlasInputs& keep);
-// Records BLAS builds for every groom and mesh into `cmd` (between the caller's timestamps).
+// Records BLAS builds for every groom and mesh into `cmd` (between the caller's timestamps), all with one scratch
+// buffer (in `keep`) sized to the largest build. hair_blas has one slot per groom (empty: nothing built), mesh_blas
+// one per mesh.
 void createBottomLevelAS(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, BlasInputs& keep);
 // Records the compacted-size queries of every BLAS into `pool` (one query each, hair then mesh) after their builds.
 uint32_t record_blas_size_queries(Context& ctx, GpuScene& gpu, VkCommandBuffer cmd, VkQueryPool pool);

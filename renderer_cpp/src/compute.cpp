@@ -1,6 +1,7 @@
 #include "compute.h"
 
 #include <algorithm>
+#include <chrono>
 #include <cstring>
 #include <fstream>
 
@@ -47,7 +48,9 @@ ComputeKernel::ComputeKernel(Context& ctx, const std::string& dir, const std::st
   ci.stage.module = load_shader(ctx, dir, name);
   ci.stage.pName = "main";
   ci.layout = layout_;
-  VK_CHECK(vkCreateComputePipelines(ctx.device, VK_NULL_HANDLE, 1, &ci, nullptr, &pipeline_));
+  const auto t0 = std::chrono::steady_clock::now();
+  VK_CHECK(vkCreateComputePipelines(ctx.device, ctx.pipeline_cache, 1, &ci, nullptr, &pipeline_));
+  ctx.compute_pipeline_ms += std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
   vkDestroyShaderModule(ctx.device, ci.stage.module, nullptr);
   VkDescriptorPoolSize ps{VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, static_cast<uint32_t>(bindings_.size()) * max_sets};
   VkDescriptorPoolCreateInfo dpi{VK_STRUCTURE_TYPE_DESCRIPTOR_POOL_CREATE_INFO};

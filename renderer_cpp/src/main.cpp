@@ -1,7 +1,7 @@
 // hairpt: headless Vulkan strand path tracer. It renders prepared scenes only (hairlook prepare writes them);
 // the command-line contract (commands, stdout events, error kinds and exit codes) is docs/RENDERER.md.
 //   hairpt devices [--json] [--device N|UUID]
-//   hairpt render SCENE.json --out DIR [--device N|UUID]
+//   hairpt render SCENE.json --out DIR [--device N|UUID] [--pipeline-cache PATH]
 //   hairpt probe-lss RAYS.bin HITS.bin [--end-caps chained|none] [--device N|UUID]
 //   hairpt probe-lss-geometry SCENE.json OUT.json
 //   hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]
@@ -29,7 +29,7 @@ namespace {
 
 const char* const kUsage =
     "usage: hairpt devices [--json] [--device N|UUID]\n"
-    "       hairpt render SCENE.json --out DIR [--device N|UUID]\n"
+    "       hairpt render SCENE.json --out DIR [--device N|UUID] [--pipeline-cache PATH]\n"
     "       hairpt probe-lss RAYS.bin HITS.bin [--end-caps chained|none] [--device N|UUID]\n"
     "       hairpt probe-lss-geometry SCENE.json OUT.json\n"
     "       hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]\n"
@@ -42,6 +42,8 @@ struct Args {
   std::string out;
   std::string device;  // index or UUID; empty: the best device
   std::string end_caps = "chained";  // probe-lss --end-caps
+  std::string pipeline_cache;        // render --pipeline-cache (a file, or a folder for one file per device)
+  bool pipeline_cache_given = false;
   bool json = false;
   bool help = false;
 };
@@ -62,7 +64,7 @@ Args parse_args(int argc, char** argv) {
     throw hl::UsageError("unknown command '" + a.command +
                          "' (devices, render, probe-lss, probe-lss-geometry, probe-bsdf, probe-skin)");
   const std::set<std::string> allowed = a.command == "devices"  ? std::set<std::string>{"--json", "--device"}
-                                        : a.command == "render" ? std::set<std::string>{"--out", "--device"}
+                                        : a.command == "render" ? std::set<std::string>{"--out", "--device", "--pipeline-cache"}
                                         : a.command == "probe-lss" ? std::set<std::string>{"--end-caps", "--device"}
                                         : a.command == "probe-lss-geometry" ? std::set<std::string>{}
                                                                 : std::set<std::string>{"--device"};
@@ -89,7 +91,8 @@ Args parse_args(int argc, char** argv) {
         if (flag == "--device") hl::check_device_spec(v);
         if (flag == "--end-caps" && v != "chained" && v != "none")
           throw hl::UsageError("--end-caps takes chained or none (got '" + v + "')");
-        (flag == "--out" ? a.out : flag == "--end-caps" ? a.end_caps : a.device) = v;
+        if (flag == "--pipeline-cache") a.pipeline_cache_given = true;
+        (flag == "--out" ? a.out : flag == "--end-caps" ? a.end_caps : flag == "--pipeline-cache" ? a.pipeline_cache : a.device) = v;
       }
     } else {
       a.positional.push_back(s);
@@ -136,6 +139,11 @@ int cmd_render(const Args& a) {
   hl::Context ctx;
   const bool want_lss = scene.geometry_mode == "auto" || scene.geometry_mode == "lss";
   ctx.open_device(a.device, want_lss);
+  // The pipeline cache: --pipeline-cache, else $HAIRPT_PIPELINE_CACHE (empty or unset: none).
+  std::string cache = a.pipeline_cache;
+  if (!a.pipeline_cache_given)
+    if (const char* e = std::getenv("HAIRPT_PIPELINE_CACHE")) cache = e;
+  ctx.open_pipeline_cache(cache);
   auto progress = [&scene](uint32_t batch, uint32_t batches, uint32_t samples, double elapsed) {
     nlohmann::json j = {{"event", "progress"}, {"batch", batch},     {"batches", batches},
                         {"samples", samples},  {"spp", scene.spp}, {"elapsed_s", elapsed}};

@@ -160,6 +160,16 @@ void write_metrics(const std::string& path, const Scene& scene, const RenderResu
   j["frame"] = {{"tiles", r.counts.count("frame_tiles") ? r.counts.at("frame_tiles") : 1.0},
                 {"rows_per_tile", r.frame_rows_per_tile},
                 {"limited_by", r.frame_tiles_limited_by.empty() ? nlohmann::json() : nlohmann::json(r.frame_tiles_limited_by)}};
+  // status: off (no --pipeline-cache / HAIRPT_PIPELINE_CACHE), miss (no usable file: the cache started empty and
+  // was written), hit (a file of this device loaded); driver_hit: the ray-tracing pipeline's creation feedback
+  // (null without one). Pipeline creation time: timings_ms.pipeline_create (ray tracing), compute_pipeline_create.
+  j["pipeline_cache"] = {{"status", ctx.pipeline_cache_status},
+                         {"path", ctx.pipeline_cache_path.empty() ? nlohmann::json() : nlohmann::json(ctx.pipeline_cache_path)},
+                         {"loaded_bytes", ctx.pipeline_cache_loaded_bytes},
+                         {"saved_bytes", ctx.pipeline_cache_saved_bytes},
+                         {"written", ctx.pipeline_cache_written},
+                         {"driver_hit", ctx.pipeline_cache_driver_hit < 0 ? nlohmann::json() : nlohmann::json(ctx.pipeline_cache_driver_hit == 1)},
+                         {"warning", ctx.pipeline_cache_warning.empty() ? nlohmann::json() : nlohmann::json(ctx.pipeline_cache_warning)}};
   j["skipped"] = r.skipped;
   if (!r.hair_rect.empty()) j["hair_primary_rect"] = r.hair_rect;
   j["savings"] = nlohmann::json::array();

@@ -209,7 +209,18 @@ RtPipeline createRtPipeline(Context& ctx, const std::string& dir, bool allow_lss
     flags2.flags = HL_PIPELINE_CREATE_2_ALLOW_SPHERES_AND_LSS_BIT_NV;
     pi.pNext = &flags2;
   }
-  VK_CHECK(ctx.vkCreateRayTracingPipelinesKHR(ctx.device, VK_NULL_HANDLE, VK_NULL_HANDLE, 1, &pi, nullptr, &p.pipeline));
+  // Creation feedback (core in Vulkan 1.3): whether the driver found the pipeline in the application's cache.
+  VkPipelineCreationFeedback feedback{};
+  VkPipelineCreationFeedbackCreateInfo fci{VK_STRUCTURE_TYPE_PIPELINE_CREATION_FEEDBACK_CREATE_INFO};
+  fci.pPipelineCreationFeedback = &feedback;
+  if (ctx.pipeline_cache && ctx.info().api_version >= VK_API_VERSION_1_3) {
+    fci.pNext = pi.pNext;
+    pi.pNext = &fci;
+  }
+  VK_CHECK(ctx.vkCreateRayTracingPipelinesKHR(ctx.device, VK_NULL_HANDLE, ctx.pipeline_cache, 1, &pi, nullptr, &p.pipeline));
+  if (feedback.flags & VK_PIPELINE_CREATION_FEEDBACK_VALID_BIT)
+    ctx.pipeline_cache_driver_hit =
+        (feedback.flags & VK_PIPELINE_CREATION_FEEDBACK_APPLICATION_PIPELINE_CACHE_HIT_BIT) ? 1 : 0;
   for (auto& s : st) vkDestroyShaderModule(ctx.device, s.module, nullptr);
 
   // Shader binding table. One buffer, three regions, each starting at shaderGroupBaseAlignment:
@@ -234,7 +245,7 @@ RtPipeline createRtPipeline(Context& ctx, const std::string& dir, bool allow_lss
   for (int i = 0; i < 3; ++i) std::memcpy(&table[rg_off[i]], &handles[size_t(i) * hsize], hsize);
   for (int i = 0; i < 2; ++i) std::memcpy(&table[miss_off + i * stride], &handles[size_t(3 + i) * hsize], hsize);
   for (uint32_t i = 0; i < HG_COUNT; ++i) std::memcpy(&table[hit_off + i * stride], &handles[size_t(5 + i) * hsize], hsize);
-  p.sbt = ctx.create_buffer(total + base, VK_BUFFER_USAGE_SHADER_BINDING_TABLE_BIT_KHR, MemUse::Upload, "SBT");
+  p.sbt = ctx.create_buffer(total + base, VK_BUFFER_USAGE_SHADER_BINDING_TABLE_BIT_KHR, MemUse::GpuOnly, "SBT");
   const VkDeviceAddress sbt_base = align_up(p.sbt.address, base);
   ctx.upload(p.sbt, table.data(), table.size(), sbt_base - p.sbt.address);
   for (int i = 0; i < 3; ++i) p.raygen[i] = {sbt_base + rg_off[i], stride, stride};
@@ -382,6 +393,11 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
                                    compact_sizes.data(), sizeof(uint64_t),
                                    VK_QUERY_RESULT_64_BIT | VK_QUERY_RESULT_WAIT_BIT));
   vkDestroyQueryPool(ctx.device, size_pool, nullptr);
+  // The BLAS builds have run: their shared scratch, the LSS index buffers and the compute inputs are freed before
+  // the compaction copies and the TLAS allocate.
+  for (auto& b : keep.buffers) ctx.destroy(b);
+  keep.buffers.clear();
+  keep.kernels.clear();
   const char* force_env = std::getenv("HAIRPT_FORCE_BLAS_COMPACTION");  // tests: copy even when not smaller
   std::vector<AccelStruct> uncompacted;
   cmd = ctx.begin_commands();
@@ -390,7 +406,8 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
                                                  uncompacted);
   timer.end(cmd, q_compact);
   uint32_t q_tlas = timer.begin(cmd);
-  createTopLevelAS(ctx, gpu, cmd, keep);
+  BlasInputs keep_tlas;
+  createTopLevelAS(ctx, gpu, cmd, keep_tlas);
   timer.end(cmd, q_tlas);
   ctx.submit_and_wait(cmd);
   res.timings_ms["as_build_wall"] = ms_since(t0);
@@ -402,8 +419,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.timings_ms["hair_geometry"] = timer.ms(q_geom);
   if (!skinned) res.skipped.push_back("skinning (no groom is bound to a mesh)");
   res.timings_ms["tlas_build"] = timer.ms(q_tlas);
-  for (auto& b : keep.buffers) ctx.destroy(b);
-  keep.kernels.clear();
+  for (auto& b : keep_tlas.buffers) ctx.destroy(b);
 
   double hair_blas = 0, mesh_blas = 0, hair_blas_build = 0;
   for (auto& a : gpu.hair_blas) hair_blas += double(a.size), hair_blas_build += double(a.build_size);
@@ -413,6 +429,9 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.memory_bytes["mesh_blas"] = mesh_blas;
   res.memory_bytes["tlas"] = double(gpu.tlas.size);
   res.memory_bytes["scratch_peak"] = double(gpu.scratch_peak);
+  res.counts["scratch_buffers"] = double(gpu.scratch_buffers);
+  res.counts["upload_submits"] = double(gpu.upload_submits);
+  res.memory_bytes["scratch_saved"] = double(gpu.scratch_shared);  // what a scratch buffer per build would add
   res.memory_bytes["hair_build_input"] = double(gpu.input_bytes_hair);
   double strands = 0, segments = 0, strands_in = 0, segments_in = 0;
   for (auto& g : scene.grooms) {
@@ -486,7 +505,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   }
 
   Buffer envmap = ctx.create_buffer(std::max<size_t>(env_px.size(), 1) * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
-                                    MemUse::Upload, "environment");
+                                    MemUse::GpuOnly, "environment");
   ctx.upload(envmap, env_px.data(), env_px.size() * sizeof(vec4));
 
   FrameParams fp{};
@@ -510,6 +529,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   // Ray offsets follow each hit's own magnitudes (shaders/ray_offset.glsl): 2^-17 (~64 ulps) of them.
   fp.misc = {0.1f, 1.f / 131072.f, scene.clamp, scene.env_rotation};
   fp.path = {scene.roulette_start, 0, 0, 0};
+  // (the one buffer the host writes for the passes: host-visible; every other scene buffer is device-local)
   Buffer frame = ctx.create_buffer(sizeof(FrameParams), VK_BUFFER_USAGE_UNIFORM_BUFFER_BIT, MemUse::Upload, "frame");
   ctx.upload(frame, &fp, sizeof(fp));
 
@@ -517,6 +537,8 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   t0 = Clock::now();
   RtPipeline pl = createRtPipeline(ctx, shader_dir, ctx.lss_enabled());
   res.timings_ms["pipeline_create"] = ms_since(t0);
+  res.timings_ms["compute_pipeline_create"] = ctx.compute_pipeline_ms;  // (the compute kernels, created before)
+  ctx.save_pipeline_cache();  // every pipeline of the render exists now (the compute kernels were created before)
   const uint32_t nsets = static_cast<uint32_t>(ntiles);
   VkDescriptorPoolSize sizes[] = {{VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR, nsets},
                                   {VK_DESCRIPTOR_TYPE_UNIFORM_BUFFER, nsets},
@@ -749,7 +771,8 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   for (Visibility& v : res.vis) finite4(v.normal_depth);
   res.counts["nonfinite_values"] = double(nonfinite);
   res.memory_bytes["frame_buffers"] = frame_bytes;
-  res.memory_bytes["device_peak"] = double(ctx.device_bytes_peak());
+  res.memory_bytes["device_peak"] = double(ctx.device_bytes_peak());         // device-local buffers only
+  res.memory_bytes["host_visible_peak"] = double(ctx.host_visible_bytes_peak());  // staging, readback, uniforms
   destroy_pipeline(ctx, pl);
   rect_kernel.reset();
   for (Tile& tl : tiles)

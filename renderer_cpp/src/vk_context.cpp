@@ -5,8 +5,13 @@
 #include <cerrno>
 #include <cstdlib>
 #include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
 #include <nlohmann/json.hpp>
 #include <type_traits>
+#include <unistd.h>
+#include <vk_mem_alloc.h>
 
 namespace hl {
 
@@ -111,6 +116,8 @@ Context::Context() {
 Context::~Context() {
   if (device) {
     vkDeviceWaitIdle(device);
+    if (pipeline_cache) vkDestroyPipelineCache(device, pipeline_cache, nullptr);
+    if (allocator) vmaDestroyAllocator(allocator);
     if (pool) vkDestroyCommandPool(device, pool, nullptr);
     vkDestroyDevice(device, nullptr);
   }
@@ -218,6 +225,7 @@ void Context::enumerate() {
     d.api_version = p.apiVersion;
     d.vendor_id = p.vendorID;
     d.device_id = p.deviceID;
+    std::memcpy(d.pipeline_cache_uuid, p.pipelineCacheUUID, VK_UUID_SIZE);
     switch (p.deviceType) {
       case VK_PHYSICAL_DEVICE_TYPE_DISCRETE_GPU: d.type = "discrete_gpu"; break;
       case VK_PHYSICAL_DEVICE_TYPE_INTEGRATED_GPU: d.type = "integrated_gpu"; break;
@@ -480,6 +488,129 @@ void Context::open_device(const std::string& spec, bool want_lss) {
   if (debug_utils_)
     vkSetDebugUtilsObjectNameEXT =
         reinterpret_cast<PFN_vkSetDebugUtilsObjectNameEXT>(vkGetInstanceProcAddr(instance, "vkSetDebugUtilsObjectNameEXT"));
+
+  // One VMA allocator for the device: every buffer is sub-allocated from its memory blocks (one vkAllocateMemory
+  // per block, not per buffer), all with VK_MEMORY_ALLOCATE_DEVICE_ADDRESS_BIT. Its Vulkan entry points come from
+  // the loader at run time, as the extension functions above do.
+  VmaVulkanFunctions vf{};
+  vf.vkGetInstanceProcAddr = vkGetInstanceProcAddr;
+  vf.vkGetDeviceProcAddr = vkGetDeviceProcAddr;
+  VmaAllocatorCreateInfo aci{};
+  aci.flags = VMA_ALLOCATOR_CREATE_BUFFER_DEVICE_ADDRESS_BIT;
+  aci.physicalDevice = physical;
+  aci.device = device;
+  aci.instance = instance;
+  aci.vulkanApiVersion = std::min<uint32_t>(VK_API_VERSION_1_3, d.api_version);
+  aci.pVulkanFunctions = &vf;
+  VK_CHECK_OR(vmaCreateAllocator(&aci, &allocator), ErrorKind::NoDevice);
+}
+
+std::string pipeline_cache_file(const std::string& dir, const DeviceInfo& d) {
+  char id[32];
+  std::snprintf(id, sizeof id, "%04x-%04x", d.vendor_id, d.device_id);
+  return (std::filesystem::path(dir) / ("hairpt-" + (d.uuid.empty() ? std::string(id) : d.uuid) + ".vkpipelinecache"))
+      .string();
+}
+
+void Context::open_pipeline_cache(const std::string& spec) {
+  if (spec.empty()) return;
+  const DeviceInfo& d = info();
+  std::error_code ec;
+  pipeline_cache_path = std::filesystem::is_directory(spec, ec) ? pipeline_cache_file(spec, d) : spec;
+  pipeline_cache_status = "miss";
+  std::vector<uint8_t> data;
+  std::ifstream f(pipeline_cache_path, std::ios::binary | std::ios::ate);
+  if (f) {
+    const std::streamoff n = f.tellg();
+    if (n > 0 && n < (std::streamoff(1) << 31)) {
+      data.resize(size_t(n));
+      f.seekg(0);
+      f.read(reinterpret_cast<char*>(data.data()), n);
+      if (!f) data.clear(), pipeline_cache_warning = "cannot read it";
+    } else {
+      pipeline_cache_warning = n == 0 ? "it is empty" : "it is too large";
+    }
+  }
+  // VkPipelineCacheHeaderVersionOne: headerSize, headerVersion, vendorID, deviceID (uint32 each), pipelineCacheUUID.
+  if (!data.empty()) {
+    auto u32 = [&data](size_t at) {
+      uint32_t v;
+      std::memcpy(&v, &data[at], 4);
+      return v;
+    };
+    const size_t header = 16 + VK_UUID_SIZE;
+    if (data.size() < header)
+      pipeline_cache_warning = "it is shorter than a pipeline-cache header (" + std::to_string(data.size()) + " bytes)";
+    else if (u32(0) < header || u32(0) > data.size() || u32(4) != VK_PIPELINE_CACHE_HEADER_VERSION_ONE)
+      pipeline_cache_warning = "its header is not a Vulkan pipeline-cache header";
+    else if (u32(8) != d.vendor_id || u32(12) != d.device_id ||
+             std::memcmp(&data[16], d.pipeline_cache_uuid, VK_UUID_SIZE) != 0)
+      pipeline_cache_warning = "it was written for another device or driver (vendorID, deviceID or pipelineCacheUUID)";
+  }
+  if (!pipeline_cache_warning.empty()) data.clear();
+  VkPipelineCacheCreateInfo ci{VK_STRUCTURE_TYPE_PIPELINE_CACHE_CREATE_INFO};
+  ci.initialDataSize = data.size();
+  ci.pInitialData = data.empty() ? nullptr : data.data();
+  VkResult r = vkCreatePipelineCache(device, &ci, nullptr, &pipeline_cache);
+  if (r != VK_SUCCESS && !data.empty()) {  // a driver that refuses the data: start empty
+    pipeline_cache_warning = "the driver refused its data (" + vk_result_name(r) + ")";
+    data.clear();
+    ci.initialDataSize = 0;
+    ci.pInitialData = nullptr;
+    r = vkCreatePipelineCache(device, &ci, nullptr, &pipeline_cache);
+  }
+  if (r != VK_SUCCESS) {  // no cache at all: render without one (never a failure of the render)
+    pipeline_cache = VK_NULL_HANDLE;
+    pipeline_cache_warning = "vkCreatePipelineCache failed: " + vk_result_name(r);
+    pipeline_cache_status = "off";
+  } else if (!data.empty()) {
+    pipeline_cache_status = "hit";
+  }
+  pipeline_cache_loaded_bytes = data.size();
+  pipeline_cache_loaded_ = std::move(data);
+  if (!pipeline_cache_warning.empty())
+    std::cerr << "hairpt: warning: pipeline cache " << pipeline_cache_path << " not used: " << pipeline_cache_warning
+              << "; starting with an empty cache" << std::endl;
+}
+
+void Context::save_pipeline_cache() {
+  if (!pipeline_cache || pipeline_cache_path.empty()) return;
+  size_t n = 0;
+  std::vector<uint8_t> data;
+  VkResult r = vkGetPipelineCacheData(device, pipeline_cache, &n, nullptr);
+  if (r == VK_SUCCESS && n) {
+    data.resize(n);
+    r = vkGetPipelineCacheData(device, pipeline_cache, &n, data.data());
+    data.resize(n);
+  }
+  if (r != VK_SUCCESS || data.empty()) return;  // (VK_INCOMPLETE: the cache grew in between; left for next time)
+  pipeline_cache_saved_bytes = data.size();
+  if (data == pipeline_cache_loaded_) return;  // unchanged: nothing to write
+  namespace fs = std::filesystem;
+  const fs::path target(pipeline_cache_path);
+  const fs::path tmp = target.parent_path() / ("." + target.filename().string() + "." + std::to_string(getpid()) + ".tmp");
+  std::string why;
+  {
+    std::error_code ec;
+    if (!target.parent_path().empty()) fs::create_directories(target.parent_path(), ec);
+    std::ofstream o(tmp, std::ios::binary | std::ios::trunc);
+    o.write(reinterpret_cast<const char*>(data.data()), static_cast<std::streamsize>(data.size()));
+    o.flush();
+    if (!o) why = "cannot write " + tmp.string();
+  }
+  if (why.empty()) {
+    std::error_code ec;
+    fs::rename(tmp, target, ec);
+    if (ec) why = "cannot rename it into place: " + ec.message();
+  }
+  if (!why.empty()) {
+    std::error_code ec;
+    fs::remove(tmp, ec);
+    std::cerr << "hairpt: warning: pipeline cache " << pipeline_cache_path << " not saved: " << why << std::endl;
+    return;
+  }
+  pipeline_cache_written = true;
+  pipeline_cache_loaded_ = std::move(data);
 }
 
 void Context::name_object(uint64_t handle, VkObjectType type, const char* name) {
@@ -489,14 +620,6 @@ void Context::name_object(uint64_t handle, VkObjectType type, const char* name) 
   ni.objectHandle = handle;
   ni.pObjectName = name;
   vkSetDebugUtilsObjectNameEXT(device, &ni);
-}
-
-uint32_t Context::find_memory_type(uint32_t bits, VkMemoryPropertyFlags want, VkMemoryPropertyFlags fallback) {
-  for (VkMemoryPropertyFlags flags : {want, fallback})
-    for (uint32_t i = 0; i < mem_props_.memoryTypeCount; ++i)
-      if ((bits & (1u << i)) && (mem_props_.memoryTypes[i].propertyFlags & flags) == flags) return i;
-  throw NoDeviceError("no Vulkan memory type with the properties a buffer needs (VkMemoryPropertyFlags " +
-                      std::to_string(want) + ")");
 }
 
 Buffer Context::create_buffer(VkDeviceSize size, VkBufferUsageFlags usage, MemUse use, const char* name) {
@@ -512,75 +635,71 @@ Buffer Context::create_buffer(VkDeviceSize size, VkBufferUsageFlags usage, MemUs
     throw OutOfMemoryError(what + " needs " + std::to_string(b.size) + " bytes, more than one allocation of " +
                            di.name + " may hold (maxMemoryAllocationSize " +
                            std::to_string(di.max_memory_allocation_size) + ")");
-  VK_CHECK(vkCreateBuffer(device, &bci, nullptr, &b.buffer));
-  VkMemoryRequirements req;
-  vkGetBufferMemoryRequirements(device, b.buffer, &req);
-  const VkMemoryPropertyFlags host = VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
-  uint32_t type = 0;
+  // GpuOnly: device-local, never mapped. Upload: host-visible and coherent, written sequentially (VMA prefers
+  // device-local host-visible memory for buffers the device reads, as before). Readback (and staging): host-visible,
+  // coherent, preferably cached. VMA falls back to another memory type with the required flags when one is full.
+  VmaAllocationCreateInfo aci{};
   switch (use) {
     case MemUse::GpuOnly:
-      type = find_memory_type(req.memoryTypeBits, VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT, 0);
+      aci.usage = VMA_MEMORY_USAGE_AUTO_PREFER_DEVICE;
       break;
     case MemUse::Upload:
-      type = find_memory_type(req.memoryTypeBits, host | VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT, host);
+      aci.usage = VMA_MEMORY_USAGE_AUTO;
+      aci.flags = VMA_ALLOCATION_CREATE_HOST_ACCESS_SEQUENTIAL_WRITE_BIT | VMA_ALLOCATION_CREATE_MAPPED_BIT;
+      aci.requiredFlags = VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
       break;
     case MemUse::Readback:
-      type = find_memory_type(req.memoryTypeBits, host | VK_MEMORY_PROPERTY_HOST_CACHED_BIT, host);
+      aci.usage = VMA_MEMORY_USAGE_AUTO_PREFER_HOST;
+      aci.flags = VMA_ALLOCATION_CREATE_HOST_ACCESS_RANDOM_BIT | VMA_ALLOCATION_CREATE_MAPPED_BIT;
+      aci.requiredFlags = VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT | VK_MEMORY_PROPERTY_HOST_COHERENT_BIT;
+      aci.preferredFlags = VK_MEMORY_PROPERTY_HOST_CACHED_BIT;
       break;
   }
-  VkMemoryAllocateFlagsInfo fi{VK_STRUCTURE_TYPE_MEMORY_ALLOCATE_FLAGS_INFO};
-  fi.flags = VK_MEMORY_ALLOCATE_DEVICE_ADDRESS_BIT;
-  VkMemoryAllocateInfo ai{VK_STRUCTURE_TYPE_MEMORY_ALLOCATE_INFO};
-  ai.pNext = &fi;
-  ai.allocationSize = req.size;
-  ai.memoryTypeIndex = type;
-  VkResult r = vkAllocateMemory(device, &ai, nullptr, &b.memory);
-  if (r == VK_ERROR_OUT_OF_DEVICE_MEMORY && use == MemUse::Upload) {
-    ai.memoryTypeIndex = find_memory_type(req.memoryTypeBits, host, host);
-    r = vkAllocateMemory(device, &ai, nullptr, &b.memory);
-  }
+  VmaAllocationInfo ai{};
+  const VkResult r = vmaCreateBuffer(allocator, &bci, &aci, &b.buffer, &b.allocation, &ai);
   if (r != VK_SUCCESS) {
-    vkDestroyBuffer(device, b.buffer, nullptr);
-    throw Error("allocating " + std::to_string(req.size) + " bytes for " + what + " failed: " + vk_result_name(r) +
+    b.buffer = VK_NULL_HANDLE;
+    throw Error("allocating " + std::to_string(b.size) + " bytes for " + what + " failed: " + vk_result_name(r) +
                     " (" + std::to_string(bytes_now_) + " bytes of buffers allocated before it)",
                 vk_error_kind(r, ErrorKind::OutOfMemory));
   }
-  VK_CHECK(vkBindBufferMemory(device, b.buffer, b.memory, 0));
-  if (mem_props_.memoryTypes[ai.memoryTypeIndex].propertyFlags & VK_MEMORY_PROPERTY_HOST_VISIBLE_BIT)
-    VK_CHECK(vkMapMemory(device, b.memory, 0, VK_WHOLE_SIZE, 0, &b.mapped));
+  b.mapped = use == MemUse::GpuOnly ? nullptr : ai.pMappedData;
+  if (use != MemUse::GpuOnly && !b.mapped) {
+    vmaDestroyBuffer(allocator, b.buffer, b.allocation);
+    throw Error("the host-visible memory of " + what + " is not mapped", ErrorKind::Internal);
+  }
+  const VkMemoryPropertyFlags flags = mem_props_.memoryTypes[ai.memoryType].propertyFlags;
+  b.device_local = use == MemUse::GpuOnly && (flags & VK_MEMORY_PROPERTY_DEVICE_LOCAL_BIT);
+  b.bytes = ai.size;
   VkBufferDeviceAddressInfo dai{VK_STRUCTURE_TYPE_BUFFER_DEVICE_ADDRESS_INFO};
   dai.buffer = b.buffer;
   b.address = vkGetBufferDeviceAddress(device, &dai);
-  bytes_now_ += req.size;
+  bytes_now_ += b.bytes;
   bytes_peak_ = std::max(bytes_peak_, bytes_now_);
+  if (b.device_local) {
+    device_now_ += b.bytes;
+    device_peak_ = std::max(device_peak_, device_now_);
+  } else {
+    host_now_ += b.bytes;
+    host_peak_ = std::max(host_peak_, host_now_);
+  }
   name_object(reinterpret_cast<uint64_t>(b.buffer), VK_OBJECT_TYPE_BUFFER, name);
   return b;
 }
 
 void Context::destroy(Buffer& b) {
   if (!b.buffer) return;
-  VkMemoryRequirements req;
-  vkGetBufferMemoryRequirements(device, b.buffer, &req);
-  bytes_now_ -= std::min<uint64_t>(bytes_now_, req.size);
-  vkDestroyBuffer(device, b.buffer, nullptr);
-  vkFreeMemory(device, b.memory, nullptr);
+  bytes_now_ -= std::min<uint64_t>(bytes_now_, b.bytes);
+  uint64_t& bucket = b.device_local ? device_now_ : host_now_;
+  bucket -= std::min<uint64_t>(bucket, b.bytes);
+  vmaDestroyBuffer(allocator, b.buffer, b.allocation);
   b = Buffer{};
 }
 
 void Context::upload(Buffer& b, const void* data, VkDeviceSize size, VkDeviceSize offset) {
-  if (size == 0) return;
-  if (offset + size > b.size) throw Error("upload past the end of a buffer");
-  if (b.mapped) {
-    std::memcpy(static_cast<char*>(b.mapped) + offset, data, size);
-    return;
-  }
-  Buffer staging = create_buffer(size, VK_BUFFER_USAGE_TRANSFER_SRC_BIT, MemUse::Readback, "staging");
-  std::memcpy(staging.mapped, data, size);
-  VkCommandBuffer cmd = begin_commands();
-  VkBufferCopy region{0, offset, size};
-  vkCmdCopyBuffer(cmd, staging.buffer, b.buffer, 1, &region);
-  submit_and_wait(cmd);
-  destroy(staging);
+  Uploader up(*this, size);
+  up.upload(b, data, size, offset);
+  up.flush();
 }
 
 void Context::download(const Buffer& b, void* data, VkDeviceSize size) {
@@ -597,6 +716,73 @@ void Context::download(const Buffer& b, void* data, VkDeviceSize size) {
   submit_and_wait(cmd);
   std::memcpy(data, staging.mapped, size);
   destroy(staging);
+}
+
+// Tests lower the staging budget with HAIRPT_TEST_STAGING_BUDGET=BYTES (never raise it), so that the flush-and-reuse
+// path runs on small scenes.
+static VkDeviceSize staging_budget(VkDeviceSize budget) {
+  const char* v = std::getenv("HAIRPT_TEST_STAGING_BUDGET");
+  if (!v || !*v) return budget;
+  char* end = nullptr;
+  errno = 0;
+  const unsigned long long x = std::strtoull(v, &end, 10);
+  if (errno || *end || !std::isdigit(static_cast<unsigned char>(v[0])) || x < 256)
+    throw UsageError(std::string("HAIRPT_TEST_STAGING_BUDGET must be an integer >= 256 (got '") + v + "')");
+  return std::min<VkDeviceSize>(budget, x);
+}
+
+Uploader::Uploader(Context& ctx, VkDeviceSize expected, VkDeviceSize budget)
+    : ctx_(ctx), expected_(expected), budget_(staging_budget(std::max<VkDeviceSize>(budget, 1 << 16))) {
+  // (a staging buffer is one allocation: never larger than the device allows one to be)
+  const uint64_t max_alloc = ctx.info().max_memory_allocation_size;
+  if (max_alloc) budget_ = std::min<VkDeviceSize>(budget_, std::max<uint64_t>(max_alloc / 16 * 16, 16));
+}
+
+Uploader::~Uploader() {
+  if (cmd_) {  // copies never flushed (an error is unwinding): dropped, not submitted
+    vkEndCommandBuffer(cmd_);
+    vkFreeCommandBuffers(ctx_.device, ctx_.pool, 1, &cmd_);
+  }
+  ctx_.destroy(staging_);
+}
+
+void Uploader::upload(Buffer& dst, const void* data, VkDeviceSize size, VkDeviceSize offset) {
+  if (size == 0) return;
+  if (offset + size > dst.size) throw Error("upload past the end of a buffer");
+  if (dst.mapped) {
+    std::memcpy(static_cast<char*>(dst.mapped) + offset, data, size);
+    return;
+  }
+  const char* src = static_cast<const char*>(data);
+  while (size > 0) {
+    // Room in the staging buffer: flush what is recorded when the next piece does not fit; grow the buffer (up to
+    // the budget) when even an empty one would be too small for it.
+    const VkDeviceSize want = std::min(size, budget_);
+    if (staging_.size - used_ < want && used_ > 0) flush();
+    if (staging_.size < want) {
+      ctx_.destroy(staging_);
+      const VkDeviceSize grown =
+          std::min(budget_, std::max({want, 2 * staging_.size, expected_, VkDeviceSize(1) << 16}));  // (budget: <= 64 KiB only in tests)
+      staging_ = ctx_.create_buffer(grown, VK_BUFFER_USAGE_TRANSFER_SRC_BIT, MemUse::Readback, "staging");
+    }
+    const VkDeviceSize n = std::min(size, staging_.size - used_);
+    std::memcpy(static_cast<char*>(staging_.mapped) + used_, src, n);
+    if (!cmd_) cmd_ = ctx_.begin_commands();
+    VkBufferCopy region{used_, offset, n};
+    vkCmdCopyBuffer(cmd_, staging_.buffer, dst.buffer, 1, &region);
+    used_ = (used_ + n + 15) / 16 * 16;
+    used_ = std::min(used_, staging_.size);
+    src += n, offset += n, size -= n;
+  }
+}
+
+void Uploader::flush() {
+  if (!cmd_) return;
+  VkCommandBuffer cmd = cmd_;
+  cmd_ = VK_NULL_HANDLE;
+  used_ = 0;
+  ctx_.submit_and_wait(cmd);  // its closing barrier makes the copies visible to every later submission
+  ++submits_;
 }
 
 VkCommandBuffer Context::begin_commands() {

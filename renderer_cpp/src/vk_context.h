@@ -7,6 +7,10 @@
 #include "errors.h"
 #include "lss_ext.h"
 
+// AMD's Vulkan Memory Allocator handles (declared as vk_mem_alloc.h does; only vk_context.cpp includes it).
+typedef struct VmaAllocator_T* VmaAllocator;
+typedef struct VmaAllocation_T* VmaAllocation;
+
 namespace hl {
 
 std::string vk_result_name(VkResult r);
@@ -31,6 +35,7 @@ struct DeviceInfo {
   std::string name, driver_name, driver_info, type, backend;
   std::string uuid, driver_uuid;      // VkPhysicalDeviceIDProperties, lowercase 8-4-4-4-12 hex
   uint32_t api_version = 0, vendor_id = 0, device_id = 0, driver_id = 0;
+  uint8_t pipeline_cache_uuid[VK_UUID_SIZE] = {};  // VkPhysicalDeviceProperties::pipelineCacheUUID
   bool ray_tracing_pipeline = false;  // VK_KHR_ray_tracing_pipeline + acceleration_structure + features
   bool ray_query = false;
   bool native_lss = false;            // everything native LSS needs (below), with ray tracing: geometry.mode lss
@@ -59,12 +64,17 @@ struct DeviceInfo {
 
 struct Buffer {
   VkBuffer buffer = VK_NULL_HANDLE;
-  VkDeviceMemory memory = VK_NULL_HANDLE;
+  VmaAllocation allocation = nullptr;
   VkDeviceSize size = 0;
   VkDeviceAddress address = 0;
   void* mapped = nullptr;
+  VkDeviceSize bytes = 0;      // the allocation's size (what the memory accounting counts)
+  bool device_local = false;   // counted as device-local memory (else host-visible)
 };
 
+// Where a buffer lives. GpuOnly: device-local memory the host never maps (scene buffers, acceleration structures,
+// frame buffers), filled through staging copies (Uploader); Upload: host-visible, mapped, written by the host
+// (per-batch uniforms, staging); Readback: host-visible and preferably host-cached, mapped, read by the host.
 enum class MemUse { Upload, GpuOnly, Readback };
 
 class Context {
@@ -93,8 +103,32 @@ class Context {
   VkCommandBuffer begin_commands();
   void submit_and_wait(VkCommandBuffer cmd);  // frees the command buffer
 
-  uint64_t device_bytes_peak() const { return bytes_peak_; }
-  uint64_t device_bytes_now() const { return bytes_now_; }
+  // Buffer bytes at their peak and now: all buffers, device-local ones (GpuOnly buffers placed in DEVICE_LOCAL
+  // memory) and host-visible ones (Upload / Readback: staging, readback, uniforms; and GpuOnly buffers a device
+  // placed outside device-local memory). Allocation sizes, not the larger memory blocks VMA carves them from.
+  uint64_t bytes_peak() const { return bytes_peak_; }
+  uint64_t bytes_now() const { return bytes_now_; }
+  uint64_t device_bytes_peak() const { return device_peak_; }
+  uint64_t host_visible_bytes_peak() const { return host_peak_; }
+
+  // Pipeline cache (hairpt render --pipeline-cache PATH): loads PATH when it holds a cache of this device (its
+  // header checked against vendorID, deviceID and pipelineCacheUUID; anything else: one warning on stderr and an
+  // empty cache). PATH an existing directory: the file in it named after the device UUID (pipeline_cache_file).
+  // Empty: no cache. Call after open_device.
+  void open_pipeline_cache(const std::string& path);
+  // Writes the cache back (a temporary file in the same folder, then a rename) when its data differs from what was
+  // loaded; a failure is a warning. Call once the pipelines exist.
+  void save_pipeline_cache();
+  VkPipelineCache pipeline_cache = VK_NULL_HANDLE;  // VK_NULL_HANDLE: none
+  std::string pipeline_cache_path;    // the file (empty: off)
+  std::string pipeline_cache_status = "off";  // off, miss (no usable file: created), hit (a matching file loaded)
+  std::string pipeline_cache_warning;  // why a file was not used ("" when it was, or there was none)
+  uint64_t pipeline_cache_loaded_bytes = 0, pipeline_cache_saved_bytes = 0;
+  bool pipeline_cache_written = false;
+  int pipeline_cache_driver_hit = -1;  // the ray-tracing pipeline's creation feedback: 1 found in the cache, 0 not,
+                                       // -1 no feedback (no cache, or the driver gave none)
+  double compute_pipeline_ms = 0;  // wall time of vkCreateComputePipelines calls (ComputeKernel)
+  VmaAllocator allocator = nullptr;
 
   VkInstance instance = VK_NULL_HANDLE;
   VkPhysicalDevice physical = VK_NULL_HANDLE;
@@ -118,7 +152,6 @@ class Context {
 
  private:
   void enumerate();
-  uint32_t find_memory_type(uint32_t bits, VkMemoryPropertyFlags want, VkMemoryPropertyFlags fallback);
   std::vector<VkPhysicalDevice> physicals_;
   std::vector<DeviceInfo> infos_;
   uint32_t chosen_ = 0;
@@ -126,7 +159,39 @@ class Context {
   bool debug_utils_ = false;
   VkPhysicalDeviceMemoryProperties mem_props_{};
   uint64_t bytes_now_ = 0, bytes_peak_ = 0;
+  uint64_t device_now_ = 0, device_peak_ = 0, host_now_ = 0, host_peak_ = 0;
+  std::vector<uint8_t> pipeline_cache_loaded_;
 };
+
+// Batched uploads into buffers: a mapped destination is written directly; any other gets a copy from a
+// host-visible staging buffer, recorded into one command buffer. Staging is bounded by `budget` bytes: when the
+// next copy does not fit, what is recorded is submitted and waited for and the staging buffer is reused; flush()
+// submits the rest (copies not flushed when the Uploader is destroyed, as when an error unwinds, are dropped).
+// Uploads of one Uploader are visible to every command submitted after its flush.
+class Uploader {
+ public:
+  // `expected`: the bytes the caller means to upload (0: unknown), so that one staging buffer of that size (at most
+  // the budget) serves them all.
+  explicit Uploader(Context& ctx, VkDeviceSize expected = 0, VkDeviceSize budget = VkDeviceSize(64) << 20);
+  ~Uploader();
+  Uploader(const Uploader&) = delete;
+  Uploader& operator=(const Uploader&) = delete;
+  void upload(Buffer& dst, const void* data, VkDeviceSize size, VkDeviceSize offset = 0);
+  void flush();
+  uint32_t submits() const { return submits_; }
+
+ private:
+  Context& ctx_;
+  VkDeviceSize expected_, budget_;
+  Buffer staging_;
+  VkDeviceSize used_ = 0;
+  VkCommandBuffer cmd_ = VK_NULL_HANDLE;
+  uint32_t submits_ = 0;
+};
+
+// The pipeline-cache file for a device in folder `dir`: hairpt-<device uuid>.vkpipelinecache (vendor and device id
+// where the device has no UUID).
+std::string pipeline_cache_file(const std::string& dir, const DeviceInfo& d);
 
 // Whether `spec` has the shape of a `--device` value: a decimal index or a UUID (8-4-4-4-12 hex digits, any case).
 bool is_device_spec(const std::string& spec);

@@ -84,6 +84,10 @@ class Settings(BaseSettings):
     workers: int | None = Field(None, ge=0, le=256,
                                 description="embedded render workers of `hairlook serve` (default: one per usable "
                                             "device; 0: API only)")
+    pipeline_cache_dir: str | None = Field(
+        None, description="folder of the Vulkan pipeline caches the render workers pass to hairpt "
+                          "(--pipeline-cache: one file per device, named after its UUID). Default "
+                          "<data_dir>/pipeline-cache; 'off' or empty: no cache")
     lease_s: float = Field(60.0, gt=0, le=86400,
                            description="a worker's lease on a running job; renewed every lease_s / 3, a job "
                                        "whose lease expires goes back to the queue")
@@ -125,6 +129,13 @@ class Settings(BaseSettings):
     def store_url(self) -> str:
         """The job store's URL: database_url, else SQLite in data_dir."""
         return self.database_url or f"sqlite:///{Path(self.data_dir).resolve() / 'jobs.db'}"
+
+    def pipeline_cache_folder(self) -> Path | None:
+        """The workers' pipeline-cache folder (None: off)."""
+        v = self.pipeline_cache_dir
+        if v is not None and v.strip().lower() in ("", "off"):
+            return None
+        return Path(v) if v is not None else Path(self.data_dir) / "pipeline-cache"
 
     def tokens(self) -> tuple[str, ...]:
         return tuple(t.get_secret_value() for t in self.api_token)

@@ -114,14 +114,17 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
                prepared: str | Path | None = None, device: int | str | None = None, exposure: float = 0.0,
                previews: bool = True, on_progress: Callable[[Progress], None] | None = None,
                timeout_s: float | None = None, cancel: threading.Event | None = None,
-               exe: str | None = None, policy: AccessPolicy | None = None) -> RenderResult:
+               exe: str | None = None, policy: AccessPolicy | None = None,
+               pipeline_cache: str | Path | None = None) -> RenderResult:
     """Render ``job`` (a Job, a job dict or a job file) into ``out``.
 
     ``job_path``: where a Job or dict came from (relative ``file:`` sources resolve against its folder).
     ``prepared``: a scene.json already prepared from this very job (a benchmark repeating one job); skips
     preparing. ``policy``: the files the job may read (hairlook.assets.access; the service confines them to its
-    asset roots). Raises JobError / AssetError for bad input, RendererNotFound, RenderFailed (typed, see
-    hairlook.renderer.errors), DenoiseError when the job asked for denoising and it failed."""
+    asset roots). ``pipeline_cache``: a folder (created if missing) where hairpt keeps a Vulkan pipeline cache
+    per device (``--pipeline-cache``; the service's workers pass Settings.pipeline_cache_folder()). Raises
+    JobError / AssetError for bad input, RendererNotFound, RenderFailed (typed, see hairlook.renderer.errors),
+    DenoiseError when the job asked for denoising and it failed."""
     t_start = time.perf_counter()
     job, base_path = _as_job(job, job_path)
     out = Path(out)
@@ -132,7 +135,7 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
         try:
             result = _render_into(job, base_path, stage, prepared, device=device, exposure=exposure,
                                   previews=previews, on_progress=on_progress, timeout_s=timeout_s, cancel=cancel,
-                                  exe=exe, policy=policy)
+                                  exe=exe, policy=policy, pipeline_cache=pipeline_cache)
             _publish(stage, out)
         finally:
             shutil.rmtree(stage, ignore_errors=True)
@@ -146,15 +149,18 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
 
 
 def _render_into(job: Job, base_path: Path, stage: Path, prepared: str | Path | None, *, device, exposure,
-                 previews, on_progress, timeout_s, cancel, exe, policy) -> RenderResult:
+                 previews, on_progress, timeout_s, cancel, exe, policy, pipeline_cache) -> RenderResult:
     seconds: dict[str, float] = {}
     t = time.perf_counter()
     scene = Path(prepared) if prepared is not None else prepare_job(job, base_path, stage / "prepared",
                                                                     policy=policy)
     seconds["prepare"] = time.perf_counter() - t
 
-    run = run_hairpt(["render", str(scene), "--out", str(stage)], exe=exe, device=device, on_progress=on_progress,
-                     timeout_s=timeout_s, cancel=cancel)
+    args = ["render", str(scene), "--out", str(stage)]
+    if pipeline_cache is not None:   # a folder: hairpt keeps one cache file per device in it
+        Path(pipeline_cache).mkdir(parents=True, exist_ok=True)
+        args += ["--pipeline-cache", str(pipeline_cache)]
+    run = run_hairpt(args, exe=exe, device=device, on_progress=on_progress, timeout_s=timeout_s, cancel=cancel)
     seconds["render"] = run.seconds
     if run.done is None:
         raise RenderFailed("protocol", "the renderer exited 0 without a done event", exit_code=0,

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from hairlook.assets.access import AccessPolicy
+from hairlook.config import settings
 from hairlook.errors import AssetError
 from hairlook.images.denoise import DenoiseError
 from hairlook.renderer import Progress, RendererNotFound, RenderFailed, render_job
@@ -215,7 +216,7 @@ def run_attempt(job: JobRecord, port: JobPort, worker_id: str, *, device: str | 
         try:
             result = render_job(validate_job(job.document), work, job_path=job_path, device=device,
                                 on_progress=lease.on_progress, timeout_s=job.time_limit_s, cancel=cancel,
-                                policy=policy)
+                                policy=policy, pipeline_cache=settings().pipeline_cache_folder())
         except (JobError, AssetError) as e:
             status = port.fail(job.id, worker_id, str(e), kind="bad_input", transient=False)
         except RenderFailed as e:
