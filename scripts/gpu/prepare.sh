@@ -1,0 +1,27 @@
+#!/bin/bash
+# Prepares a GPU run on this machine (the GPU machine has no registries): portable hairpt builds of REV (default
+# the commit before the performance round, "head") and of the working tree ("new") under .gpu/, the Vulkan loader
+# under .gl/, and the wheels the job schema needs (Python 3.12) under .whl/. All three are git-ignored.
+set -euo pipefail
+rev=${1:-ccab6ad}
+root=$(git rev-parse --show-toplevel)
+cd "$root"
+src=$(mktemp -d)
+git archive "$rev" renderer_cpp shaders | tar -x -C "$src"
+for pair in "head:$src" "new:$root"; do
+  name=${pair%%:*}; dir=${pair#*:}
+  cmake -S "$dir/renderer_cpp" -B "/tmp/gpu-build-$name" -G Ninja -DCMAKE_BUILD_TYPE=Release -DHAIRLOOK_WITH_OIIO=OFF >/dev/null
+  cmake --build "/tmp/gpu-build-$name" >/dev/null
+  rm -rf ".gpu/build_$name" && mkdir -p ".gpu/build_$name"
+  cp -r "/tmp/gpu-build-$name"/{hairpt,libhairlook_order.so,shaders} ".gpu/build_$name/"
+done
+rm -rf "$src"
+mkdir -p .gl .whl
+if ! ls .gl/libvulkan1_*.deb >/dev/null 2>&1; then
+  o='-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp/amd64'
+  mkdir -p /tmp/amd64/partial && apt-get $o update >/dev/null && (cd .gl && apt-get $o download libvulkan1)
+fi
+pkgs=$(.venv/bin/python -m pip list --format=freeze 2>/dev/null | grep -iE '^(pydantic|pydantic.core|pydantic.settings|python.dotenv|annotated.types|typing.extensions|typing.inspection)==')
+python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+  --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .whl $pkgs
+echo "prepared: .gpu/build_head ($rev), .gpu/build_new (working tree), .gl, .whl"
