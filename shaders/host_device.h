@@ -37,7 +37,13 @@ struct uvec4 { uint32_t x, y, z, w; };
 #define B_ENVMAP         15   // vec4 per texel of the lat-long environment (w unused)
 #define B_HAIR_RECT      16   // uvec4: the hair's screen rectangle (hair_rect.comp): min x, min y, ~max x, ~max y
 #define B_COUNTERS       17   // RenderCounters: what the passes count (atomically)
-#define B_COUNT          18   // number of bindings in the ray-tracing set
+// The wavefront path loop (render.path_loop "wavefront", pathtrace_wave.rgen and the wave_*.comp kernels): one
+// PathState per path of the wave, slot = sample of the chunk * pixels of the tile + pixel of the tile.
+#define B_WAVE_PATHS     18   // PathState per slot
+#define B_WAVE_KEYS      19   // uint per slot: the sort key of the slot's next ray (WAVE_KEY_DEAD once it has ended)
+#define B_WAVE_ORDER     20   // uint per slot: the live slots sorted by key (what the next wave's launch index reads)
+#define B_WAVE_HIST      21   // uint per key (WAVE_KEYS), then the number of live paths: counts, then offsets
+#define B_COUNT          22   // number of bindings in the ray-tracing set
 
 // ---- descriptor set 0, probe compute pipelines (issue tests run the shipped shader code through these) ----
 #define B_PROBE_IN        0   // ProbeRay[]
@@ -65,6 +71,25 @@ struct uvec4 { uint32_t x, y, z, w; };
 #define B_CS_DOTS_INDICES  12   // uint x 12 per segment
 #define B_CS_RECT          13   // uvec4 screen rectangle of all hair (hair_rect.comp; same buffer as B_HAIR_RECT)
 #define B_CS_COUNT         14
+
+// ---- descriptor set 0, the wavefront kernels (wave_scan.comp, wave_scatter.comp, wave_resolve.comp) --------
+#define B_WV_PATHS         0   // PathState per slot (B_WAVE_PATHS)
+#define B_WV_KEYS          1   // uint per slot (B_WAVE_KEYS)
+#define B_WV_ORDER         2   // uint per slot (B_WAVE_ORDER)
+#define B_WV_HIST          3   // uint per key + 1 (B_WAVE_HIST)
+#define B_WV_ACCUM         4   // vec4 per pixel of the tile (B_ACCUM)
+#define B_WV_AOV_ACCUM     5   // AovAccum per pixel of the tile (B_AOV_ACCUM)
+#define B_WV_COUNTERS      6   // RenderCounters (B_COUNTERS)
+#define B_WV_INDIRECT      7   // uint[3]: the next wave's launch size (VkTraceRaysIndirectCommandKHR), by wave_scan
+#define B_WV_COUNT         8
+
+// Push constants of the wavefront kernels.
+struct WavePush {
+  uvec4 size;        // x: slots of the wave, y: pixels of the tile, z: samples of the chunk, w unused
+  uvec4 mode;        // wave_resolve: x = 1 to overwrite the accumulation (the frame's first chunk), y = 1 to write
+                     // the first-hit AOVs, z = radiance clamp (float bits, 0 = off); w: first index of this
+                     // dispatch chunk (ComputeKernel::dispatch)
+};
 
 // Push constants of the hair compute passes.
 struct HairComputePush {
@@ -147,12 +172,35 @@ struct FrameParams {
   vec4 misc;         // x: hair ray-offset fraction of thickness (0.1), y: ray offset relative to the hit's own magnitude
                      // (ray_offset.glsl), z: radiance clamp (0 = off), w: env rotation (radians about +z)
   uvec4 path;        // x: Russian roulette start bounce (ROULETTE_OFF = never), yzw unused
+  vec4 bounds_min;   // the scene's bounds in render space (the wavefront loop's sort key): min xyz, w unused
+  vec4 bounds_scale; // 1 / extent per axis xyz, w unused
 };
 
 // Push constants of every pass.
 struct PushConstants {
   uvec4 batch;       // x: index of the first sample of this batch, y: samples in this batch, z: pass-specific,
                      // w: first row of the tile traced (the launch covers rows w .. w + launch height - 1)
+  uvec4 wave;        // pathtrace_wave: x slots of the wave, y pixels of the tile, z the wave's depth (0 = camera
+                     // rays, in slot order; later waves read B_WAVE_ORDER), w unused
+};
+
+// The sort key of a wavefront ray: its direction octant (3 bits) above the Morton code of its origin's cell, the
+// scene's bounds (FrameParams.bounds_*) cut into 2^WAVE_CELL_BITS cells per axis. docs/PERFORMANCE.md has the
+// sweep that chose 4 (finer cells and direction bins gain nothing more on lavapipe).
+HL_CONST WAVE_CELL_BITS = 4u;
+HL_CONST WAVE_KEYS = 8u << (3u * WAVE_CELL_BITS);
+HL_CONST WAVE_KEY_DEAD = 0xffffffffu;
+HL_CONST WAVE_LAUNCH_WIDTH = 4096u;  // a wave's launch: rows of this many paths (the last row partly)
+
+// One path of the wavefront loop, between two waves.
+struct PathState {
+  vec4 origin_alpha; // the next ray's origin xyz; w: alpha (1 once the path has hit something)
+  vec4 dir;          // the next ray's direction xyz, w unused
+  vec4 radiance;     // L rgb so far, w unused
+  vec4 beta;         // throughput rgb, w unused
+  uvec4 info;        // x: random-number state, y: bounce limit, z: 1 while the path goes on, w unused
+  vec4 aov_albedo_rough;  // this path's first-hit AOVs (AovAccum.albedo_rough)
+  vec4 aov_spec_count;    // (AovAccum.spec_count)
 };
 
 struct RenderCounters {
@@ -256,8 +304,10 @@ struct BsdfProbeOut {
 };
 
 #ifdef __cplusplus
-static_assert(sizeof(FrameParams) == 176, "FrameParams layout");
-static_assert(sizeof(PushConstants) == 16, "PushConstants layout");
+static_assert(sizeof(FrameParams) == 208, "FrameParams layout");
+static_assert(sizeof(PushConstants) == 32, "PushConstants layout");
+static_assert(sizeof(PathState) == 112, "PathState layout");
+static_assert(sizeof(WavePush) == 32, "WavePush layout");
 static_assert(sizeof(RenderCounters) == 16, "RenderCounters layout");
 static_assert(sizeof(Visibility) == 32, "Visibility layout");
 static_assert(sizeof(AovAccum) == 32, "AovAccum layout");

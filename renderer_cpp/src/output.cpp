@@ -149,6 +149,8 @@ void write_metrics(const std::string& path, const Scene& scene, const RenderResu
   j["geometry_mode"] = r.geometry_mode;
   j["requested_geometry_mode"] = scene.geometry_mode;
   j["end_caps"] = scene.end_caps;
+  j["path_loop"] = r.path_loop;
+  j["requested_path_loop"] = scene.path_loop;
   j["counts"] = r.counts;
   j["timings_ms"] = r.timings_ms;
   j["timings_ms"]["path_tracing_batches"] = r.batch_ms;

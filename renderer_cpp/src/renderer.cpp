@@ -40,6 +40,19 @@ std::string resolve_geometry_mode(const std::string& requested, const Context& c
   return requested;
 }
 
+std::string resolve_path_loop(const std::string& requested, const Context& ctx) {
+  if (requested != "auto" && requested != "megakernel" && requested != "wavefront")
+    throw SceneError("render.path_loop '" + requested + "' is not one of auto, megakernel, wavefront");
+  const DeviceInfo& d = ctx.info();
+  if (requested == "wavefront" && !d.trace_rays_indirect)
+    throw NoDeviceError("render.path_loop 'wavefront' needs rayTracingPipelineTraceRaysIndirect; device '" + d.name +
+                        "' does not offer it: use 'auto' or 'megakernel'");
+  // auto: the wavefront loop where it was measured faster, a CPU device (lavapipe, docs/PERFORMANCE.md); a GPU
+  // keeps the megakernel until the wavefront loop is measured there
+  if (requested == "auto") return d.type == "cpu" && d.trace_rays_indirect ? "wavefront" : "megakernel";
+  return requested;
+}
+
 static uint32_t geometry_of(const std::string& mode) {
   if (mode == "dots") return GEOM_DOTS;
   if (mode == "lss_emulated") return GEOM_AABB;
@@ -79,6 +92,17 @@ struct Timer {
   }
 };
 
+// Between the wavefront loop's steps: every earlier shader or transfer write before every later read or write.
+void wave_barrier(VkCommandBuffer cmd) {
+  VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+  mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_WRITE_BIT;
+  mb.dstAccessMask = VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_WRITE_BIT |
+                     VK_ACCESS_INDIRECT_COMMAND_READ_BIT;
+  const VkPipelineStageFlags st = VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR | VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT |
+                                  VK_PIPELINE_STAGE_TRANSFER_BIT;
+  vkCmdPipelineBarrier(cmd, st, st | VK_PIPELINE_STAGE_DRAW_INDIRECT_BIT, 0, 1, &mb, 0, nullptr, 0, nullptr);
+}
+
 void barrier_rt(VkCommandBuffer cmd) {
   VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
   mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT | VK_ACCESS_TRANSFER_WRITE_BIT | VK_ACCESS_ACCELERATION_STRUCTURE_WRITE_BIT_KHR;
@@ -95,7 +119,7 @@ struct RtPipeline {
   VkPipeline pipeline = VK_NULL_HANDLE;
   VkDescriptorPool desc_pool = VK_NULL_HANDLE;  // one set per frame tile (render)
   Buffer sbt;
-  VkStridedDeviceAddressRegionKHR raygen[3]{}, miss{}, hit{}, callable{};
+  VkStridedDeviceAddressRegionKHR raygen[4]{}, miss{}, hit{}, callable{};
 };
 
 // Screen rectangle (min x, min y, ~max x, ~max y, as hair_rect.comp stores it) of a groom's vertex spheres seen by
@@ -132,7 +156,7 @@ void groom_screen_rect(const FrameParams& fp, const std::vector<vec4>& verts, st
   rc[3] = std::min(rc[3], ~px(std::ceil((1.0 - ylo) * 0.5 * fh) + 1.0, fh - 1.0));
 }
 
-enum RaygenIndex : uint32_t { RG_OPAQUE_PRIMARY = 0, RG_HAIR_PRIMARY = 1, RG_PATHTRACE = 2 };
+enum RaygenIndex : uint32_t { RG_OPAQUE_PRIMARY = 0, RG_HAIR_PRIMARY = 1, RG_PATHTRACE = 2, RG_PATHTRACE_WAVE = 3, RG_COUNT = 4 };
 
 RtPipeline createRtPipeline(Context& ctx, const std::string& dir, bool allow_lss) {
   RtPipeline p;
@@ -160,12 +184,14 @@ RtPipeline createRtPipeline(Context& ctx, const std::string& dir, bool allow_lss
   VK_CHECK(vkCreatePipelineLayout(ctx.device, &pli, nullptr, &p.layout));
 
   // Stages, in the order the shader groups below refer to them.
-  enum { S_RG_OPAQUE, S_RG_HAIR, S_RG_PT, S_MISS_SKY, S_MISS_SHADOW, S_CH_MESH, S_CH_HAIR, S_INT_CONE, S_COUNT };
-  const char* names[S_COUNT] = {"opaque_primary.rgen", "hair_primary.rgen", "pathtrace.rgen", "sky.rmiss",
-                                "shadow.rmiss",        "mesh.rchit",        "hair.rchit",     "round_cone.rint"};
+  enum { S_RG_OPAQUE, S_RG_HAIR, S_RG_PT, S_RG_WAVE, S_MISS_SKY, S_MISS_SHADOW, S_CH_MESH, S_CH_HAIR, S_INT_CONE,
+         S_COUNT };
+  const char* names[S_COUNT] = {"opaque_primary.rgen", "hair_primary.rgen", "pathtrace.rgen", "pathtrace_wave.rgen",
+                                "sky.rmiss",           "shadow.rmiss",      "mesh.rchit",     "hair.rchit",
+                                "round_cone.rint"};
   const VkShaderStageFlagBits stages[S_COUNT] = {
       VK_SHADER_STAGE_RAYGEN_BIT_KHR,      VK_SHADER_STAGE_RAYGEN_BIT_KHR,      VK_SHADER_STAGE_RAYGEN_BIT_KHR,
-      VK_SHADER_STAGE_MISS_BIT_KHR,        VK_SHADER_STAGE_MISS_BIT_KHR,        VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR,
+      VK_SHADER_STAGE_RAYGEN_BIT_KHR,      VK_SHADER_STAGE_MISS_BIT_KHR,        VK_SHADER_STAGE_MISS_BIT_KHR,        VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR,
       VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR, VK_SHADER_STAGE_INTERSECTION_BIT_KHR};
   std::vector<VkPipelineShaderStageCreateInfo> st(S_COUNT);
   for (int i = 0; i < S_COUNT; ++i) {
@@ -190,7 +216,8 @@ RtPipeline createRtPipeline(Context& ctx, const std::string& dir, bool allow_lss
     return g;
   };
   std::vector<VkRayTracingShaderGroupCreateInfoKHR> groups = {
-      general(S_RG_OPAQUE), general(S_RG_HAIR), general(S_RG_PT), general(S_MISS_SKY), general(S_MISS_SHADOW),
+      general(S_RG_OPAQUE), general(S_RG_HAIR), general(S_RG_PT), general(S_RG_WAVE), general(S_MISS_SKY),
+      general(S_MISS_SHADOW),
       // hit groups, in HG_* order
       hitgroup(VK_RAY_TRACING_SHADER_GROUP_TYPE_TRIANGLES_HIT_GROUP_KHR, S_CH_MESH, VK_SHADER_UNUSED_KHR),
       hitgroup(VK_RAY_TRACING_SHADER_GROUP_TYPE_TRIANGLES_HIT_GROUP_KHR, S_CH_HAIR, VK_SHADER_UNUSED_KHR),
@@ -224,7 +251,7 @@ RtPipeline createRtPipeline(Context& ctx, const std::string& dir, bool allow_lss
   for (auto& s : st) vkDestroyShaderModule(ctx.device, s.module, nullptr);
 
   // Shader binding table. One buffer, three regions, each starting at shaderGroupBaseAlignment:
-  //   raygen: three records (opaque_primary, hair_primary, pathtrace); each trace call points its raygen region at one
+  //   raygen: four records (opaque_primary, hair_primary, pathtrace, pathtrace_wave); each trace call points its raygen region at one
   //           record (size == stride, as the spec requires);
   //   miss:   MISS_SKY, MISS_SHADOW; traceRayEXT's missIndex picks one;
   //   hit:    HG_MESH, HG_HAIR_DOTS, HG_HAIR_AABB, HG_HAIR_LSS; the instance's sbtRecordOffset picks one (one ray
@@ -237,18 +264,21 @@ RtPipeline createRtPipeline(Context& ctx, const std::string& dir, bool allow_lss
   const uint32_t ngroups = static_cast<uint32_t>(groups.size());
   std::vector<uint8_t> handles(size_t(ngroups) * hsize);
   VK_CHECK(ctx.vkGetRayTracingShaderGroupHandlesKHR(ctx.device, p.pipeline, 0, ngroups, handles.size(), handles.data()));
-  const VkDeviceSize rg_off[3] = {0, align_up(stride, base), 2 * align_up(stride, base)};
-  const VkDeviceSize miss_off = 3 * align_up(stride, base);
+  VkDeviceSize rg_off[RG_COUNT];
+  for (uint32_t i = 0; i < RG_COUNT; ++i) rg_off[i] = i * align_up(stride, base);
+  const VkDeviceSize miss_off = RG_COUNT * align_up(stride, base);
   const VkDeviceSize hit_off = miss_off + align_up(2 * stride, base);
   const VkDeviceSize total = hit_off + align_up(HG_COUNT * stride, base);
   std::vector<uint8_t> table(total, 0);
-  for (int i = 0; i < 3; ++i) std::memcpy(&table[rg_off[i]], &handles[size_t(i) * hsize], hsize);
-  for (int i = 0; i < 2; ++i) std::memcpy(&table[miss_off + i * stride], &handles[size_t(3 + i) * hsize], hsize);
-  for (uint32_t i = 0; i < HG_COUNT; ++i) std::memcpy(&table[hit_off + i * stride], &handles[size_t(5 + i) * hsize], hsize);
+  for (uint32_t i = 0; i < RG_COUNT; ++i) std::memcpy(&table[rg_off[i]], &handles[size_t(i) * hsize], hsize);
+  for (uint32_t i = 0; i < 2; ++i)
+    std::memcpy(&table[miss_off + i * stride], &handles[size_t(RG_COUNT + i) * hsize], hsize);
+  for (uint32_t i = 0; i < HG_COUNT; ++i)
+    std::memcpy(&table[hit_off + i * stride], &handles[size_t(RG_COUNT + 2 + i) * hsize], hsize);
   p.sbt = ctx.create_buffer(total + base, VK_BUFFER_USAGE_SHADER_BINDING_TABLE_BIT_KHR, MemUse::GpuOnly, "SBT");
   const VkDeviceAddress sbt_base = align_up(p.sbt.address, base);
   ctx.upload(p.sbt, table.data(), table.size(), sbt_base - p.sbt.address);
-  for (int i = 0; i < 3; ++i) p.raygen[i] = {sbt_base + rg_off[i], stride, stride};
+  for (uint32_t i = 0; i < RG_COUNT; ++i) p.raygen[i] = {sbt_base + rg_off[i], stride, stride};
   p.miss = {sbt_base + miss_off, stride, 2 * stride};
   p.hit = {sbt_base + hit_off, stride, HG_COUNT * stride};
   return p;
@@ -341,7 +371,28 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   std::vector<PerPixelBuffer> frame_bufs = {{"accumulation", uint32_t(sizeof(vec4))}};
   if (want_aov_accum) frame_bufs.push_back({"first-hit AOV", uint32_t(sizeof(AovAccum))});
   if (want_vis) frame_bufs.push_back({"visibility", uint32_t(sizeof(Visibility))});
-  const FramePlan plan = plan_frame(scene.width, scene.height, frame_bufs, frame_bufs, ctx.info());
+  // The wavefront loop keeps one PathState, one key and one place in the order per path of a wave: the samples of
+  // a batch in chunks of at most 2^22 paths (a frame of more pixels: one sample per chunk), buffers per tile.
+  const char* loop_env = std::getenv("HAIRPT_PATH_LOOP");  // A/B runs of one prepared scene
+  const std::string path_loop_req = loop_env && *loop_env ? std::string(loop_env) : scene.path_loop;
+  const bool wavefront = resolve_path_loop(path_loop_req, ctx) == "wavefront";
+  res.path_loop = wavefront ? "wavefront" : "megakernel";
+  uint64_t wave_max_slots = uint64_t(1) << 22;
+  if (const char* v = std::getenv("HAIRPT_TEST_WAVE_SLOTS"); v && *v) {  // tests: smaller chunks (never larger)
+    char* end = nullptr;
+    const unsigned long long x = std::strtoull(v, &end, 10);
+    if (*end || x == 0) throw UsageError(std::string("HAIRPT_TEST_WAVE_SLOTS must be a positive integer (got '") + v + "')");
+    wave_max_slots = std::min<uint64_t>(wave_max_slots, x);
+  }
+  // (a tile's pixels are within the launch limit already, plan_frame; a chunk of several samples must be too)
+  if (ctx.info().max_ray_dispatch_invocation_count)
+    wave_max_slots = std::min<uint64_t>(wave_max_slots, ctx.info().max_ray_dispatch_invocation_count);
+  const uint32_t wave_chunk =
+      wavefront ? uint32_t(std::min<uint64_t>(scene.spp_per_batch, std::max<uint64_t>(1, wave_max_slots / npix))) : 0;
+  std::vector<PerPixelBuffer> device_bufs = frame_bufs;
+  if (wavefront)
+    device_bufs.push_back({"wavefront path-state", uint32_t(wave_chunk * (sizeof(PathState) + 2 * sizeof(uint32_t)))});
+  const FramePlan plan = plan_frame(scene.width, scene.height, device_bufs, frame_bufs, ctx.info());
   {
     uint64_t scene_bytes = env_px.size() * sizeof(vec4);
     for (const GroomData& g : scene.grooms)
@@ -361,6 +412,8 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.timings_ms["upload"] = ms_since(t0);
 
   const uint32_t batches = (scene.spp + scene.spp_per_batch - 1) / scene.spp_per_batch;
+  // a path makes at most max(bounce limits) + 1 vertices: the wavefront loop's launches per chunk
+  const uint32_t wave_depths = std::max(scene.max_bounces, scene.max_opaque_bounces) + 1;
   Timer timer(ctx, static_cast<uint32_t>(16 + 2 * batches + 4 * ntiles));
 
   // ---- acceleration structures -------------------------------------------------------------------------
@@ -529,9 +582,66 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   // Ray offsets follow each hit's own magnitudes (shaders/ray_offset.glsl): 2^-17 (~64 ulps) of them.
   fp.misc = {0.1f, 1.f / 131072.f, scene.clamp, scene.env_rotation};
   fp.path = {scene.roulette_start, 0, 0, 0};
+  {  // the scene's bounds in render space: the wavefront loop's sort key cells (a point outside is clamped)
+    float lo[3] = {1e30f, 1e30f, 1e30f}, hi[3] = {-1e30f, -1e30f, -1e30f};
+    auto grow = [&](const vec4& v) {
+      const float c[3] = {v.x, v.y, v.z};
+      for (int k = 0; k < 3; ++k)
+        if (std::isfinite(c[k])) lo[k] = std::min(lo[k], c[k]), hi[k] = std::max(hi[k], c[k]);
+    };
+    for (const GroomData& g : scene.grooms)
+      for (const vec4& v : g.vertices) grow(v);
+    for (const MeshData& m : scene.meshes)
+      for (const vec4& v : m.positions) grow(v);
+    float scale[3];
+    for (int k = 0; k < 3; ++k) {
+      if (lo[k] > hi[k]) lo[k] = hi[k] = 0.f;
+      const float ext = hi[k] - lo[k];
+      scale[k] = ext > 0.f ? 1.f / ext : 1.f;
+    }
+    fp.bounds_min = {lo[0], lo[1], lo[2], 0};
+    fp.bounds_scale = {scale[0], scale[1], scale[2], 0};
+  }
   // (the one buffer the host writes for the passes: host-visible; every other scene buffer is device-local)
   Buffer frame = ctx.create_buffer(sizeof(FrameParams), VK_BUFFER_USAGE_UNIFORM_BUFFER_BIT, MemUse::Upload, "frame");
   ctx.upload(frame, &fp, sizeof(fp));
+
+  // ---- the wavefront loop's buffers and kernels (shared by the tiles, which run one after another) ------------
+  size_t max_tile_pix = 0;
+  for (const Tile& tl : tiles) max_tile_pix = std::max(max_tile_pix, tl.npix);
+  const size_t wave_slots = wavefront ? max_tile_pix * wave_chunk : 1;
+  Buffer wave_paths = ctx.create_buffer(wave_slots * sizeof(PathState), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                        MemUse::GpuOnly, "wave paths");
+  Buffer wave_keys_buf = ctx.create_buffer(wave_slots * sizeof(uint32_t), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                           MemUse::GpuOnly, "wave keys");
+  Buffer wave_order = ctx.create_buffer(wave_slots * sizeof(uint32_t), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                        MemUse::GpuOnly, "wave order");
+  Buffer wave_hist = ctx.create_buffer((size_t(wavefront ? WAVE_KEYS : 0) + 1) * sizeof(uint32_t),
+                                       VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "wave histogram");
+  Buffer wave_launch = ctx.create_buffer(sizeof(VkTraceRaysIndirectCommandKHR),
+                                         VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | VK_BUFFER_USAGE_INDIRECT_BUFFER_BIT,
+                                         MemUse::GpuOnly, "wave launch");
+  std::unique_ptr<ComputeKernel> wave_scan, wave_scatter, wave_resolve;
+  VkDescriptorSet wave_sort_set = VK_NULL_HANDLE;
+  std::vector<VkDescriptorSet> wave_resolve_sets;
+  if (wavefront) {
+    wave_scan = std::make_unique<ComputeKernel>(ctx, shader_dir, "wave_scan.comp",
+                                                std::vector<uint32_t>{B_WV_HIST, B_WV_INDIRECT}, sizeof(WavePush), 1);
+    wave_scatter = std::make_unique<ComputeKernel>(ctx, shader_dir, "wave_scatter.comp",
+                                                   std::vector<uint32_t>{B_WV_KEYS, B_WV_ORDER, B_WV_HIST},
+                                                   sizeof(WavePush), 1);
+    wave_resolve = std::make_unique<ComputeKernel>(
+        ctx, shader_dir, "wave_resolve.comp", std::vector<uint32_t>{B_WV_PATHS, B_WV_ACCUM, B_WV_AOV_ACCUM, B_WV_COUNTERS},
+        sizeof(WavePush), static_cast<uint32_t>(ntiles));
+    wave_sort_set = wave_scatter->make_set({{B_WV_KEYS, &wave_keys_buf}, {B_WV_ORDER, &wave_order},
+                                            {B_WV_HIST, &wave_hist}});
+    for (const Tile& tl : tiles)
+      wave_resolve_sets.push_back(wave_resolve->make_set({{B_WV_PATHS, &wave_paths}, {B_WV_ACCUM, &tl.accum},
+                                                          {B_WV_AOV_ACCUM, &tl.aov}, {B_WV_COUNTERS, &counters}}));
+    res.memory_bytes["wave_buffers"] = double(wave_paths.size + wave_keys_buf.size + wave_order.size + wave_hist.size);
+  }
+  VkDescriptorSet wave_scan_set =
+      wavefront ? wave_scan->make_set({{B_WV_HIST, &wave_hist}, {B_WV_INDIRECT, &wave_launch}}) : VK_NULL_HANDLE;
 
   // ---- pipeline and descriptors ----------------------------------------------------------------------------
   t0 = Clock::now();
@@ -572,6 +682,10 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
     bufs[B_ENVMAP] = &envmap;
     bufs[B_HAIR_RECT] = &rect;
     bufs[B_COUNTERS] = &counters;
+    bufs[B_WAVE_PATHS] = &wave_paths;
+    bufs[B_WAVE_KEYS] = &wave_keys_buf;
+    bufs[B_WAVE_ORDER] = &wave_order;
+    bufs[B_WAVE_HIST] = &wave_hist;
     std::vector<VkDescriptorBufferInfo> infos(B_COUNT);
     std::vector<VkWriteDescriptorSet> writes;
     VkWriteDescriptorSetAccelerationStructureKHR asw{VK_STRUCTURE_TYPE_WRITE_DESCRIPTOR_SET_ACCELERATION_STRUCTURE_KHR};
@@ -599,10 +713,13 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
     vkCmdBindPipeline(c, VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR, pl.pipeline);
     vkCmdBindDescriptorSets(c, VK_PIPELINE_BIND_POINT_RAY_TRACING_KHR, pl.layout, 0, 1, &tl.set, 0, nullptr);
   };
-  auto trace = [&](VkCommandBuffer c, uint32_t raygen, const PushConstants& pc, uint32_t w, uint32_t h) {
+  auto push = [&](VkCommandBuffer c, const PushConstants& pc) {
     vkCmdPushConstants(c, pl.layout, VK_SHADER_STAGE_RAYGEN_BIT_KHR | VK_SHADER_STAGE_CLOSEST_HIT_BIT_KHR |
                                          VK_SHADER_STAGE_MISS_BIT_KHR | VK_SHADER_STAGE_INTERSECTION_BIT_KHR,
                        0, sizeof(pc), &pc);
+  };
+  auto trace = [&](VkCommandBuffer c, uint32_t raygen, const PushConstants& pc, uint32_t w, uint32_t h) {
+    push(c, pc);
     ctx.vkCmdTraceRaysKHR(c, &pl.raygen[raygen], &pl.miss, &pl.hit, &pl.callable, w, h, 1);
   };
 
@@ -611,8 +728,8 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   t0 = Clock::now();
   cmd = ctx.begin_commands();
   bind(cmd, tiles[0]);
-  for (uint32_t rg : {RG_OPAQUE_PRIMARY, RG_HAIR_PRIMARY, RG_PATHTRACE}) {
-    trace(cmd, rg, PushConstants{{0, 1, 0, 0}}, 1, 1);
+  for (uint32_t rg : {RG_OPAQUE_PRIMARY, RG_HAIR_PRIMARY, wavefront ? RG_PATHTRACE_WAVE : RG_PATHTRACE}) {
+    trace(cmd, rg, PushConstants{{0, 1, 0, 0}, {0, 1, 0, 0}}, 1, 1);  // (pathtrace_wave: a wave of no slots)
     barrier_rt(cmd);
   }
   auto rect_push = [&](uint32_t first, uint32_t count) {
@@ -711,7 +828,47 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
     for (size_t t = 0; t < ntiles; ++t) {  // every tile in one submit: a batch is still one progress step
       bind(cmd, tiles[t]);
       if (t == 0) q = timer.begin(cmd);
-      trace(cmd, RG_PATHTRACE, PushConstants{{first, count, 0, tiles[t].rows.y0}}, scene.width, tiles[t].rows.rows);
+      if (!wavefront) {
+        trace(cmd, RG_PATHTRACE, PushConstants{{first, count, 0, tiles[t].rows.y0}, {}}, scene.width,
+              tiles[t].rows.rows);
+        continue;
+      }
+      // Wavefront: per chunk of samples, one launch per path vertex; between two launches the live paths are
+      // counted per key (by the launch), the counts turned into offsets (wave_scan) and the paths placed in key
+      // order (wave_scatter); at the end the samples are summed per pixel (wave_resolve).
+      const uint32_t npix_t = static_cast<uint32_t>(tiles[t].npix);
+      for (uint32_t c0 = 0; c0 < count; c0 += wave_chunk) {
+        const uint32_t cn = std::min(wave_chunk, count - c0);
+        const uint32_t slots = npix_t * cn;
+        const WavePush wp{{slots, npix_t, cn, 0}, {0, 0, 0, 0}};
+        for (uint32_t d = 0; d < wave_depths; ++d) {
+          vkCmdFillBuffer(cmd, wave_hist.buffer, 0, VkDeviceSize(WAVE_KEYS) * sizeof(uint32_t), 0u);
+          wave_barrier(cmd);
+          bind(cmd, tiles[t]);
+          const PushConstants pc{{first + c0, cn, 0, tiles[t].rows.y0}, {slots, npix_t, d, 0}};
+          if (d == 0) {
+            const uint32_t lw = std::min(slots, WAVE_LAUNCH_WIDTH);
+            trace(cmd, RG_PATHTRACE_WAVE, pc, lw, (slots + lw - 1) / lw);
+          } else {  // exactly the live paths (wave_scan wrote the size)
+            push(cmd, pc);
+            ctx.vkCmdTraceRaysIndirectKHR(cmd, &pl.raygen[RG_PATHTRACE_WAVE], &pl.miss, &pl.hit, &pl.callable,
+                                          wave_launch.address);
+          }
+          wave_barrier(cmd);
+          if (d + 1 == wave_depths) break;
+          wave_scan->dispatch(cmd, wave_scan_set, &wp, 256, 256);
+          wave_barrier(cmd);
+          wave_scatter->dispatch(cmd, wave_sort_set, &wp, slots, 64, 7);
+          wave_barrier(cmd);
+        }
+        float clamp_v = scene.clamp > 0.f ? scene.clamp : 0.f;
+        uint32_t clamp_bits;
+        std::memcpy(&clamp_bits, &clamp_v, sizeof clamp_bits);
+        const WavePush rp{{slots, npix_t, cn, 0}, {first + c0 == 0 ? 1u : 0u, want_aov_accum ? 1u : 0u, clamp_bits, 0}};
+        wave_resolve->dispatch(cmd, wave_resolve_sets[t], &rp, npix_t, 64, 7);
+        wave_barrier(cmd);
+        res.counts["wave_launches"] += wave_depths;
+      }
     }
     timer.end(cmd, q);
     ctx.submit_and_wait(cmd);
@@ -775,6 +932,8 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.memory_bytes["host_visible_peak"] = double(ctx.host_visible_bytes_peak());  // staging, readback, uniforms
   destroy_pipeline(ctx, pl);
   rect_kernel.reset();
+  wave_scan.reset(), wave_scatter.reset(), wave_resolve.reset();
+  for (Buffer* b : {&wave_paths, &wave_keys_buf, &wave_order, &wave_hist, &wave_launch}) ctx.destroy(*b);
   for (Tile& tl : tiles)
     for (Buffer* b : {&tl.accum, &tl.aov, &tl.vis}) ctx.destroy(*b);
   for (Buffer* b : {&counters, &rect, &envmap, &frame}) ctx.destroy(*b);

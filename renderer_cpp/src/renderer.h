@@ -28,6 +28,7 @@ struct RenderResult {
   };
   std::vector<Saving> savings;
   std::string geometry_mode;                  // resolved mode
+  std::string path_loop;                      // "megakernel" or "wavefront" (render.path_loop, HAIRPT_PATH_LOOP)
   float rgb_max = 0.f;                        // largest |R|, |G|, |B| of the beauty (picks the EXR's rgb format)
   uint32_t frame_rows_per_tile = 0;           // the frame was traced in tiles of this many rows (limits.h)
   std::string frame_tiles_limited_by;         // the device limit that made it more than one tile ("" when one)
@@ -38,6 +39,10 @@ using ProgressFn = std::function<void(uint32_t batch, uint32_t batches, uint32_t
 
 // Resolves geometry.mode ("auto" -> "lss" when native, else "lss_emulated"); throws when "lss" is not native.
 std::string resolve_geometry_mode(const std::string& requested, const Context& ctx);
+
+// Resolves render.path_loop ("auto" -> "wavefront" on a CPU device, else "megakernel"); throws when "wavefront"
+// lacks indirect trace launches.
+std::string resolve_path_loop(const std::string& requested, const Context& ctx);
 
 RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_dir, const ProgressFn& progress);
 

@@ -304,6 +304,8 @@ Scene load_scene(const std::string& path) {
     const Node clamp = r.at("clamp");  // null or 0: no radiance clamp
     s.clamp = clamp.is_null() ? 0.f : clamp.number(0.f);
     s.hair_primary_bounds = r.at("hair_primary_bounds").boolean();
+    // optional (a scene prepared before it existed renders as "auto"; the images do not depend on it)
+    if (r.has("path_loop")) s.path_loop = r.at("path_loop").one_of({"auto", "megakernel", "wavefront"});
     const int64_t rr = r.at("roulette_start").integer(-1, INT32_MAX);  // -1: no Russian roulette
     s.roulette_start = rr < 0 ? ROULETTE_OFF : static_cast<uint32_t>(rr);
     const Node aovs = r.at("aovs");

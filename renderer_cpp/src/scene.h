@@ -70,6 +70,9 @@ struct Scene {
   bool end_caps_none() const { return end_caps == "none"; }
   bool smooth_tangents = true;
   bool hair_primary_bounds = false;  // render.hair_primary_bounds: trace hair_primary inside the hair's screen rect
+  // render.path_loop: "megakernel" (pathtrace.rgen: one launch per batch, each lane runs its paths to the end),
+  // "wavefront" (pathtrace_wave.rgen: one launch per path vertex, the live rays sorted between launches) or "auto"
+  std::string path_loop = "auto";
 
   bool wants_aov(const std::string& name) const;
 };

@@ -252,6 +252,7 @@ void Context::enumerate() {
     d.max_storage_buffer_range = p.limits.maxStorageBufferRange;
     d.max_image_dimension_2d = p.limits.maxImageDimension2D;
     d.ray_query = rq_ext && rq.rayQuery;
+    d.trace_rays_indirect = rt_ext && rtp.rayTracingPipelineTraceRaysIndirect;
     d.ray_tracing_pipeline = rt_ext && rtp.rayTracingPipeline && asf.accelerationStructure &&
                              v12.bufferDeviceAddress && v12.scalarBlockLayout && d.api_version >= VK_API_VERSION_1_2;
     if (!rt_ext)
@@ -436,6 +437,7 @@ void Context::open_device(const std::string& spec, bool want_lss) {
   m5.maintenance5 = VK_TRUE;
   VkPhysicalDeviceRayTracingPipelineFeaturesKHR rtp{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_RAY_TRACING_PIPELINE_FEATURES_KHR};
   rtp.rayTracingPipeline = VK_TRUE;
+  rtp.rayTracingPipelineTraceRaysIndirect = d.trace_rays_indirect ? VK_TRUE : VK_FALSE;
   VkPhysicalDeviceAccelerationStructureFeaturesKHR asf{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_ACCELERATION_STRUCTURE_FEATURES_KHR};
   asf.accelerationStructure = VK_TRUE;
   VkPhysicalDeviceVulkan12Features v12{VK_STRUCTURE_TYPE_PHYSICAL_DEVICE_VULKAN_1_2_FEATURES};
@@ -484,6 +486,7 @@ void Context::open_device(const std::string& spec, bool want_lss) {
   HL_LOAD(vkCreateRayTracingPipelinesKHR)
   HL_LOAD(vkGetRayTracingShaderGroupHandlesKHR)
   HL_LOAD(vkCmdTraceRaysKHR)
+  HL_LOAD(vkCmdTraceRaysIndirectKHR)
 #undef HL_LOAD
   if (debug_utils_)
     vkSetDebugUtilsObjectNameEXT =
@@ -840,6 +843,7 @@ std::string devices_json(const std::vector<DeviceInfo>& infos, int chosen) {
     j["device_id"] = d.device_id;
     j["ray_tracing_pipeline"] = d.ray_tracing_pipeline;
     j["ray_query"] = d.ray_query;
+    j["trace_rays_indirect"] = d.trace_rays_indirect;
     j["native_lss"] = d.native_lss;
     j["lss_extension"] = d.lss_extension;
     j["maintenance5"] = d.maintenance5;

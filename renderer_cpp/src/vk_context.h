@@ -38,6 +38,7 @@ struct DeviceInfo {
   uint8_t pipeline_cache_uuid[VK_UUID_SIZE] = {};  // VkPhysicalDeviceProperties::pipelineCacheUUID
   bool ray_tracing_pipeline = false;  // VK_KHR_ray_tracing_pipeline + acceleration_structure + features
   bool ray_query = false;
+  bool trace_rays_indirect = false;  // rayTracingPipelineTraceRaysIndirect (the wavefront loop's launches)
   bool native_lss = false;            // everything native LSS needs (below), with ray tracing: geometry.mode lss
   bool lss_extension = false;         // VK_NV_ray_tracing_linear_swept_spheres listed (features may still be off)
   bool lss_feature = false;           // ...RayTracingLinearSweptSpheresFeaturesNV::linearSweptSpheres
@@ -148,6 +149,7 @@ class Context {
   PFN_vkCreateRayTracingPipelinesKHR vkCreateRayTracingPipelinesKHR = nullptr;
   PFN_vkGetRayTracingShaderGroupHandlesKHR vkGetRayTracingShaderGroupHandlesKHR = nullptr;
   PFN_vkCmdTraceRaysKHR vkCmdTraceRaysKHR = nullptr;
+  PFN_vkCmdTraceRaysIndirectKHR vkCmdTraceRaysIndirectKHR = nullptr;
   PFN_vkSetDebugUtilsObjectNameEXT vkSetDebugUtilsObjectNameEXT = nullptr;
 
  private:

@@ -1,5 +1,5 @@
 """GPU-machine side of scripts/gpu/run.sh: the standard scene prepared once per mode, rendered by several hairpt
-builds interleaved. BINS="name=path[:shader_dir],..."; ARGS_<name>: extra hairpt arguments; writes $OUT/ab.json
+builds interleaved. BINS="name=path[:shader_dir],..."; ARGS_<name>: extra hairpt arguments; ENV_<name>: "VAR=value ..." for that build; writes $OUT/ab.json
 (every metrics.json) and prints medians."""
 import json
 import os
@@ -41,6 +41,8 @@ for r in range(runs):
             if sh:
                 env["HAIRLOOK_SHADER_DIR"] = sh
             extra = os.environ.get(f"ARGS_{name}", "").split()
+            env.pop("HAIRPT_PATH_LOOP", None)
+            env.update(kv.split("=", 1) for kv in os.environ.get(f"ENV_{name}", "").split())
             o = work / f"o_{name}_{m}"
             t0 = time.time()
             p = subprocess.run([exe, "render", str(scenes[m]), "--out", str(o), *extra], capture_output=True, text=True, env=env)

@@ -24,7 +24,7 @@ def test_one_batch_equals_one_sample_per_batch(tmp_path, mode):
     images = {}
     for batch in (1, 8):
         job = write_job_file(tmp_path / f"b{batch}", geometry={"mode": mode},
-                             render={**render, "spp_per_batch": batch})
+                             render={**render, "spp_per_batch": batch, "path_loop": "megakernel"})
         r = render_job(job, tmp_path / f"out{batch}", previews=False)
         images[batch], _ = read_exr(r.exr)
     one, many = images[1], images[8]

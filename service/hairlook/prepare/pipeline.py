@@ -512,7 +512,7 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path, *, policy: 
                    "max_bounces": r.max_bounces, "max_opaque_bounces": r.max_opaque_bounces, "seed": r.seed,
                    "aovs": list(r.aovs), "clamp": r.clamp,
                    "roulette_start": -1 if r.roulette_start is None else r.roulette_start,
-                   "hair_primary_bounds": r.hair_primary_bounds},
+                   "hair_primary_bounds": r.hair_primary_bounds, "path_loop": r.path_loop},
         "geometry": {"mode": job.geometry.mode, "smooth_tangents": job.geometry.smooth_tangents,
                      "end_caps": job.geometry.end_caps},
     }

@@ -401,6 +401,13 @@ class Render(_Model):
                            "hair's screen rectangle, found from the strand vertices (on the GPU after skinning); "
                            "false traces every pixel. The images are the same either way. Off by default: on "
                            "lavapipe the skipped rays are misses that cost next to nothing (docs/PERFORMANCE.md).")
+    path_loop: Literal["auto", "megakernel", "wavefront"] = Field(
+        "auto", description="How the path-tracing loop runs. megakernel: one launch per batch, each invocation runs "
+                            "its paths to the end; wavefront: one launch per path vertex over the live paths, "
+                            "sorted between launches by direction octant and origin cell (a CPU device runs eight "
+                            "paths in lockstep, and similar rays walk the same BVH nodes). The images are the same "
+                            "bit for bit. auto: wavefront on a CPU device (lavapipe), where it is faster, megakernel "
+                            "on a GPU (docs/PERFORMANCE.md).")
     time: SFloat = Field(0.0, ge=-1.0e6, le=1.0e6, allow_inf_nan=False,
                          description="Frame time: mesh animations are evaluated here.")
     denoise: SBool = Field(

@@ -136,6 +136,7 @@ class SceneRender(_Record):
     clamp: float | None
     roulette_start: int              # -1: no Russian roulette
     hair_primary_bounds: bool
+    path_loop: Literal["auto", "megakernel", "wavefront"]
 
 
 class SceneGeometry(_Record):
