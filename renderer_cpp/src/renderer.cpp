@@ -375,8 +375,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   // a batch in chunks of at most 2^22 paths (a frame of more pixels: one sample per chunk), buffers per tile.
   const char* loop_env = std::getenv("HAIRPT_PATH_LOOP");  // A/B runs of one prepared scene
   const std::string path_loop_req = loop_env && *loop_env ? std::string(loop_env) : scene.path_loop;
-  const bool wavefront = resolve_path_loop(path_loop_req, ctx) == "wavefront";
-  res.path_loop = wavefront ? "wavefront" : "megakernel";
+  bool wavefront = resolve_path_loop(path_loop_req, ctx) == "wavefront";
   uint64_t wave_max_slots = uint64_t(1) << 22;
   if (const char* v = std::getenv("HAIRPT_TEST_WAVE_SLOTS"); v && *v) {  // tests: smaller chunks (never larger)
     char* end = nullptr;
@@ -387,20 +386,38 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   // (a tile's pixels are within the launch limit already, plan_frame; a chunk of several samples must be too)
   if (ctx.info().max_ray_dispatch_invocation_count)
     wave_max_slots = std::min<uint64_t>(wave_max_slots, ctx.info().max_ray_dispatch_invocation_count);
-  const uint32_t wave_chunk =
-      wavefront ? uint32_t(std::min<uint64_t>(scene.spp_per_batch, std::max<uint64_t>(1, wave_max_slots / npix))) : 0;
-  std::vector<PerPixelBuffer> device_bufs = frame_bufs;
-  if (wavefront)
-    device_bufs.push_back({"wavefront path-state", uint32_t(wave_chunk * (sizeof(PathState) + 2 * sizeof(uint32_t)))});
-  const FramePlan plan = plan_frame(scene.width, scene.height, device_bufs, frame_bufs, ctx.info());
-  {
-    uint64_t scene_bytes = env_px.size() * sizeof(vec4);
-    for (const GroomData& g : scene.grooms)
-      scene_bytes += g.vertices.size() * 2 * sizeof(vec4) + g.segs.size() * sizeof(SegmentRef);
-    for (const MeshData& m : scene.meshes)
-      scene_bytes += (m.positions.size() + m.normals.size()) * sizeof(vec4) + m.indices.size() * sizeof(uint32_t);
-    check_frame_memory(scene.width, scene.height, plan, scene_bytes, ctx.info());
+  const uint64_t wave_bytes = sizeof(PathState) + 2 * sizeof(uint32_t);  // per path: state, key, place in the order
+  // samples per chunk: within the slot cap, and a row of the tile's states within one binding
+  uint64_t chunk_fit = std::min<uint64_t>(scene.spp_per_batch, std::max<uint64_t>(1, wave_max_slots / npix));
+  chunk_fit = std::min<uint64_t>(chunk_fit, max_binding_bytes(ctx.info()) / (uint64_t(scene.width) * wave_bytes));
+  uint64_t scene_bytes = env_px.size() * sizeof(vec4);
+  for (const GroomData& g : scene.grooms)
+    scene_bytes += g.vertices.size() * 2 * sizeof(vec4) + g.segs.size() * sizeof(SegmentRef);
+  for (const MeshData& m : scene.meshes)
+    scene_bytes += (m.positions.size() + m.normals.size()) * sizeof(vec4) + m.indices.size() * sizeof(uint32_t);
+  auto plan_for = [&](bool wave) {
+    std::vector<PerPixelBuffer> device_bufs = frame_bufs;
+    if (wave) device_bufs.push_back({"wavefront path-state", uint32_t(std::max<uint64_t>(1, chunk_fit) * wave_bytes)});
+    FramePlan pl = plan_frame(scene.width, scene.height, device_bufs, frame_bufs, ctx.info());
+    check_frame_memory(scene.width, scene.height, pl, scene_bytes, ctx.info());
+    return pl;
+  };
+  FramePlan plan;
+  if (wavefront && path_loop_req == "auto") {
+    // auto: the megakernel where the wavefront loop's state would not fit (a binding, the memory)
+    try {
+      if (chunk_fit == 0) throw SceneError("no room");
+      plan = plan_for(true);
+    } catch (const Error&) {
+      wavefront = false;
+      res.skipped.push_back("wavefront path loop (its path states do not fit this device's limits; megakernel)");
+    }
   }
+  if (!wavefront || path_loop_req != "auto") plan = plan_for(wavefront);
+  res.path_loop = wavefront ? "wavefront" : "megakernel";
+  const uint32_t wave_chunk = wavefront ? uint32_t(std::max<uint64_t>(1, chunk_fit)) : 0;
+  // a path makes at most max(bounce limits) + 1 vertices: the wavefront loop's launches per chunk
+  const uint32_t wave_depths = std::max(scene.max_bounces, scene.max_opaque_bounces) + 1;
   const size_t ntiles = plan.tiles.size();
   res.counts["frame_tiles"] = double(ntiles);
   res.frame_rows_per_tile = plan.rows_per_tile;
@@ -412,8 +429,6 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.timings_ms["upload"] = ms_since(t0);
 
   const uint32_t batches = (scene.spp + scene.spp_per_batch - 1) / scene.spp_per_batch;
-  // a path makes at most max(bounce limits) + 1 vertices: the wavefront loop's launches per chunk
-  const uint32_t wave_depths = std::max(scene.max_bounces, scene.max_opaque_bounces) + 1;
   Timer timer(ctx, static_cast<uint32_t>(16 + 2 * batches + 4 * ntiles));
 
   // ---- acceleration structures -------------------------------------------------------------------------
