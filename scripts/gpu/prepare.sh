@@ -6,7 +6,8 @@ set -euo pipefail
 rev=${1:-ccab6ad}
 root=$(git rev-parse --show-toplevel)
 cd "$root"
-src=$(mktemp -d)
+src=/tmp/gpu-src-head  # a fixed path, so that the head build's CMake cache stays valid between runs
+rm -rf "$src" && mkdir -p "$src"
 git archive "$rev" renderer_cpp shaders | tar -x -C "$src"
 for pair in "head:$src" "new:$root"; do
   name=${pair%%:*}; dir=${pair#*:}
@@ -15,7 +16,6 @@ for pair in "head:$src" "new:$root"; do
   rm -rf ".gpu/build_$name" && mkdir -p ".gpu/build_$name"
   cp -r "/tmp/gpu-build-$name"/{hairpt,libhairlook_order.so,shaders} ".gpu/build_$name/"
 done
-rm -rf "$src"
 mkdir -p .gl .whl
 if ! ls .gl/libvulkan1_*.deb >/dev/null 2>&1; then
   o='-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp/amd64'
