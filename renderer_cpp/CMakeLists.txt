@@ -39,7 +39,7 @@ endforeach()
 add_custom_target(shaders ALL DEPENDS ${SPV_FILES})
 
 add_executable(hairpt src/main.cpp src/vk_context.cpp src/scene.cpp src/accel.cpp src/renderer.cpp src/output.cpp
-                      src/probes.cpp src/compute.cpp src/limits.cpp src/vma.cpp)
+                      src/probes.cpp src/compute.cpp src/limits.cpp src/vma.cpp src/layouts.cpp)
 target_compile_options(hairpt PRIVATE -Wall -Wextra -Wno-missing-field-initializers)
 # AMD's Vulkan Memory Allocator (one header, vendored; its implementation is src/vma.cpp): a system include, so
 # that the header's own warnings stay out of hairpt's.

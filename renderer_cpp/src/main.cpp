@@ -17,6 +17,7 @@
 #include <set>
 
 #include "accel.h"
+#include "layouts.h"
 #include "output.h"
 #include "probes.h"
 #include "renderer.h"
@@ -34,6 +35,7 @@ const char* const kUsage =
     "       hairpt probe-lss-geometry SCENE.json OUT.json\n"
     "       hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]\n"
     "       hairpt probe-skin SCENE.json VERTICES.f32 [--device N|UUID]\n"
+    "       hairpt layouts --json\n"
     "SCENE.json is a prepared scene (hairlook prepare JOB --out DIR); see docs/RENDERER.md.\n";
 
 struct Args {
@@ -51,7 +53,8 @@ struct Args {
 Args parse_args(int argc, char** argv) {
   Args a;
   if (argc < 2)
-    throw hl::UsageError("no command given (devices, render, probe-lss, probe-lss-geometry, probe-bsdf, probe-skin); "
+    throw hl::UsageError("no command given (devices, render, probe-lss, probe-lss-geometry, probe-bsdf, probe-skin, "
+                         "layouts); "
                          "try hairpt --help");
   a.command = argv[1];
   if (a.command == "--help" || a.command == "-h" || a.command == "help") {
@@ -59,14 +62,15 @@ Args parse_args(int argc, char** argv) {
     return a;
   }
   static const std::set<std::string> commands = {"devices", "render", "probe-lss", "probe-lss-geometry", "probe-bsdf",
-                                                 "probe-skin"};
+                                                 "probe-skin", "layouts"};
   if (!commands.count(a.command))
     throw hl::UsageError("unknown command '" + a.command +
-                         "' (devices, render, probe-lss, probe-lss-geometry, probe-bsdf, probe-skin)");
+                         "' (devices, render, probe-lss, probe-lss-geometry, probe-bsdf, probe-skin, layouts)");
   const std::set<std::string> allowed = a.command == "devices"  ? std::set<std::string>{"--json", "--device"}
                                         : a.command == "render" ? std::set<std::string>{"--out", "--device", "--pipeline-cache"}
                                         : a.command == "probe-lss" ? std::set<std::string>{"--end-caps", "--device"}
                                         : a.command == "probe-lss-geometry" ? std::set<std::string>{}
+                                        : a.command == "layouts" ? std::set<std::string>{"--json"}
                                                                 : std::set<std::string>{"--device"};
   for (int i = 2; i < argc; ++i) {
     std::string s = argv[i];
@@ -279,6 +283,11 @@ int main(int argc, char** argv) {
       return 0;
     }
     if (a.command == "devices") return cmd_devices(a);
+    if (a.command == "layouts") {  // no device needed: the compiler's offsets of the host_device.h records
+      if (!a.positional.empty() || !a.json) throw hl::UsageError("usage: hairpt layouts --json");
+      std::cout << hl::layouts_json().dump() << std::endl;
+      return 0;
+    }
     if (a.command == "render") return cmd_render(a);
     if (a.command == "probe-lss") return cmd_probe_lss(a);
     if (a.command == "probe-skin") return cmd_probe_skin(a);

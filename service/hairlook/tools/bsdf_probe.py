@@ -23,22 +23,42 @@ import numpy as np
 
 from hairlook.prepare.materials import material_record
 from hairlook.renderer import RenderFailed, find_hairpt, run_hairpt
+from hairlook.renderer.layouts import constant, struct_dtype
 from hairlook.renderer.locate import not_found_message
 from hairlook.schema.job import HairMaterial
 
-MODELS = {"chiang": 0, "far_field": 1}       # HairMaterialGpu.model.x (HAIR_MODEL_*)
 MODE_EVAL, MODE_SAMPLE = 0, 1
 FURNACE_BETAS = (0.1, 0.3, 0.5, 0.7, 0.9)
 
-# Raw layouts of host_device.h (all members 16-byte vec4/uvec4, little endian).
-MATERIAL_DTYPE = np.dtype([("sigma_a", "<f4", 4), ("rough", "<f4", 4), ("lobe_mult", "<f4", 4),
-                           ("model", "<u4", 4), ("melanin", "<f4", 4), ("tint_sigma_a", "<f4", 4),
-                           ("lookdev", "<f4", 4)])
-HAIR_FLAG_VARY_MELANIN = 1
-QUERY_DTYPE = np.dtype([("wo_h", "<f4", 4), ("wi", "<f4", 4), ("u", "<f4", 4), ("mode", "<u4", 4)])
-RESULT_DTYPE = np.dtype([("f_pdf", "<f4", 4), ("wi_valid", "<f4", 4), ("weight_pdf", "<f4", 4),
-                         ("albedo", "<f4", 4)])
-assert MATERIAL_DTYPE.itemsize == 112 and QUERY_DTYPE.itemsize == 64 and RESULT_DTYPE.itemsize == 64
+
+# The raw records (HairMaterialGpu, BsdfProbeIn, BsdfProbeOut) and the model constants come from host_device.h
+# through ``hairpt layouts --json`` (hairlook.renderer.layouts), loaded on first use: MATERIAL_DTYPE,
+# QUERY_DTYPE, RESULT_DTYPE, MODELS and HAIR_FLAG_VARY_MELANIN are module attributes built then.
+def material_dtype() -> np.dtype:
+    return struct_dtype("HairMaterialGpu")
+
+
+def query_dtype() -> np.dtype:
+    return struct_dtype("BsdfProbeIn")
+
+
+def result_dtype() -> np.dtype:
+    return struct_dtype("BsdfProbeOut")
+
+
+def models() -> dict[str, int]:
+    """HairMaterialGpu.model.x of each schema model name (HAIR_MODEL_*)."""
+    return {"chiang": constant("HAIR_MODEL_CHIANG"), "far_field": constant("HAIR_MODEL_FAR_FIELD")}
+
+
+_LAZY = {"MATERIAL_DTYPE": material_dtype, "QUERY_DTYPE": query_dtype, "RESULT_DTYPE": result_dtype,
+         "MODELS": models, "HAIR_FLAG_VARY_MELANIN": lambda: constant("HAIR_FLAG_VARY_MELANIN")}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return _LAZY[name]()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class ProbeError(RuntimeError):
@@ -48,9 +68,10 @@ class ProbeError(RuntimeError):
 # ------------------------------------------------------------------------------------------------ materials
 def _model_index(model: str | int) -> int:
     if isinstance(model, str):
-        if model not in MODELS:
-            raise ValueError(f"unknown hair model {model!r} (expected one of {sorted(MODELS)})")
-        return MODELS[model]
+        known = models()
+        if model not in known:
+            raise ValueError(f"unknown hair model {model!r} (expected one of {sorted(known)})")
+        return known[model]
     return int(model)
 
 
@@ -62,13 +83,13 @@ def material_gpu_raw(sigma_a=(0.0, 0.0, 0.0), beta_m: float = 0.3, beta_n: float
     """HairMaterialGpu record (structured array of shape ()) from already converted parameters.
 
     ``melanin`` = (root concentration, tip concentration, redness) is read only with ``vary_melanin``."""
-    m = np.zeros((), MATERIAL_DTYPE)
+    m = np.zeros((), material_dtype())
     sa = np.broadcast_to(np.asarray(sigma_a, np.float64), (3,))
     m["sigma_a"][:3] = sa
     m["rough"] = (beta_m, beta_n, alpha_rad, eta)
     m["lobe_mult"][:3] = np.broadcast_to(np.asarray(lobe_mult, np.float64), (3,))
     m["model"][0] = _model_index(model)
-    m["model"][1] = HAIR_FLAG_VARY_MELANIN if vary_melanin else 0
+    m["model"][1] = constant("HAIR_FLAG_VARY_MELANIN") if vary_melanin else 0
     m["melanin"][:3] = melanin
     m["tint_sigma_a"][:3] = tint_sigma_a
     m["lookdev"][:3] = (coat, melanin_randomize, roughness_randomize)
@@ -92,7 +113,7 @@ def material_gpu(material: Mapping[str, Any] | HairMaterial) -> np.ndarray:
 
 def as_material_records(material) -> np.ndarray:
     """1-D MATERIAL_DTYPE array from a job-schema material, one record, an array of records or a list of them."""
-    if isinstance(material, np.ndarray) and material.dtype == MATERIAL_DTYPE:
+    if isinstance(material, np.ndarray) and material.dtype == material_dtype():
         return np.ascontiguousarray(material).reshape(-1)
     if isinstance(material, list | tuple):
         return np.concatenate([as_material_records(m) for m in material])
@@ -159,10 +180,10 @@ class BsdfProbe:
 
         ``material``: a job-schema material (dict / HairMaterial), one MATERIAL_DTYPE record, or an array of
         records (query i then uses record ``queries["mode"][i, 1]``)."""
-        q = np.ascontiguousarray(queries, QUERY_DTYPE).reshape(-1)
+        q = np.ascontiguousarray(queries, query_dtype()).reshape(-1)
         mats = as_material_records(material)
         if q.shape[0] == 0:
-            return np.zeros(0, RESULT_DTYPE)
+            return np.zeros(0, result_dtype())
         if int(q["mode"][:, 1].max()) >= mats.shape[0]:
             raise ValueError("a query names a material record past the end of the material array")
         with tempfile.TemporaryDirectory(prefix="hairlook-bsdf-", dir=self.workdir) as tmp:
@@ -173,7 +194,7 @@ class BsdfProbe:
                 run_hairpt(["probe-bsdf", str(qp), str(mp), str(rp)], exe=self.hairpt, device=self.device)
             except RenderFailed as e:
                 raise ProbeError(f"hairpt probe-bsdf failed ({e.kind}): {e}") from e
-            out = np.fromfile(rp, RESULT_DTYPE)
+            out = np.fromfile(rp, result_dtype())
         if out.shape[0] != q.shape[0]:
             raise ProbeError(f"probe returned {out.shape[0]} results for {q.shape[0]} queries")
         self.calls += 1
@@ -185,7 +206,7 @@ class BsdfProbe:
         wo, wi, h = np.broadcast_arrays(np.asarray(wo, np.float64), np.asarray(wi, np.float64),
                                         np.asarray(h, np.float64)[..., None])
         n = int(np.prod(wo.shape[:-1]))
-        q = np.zeros(n, QUERY_DTYPE)
+        q = np.zeros(n, query_dtype())
         q["wo_h"][:, :3] = wo.reshape(n, 3)
         q["wo_h"][:, 3] = h[..., 0].reshape(n)
         q["wi"][:, :3] = wi.reshape(n, 3)
@@ -198,7 +219,7 @@ class BsdfProbe:
         wo, u = np.asarray(wo, np.float64), np.asarray(u, np.float64)
         h = np.asarray(h, np.float64)
         n = u.reshape(-1, 4).shape[0]
-        q = np.zeros(n, QUERY_DTYPE)
+        q = np.zeros(n, query_dtype())
         q["wo_h"][:, :3] = np.broadcast_to(wo, (n, 3))
         q["wo_h"][:, 3] = np.broadcast_to(h, (n,))
         q["u"] = u.reshape(n, 4)
