@@ -14,5 +14,5 @@ rm -f /tmp/pc.bin
 BINS="head=$G/build_head/hairpt,new=$G/build_new/hairpt,newpc=$G/build_new/hairpt,wave=$G/build_new/hairpt" \
 ARGS_newpc="--pipeline-cache /tmp/pc.bin" ENV_new="HAIRPT_PATH_LOOP=megakernel" ENV_wave="HAIRPT_PATH_LOOP=wavefront" timeout 280 python3 $S/ab.py 2>&1 | tee $OUT/ab.log | grep -v '^[0-9] '
 ls -la /tmp/pc.bin
-HAIRLOOK_HAIRPT=$G/build_new/hairpt VARIANTS=roulette_off,spb2,bps2,rect_on,endcaps_none timeout 200 python3 $S/sweep.py 2>&1 | tee $OUT/sweep.log
+[ "${SWEEP:-1}" = 0 ] || HAIRLOOK_HAIRPT=$G/build_new/hairpt VARIANTS=roulette_off,spb2,bps2,rect_on,endcaps_none timeout 200 python3 $S/sweep.py 2>&1 | tee $OUT/sweep.log
 tail -5 $OUT/errors.txt
