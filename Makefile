@@ -14,10 +14,10 @@ all: build
 system:
 	./scripts/setup_system.sh
 
-$(VENV)/.stamp: pyproject.toml
+$(VENV)/.stamp: pyproject.toml docker/constraints.txt
 	test -x $(PY) || $(PYTHON_BOOT) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -c docker/constraints.txt -e '.[dev]'  # the run-time packages at their pinned, tested versions
 	touch $@
 
 venv: $(VENV)/.stamp
