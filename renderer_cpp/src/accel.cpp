@@ -45,7 +45,6 @@ LssGeometry lss_geometry(const GroomData& d, bool end_caps_none) {
 void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene& gpu) {
   std::vector<vec4> verts, tangents;
   std::vector<SegmentRef> segs;
-  std::vector<HairMaterialGpu> mats;
   // With hair out of the BVH (geometry.mode off) nothing reads the hair arrays: upload none of them.
   const bool hair = geometry != UINT32_MAX;
   for (uint32_t g = 0; hair && g < scene.grooms.size(); ++g) {
@@ -63,7 +62,6 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
     }
     verts.insert(verts.end(), d.vertices.begin(), d.vertices.end());
     tangents.insert(tangents.end(), d.tangents.begin(), d.tangents.end());
-    mats.push_back(d.material);
     gpu.groom_table.push_back(gg);
   }
   // lss_emulated with segments_per_box > 1: a box table per groom, appended after every groom's segments in the
@@ -137,34 +135,53 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
   for (const MeshData& m : scene.meshes) n_mesh_normals += m.normals.size();
   const VkDeviceSize expected = (verts.size() + tangents.size() + n_mesh_verts + n_mesh_normals) * sizeof(vec4) +
                                 segs.size() * sizeof(SegmentRef) + n_mesh_indices * sizeof(uint32_t) +
-                                gpu.groom_table.size() * sizeof(GroomGpu) + mats.size() * sizeof(HairMaterialGpu) +
+                                gpu.groom_table.size() * sizeof(GroomGpu) + (hair ? scene.grooms.size() : 0) * sizeof(HairMaterialGpu) +
                                 scene.meshes.size() * sizeof(MeshGpu) + scene.lights.size() * sizeof(LightGpu) + 16 * 10;
   Uploader up(ctx, expected);
   gpu.hair_verts = make_buffer(ctx, up, verts, kAsInput, "hair vertices");
   gpu.hair_tangents = make_buffer(ctx, up, tangents, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair tangents");
   gpu.hair_segments = make_buffer(ctx, up, segs, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair segments");
   gpu.grooms = make_buffer(ctx, up, gpu.groom_table, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "grooms");
-  gpu.materials = make_buffer(ctx, up, mats, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair materials");
 
   std::vector<vec4> mv, mn;
   std::vector<uint32_t> mi;
-  std::vector<MeshGpu> mt;
   for (const MeshData& m : scene.meshes) {
-    MeshGpu g{};
-    g.offsets = {static_cast<uint32_t>(mi.size()), static_cast<uint32_t>(mv.size()),
-                 static_cast<uint32_t>(m.indices.size() / 3), 0};
-    g.albedo = m.albedo;
     mi.insert(mi.end(), m.indices.begin(), m.indices.end());
     mv.insert(mv.end(), m.positions.begin(), m.positions.end());
     mn.insert(mn.end(), m.normals.begin(), m.normals.end());
-    mt.push_back(g);
   }
   gpu.mesh_verts = make_buffer(ctx, up, mv, kAsInput, "mesh vertices");
   gpu.mesh_normals = make_buffer(ctx, up, mn, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "mesh normals");
   gpu.mesh_indices = make_buffer(ctx, up, mi, kAsInput, "mesh indices");
+  upload_shading(ctx, scene, hair, gpu, up);
+  up.flush();
+  gpu.upload_submits += up.submits();
+}
+
+void upload_shading(Context& ctx, const Scene& scene, bool hair, GpuScene& gpu, Uploader& up) {
+  for (Buffer* b : {&gpu.materials, &gpu.meshes, &gpu.lights}) ctx.destroy(*b);
+  std::vector<HairMaterialGpu> mats;
+  for (uint32_t g = 0; hair && g < scene.grooms.size(); ++g) mats.push_back(scene.grooms[g].material);
+  gpu.materials = make_buffer(ctx, up, mats, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "hair materials");
+  std::vector<MeshGpu> mt;
+  uint32_t first_index = 0, first_vertex = 0;
+  for (const MeshData& m : scene.meshes) {
+    MeshGpu g{};
+    g.offsets = {first_index, first_vertex, static_cast<uint32_t>(m.indices.size() / 3), 0};
+    g.albedo = m.albedo;
+    first_index += static_cast<uint32_t>(m.indices.size());
+    first_vertex += static_cast<uint32_t>(m.positions.size());
+    mt.push_back(g);
+  }
   gpu.meshes = make_buffer(ctx, up, mt, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "meshes");
   std::vector<LightGpu> lights = scene.lights;
   gpu.lights = make_buffer(ctx, up, lights, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "lights");
+}
+
+void upload_shading(Context& ctx, const Scene& scene, bool hair, GpuScene& gpu) {
+  Uploader up(ctx, 4096 + scene.grooms.size() * sizeof(HairMaterialGpu) + scene.meshes.size() * sizeof(MeshGpu) +
+                       scene.lights.size() * sizeof(LightGpu));
+  upload_shading(ctx, scene, hair, gpu, up);
   up.flush();
   gpu.upload_submits += up.submits();
 }

@@ -27,7 +27,7 @@ VkShaderModule load_shader(Context& ctx, const std::string& dir, const std::stri
 
 ComputeKernel::ComputeKernel(Context& ctx, const std::string& dir, const std::string& name,
                              std::vector<uint32_t> bindings, uint32_t push_size, uint32_t max_sets)
-    : ctx_(ctx), bindings_(std::move(bindings)), push_size_(push_size) {
+    : ctx_(ctx), bindings_(std::move(bindings)), push_size_(push_size), max_sets_(max_sets) {
   dummy_ = ctx.create_buffer(16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "unused binding");
   std::vector<VkDescriptorSetLayoutBinding> lb;
   for (uint32_t b : bindings_) lb.push_back({b, VK_DESCRIPTOR_TYPE_STORAGE_BUFFER, 1, VK_SHADER_STAGE_COMPUTE_BIT, nullptr});
@@ -59,6 +59,8 @@ ComputeKernel::ComputeKernel(Context& ctx, const std::string& dir, const std::st
   dpi.pPoolSizes = &ps;
   VK_CHECK(vkCreateDescriptorPool(ctx.device, &dpi, nullptr, &pool_));
 }
+
+void ComputeKernel::reset_sets() { VK_CHECK(vkResetDescriptorPool(ctx_.device, pool_, 0)); }
 
 ComputeKernel::~ComputeKernel() {
   vkDestroyPipeline(ctx_.device, pipeline_, nullptr);

@@ -27,6 +27,9 @@ class ComputeKernel {
     const Buffer* buffer = nullptr;
     VkDeviceSize offset = 0, range = VK_WHOLE_SIZE;
   };
+  // Returns every set made so far to the kernel's pool (a warm renderer reuses a kernel across renders).
+  void reset_sets();
+  uint32_t max_sets() const { return max_sets_; }
   // A descriptor set with buffers[i] at binding i of `bindings`.
   VkDescriptorSet make_set(const std::vector<Binding>& buffers);
   // Binds the kernel and `set`, pushes `push`, dispatches ceil(count / local_size) groups in chunks that stay
@@ -39,6 +42,7 @@ class ComputeKernel {
   Context& ctx_;
   std::vector<uint32_t> bindings_;
   uint32_t push_size_;
+  uint32_t max_sets_ = 0;
   Buffer dummy_;
   VkDescriptorSetLayout set_layout_ = VK_NULL_HANDLE;
   VkPipelineLayout layout_ = VK_NULL_HANDLE;

@@ -13,6 +13,7 @@ enum class ErrorKind {
   NoDevice,     // 4: no Vulkan instance or device, no device that can trace, --device not found, capability missing
   DeviceLost,   // 5: VK_ERROR_DEVICE_LOST
   OutOfMemory,  // 6: VK_ERROR_OUT_OF_{DEVICE,HOST}_MEMORY, other allocation failures, std::bad_alloc
+  Cancelled,    // 7: hairpt serve: the render was cancelled by a `cancel` request (never an exit of hairpt render)
 };
 
 inline const char* error_kind_name(ErrorKind k) {
@@ -22,6 +23,7 @@ inline const char* error_kind_name(ErrorKind k) {
     case ErrorKind::NoDevice: return "no_device";
     case ErrorKind::DeviceLost: return "device_lost";
     case ErrorKind::OutOfMemory: return "out_of_memory";
+    case ErrorKind::Cancelled: return "cancelled";
     case ErrorKind::Internal: break;
   }
   return "internal";
@@ -34,6 +36,7 @@ inline int error_exit_code(ErrorKind k) {
     case ErrorKind::NoDevice: return 4;
     case ErrorKind::DeviceLost: return 5;
     case ErrorKind::OutOfMemory: return 6;
+    case ErrorKind::Cancelled: return 7;
     case ErrorKind::Internal: break;
   }
   return 1;
@@ -56,6 +59,9 @@ struct NoDeviceError : Error {
 };
 struct DeviceLostError : Error {
   explicit DeviceLostError(const std::string& m) : Error(m, ErrorKind::DeviceLost) {}
+};
+struct CancelledError : Error {
+  explicit CancelledError(const std::string& m) : Error(m, ErrorKind::Cancelled) {}
 };
 struct OutOfMemoryError : Error {
   explicit OutOfMemoryError(const std::string& m) : Error(m, ErrorKind::OutOfMemory) {}

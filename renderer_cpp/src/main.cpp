@@ -2,11 +2,19 @@
 // the command-line contract (commands, stdout events, error kinds and exit codes) is docs/RENDERER.md.
 //   hairpt devices [--json] [--device N|UUID]
 //   hairpt render SCENE.json --out DIR [--device N|UUID] [--pipeline-cache PATH]
+//   hairpt serve [--device N|UUID] [--pipeline-cache PATH] [--scene-cache-bytes N]   (JSON lines on stdin/stdout)
 //   hairpt probe-lss RAYS.bin HITS.bin [--end-caps chained|none] [--device N|UUID]
 //   hairpt probe-lss-geometry SCENE.json OUT.json
 //   hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]
 //   hairpt probe-skin SCENE.json VERTICES.f32 [--device N|UUID]
+#include <unistd.h>
+
+#include <atomic>
+#include <condition_variable>
 #include <csignal>
+#include <deque>
+#include <mutex>
+#include <thread>
 #include <cstdio>
 #include <cstring>
 #include <filesystem>
@@ -31,6 +39,7 @@ namespace {
 const char* const kUsage =
     "usage: hairpt devices [--json] [--device N|UUID]\n"
     "       hairpt render SCENE.json --out DIR [--device N|UUID] [--pipeline-cache PATH]\n"
+    "       hairpt serve [--device N|UUID] [--pipeline-cache PATH] [--scene-cache-bytes N]\n"
     "       hairpt probe-lss RAYS.bin HITS.bin [--end-caps chained|none] [--device N|UUID]\n"
     "       hairpt probe-lss-geometry SCENE.json OUT.json\n"
     "       hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]\n"
@@ -46,6 +55,7 @@ struct Args {
   std::string end_caps = "chained";  // probe-lss --end-caps
   std::string pipeline_cache;        // render --pipeline-cache (a file, or a folder for one file per device)
   bool pipeline_cache_given = false;
+  std::string scene_cache_bytes;     // serve --scene-cache-bytes (empty: a quarter of the device's memory)
   bool json = false;
   bool help = false;
 };
@@ -61,13 +71,15 @@ Args parse_args(int argc, char** argv) {
     a.help = true;
     return a;
   }
-  static const std::set<std::string> commands = {"devices", "render", "probe-lss", "probe-lss-geometry", "probe-bsdf",
-                                                 "probe-skin", "layouts"};
+  static const std::set<std::string> commands = {"devices", "render", "serve", "probe-lss", "probe-lss-geometry",
+                                                 "probe-bsdf", "probe-skin", "layouts"};
   if (!commands.count(a.command))
     throw hl::UsageError("unknown command '" + a.command +
                          "' (devices, render, probe-lss, probe-lss-geometry, probe-bsdf, probe-skin, layouts)");
   const std::set<std::string> allowed = a.command == "devices"  ? std::set<std::string>{"--json", "--device"}
                                         : a.command == "render" ? std::set<std::string>{"--out", "--device", "--pipeline-cache"}
+                                        : a.command == "serve"  ? std::set<std::string>{"--device", "--pipeline-cache",
+                                                                                       "--scene-cache-bytes"}
                                         : a.command == "probe-lss" ? std::set<std::string>{"--end-caps", "--device"}
                                         : a.command == "probe-lss-geometry" ? std::set<std::string>{}
                                         : a.command == "layouts" ? std::set<std::string>{"--json"}
@@ -96,6 +108,12 @@ Args parse_args(int argc, char** argv) {
         if (flag == "--end-caps" && v != "chained" && v != "none")
           throw hl::UsageError("--end-caps takes chained or none (got '" + v + "')");
         if (flag == "--pipeline-cache") a.pipeline_cache_given = true;
+        if (flag == "--scene-cache-bytes") {
+          if (v.find_first_not_of("0123456789") != std::string::npos || v.size() > 19)
+            throw hl::UsageError("--scene-cache-bytes takes a whole number of bytes (got '" + v + "')");
+          a.scene_cache_bytes = v;
+          continue;
+        }
         (flag == "--out" ? a.out : flag == "--end-caps" ? a.end_caps : flag == "--pipeline-cache" ? a.pipeline_cache : a.device) = v;
       }
     } else {
@@ -164,6 +182,170 @@ int cmd_render(const Args& a) {
                    .dump(-1, ' ', false, nlohmann::json::error_handler_t::replace)
             << std::endl;
   return 0;
+}
+
+// ---- hairpt serve: one long-lived renderer per device (docs/RENDERER.md, "The warm renderer") ------------------
+// Requests are JSON lines on stdin, answered by JSON event lines on stdout, each carrying the request's id:
+//   {"op": "render", "id": ID, "scene": SCENE.json, "out": DIR}  -> progress*, then done | error
+//   {"op": "cancel", "id": ID}     the render ID stops at its next stage or batch boundary: error kind cancelled
+//   {"op": "warm_up", "id": ID}    -> warmed_up (every pipeline created and traced once)
+//   {"op": "stats", "id": ID}      -> stats (scene cache, memory, resident set)
+//   {"op": "clear_cache", "id": ID} -> cleared
+//   {"op": "shutdown", "id": ID}   -> bye, exit 0 (so does the end of stdin)
+// Requests run one at a time in arrival order, except cancel, which acts at once. A failed render answers error
+// with its kind and the process goes on; device_lost and internal errors end it (exit code of the kind) after the
+// error line, since the device or the process may be unusable: the supervisor starts a new one.
+class Emitter {
+ public:
+  void emit(const nlohmann::json& j) {
+    std::lock_guard<std::mutex> lock(mu_);
+    std::cout << j.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace) << std::endl;
+  }
+
+ private:
+  std::mutex mu_;
+};
+
+struct RequestQueue {
+  std::mutex mu;
+  std::condition_variable cv;
+  std::deque<nlohmann::json> items;
+  bool closed = false;
+  std::string current;             // id of the render running now
+  std::atomic<bool> cancel{false};
+  std::set<std::string> cancelled;  // ids cancelled before they started
+};
+
+uint64_t resident_bytes() {
+  std::ifstream f("/proc/self/statm");
+  uint64_t size = 0, rss = 0;
+  f >> size >> rss;
+  return rss * uint64_t(sysconf(_SC_PAGESIZE));
+}
+
+int cmd_serve(const Args& a) {
+  if (!a.positional.empty()) throw hl::UsageError("hairpt serve takes no arguments (got '" + a.positional[0] + "')");
+  hl::Context ctx;
+  ctx.open_device(a.device, true);
+  std::string cache = a.pipeline_cache;
+  if (!a.pipeline_cache_given)
+    if (const char* e = std::getenv("HAIRPT_PIPELINE_CACHE")) cache = e;
+  ctx.open_pipeline_cache(cache);
+  // The scene cache's budget: given, else a quarter of the device's memory (lavapipe reports system memory).
+  const uint64_t budget =
+      a.scene_cache_bytes.empty() ? ctx.info().device_local_bytes / 4 : std::stoull(a.scene_cache_bytes);
+  hl::Renderer renderer(ctx, shader_dir(), budget);
+  Emitter out;
+  RequestQueue q;
+  const hl::DeviceInfo& dev = ctx.info();
+  out.emit({{"event", "ready"}, {"protocol", 1}, {"pid", int64_t(getpid())},
+            {"device", {{"name", dev.name}, {"uuid", dev.uuid}, {"index", dev.index}, {"backend", dev.backend},
+                        {"native_lss", dev.native_lss}}},
+            {"scene_cache_budget_bytes", budget}});
+  // The reader: requests into the queue; cancel acts at once (the render in progress checks the flag).
+  std::thread reader([&q, &out]() {
+    std::string line;
+    while (std::getline(std::cin, line)) {
+      if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+      nlohmann::json r;
+      try {
+        r = nlohmann::json::parse(line);
+      } catch (const nlohmann::json::exception& e) {
+        out.emit({{"event", "error"}, {"id", nullptr}, {"kind", "usage"},
+                  {"message", std::string("a request is not JSON: ") + e.what()}});
+        continue;
+      }
+      if (!r.is_object() || !r.contains("op") || !r["op"].is_string()) {
+        out.emit({{"event", "error"}, {"id", r.is_object() && r.contains("id") ? r["id"] : nullptr}, {"kind", "usage"},
+                  {"message", "a request is a JSON object with a string \"op\""}});
+        continue;
+      }
+      std::lock_guard<std::mutex> lock(q.mu);
+      if (r["op"] == "cancel") {
+        const std::string id = r.value("id", nlohmann::json("")).is_string() ? r.value("id", "") : r.value("id", nlohmann::json()).dump();
+        if (id == q.current) q.cancel = true;
+        else q.cancelled.insert(id);
+        continue;
+      }
+      q.items.push_back(std::move(r));
+      q.cv.notify_one();
+    }
+    std::lock_guard<std::mutex> lock(q.mu);
+    q.closed = true;
+    q.cancel = true;  // the supervisor is gone: nobody waits for the render in progress
+    q.cv.notify_one();
+  });
+  reader.detach();
+  auto id_of = [](const nlohmann::json& r) {
+    const nlohmann::json id = r.value("id", nlohmann::json());
+    return id.is_string() ? id.get<std::string>() : id.dump();
+  };
+  for (;;) {
+    nlohmann::json r;
+    {
+      std::unique_lock<std::mutex> lock(q.mu);
+      q.cv.wait(lock, [&q] { return q.closed || !q.items.empty(); });
+      if (q.items.empty()) return 0;  // end of stdin
+      r = std::move(q.items.front());
+      q.items.pop_front();
+      q.current = id_of(r);
+      q.cancel = q.cancelled.erase(q.current) > 0;
+    }
+    const nlohmann::json id = r.value("id", nlohmann::json());
+    const std::string op = r["op"];
+    try {
+      if (op == "shutdown") {
+        out.emit({{"event", "bye"}, {"id", id}});
+        return 0;
+      } else if (op == "warm_up") {
+        const auto t0 = std::chrono::steady_clock::now();
+        nlohmann::json runs = renderer.warm_up();
+        ctx.save_pipeline_cache();
+        out.emit({{"event", "warmed_up"}, {"id", id}, {"runs", runs},
+                  {"ms", std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count()}});
+      } else if (op == "stats") {
+        out.emit({{"event", "stats"}, {"id", id}, {"cache", renderer.cache_json()}, {"rss_bytes", resident_bytes()},
+                  {"device_bytes_now", ctx.bytes_now()}});
+      } else if (op == "clear_cache") {
+        renderer.clear_cache();
+        out.emit({{"event", "cleared"}, {"id", id}});
+      } else if (op == "render") {
+        if (!r.contains("scene") || !r["scene"].is_string() || !r.contains("out") || !r["out"].is_string())
+          throw hl::UsageError("a render request needs \"scene\" (a prepared scene.json) and \"out\" (a folder)");
+        const auto t0 = std::chrono::steady_clock::now();
+        hl::Scene scene = hl::load_scene(r["scene"].get<std::string>());
+        const std::string dir = r["out"];
+        std::error_code ec;
+        fs::create_directories(dir, ec);
+        if (ec) throw hl::Error("cannot create the output directory " + dir + ": " + ec.message());
+        auto progress = [&](uint32_t batch, uint32_t batches, uint32_t samples, double elapsed) {
+          out.emit({{"event", "progress"}, {"id", id}, {"batch", batch}, {"batches", batches}, {"samples", samples},
+                    {"spp", scene.spp}, {"elapsed_s", elapsed}});
+        };
+        hl::RenderResult res = renderer.render(scene, progress, &q.cancel);
+        const hl::Outputs o = hl::write_outputs(dir, scene, res, ctx);
+        nlohmann::json done = {{"event", "done"}, {"id", id}, {"exr", o.exr}, {"metrics", o.metrics},
+                               {"ms", std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count()},
+                               {"cache", res.cache}};
+        if (res.counts.count("nonfinite_samples") && res.counts.at("nonfinite_samples") > 0)
+          done["warning"] = std::to_string(int64_t(res.counts.at("nonfinite_samples"))) +
+                            " path samples were NaN or infinite and were dropped (counts.nonfinite_samples)";
+        out.emit(done);
+      } else {
+        throw hl::UsageError("unknown op '" + op + "' (render, cancel, warm_up, stats, clear_cache, shutdown)");
+      }
+    } catch (const hl::Error& e) {
+      out.emit({{"event", "error"}, {"id", id}, {"kind", hl::error_kind_name(e.kind)}, {"message", e.what()}});
+      if (e.kind == hl::ErrorKind::DeviceLost || e.kind == hl::ErrorKind::Internal) return hl::error_exit_code(e.kind);
+      if (e.kind == hl::ErrorKind::OutOfMemory) renderer.clear_cache();
+    } catch (const std::bad_alloc&) {
+      out.emit({{"event", "error"}, {"id", id}, {"kind", "out_of_memory"}, {"message", "out of host memory (std::bad_alloc)"}});
+      renderer.clear_cache();
+    }
+    std::lock_guard<std::mutex> lock(q.mu);
+    q.current.clear();
+    q.cancel = false;
+  }
 }
 
 // Runs only the skinning pass of a prepared scene and writes the vertex cache (all grooms, float4 each) it made:
@@ -289,6 +471,7 @@ int main(int argc, char** argv) {
       return 0;
     }
     if (a.command == "render") return cmd_render(a);
+    if (a.command == "serve") return cmd_serve(a);
     if (a.command == "probe-lss") return cmd_probe_lss(a);
     if (a.command == "probe-skin") return cmd_probe_skin(a);
     if (a.command == "probe-lss-geometry") return cmd_probe_lss_geometry(a);

@@ -173,6 +173,7 @@ void write_metrics(const std::string& path, const Scene& scene, const RenderResu
                          {"driver_hit", ctx.pipeline_cache_driver_hit < 0 ? nlohmann::json() : nlohmann::json(ctx.pipeline_cache_driver_hit == 1)},
                          {"warning", ctx.pipeline_cache_warning.empty() ? nlohmann::json() : nlohmann::json(ctx.pipeline_cache_warning)}};
   j["skipped"] = r.skipped;
+  j["cache"] = r.cache;
   if (!r.hair_rect.empty()) j["hair_primary_rect"] = r.hair_rect;
   j["savings"] = nlohmann::json::array();
   for (auto& sv : r.savings)

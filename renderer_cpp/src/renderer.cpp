@@ -15,7 +15,10 @@
 #include <filesystem>
 #include <fstream>
 #include <limits>
+#include <list>
 #include <memory>
+#include <set>
+#include <unistd.h>
 
 #include "limits.h"
 
@@ -117,7 +120,6 @@ struct RtPipeline {
   VkDescriptorSetLayout set_layout = VK_NULL_HANDLE;
   VkPipelineLayout layout = VK_NULL_HANDLE;
   VkPipeline pipeline = VK_NULL_HANDLE;
-  VkDescriptorPool desc_pool = VK_NULL_HANDLE;  // one set per frame tile (render)
   Buffer sbt;
   VkStridedDeviceAddressRegionKHR raygen[4]{}, miss{}, hit{}, callable{};
 };
@@ -286,7 +288,6 @@ RtPipeline createRtPipeline(Context& ctx, const std::string& dir, bool allow_lss
 
 void destroy_pipeline(Context& ctx, RtPipeline& p) {
   ctx.destroy(p.sbt);
-  if (p.desc_pool) vkDestroyDescriptorPool(ctx.device, p.desc_pool, nullptr);
   vkDestroyPipeline(ctx.device, p.pipeline, nullptr);
   vkDestroyPipelineLayout(ctx.device, p.layout, nullptr);
   vkDestroyDescriptorSetLayout(ctx.device, p.set_layout, nullptr);
@@ -343,10 +344,345 @@ std::vector<vec4> load_latlong(const std::string& path, const DeviceInfo& dev, u
 #endif
 }
 
+// What one render allocates for its frame, destroyed in reverse order when the render ends, normally or by an
+// exception (the device idle first): a long-lived renderer must not leak a buffer per failed job.
+class DeletionQueue {
+ public:
+  explicit DeletionQueue(Context& ctx) : ctx_(ctx) {}
+  ~DeletionQueue() { flush(); }
+  DeletionQueue(const DeletionQueue&) = delete;
+  DeletionQueue& operator=(const DeletionQueue&) = delete;
+  // Takes ownership of `b`; the copy returned is the caller's to use (never to destroy).
+  Buffer own(Buffer b) {
+    Buffer copy = b;
+    fns_.push_back([this, b]() mutable { ctx_.destroy(b); });
+    return copy;
+  }
+  template <class F>
+  void push(F&& f) { fns_.emplace_back(std::forward<F>(f)); }
+  void flush() {
+    if (fns_.empty()) return;
+    vkDeviceWaitIdle(ctx_.device);
+    for (auto it = fns_.rbegin(); it != fns_.rend(); ++it) (*it)();
+    fns_.clear();
+  }
+
+ private:
+  Context& ctx_;
+  std::vector<std::function<void()>> fns_;
+};
+
+void check_cancel(const std::atomic<bool>* cancel, const char* where) {
+  if (cancel && cancel->load()) throw CancelledError(std::string("render cancelled ") + where);
+}
+
+// A synthetic scene for Renderer::warm_up: one strand of two segments in front of the camera and one triangle
+// behind it, 8 x 8 pixels, 1 spp, the visibility AOVs on, so that every pipeline a job of `mode` and `loop` uses
+// runs once.
+Scene warm_up_scene(const std::string& mode, const std::string& loop) {
+  Scene s;
+  s.job = nlohmann::json::object();
+  s.width = s.height = 8;
+  s.spp = s.spp_per_batch = 1;
+  s.max_bounces = 2, s.max_opaque_bounces = 1;
+  s.cam_pos = {0, 0, 0}, s.cam_forward = {0, 0, -1}, s.cam_right = {0.5f, 0, 0}, s.cam_up = {0, 0.5f, 0};
+  s.env_type = "uniform";
+  s.env_radiance = {1, 1, 1};
+  s.aovs = {"N", "Z", "albedo"};
+  s.geometry_mode = mode;
+  s.path_loop = loop;
+  GroomData g;
+  g.name = g.source = "warm-up";
+  g.strands = g.strands_in = 1, g.segments = g.segments_in = g.segments_emitted = 2;
+  g.vertices = {{-0.2f, 0, -2, 0.02f}, {0, 0, -2, 0.02f}, {0.2f, 0, -2, 0.02f}};
+  g.tangents = {{1, 0, 0, 0}, {1, 0, 0, 0.5f}, {1, 0, 0, 1}};
+  g.segs = {{0, 0, 0, 0}, {1, 0, 0, 1}};
+  g.max_radius = 0.02f;
+  g.model = "chiang";
+  g.material.sigma_a = {0.5f, 0.8f, 1.2f, 0};
+  g.material.rough = {0.3f, 0.3f, 0.035f, 1.55f};
+  g.material.lobe_mult = {1, 1, 1, 0};
+  g.material.model = {HAIR_MODEL_CHIANG, 0, 0, 0};
+  g.lod = nlohmann::json::object();
+  s.grooms.push_back(g);
+  MeshData m;
+  m.name = "warm-up";
+  m.positions = {{-1, -1, -3, 1}, {1, -1, -3, 1}, {0, 1, -3, 1}};
+  m.normals = {{0, 0, 1, 0}, {0, 0, 1, 0}, {0, 0, 1, 0}};
+  m.indices = {0, 1, 2};
+  m.albedo = {0.5f, 0.5f, 0.5f, 0};
+  s.meshes.push_back(m);
+  return s;
+}
+
 }  // namespace
 
+// A prepared scene's geometry on the device: its buffers and acceleration structures, and what building them
+// measured (reported again by every render that uses them).
+struct CachedScene {
+  explicit CachedScene(Context& c) : ctx(c) {}
+  ~CachedScene() { destroy_gpu_scene(ctx, gpu); }
+  CachedScene(const CachedScene&) = delete;
+  CachedScene& operator=(const CachedScene&) = delete;
+  Context& ctx;
+  std::string key;  // empty: not cacheable
+  GpuScene gpu;
+  uint64_t bytes = 0;  // device and host memory it holds
+  std::map<std::string, double> timings_ms, memory_bytes, counts;
+  std::vector<std::string> skipped;
+};
+
+struct Renderer::Impl {
+  Impl(Context& c, std::string dir, uint64_t budget) : ctx(c), shader_dir(std::move(dir)), cache_budget(budget) {}
+  ~Impl() {
+    if (ctx.device) vkDeviceWaitIdle(ctx.device);
+    scenes.clear();
+    kernels.clear();
+    if (pipeline) destroy_pipeline(ctx, *pipeline);
+  }
+  Context& ctx;
+  std::string shader_dir;
+  uint64_t cache_budget;                    // bytes of cached scenes at most; 0: no cache
+  std::unique_ptr<RtPipeline> pipeline;     // created on first use
+  std::set<std::string> warmed;             // "loop|mode" pairs whose first trace (the driver's compile) has run
+  std::map<std::string, std::unique_ptr<ComputeKernel>> kernels;  // the frame's compute kernels, by shader
+  std::list<std::unique_ptr<CachedScene>> scenes;                 // most recently used first
+  uint64_t cached_bytes = 0, hits = 0, misses = 0, evictions = 0, renders = 0;
+
+  RenderResult render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel);
+  ComputeKernel& kernel(const std::string& name, const std::vector<uint32_t>& bindings, uint32_t push_size,
+                        uint32_t sets, bool& created);
+  CachedScene& acquire_scene(const Scene& scene, uint32_t geometry, bool hair_in_bvh, RenderResult& res,
+                             std::unique_ptr<CachedScene>& uncached);
+  void build_scene(const Scene& scene, uint32_t geometry, bool hair_in_bvh, CachedScene& cs);
+  void evict_until(uint64_t room);
+  nlohmann::json cache_json() const {
+    nlohmann::json keys = nlohmann::json::array();
+    for (auto& c : scenes) keys.push_back({{"key", c->key}, {"bytes", c->bytes}});
+    return {{"entries", scenes.size()}, {"bytes", cached_bytes}, {"budget_bytes", cache_budget}, {"hits", hits},
+            {"misses", misses}, {"evictions", evictions}, {"renders", renders}, {"scenes", keys}};
+  }
+};
+
+ComputeKernel& Renderer::Impl::kernel(const std::string& name, const std::vector<uint32_t>& bindings,
+                                      uint32_t push_size, uint32_t sets, bool& created) {
+  auto it = kernels.find(name);
+  if (it != kernels.end() && it->second->max_sets() >= sets) return *it->second;
+  if (it != kernels.end()) kernels.erase(it);
+  created = true;
+  auto k = std::make_unique<ComputeKernel>(ctx, shader_dir, name, bindings, push_size, std::max<uint32_t>(sets, 8));
+  return *(kernels[name] = std::move(k));
+}
+
+void Renderer::Impl::evict_until(uint64_t room) {
+  while (!scenes.empty() && cached_bytes + room > cache_budget) {
+    cached_bytes -= std::min(cached_bytes, scenes.back()->bytes);
+    scenes.pop_back();
+    ++evictions;
+  }
+}
+
+// Everything a render builds from the scene's geometry: the uploads, skinning, the BLAS inputs, the BLAS (compacted
+// where that makes them smaller) and the TLAS.
+void Renderer::Impl::build_scene(const Scene& scene, uint32_t geometry, bool hair_in_bvh, CachedScene& cs) {
+  GpuScene& gpu = cs.gpu;
+  auto t0 = Clock::now();
+  upload_scene(ctx, scene, hair_in_bvh ? geometry : UINT32_MAX, gpu);
+  cs.timings_ms["upload"] = ms_since(t0);
+  Timer timer(ctx, 16);
+  BlasInputs keep, keep_tlas;
+  DeletionQueue dq(ctx);  // the build inputs, whatever happens
+  dq.push([&]() {
+    for (auto& b : keep.buffers) ctx.destroy(b);
+    for (auto& b : keep_tlas.buffers) ctx.destroy(b);
+    keep.kernels.clear();
+  });
+  VkCommandBuffer cmd = ctx.begin_commands();
+  const uint32_t q_skin = timer.begin(cmd);
+  const bool skinned = record_skinning(ctx, scene, gpu, cmd, shader_dir, keep);
+  timer.end(cmd, q_skin);
+  const uint32_t q_geom = timer.begin(cmd);
+  record_hair_geometry(ctx, scene, gpu, cmd, shader_dir, keep);
+  timer.end(cmd, q_geom);
+  const uint32_t q_blas = timer.begin(cmd);
+  createBottomLevelAS(ctx, scene, gpu, cmd, keep);
+  timer.end(cmd, q_blas);
+  // Compaction: the compacted size of every BLAS, then a compacted copy of those it makes smaller (lavapipe's
+  // compacted size is its build size, so there it copies nothing), then the TLAS over the final BLAS.
+  VkQueryPool size_pool = VK_NULL_HANDLE;
+  {
+    VkQueryPoolCreateInfo qi{VK_STRUCTURE_TYPE_QUERY_POOL_CREATE_INFO};
+    qi.queryType = VK_QUERY_TYPE_ACCELERATION_STRUCTURE_COMPACTED_SIZE_KHR;
+    qi.queryCount = static_cast<uint32_t>(std::max<size_t>(1, gpu.hair_blas.size() + gpu.mesh_blas.size()));
+    VK_CHECK(vkCreateQueryPool(ctx.device, &qi, nullptr, &size_pool));
+  }
+  dq.push([&ctx = ctx, size_pool]() { vkDestroyQueryPool(ctx.device, size_pool, nullptr); });
+  const uint32_t n_size_queries = record_blas_size_queries(ctx, gpu, cmd, size_pool);
+  t0 = Clock::now();
+  ctx.submit_and_wait(cmd);
+  std::vector<uint64_t> compact_sizes(n_size_queries, 0);
+  if (n_size_queries)
+    VK_CHECK(vkGetQueryPoolResults(ctx.device, size_pool, 0, n_size_queries, compact_sizes.size() * sizeof(uint64_t),
+                                   compact_sizes.data(), sizeof(uint64_t),
+                                   VK_QUERY_RESULT_64_BIT | VK_QUERY_RESULT_WAIT_BIT));
+  // The BLAS builds have run: their shared scratch, the LSS index buffers and the compute inputs are freed before
+  // the compaction copies and the TLAS allocate.
+  for (auto& b : keep.buffers) ctx.destroy(b);
+  keep.buffers.clear();
+  keep.kernels.clear();
+  const char* force_env = std::getenv("HAIRPT_FORCE_BLAS_COMPACTION");  // tests: copy even when not smaller
+  std::vector<AccelStruct> uncompacted;
+  dq.push([&]() {
+    for (AccelStruct& a : uncompacted) destroy_as(ctx, a);
+  });
+  cmd = ctx.begin_commands();
+  const uint32_t q_compact = timer.begin(cmd);
+  const uint32_t copies = record_blas_compaction(ctx, gpu, cmd, compact_sizes, force_env && *force_env == '1',
+                                                 uncompacted);
+  timer.end(cmd, q_compact);
+  uint32_t q_tlas = timer.begin(cmd);
+  createTopLevelAS(ctx, gpu, cmd, keep_tlas);
+  timer.end(cmd, q_tlas);
+  ctx.submit_and_wait(cmd);
+  cs.timings_ms["as_build_wall"] = ms_since(t0);
+  cs.counts["blas_compacted"] = double(copies);
+  cs.timings_ms["blas_compact"] = copies ? timer.ms(q_compact) : 0.0;
+  cs.timings_ms["blas_build"] = timer.ms(q_blas);
+  cs.timings_ms["skinning"] = skinned ? timer.ms(q_skin) : 0.0;
+  cs.timings_ms["hair_geometry"] = timer.ms(q_geom);
+  if (!skinned) cs.skipped.push_back("skinning (no groom is bound to a mesh)");
+  cs.timings_ms["tlas_build"] = timer.ms(q_tlas);
+
+  double hair_blas = 0, mesh_blas = 0, hair_blas_build = 0;
+  for (auto& a : gpu.hair_blas) hair_blas += double(a.size), hair_blas_build += double(a.build_size);
+  cs.memory_bytes["hair_blas_build"] = hair_blas_build;  // before compaction (the build-size query)
+  for (auto& a : gpu.mesh_blas) mesh_blas += double(a.size);
+  cs.memory_bytes["hair_blas"] = hair_blas;
+  cs.memory_bytes["mesh_blas"] = mesh_blas;
+  cs.memory_bytes["tlas"] = double(gpu.tlas.size);
+  cs.memory_bytes["scratch_peak"] = double(gpu.scratch_peak);
+  cs.counts["scratch_buffers"] = double(gpu.scratch_buffers);
+  cs.counts["upload_submits"] = double(gpu.upload_submits);
+  cs.memory_bytes["scratch_saved"] = double(gpu.scratch_shared);  // what a scratch buffer per build would add
+  cs.memory_bytes["hair_build_input"] = double(gpu.input_bytes_hair);
+  cs.counts["hair_blas"] = double(gpu.hair_blas.size());
+  double hair_prims = 0;  // BLAS primitives of the hair: boxes, DOTS triangles or native LSS segments (live only)
+  for (auto& a : gpu.hair_blas) hair_prims += double(a.primitives);
+  cs.counts["hair_blas_primitives"] = hair_prims;
+}
+
+// The scene's geometry on the device: the cached entry of its key (the shading tables re-uploaded for this job), or
+// built now, and kept when the cache has room (else owned by `uncached` for this render only).
+CachedScene& Renderer::Impl::acquire_scene(const Scene& scene, uint32_t geometry, bool hair_in_bvh,
+                                           RenderResult& res, std::unique_ptr<CachedScene>& uncached) {
+  const std::string key = scene.geometry_key.empty() || cache_budget == 0
+                              ? std::string()
+                              : scene.geometry_key + "|" + res.geometry_mode + "|" + scene.end_caps +
+                                    (hair_in_bvh ? "" : "|no-hair");
+  CachedScene* cs = nullptr;
+  bool hit = false;
+  for (auto it = scenes.begin(); !key.empty() && it != scenes.end(); ++it)
+    if ((*it)->key == key) {
+      scenes.splice(scenes.begin(), scenes, it);  // most recently used
+      cs = scenes.front().get();
+      hit = true;
+      break;
+    }
+  if (hit) {
+    ++hits;
+    const auto t0 = Clock::now();
+    upload_shading(ctx, scene, hair_in_bvh && geometry != UINT32_MAX, cs->gpu);
+    res.timings_ms["shading_upload"] = ms_since(t0);
+    res.skipped.push_back("upload and acceleration-structure builds (geometry cache hit; timings_ms of the builds are "
+                          "those measured when this geometry was built)");
+  } else {
+    ++misses;
+    auto fresh = std::make_unique<CachedScene>(ctx);
+    fresh->key = key;
+    const uint64_t before = ctx.bytes_now();
+    try {
+      build_scene(scene, geometry, hair_in_bvh, *fresh);
+    } catch (const Error& e) {
+      if (e.kind != ErrorKind::OutOfMemory || scenes.empty()) throw;
+      fresh.reset();  // out of memory with other scenes cached: drop them and build once more
+      evict_until(cache_budget + 1);
+      fresh = std::make_unique<CachedScene>(ctx);
+      fresh->key = key;
+      build_scene(scene, geometry, hair_in_bvh, *fresh);
+    }
+    fresh->bytes = ctx.bytes_now() > before ? ctx.bytes_now() - before : 0;
+    if (!key.empty() && fresh->bytes <= cache_budget) {
+      evict_until(fresh->bytes);
+      cached_bytes += fresh->bytes;
+      scenes.push_front(std::move(fresh));
+      cs = scenes.front().get();
+    } else {
+      uncached = std::move(fresh);
+      cs = uncached.get();
+    }
+  }
+  for (auto& [k, v] : cs->timings_ms) res.timings_ms[k] = v;
+  for (auto& [k, v] : cs->memory_bytes) res.memory_bytes[k] = v;
+  for (auto& [k, v] : cs->counts) res.counts[k] = v;
+  for (auto& sk : cs->skipped) res.skipped.push_back(sk);
+  const double blas_bytes = cs->memory_bytes["hair_blas"] + cs->memory_bytes["mesh_blas"] + cs->memory_bytes["tlas"];
+  const nlohmann::json stored = uncached ? nlohmann::json(false) : nlohmann::json(true);
+  std::string why;
+  if (cache_budget == 0) why = "no scene cache (one-shot hairpt render)";
+  else if (scene.geometry_key.empty()) why = "the prepared scene has no geometry_key";
+  else if (uncached) why = "larger than the scene cache's budget";
+  res.cache["geometry"] = {{"hit", hit}, {"key", scene.geometry_key}, {"bytes", cs->bytes}, {"stored", stored},
+                           {"saved_ms", hit ? cs->timings_ms["upload"] + cs->timings_ms["as_build_wall"] : 0.0}};
+  if (!why.empty()) res.cache["geometry"]["not_stored"] = why;
+  res.cache["blas"] = {{"hit", hit}, {"bytes", blas_bytes}, {"build_ms", cs->timings_ms["blas_build"]}};
+  res.cache["scenes"] = {{"entries", scenes.size()}, {"bytes", cached_bytes}, {"budget_bytes", cache_budget}};
+  return *cs;
+}
+
+Renderer::Renderer(Context& ctx, std::string shader_dir, uint64_t scene_cache_bytes)
+    : impl_(std::make_unique<Impl>(ctx, std::move(shader_dir), scene_cache_bytes)) {}
+Renderer::~Renderer() = default;
+
+RenderResult Renderer::render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel) {
+  return impl_->render(scene, progress, cancel);
+}
+
+nlohmann::json Renderer::cache_json() const { return impl_->cache_json(); }
+
+void Renderer::clear_cache() {
+  vkDeviceWaitIdle(impl_->ctx.device);
+  impl_->evict_until(impl_->cache_budget + 1);
+}
+
+nlohmann::json Renderer::warm_up() {
+  nlohmann::json runs = nlohmann::json::array();
+  std::vector<std::string> modes = {"dots", "lss_emulated"};
+  if (impl_->ctx.lss_enabled()) modes.push_back("lss");
+  std::vector<std::string> loops = {"megakernel"};
+  if (impl_->ctx.info().trace_rays_indirect) loops.push_back("wavefront");
+  for (const std::string& loop : loops)
+    for (const std::string& mode : modes) {
+      const auto t0 = Clock::now();
+      impl_->render(warm_up_scene(mode, loop), nullptr, nullptr);
+      runs.push_back({{"geometry_mode", mode}, {"path_loop", loop}, {"ms", ms_since(t0)}});
+    }
+  impl_->renders -= runs.size();
+  return runs;
+}
+
 RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_dir, const ProgressFn& progress) {
+  Renderer r(ctx, shader_dir, 0);
+  return r.render(scene, progress);
+}
+
+RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel) {
   const auto t_total = Clock::now();
+  ++renders;
+  ctx.reset_peaks();
+  const double compute_ms0 = ctx.compute_pipeline_ms;
+  for (auto& [name, k] : kernels) k->reset_sets();
+  bool created_pipelines = false;
+  DeletionQueue dq(ctx);  // the frame's buffers and pools (declared first: destroyed last, the device idle)
   RenderResult res;
   res.width = scene.width;
   res.height = scene.height;
@@ -423,84 +759,15 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.frame_rows_per_tile = plan.rows_per_tile;
   res.frame_tiles_limited_by = plan.limited_by;
 
-  GpuScene gpu;
-  auto t0 = Clock::now();
-  upload_scene(ctx, scene, hair_in_bvh ? geometry : UINT32_MAX, gpu);
-  res.timings_ms["upload"] = ms_since(t0);
-
   const uint32_t batches = (scene.spp + scene.spp_per_batch - 1) / scene.spp_per_batch;
   Timer timer(ctx, static_cast<uint32_t>(16 + 2 * batches + 4 * ntiles));
 
-  // ---- acceleration structures -------------------------------------------------------------------------
-  BlasInputs keep;
-  VkCommandBuffer cmd = ctx.begin_commands();
-  const uint32_t q_skin = timer.begin(cmd);
-  const bool skinned = record_skinning(ctx, scene, gpu, cmd, shader_dir, keep);
-  timer.end(cmd, q_skin);
-  const uint32_t q_geom = timer.begin(cmd);
-  record_hair_geometry(ctx, scene, gpu, cmd, shader_dir, keep);
-  timer.end(cmd, q_geom);
-  const uint32_t q_blas = timer.begin(cmd);
-  createBottomLevelAS(ctx, scene, gpu, cmd, keep);
-  timer.end(cmd, q_blas);
-  // Compaction: the compacted size of every BLAS, then a compacted copy of those it makes smaller (lavapipe's
-  // compacted size is its build size, so there it copies nothing), then the TLAS over the final BLAS.
-  VkQueryPool size_pool = VK_NULL_HANDLE;
-  {
-    VkQueryPoolCreateInfo qi{VK_STRUCTURE_TYPE_QUERY_POOL_CREATE_INFO};
-    qi.queryType = VK_QUERY_TYPE_ACCELERATION_STRUCTURE_COMPACTED_SIZE_KHR;
-    qi.queryCount = static_cast<uint32_t>(std::max<size_t>(1, gpu.hair_blas.size() + gpu.mesh_blas.size()));
-    VK_CHECK(vkCreateQueryPool(ctx.device, &qi, nullptr, &size_pool));
-  }
-  const uint32_t n_size_queries = record_blas_size_queries(ctx, gpu, cmd, size_pool);
-  t0 = Clock::now();
-  ctx.submit_and_wait(cmd);
-  std::vector<uint64_t> compact_sizes(n_size_queries, 0);
-  if (n_size_queries)
-    VK_CHECK(vkGetQueryPoolResults(ctx.device, size_pool, 0, n_size_queries, compact_sizes.size() * sizeof(uint64_t),
-                                   compact_sizes.data(), sizeof(uint64_t),
-                                   VK_QUERY_RESULT_64_BIT | VK_QUERY_RESULT_WAIT_BIT));
-  vkDestroyQueryPool(ctx.device, size_pool, nullptr);
-  // The BLAS builds have run: their shared scratch, the LSS index buffers and the compute inputs are freed before
-  // the compaction copies and the TLAS allocate.
-  for (auto& b : keep.buffers) ctx.destroy(b);
-  keep.buffers.clear();
-  keep.kernels.clear();
-  const char* force_env = std::getenv("HAIRPT_FORCE_BLAS_COMPACTION");  // tests: copy even when not smaller
-  std::vector<AccelStruct> uncompacted;
-  cmd = ctx.begin_commands();
-  const uint32_t q_compact = timer.begin(cmd);
-  const uint32_t copies = record_blas_compaction(ctx, gpu, cmd, compact_sizes, force_env && *force_env == '1',
-                                                 uncompacted);
-  timer.end(cmd, q_compact);
-  uint32_t q_tlas = timer.begin(cmd);
-  BlasInputs keep_tlas;
-  createTopLevelAS(ctx, gpu, cmd, keep_tlas);
-  timer.end(cmd, q_tlas);
-  ctx.submit_and_wait(cmd);
-  res.timings_ms["as_build_wall"] = ms_since(t0);
-  for (AccelStruct& a : uncompacted) destroy_as(ctx, a);
-  res.counts["blas_compacted"] = double(copies);
-  res.timings_ms["blas_compact"] = copies ? timer.ms(q_compact) : 0.0;
-  res.timings_ms["blas_build"] = timer.ms(q_blas);
-  res.timings_ms["skinning"] = skinned ? timer.ms(q_skin) : 0.0;
-  res.timings_ms["hair_geometry"] = timer.ms(q_geom);
-  if (!skinned) res.skipped.push_back("skinning (no groom is bound to a mesh)");
-  res.timings_ms["tlas_build"] = timer.ms(q_tlas);
-  for (auto& b : keep_tlas.buffers) ctx.destroy(b);
-
-  double hair_blas = 0, mesh_blas = 0, hair_blas_build = 0;
-  for (auto& a : gpu.hair_blas) hair_blas += double(a.size), hair_blas_build += double(a.build_size);
-  res.memory_bytes["hair_blas_build"] = hair_blas_build;  // before compaction (the build-size query)
-  for (auto& a : gpu.mesh_blas) mesh_blas += double(a.size);
-  res.memory_bytes["hair_blas"] = hair_blas;
-  res.memory_bytes["mesh_blas"] = mesh_blas;
-  res.memory_bytes["tlas"] = double(gpu.tlas.size);
-  res.memory_bytes["scratch_peak"] = double(gpu.scratch_peak);
-  res.counts["scratch_buffers"] = double(gpu.scratch_buffers);
-  res.counts["upload_submits"] = double(gpu.upload_submits);
-  res.memory_bytes["scratch_saved"] = double(gpu.scratch_shared);  // what a scratch buffer per build would add
-  res.memory_bytes["hair_build_input"] = double(gpu.input_bytes_hair);
+  // ---- acceleration structures: built, or the cached ones of this geometry ------------------------------
+  check_cancel(cancel, "before the acceleration structures");
+  std::unique_ptr<CachedScene> uncached;  // this render's own geometry when it is not cached
+  dq.push([&uncached]() { uncached.reset(); });
+  GpuScene& gpu = acquire_scene(scene, geometry, hair_in_bvh, res, uncached).gpu;
+  auto t0 = Clock::now();
   double strands = 0, segments = 0, strands_in = 0, segments_in = 0;
   for (auto& g : scene.grooms) {
     strands_in += g.strands_in, segments_in += g.segments_in;
@@ -512,11 +779,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.counts["segments_in"] = segments_in;
   res.counts["grooms"] = double(scene.grooms.size());
   res.counts["meshes"] = double(scene.meshes.size());
-  res.counts["hair_blas"] = double(gpu.hair_blas.size());
-  double hair_prims = 0;  // BLAS primitives of the hair: boxes, DOTS triangles or native LSS segments (live only)
-  for (auto& a : gpu.hair_blas) hair_prims += double(a.primitives);
-  res.counts["hair_blas_primitives"] = hair_prims;
-  res.memory_bytes["hair_blas_per_segment"] = segments > 0 ? hair_blas / segments : 0;
+  res.memory_bytes["hair_blas_per_segment"] = segments > 0 ? res.memory_bytes["hair_blas"] / segments : 0;
   if (!hair_in_bvh) res.skipped.push_back("hair BLAS (geometry.mode off or no grooms)");
   if (!has_meshes) res.skipped.push_back("mesh BLAS and opaque_primary (no meshes)");
 
@@ -534,14 +797,14 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
     Tile& tl = tiles[t];
     tl.rows = plan.tiles[t];
     tl.npix = size_t(scene.width) * tl.rows.rows;
-    tl.accum = ctx.create_buffer(tl.npix * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "accum");
-    tl.aov = ctx.create_buffer(want_aov_accum ? tl.npix * sizeof(AovAccum) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
-                               MemUse::GpuOnly, "aov accum");
-    tl.vis = ctx.create_buffer(want_vis ? tl.npix * sizeof(Visibility) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
-                               MemUse::GpuOnly, "visibility");
+    tl.accum = dq.own(ctx.create_buffer(tl.npix * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "accum"));
+    tl.aov = dq.own(ctx.create_buffer(want_aov_accum ? tl.npix * sizeof(AovAccum) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                               MemUse::GpuOnly, "aov accum"));
+    tl.vis = dq.own(ctx.create_buffer(want_vis ? tl.npix * sizeof(Visibility) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                               MemUse::GpuOnly, "visibility"));
   }
-  Buffer counters = ctx.create_buffer(sizeof(RenderCounters), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly,
-                                      "counters");
+  Buffer counters = dq.own(ctx.create_buffer(sizeof(RenderCounters), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly,
+                                      "counters"));
   if (!want_aov_accum) {
     res.skipped.push_back("first-hit AOV accumulation (no albedo/specular_albedo/roughness asked)");
     res.savings.push_back({"first-hit AOV accumulation buffer", double(npix * sizeof(AovAccum)), -1});
@@ -553,9 +816,9 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
 
   // The hair's screen rectangle (hair_rect.comp), read by hair_primary.
   const bool hair_rect = want_vis && hair_in_bvh && scene.hair_primary_bounds && gpu.hair_verts.size >= sizeof(vec4);
-  Buffer rect = ctx.create_buffer(sizeof(uvec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | VK_BUFFER_USAGE_TRANSFER_DST_BIT |
-                                  VK_BUFFER_USAGE_TRANSFER_SRC_BIT, MemUse::GpuOnly, "hair rect");
-  std::unique_ptr<ComputeKernel> rect_kernel;
+  Buffer rect = dq.own(ctx.create_buffer(sizeof(uvec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | VK_BUFFER_USAGE_TRANSFER_DST_BIT |
+                                  VK_BUFFER_USAGE_TRANSFER_SRC_BIT, MemUse::GpuOnly, "hair rect"));
+  ComputeKernel* rect_kernel = nullptr;
   VkDescriptorSet rect_set = VK_NULL_HANDLE;
   // Grooms that skinning moves on the GPU get their part of the rectangle from hair_rect.comp over their vertices;
   // the others from their vertices on the CPU (groom_screen_rect, below, once the camera is known).
@@ -566,14 +829,12 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
         rect_gpu_ranges.push_back({gpu.groom_table[g].offsets.x, uint32_t(scene.grooms[g].vertices.size())});
   }
   if (!rect_gpu_ranges.empty()) {
-    rect_kernel = std::make_unique<ComputeKernel>(ctx, shader_dir, "hair_rect.comp",
-                                                  std::vector<uint32_t>{B_CS_HAIR_VERTS, B_CS_RECT},
-                                                  sizeof(HairRectPush), 1);
+    rect_kernel = &kernel("hair_rect.comp", {B_CS_HAIR_VERTS, B_CS_RECT}, sizeof(HairRectPush), 1, created_pipelines);
     rect_set = rect_kernel->make_set({{B_CS_HAIR_VERTS, &gpu.hair_verts}, {B_CS_RECT, &rect}});
   }
 
-  Buffer envmap = ctx.create_buffer(std::max<size_t>(env_px.size(), 1) * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
-                                    MemUse::GpuOnly, "environment");
+  Buffer envmap = dq.own(ctx.create_buffer(std::max<size_t>(env_px.size(), 1) * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                    MemUse::GpuOnly, "environment"));
   ctx.upload(envmap, env_px.data(), env_px.size() * sizeof(vec4));
 
   FrameParams fp{};
@@ -618,36 +879,33 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
     fp.bounds_scale = {scale[0], scale[1], scale[2], 0};
   }
   // (the one buffer the host writes for the passes: host-visible; every other scene buffer is device-local)
-  Buffer frame = ctx.create_buffer(sizeof(FrameParams), VK_BUFFER_USAGE_UNIFORM_BUFFER_BIT, MemUse::Upload, "frame");
+  Buffer frame = dq.own(ctx.create_buffer(sizeof(FrameParams), VK_BUFFER_USAGE_UNIFORM_BUFFER_BIT, MemUse::Upload, "frame"));
   ctx.upload(frame, &fp, sizeof(fp));
 
   // ---- the wavefront loop's buffers and kernels (shared by the tiles, which run one after another) ------------
   size_t max_tile_pix = 0;
   for (const Tile& tl : tiles) max_tile_pix = std::max(max_tile_pix, tl.npix);
   const size_t wave_slots = wavefront ? max_tile_pix * wave_chunk : 1;
-  Buffer wave_paths = ctx.create_buffer(wave_slots * sizeof(PathState), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
-                                        MemUse::GpuOnly, "wave paths");
-  Buffer wave_keys_buf = ctx.create_buffer(wave_slots * sizeof(uint32_t), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
-                                           MemUse::GpuOnly, "wave keys");
-  Buffer wave_order = ctx.create_buffer(wave_slots * sizeof(uint32_t), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
-                                        MemUse::GpuOnly, "wave order");
-  Buffer wave_hist = ctx.create_buffer((size_t(wavefront ? WAVE_KEYS : 0) + 1) * sizeof(uint32_t),
-                                       VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "wave histogram");
-  Buffer wave_launch = ctx.create_buffer(sizeof(VkTraceRaysIndirectCommandKHR),
+  Buffer wave_paths = dq.own(ctx.create_buffer(wave_slots * sizeof(PathState), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                        MemUse::GpuOnly, "wave paths"));
+  Buffer wave_keys_buf = dq.own(ctx.create_buffer(wave_slots * sizeof(uint32_t), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                           MemUse::GpuOnly, "wave keys"));
+  Buffer wave_order = dq.own(ctx.create_buffer(wave_slots * sizeof(uint32_t), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                        MemUse::GpuOnly, "wave order"));
+  Buffer wave_hist = dq.own(ctx.create_buffer((size_t(wavefront ? WAVE_KEYS : 0) + 1) * sizeof(uint32_t),
+                                       VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "wave histogram"));
+  Buffer wave_launch = dq.own(ctx.create_buffer(sizeof(VkTraceRaysIndirectCommandKHR),
                                          VK_BUFFER_USAGE_STORAGE_BUFFER_BIT | VK_BUFFER_USAGE_INDIRECT_BUFFER_BIT,
-                                         MemUse::GpuOnly, "wave launch");
-  std::unique_ptr<ComputeKernel> wave_scan, wave_scatter, wave_resolve;
+                                         MemUse::GpuOnly, "wave launch"));
+  ComputeKernel *wave_scan = nullptr, *wave_scatter = nullptr, *wave_resolve = nullptr;
   VkDescriptorSet wave_sort_set = VK_NULL_HANDLE;
   std::vector<VkDescriptorSet> wave_resolve_sets;
   if (wavefront) {
-    wave_scan = std::make_unique<ComputeKernel>(ctx, shader_dir, "wave_scan.comp",
-                                                std::vector<uint32_t>{B_WV_HIST, B_WV_INDIRECT}, sizeof(WavePush), 1);
-    wave_scatter = std::make_unique<ComputeKernel>(ctx, shader_dir, "wave_scatter.comp",
-                                                   std::vector<uint32_t>{B_WV_KEYS, B_WV_ORDER, B_WV_HIST},
-                                                   sizeof(WavePush), 1);
-    wave_resolve = std::make_unique<ComputeKernel>(
-        ctx, shader_dir, "wave_resolve.comp", std::vector<uint32_t>{B_WV_PATHS, B_WV_ACCUM, B_WV_AOV_ACCUM, B_WV_COUNTERS},
-        sizeof(WavePush), static_cast<uint32_t>(ntiles));
+    wave_scan = &kernel("wave_scan.comp", {B_WV_HIST, B_WV_INDIRECT}, sizeof(WavePush), 1, created_pipelines);
+    wave_scatter = &kernel("wave_scatter.comp", {B_WV_KEYS, B_WV_ORDER, B_WV_HIST}, sizeof(WavePush), 1,
+                           created_pipelines);
+    wave_resolve = &kernel("wave_resolve.comp", {B_WV_PATHS, B_WV_ACCUM, B_WV_AOV_ACCUM, B_WV_COUNTERS},
+                           sizeof(WavePush), static_cast<uint32_t>(ntiles), created_pipelines);
     wave_sort_set = wave_scatter->make_set({{B_WV_KEYS, &wave_keys_buf}, {B_WV_ORDER, &wave_order},
                                             {B_WV_HIST, &wave_hist}});
     for (const Tile& tl : tiles)
@@ -660,10 +918,17 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
 
   // ---- pipeline and descriptors ----------------------------------------------------------------------------
   t0 = Clock::now();
-  RtPipeline pl = createRtPipeline(ctx, shader_dir, ctx.lss_enabled());
+  if (!pipeline) {  // once per renderer: a warm renderer keeps it for every later render
+    pipeline = std::make_unique<RtPipeline>(createRtPipeline(ctx, shader_dir, ctx.lss_enabled()));
+    created_pipelines = true;
+  } else {
+    res.skipped.push_back("ray-tracing pipeline creation (kept by the warm renderer)");
+  }
+  RtPipeline& pl = *pipeline;
   res.timings_ms["pipeline_create"] = ms_since(t0);
-  res.timings_ms["compute_pipeline_create"] = ctx.compute_pipeline_ms;  // (the compute kernels, created before)
-  ctx.save_pipeline_cache();  // every pipeline of the render exists now (the compute kernels were created before)
+  // (the compute kernels of this render, created before; 0 when every one was kept from an earlier render)
+  res.timings_ms["compute_pipeline_create"] = ctx.compute_pipeline_ms - compute_ms0;
+  if (created_pipelines) ctx.save_pipeline_cache();  // every pipeline of the render exists now
   const uint32_t nsets = static_cast<uint32_t>(ntiles);
   VkDescriptorPoolSize sizes[] = {{VK_DESCRIPTOR_TYPE_ACCELERATION_STRUCTURE_KHR, nsets},
                                   {VK_DESCRIPTOR_TYPE_UNIFORM_BUFFER, nsets},
@@ -672,10 +937,12 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   dpi.maxSets = nsets;
   dpi.poolSizeCount = 3;
   dpi.pPoolSizes = sizes;
-  VK_CHECK(vkCreateDescriptorPool(ctx.device, &dpi, nullptr, &pl.desc_pool));
+  VkDescriptorPool desc_pool = VK_NULL_HANDLE;  // one set per frame tile
+  VK_CHECK(vkCreateDescriptorPool(ctx.device, &dpi, nullptr, &desc_pool));
+  dq.push([&ctx = ctx, desc_pool]() { vkDestroyDescriptorPool(ctx.device, desc_pool, nullptr); });
   for (Tile& tl : tiles) {  // one set per tile: the same scene, the tile's frame buffers
     VkDescriptorSetAllocateInfo dai{VK_STRUCTURE_TYPE_DESCRIPTOR_SET_ALLOCATE_INFO};
-    dai.descriptorPool = pl.desc_pool;
+    dai.descriptorPool = desc_pool;
     dai.descriptorSetCount = 1;
     dai.pSetLayouts = &pl.set_layout;
     VK_CHECK(vkAllocateDescriptorSets(ctx.device, &dai, &tl.set));
@@ -741,28 +1008,36 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   // ---- warm-up: one ray per ray-generation shader, so that drivers which compile the pipeline at its first use
   // (lavapipe) do not charge the compile to the first timed pass. Its outputs are overwritten below.
   t0 = Clock::now();
-  cmd = ctx.begin_commands();
-  bind(cmd, tiles[0]);
-  for (uint32_t rg : {RG_OPAQUE_PRIMARY, RG_HAIR_PRIMARY, wavefront ? RG_PATHTRACE_WAVE : RG_PATHTRACE}) {
-    trace(cmd, rg, PushConstants{{0, 1, 0, 0}, {0, 1, 0, 0}}, 1, 1);  // (pathtrace_wave: a wave of no slots)
-    barrier_rt(cmd);
-  }
+  const std::string warm_key = res.path_loop + "|" + res.geometry_mode + (rect_kernel ? "|rect" : "");
   auto rect_push = [&](uint32_t first, uint32_t count) {
     return HairRectPush{fp.cam_pos, fp.cam_right, fp.cam_up, fp.cam_forward, {count, scene.width, scene.height, 0},
                         {first, 0, 0, 0}};
   };
-  if (rect_kernel) {  // the rectangle pass too (one vertex; the real pass starts from a fresh rectangle)
-    // after hair_primary's read of the rectangle above (a write after read across stages)
-    VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
-    mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT;
-    mb.dstAccessMask = VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_SHADER_WRITE_BIT;
-    vkCmdPipelineBarrier(cmd, VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT, 0, 1,
-                         &mb, 0, nullptr, 0, nullptr);
-    const HairRectPush one = rect_push(rect_gpu_ranges[0].first, 1);
-    rect_kernel->dispatch(cmd, rect_set, &one, 1, 64, 19);
+  VkCommandBuffer cmd = VK_NULL_HANDLE;
+  if (warmed.count(warm_key)) {
+    res.skipped.push_back("pipeline warm-up (this renderer has traced " + warm_key + " before)");
+  } else {
+    cmd = ctx.begin_commands();
+    bind(cmd, tiles[0]);
+    for (uint32_t rg : {RG_OPAQUE_PRIMARY, RG_HAIR_PRIMARY, wavefront ? RG_PATHTRACE_WAVE : RG_PATHTRACE}) {
+      trace(cmd, rg, PushConstants{{0, 1, 0, 0}, {0, 1, 0, 0}}, 1, 1);  // (pathtrace_wave: a wave of no slots)
+      barrier_rt(cmd);
+    }
+    if (rect_kernel) {  // the rectangle pass too (one vertex; the real pass starts from a fresh rectangle)
+      // after hair_primary's read of the rectangle above (a write after read across stages)
+      VkMemoryBarrier mb{VK_STRUCTURE_TYPE_MEMORY_BARRIER};
+      mb.srcAccessMask = VK_ACCESS_SHADER_WRITE_BIT;
+      mb.dstAccessMask = VK_ACCESS_SHADER_READ_BIT | VK_ACCESS_SHADER_WRITE_BIT;
+      vkCmdPipelineBarrier(cmd, VK_PIPELINE_STAGE_RAY_TRACING_SHADER_BIT_KHR, VK_PIPELINE_STAGE_COMPUTE_SHADER_BIT, 0,
+                           1, &mb, 0, nullptr, 0, nullptr);
+      const HairRectPush one = rect_push(rect_gpu_ranges[0].first, 1);
+      rect_kernel->dispatch(cmd, rect_set, &one, 1, 64, 19);
+    }
+    ctx.submit_and_wait(cmd);
+    warmed.insert(warm_key);
   }
-  ctx.submit_and_wait(cmd);
   res.timings_ms["pipeline_warmup"] = ms_since(t0);
+  check_cancel(cancel, "before the visibility passes");
 
   // ---- the hair's screen rectangle: static grooms here on the CPU, skinned ones on the GPU below ----------
   if (hair_rect) {
@@ -891,6 +1166,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
     res.batch_ms.push_back(ms);
     pt_ms += ms;
     if (progress) progress(b + 1, batches, first + count, ms_since(t_pt) * 1e-3);
+    if (b + 1 < batches) check_cancel(cancel, "between path-tracing batches");
   }
   res.timings_ms["path_tracing"] = pt_ms;
   res.timings_ms["path_tracing_per_spp"] = pt_ms / scene.spp;
@@ -945,14 +1221,7 @@ RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_
   res.memory_bytes["frame_buffers"] = frame_bytes;
   res.memory_bytes["device_peak"] = double(ctx.device_bytes_peak());         // device-local buffers only
   res.memory_bytes["host_visible_peak"] = double(ctx.host_visible_bytes_peak());  // staging, readback, uniforms
-  destroy_pipeline(ctx, pl);
-  rect_kernel.reset();
-  wave_scan.reset(), wave_scatter.reset(), wave_resolve.reset();
-  for (Buffer* b : {&wave_paths, &wave_keys_buf, &wave_order, &wave_hist, &wave_launch}) ctx.destroy(*b);
-  for (Tile& tl : tiles)
-    for (Buffer* b : {&tl.accum, &tl.aov, &tl.vis}) ctx.destroy(*b);
-  for (Buffer* b : {&counters, &rect, &envmap, &frame}) ctx.destroy(*b);
-  destroy_gpu_scene(ctx, gpu);
+  dq.flush();  // the frame's buffers and pools; the geometry stays when it is cached
   res.timings_ms["total"] = ms_since(t_total);
   return res;
 }

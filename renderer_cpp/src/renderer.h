@@ -1,6 +1,8 @@
 // The render: device buffers, the ray-tracing pipeline and SBT, the passes, and the results they read back.
 #pragma once
+#include <atomic>
 #include <functional>
+#include <memory>
 #include <map>
 #include <string>
 #include <vector>
@@ -33,6 +35,7 @@ struct RenderResult {
   uint32_t frame_rows_per_tile = 0;           // the frame was traced in tiles of this many rows (limits.h)
   std::string frame_tiles_limited_by;         // the device limit that made it more than one tile ("" when one)
   std::vector<double> batch_ms;               // GPU time of each path-tracing batch
+  nlohmann::json cache = nlohmann::json::object();  // what was reused: geometry / blas hit or miss, bytes (metrics)
 };
 
 using ProgressFn = std::function<void(uint32_t batch, uint32_t batches, uint32_t samples, double elapsed_s)>;
@@ -44,6 +47,33 @@ std::string resolve_geometry_mode(const std::string& requested, const Context& c
 // lacks indirect trace launches.
 std::string resolve_path_loop(const std::string& requested, const Context& ctx);
 
+// A device's renderer, for one render (hairpt render) or many (hairpt serve): it keeps the ray-tracing pipeline,
+// the frame's compute kernels and, within `scene_cache_bytes`, the geometry of recent scenes (device buffers, BLAS
+// and TLAS under the scene's geometry_key and resolved mode, least recently used evicted first) between renders.
+// A cached scene's render uploads only its shading tables (materials, mesh albedo, lights); the image is the same
+// bit for bit. Every resource a render allocates for its frame is freed when it returns or throws.
+class Renderer {
+ public:
+  Renderer(Context& ctx, std::string shader_dir, uint64_t scene_cache_bytes);
+  ~Renderer();
+  Renderer(const Renderer&) = delete;
+  Renderer& operator=(const Renderer&) = delete;
+  // The stages, in order: plan the frame (limits.h), acquire the scene's geometry (cache, or upload, skinning,
+  // BLAS, compaction, TLAS), frame buffers, pipeline (kept), warm-up (once per loop and mode), visibility passes,
+  // path tracing in batches, read back. `cancel` is checked between stages and batches (CancelledError).
+  RenderResult render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel = nullptr);
+  // Renders a tiny built-in scene in every geometry mode and path loop the device has, so that the pipelines are
+  // created and compiled before the first job; returns what each took.
+  nlohmann::json warm_up();
+  nlohmann::json cache_json() const;  // entries, bytes, budget, hits, misses, evictions
+  void clear_cache();
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+// One render with a fresh Renderer and no scene cache (hairpt render).
 RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_dir, const ProgressFn& progress);
 
 }  // namespace hl

@@ -176,6 +176,7 @@ Scene load_scene(const std::string& path) {
     s.job = root.at("job").object();
     s.job_path = root.at("job_path").str();
     root.at("origin").vec3();
+    if (j.contains("geometry_key") && !j["geometry_key"].is_null()) s.geometry_key = root.at("geometry_key").str();
 
     const Node grooms = root.at("grooms");
     for (size_t gi = 0; gi < grooms.size(); ++gi) {

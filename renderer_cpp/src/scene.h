@@ -51,6 +51,10 @@ struct MeshData {
 
 struct Scene {
   nlohmann::json job;        // the validated job, every default filled
+  // The content hash of everything the renderer uploads and builds as geometry (hairlook.prepare writes it):
+  // a warm renderer keeps device buffers and acceleration structures under this key (plus the resolved mode).
+  // Empty: not cacheable.
+  std::string geometry_key;
   std::string job_path, dir;
   std::vector<GroomData> grooms;
   std::vector<MeshData> meshes;

@@ -111,6 +111,8 @@ class Context {
   uint64_t bytes_now() const { return bytes_now_; }
   uint64_t device_bytes_peak() const { return device_peak_; }
   uint64_t host_visible_bytes_peak() const { return host_peak_; }
+  // The peaks start again from what is allocated now (a warm renderer reports each render's own peak).
+  void reset_peaks() { bytes_peak_ = bytes_now_, device_peak_ = device_now_, host_peak_ = host_now_; }
 
   // Pipeline cache (hairpt render --pipeline-cache PATH): loads PATH when it holds a cache of this device (its
   // header checked against vendorID, deviceID and pipelineCacheUUID; anything else: one warning on stderr and an
