@@ -554,3 +554,29 @@ def test_workers(store, clock):
         ["host-2:7"]
     with pytest.raises(NotFound, match=r"^worker 'nope' not found$"):
         store.get_worker("nope")
+
+
+def test_a_succeeded_result_is_found_by_its_reuse_key(store, clock):
+    key, other = "a" * 64, "b" * 64
+    assert store.find_reusable(key) is None
+    first = _running(store)
+    assert store.succeed(first.id, "w1", "/results/1", {"seconds": {}}, "gpu", reuse_key=key)
+    assert store.find_reusable(key).id == first.id and store.find_reusable(other) is None
+    assert store.find_reusable(key, exclude=first.id) is None
+    # a job answered from it is not a source itself; a later render with the key is preferred
+    second = _running(store)
+    assert store.succeed(second.id, "w1", "/results/2", {}, "gpu", reuse_key=key, reused_from=first.id)
+    got = store.get(second.id)
+    assert (got.reuse_key, got.reused_from) == (key, first.id)
+    assert store.find_reusable(key).id == first.id
+    third = _running(store)
+    assert store.succeed(third.id, "w1", "/results/3", {}, "gpu", reuse_key=key)
+    assert store.find_reusable(key).id == third.id
+    # a running or failed job with the key is no result
+    fourth = _running(store)
+    assert store.fail(fourth.id, "w1", "boom", "internal", transient=False) is JobStatus.failed
+    assert store.find_reusable(key).id == third.id
+    with pytest.raises(ValueError, match="reuse_key"):
+        store.find_reusable("not-a-key")
+    with pytest.raises(ValueError, match="reuse_key"):
+        store.succeed(fourth.id, "w1", "/r", {}, None, reuse_key="A" * 64)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Iterable
 from typing import Any
 
@@ -54,6 +55,18 @@ def text_arg(name: str, value: Any, *, limit: int = MAX_ID_CHARS, optional: bool
         raise ValueError(f"{name} must be a non-empty string of at most {limit} characters, got {value!r}")
     if any(ord(ch) < 32 for ch in value):
         raise ValueError(f"{name} must not contain control characters, got {value!r}")
+    return value
+
+
+_REUSE_KEY = re.compile(r"[0-9a-f]{64}")
+
+
+def reuse_key_arg(value: Any) -> str | None:
+    """A reuse key (hairlook.worker.reuse): 64 lowercase hex digits (a SHA-256), or None."""
+    if value is None:
+        return None
+    if not isinstance(value, str) or not _REUSE_KEY.fullmatch(value):
+        raise ValueError(f"reuse_key must be 64 lowercase hex digits (a SHA-256), got {value!r}")
     return value
 
 

@@ -34,6 +34,7 @@ from hairlook.store.checks import (
     json_value,
     page_size,
     progress_arg,
+    reuse_key_arg,
     seconds_arg,
     status_arg,
     tags_arg,
@@ -254,17 +255,34 @@ class JobOps:
         return Heartbeat(held=True, cancel_requested=bool(row["cancel_requested"]))
 
     def succeed(self, job_id: str, worker_id: str, result_dir: str, timings: Mapping[str, Any] | None = None,
-                device: str | None = None) -> bool:
-        """running -> succeeded, publishing ``result_dir`` (the job's one output folder). False: the worker no
-        longer holds the lease (its result must be discarded); nothing changed."""
+                device: str | None = None, *, reuse_key: str | None = None,
+                reused_from: str | None = None) -> bool:
+        """running -> succeeded, publishing ``result_dir`` (the job's one output folder). ``reuse_key``: what
+        the result was made of (hairlook.worker.reuse; a later job with the same key may be answered from it);
+        ``reused_from``: the job whose result this one is (nothing was rendered). False: the worker no longer
+        holds the lease (its result must be discarded); nothing changed."""
         text_arg("result_dir", result_dir, limit=4096)
         now = self._now()
         rec = self._transition(
             job_id, S.running, S.succeeded, owner=worker_id,
             result_dir=result_dir, timings=None if timings is None else json_value("timings", dict(timings)),
             device=text_arg("device", device, optional=True), progress=1.0, finished_at=now,
-            lease_owner=None, lease_expires_at=None, error=None, error_kind=None)
+            lease_owner=None, lease_expires_at=None, error=None, error_kind=None,
+            reuse_key=reuse_key_arg(reuse_key), reused_from=text_arg("reused_from", reused_from, limit=32,
+                                                                      optional=True))
         return rec is not None
+
+    def find_reusable(self, reuse_key: str, exclude: str | None = None) -> JobRecord | None:
+        """The latest succeeded job that rendered (was not itself reused) a result with ``reuse_key``, other
+        than ``exclude``; None when there is none."""
+        key = reuse_key_arg(reuse_key)
+        where = [C.reuse_key == key, C.status == S.succeeded, C.reused_from.is_(None), C.result_dir.is_not(None)]
+        if exclude is not None:
+            where.append(C.id != exclude)
+        stmt = select(JOBS).where(*where).order_by(C.finished_at.desc(), C.id.desc()).limit(1)
+        with self._engine.connect() as conn:
+            row = conn.execute(stmt).mappings().first()
+        return None if row is None else JobRecord.from_row(row)
 
     def fail(self, job_id: str, worker_id: str, error: str, kind: str, transient: bool) -> JobStatus | None:
         """Report a failed attempt. Transient with attempts left: back to queued (another worker may take it);
@@ -385,7 +403,7 @@ class JobOps:
                                     attempts=0, error=None, error_kind=None, progress=0.0, started_at=None,
                                     finished_at=None, lease_owner=None, lease_expires_at=None,
                                     cancel_requested=False, result_dir=None, timings=None,
-                                    dispatched_at=None)
+                                    dispatched_at=None, reuse_key=None, reused_from=None)
             if done is not None:
                 return done
         raise StoreError(f"job {job_id}: status kept changing while retrying; try again")

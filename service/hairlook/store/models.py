@@ -97,6 +97,10 @@ class Job(Base):
     # the distributed queue: when this queued attempt's message was last sent (None: not yet; reset to None
     # whenever the job goes back to queued, so the dispatcher sends it again)
     dispatched_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    # reuse (hairlook.worker.reuse): the content hash of everything that can change a pixel of the result, set
+    # with it; and, on a job answered from an earlier result instead of rendering, the job that rendered it
+    reuse_key: Mapped[str | None] = mapped_column(String(64))
+    reused_from: Mapped[str | None] = mapped_column(String(32))
 
     __table_args__ = (
         CheckConstraint(f"status IN ({STATUS_VALUES_SQL})", name="status"),
@@ -113,6 +117,8 @@ class Job(Base):
         Index(None, "batch_id", "created_at", "id"),
         # the dispatcher: WHERE status = 'queued' AND (dispatched_at IS NULL OR dispatched_at < :stale)
         Index(None, "status", "dispatched_at"),
+        # reuse: WHERE reuse_key = :key AND status = 'succeeded'
+        Index(None, "reuse_key", "status"),
     )
 
 

@@ -62,6 +62,8 @@ class JobRecord(_Record):
     result_dir: str | None
     cancel_requested: bool
     dispatched_at: datetime | None    # the distributed queue's last send of this queued attempt
+    reuse_key: str | None             # hairlook.worker.reuse: what the result was made of (set with it)
+    reused_from: str | None           # the job whose result answered this one (nothing was rendered)
 
     @classmethod
     def from_row(cls, row: Mapping[str, Any]) -> JobRecord:
