@@ -414,6 +414,12 @@ class Render(_Model):
         False, description="Run OIDN (through pyoidn) on the beauty after the render, guided by the albedo and N "
                            "AOVs where the job writes them; adds denoised.R, denoised.G, denoised.B to the EXR "
                            "(done by 'hairlook render'; hairpt itself ignores it).")
+    reuse: SBool = Field(
+        True, description="The render service may answer this job from the result of an earlier succeeded job "
+                          "with the same reuse key (the job document without this field, the SHA-256 of every "
+                          "file it reads, the renderer build and the device's vendor, name and driver), marked "
+                          "'reused_from' that job, instead of rendering it again. false: always render (what "
+                          "benchmarks and timing runs need). 'hairlook render' always renders.")
 
     @field_validator("aovs")
     @classmethod
