@@ -20,8 +20,9 @@ FINAL = {"succeeded", "failed", "canceled"}
 
 
 def tiny_job(**render) -> dict:
-    """A render of a few seconds at most on lavapipe: 24x24 pixels, 2 spp unless told."""
-    return build_job(render={"width": 24, "height": 24, "spp": 2, **render})
+    """A render of a few seconds at most on lavapipe: 24x24 pixels, 2 spp unless told; rendered every time
+    (``reuse`` false unless told: the tests submit the same tiny job again and again and watch it run)."""
+    return build_job(render={"width": 24, "height": 24, "spp": 2, "reuse": False, **render})
 
 
 def free_port() -> int:

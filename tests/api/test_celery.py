@@ -159,6 +159,24 @@ def test_a_job_renders_on_a_celery_worker_and_capabilities_route_it(celery_servi
     assert "hairlook_queue_wait_seconds_count 2.0" in metrics
 
 
+def test_a_resubmitted_job_is_answered_by_the_api_without_a_render(celery_service, kit):
+    """The worker keys the job, the API finds the earlier result (POST /v1/internal/jobs/{id}/reuse) and
+    publishes its outputs as this job's; the worker uploads nothing."""
+    s = celery_service()
+    w = celery_service.worker("w1")
+    _wait_registered(s, 1)
+    doc = kit.tiny_job(width=16, height=16, spp=1, seed=505, reuse=True)
+    first = s.wait(s.submit(doc)["id"], timeout=120)
+    again = s.wait(s.submit(doc)["id"], timeout=120)
+    assert first["status"] == again["status"] == "succeeded", (again, w.log[-3000:])
+    assert first["reused_from"] is None and len(first["reuse_key"]) == 64
+    assert again["reused_from"] == first["id"] and again["reuse_key"] == first["reuse_key"]
+    assert s.client.get(f"/v1/jobs/{again['id']}/outputs/metrics.json").json()["reused"] == {"from": first["id"]}
+    forced = s.wait(s.submit({**doc, "render": {**doc["render"], "reuse": False}})["id"], timeout=120)
+    assert forced["status"] == "succeeded" and forced["reused_from"] is None and forced["reuse_key"] is None
+    assert not list((w.data_dir / "tmp").iterdir())
+
+
 def test_internal_routes_need_the_worker_token(celery_service, kit):
     s = celery_service()
     job = s.submit(kit.tiny_job())

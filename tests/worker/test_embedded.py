@@ -15,7 +15,7 @@ from support import build_job
 
 
 def tiny(**render) -> dict:
-    return build_job(render={"width": 24, "height": 24, "spp": 2, **render})
+    return build_job(render={"width": 24, "height": 24, "spp": 2, "reuse": False, **render})
 
 
 def hairpt_of(tmp: Path, job_id: str) -> list[int]:

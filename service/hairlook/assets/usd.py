@@ -194,6 +194,16 @@ def _open_layers(root: Path, name: str, policy: AccessPolicy, budget: Budget, ma
     return layers, approved
 
 
+def layer_files(path: str | Path, policy: AccessPolicy | None = None, budget: Budget | None = None) -> list[Path]:
+    """Every file a USD stage of ``path`` reads (the root layer first, then sublayers, references and payloads,
+    as ``_open_stage`` checks them); what a render of it depends on (hairlook.worker.reuse hashes them)."""
+    policy = policy_or_default(policy)
+    budget = budget_or_default(budget)
+    root = resolve_asset_path(path, None, policy, max_bytes=budget.max_asset_bytes, what="USD file")
+    _, approved = _open_layers(root, str(path), policy, budget, 4 * budget.max_points)
+    return [root, *sorted(Path(p) for p in approved if p != str(root))]
+
+
 def _check_used_layers(stage, approved: set[str], name: str, policy: AccessPolicy) -> None:
     """Every layer the stage has used must be one the pre-check approved."""
     for layer in stage.GetUsedLayers():

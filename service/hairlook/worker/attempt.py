@@ -31,6 +31,7 @@ from hairlook.images.denoise import DenoiseError
 from hairlook.renderer import Progress, RendererNotFound, RenderFailed, render_job
 from hairlook.schema.job import JobError, validate_job
 from hairlook.store import Heartbeat, JobRecord, JobStatus, Store
+from hairlook.worker.reuse import Reused, publish_reused, stored_key, try_reuse
 
 log = logging.getLogger("hairlook.worker")
 
@@ -88,7 +89,8 @@ def strip_non_outputs(work: Path) -> None:
 
 
 def publish_outputs(store: Store, outputs: Path, job_id: str, attempt: int, worker_id: str, work: Path,
-                    timings: dict[str, Any], device: str | None) -> JobStatus | None:
+                    timings: dict[str, Any], device: str | None, *,
+                    reused_from: str | None = None) -> JobStatus | None:
     """Move the finished folder ``work`` to ``outputs/<job_id>/<attempt>`` and record it as the job's result.
     None: ``worker_id`` no longer holds the lease; the folder is discarded."""
     final = outputs / job_id / str(attempt)
@@ -100,7 +102,8 @@ def publish_outputs(store: Store, outputs: Path, job_id: str, attempt: int, work
         shutil.rmtree(final)
     strip_non_outputs(work)
     os.replace(work, final)
-    if store.succeed(job_id, worker_id, str(final), timings=timings, device=device):
+    if store.succeed(job_id, worker_id, str(final), timings=timings, device=device,
+                     reuse_key=stored_key(timings), reused_from=reused_from):
         _remove_other_attempts(final)   # one that a stale worker renamed in meanwhile
         return JobStatus.succeeded
     log.warning("job %s: lease lost before publishing; discarding %s", job_id, final)
@@ -134,6 +137,9 @@ class StorePort:
 
     def publish(self, job, worker_id, work, timings, device):
         return publish_outputs(self.store, self.outputs, job.id, job.attempts, worker_id, work, timings, device)
+
+    def reuse(self, job, worker_id, key, work) -> Reused | None:
+        return publish_reused(self.store, self.outputs, work, job.id, job.attempts, worker_id, key)
 
 
 class Lease:
@@ -213,6 +219,9 @@ def run_attempt(job: JobRecord, port: JobPort, worker_id: str, *, device: str | 
     lease.start()
     status: JobStatus | None = None
     try:
+        reuse = try_reuse(job, port, worker_id, device=device, policy=policy, job_path=job_path, work=work)
+        if reuse.answered:   # an earlier job's result with this job's reuse key (hairlook.worker.reuse)
+            return reuse.status
         try:
             result = render_job(validate_job(job.document), work, job_path=job_path, device=device,
                                 on_progress=lease.on_progress, timeout_s=job.time_limit_s, cancel=cancel,
@@ -237,7 +246,7 @@ def run_attempt(job: JobRecord, port: JobPort, worker_id: str, *, device: str | 
             lease.stop()
             if lease.lost.is_set():
                 return None
-            status = port.publish(job, worker_id, work, result_timings(result), device)
+            status = port.publish(job, worker_id, work, reuse.timings(result_timings(result)), device)
     finally:
         lease.stop()
     return status

@@ -21,6 +21,7 @@ import httpx
 
 from hairlook.store import Heartbeat, JobStatus
 from hairlook.worker.attempt import strip_non_outputs
+from hairlook.worker.reuse import Reused
 
 log = logging.getLogger("hairlook.worker.remote")
 
@@ -156,6 +157,21 @@ class ApiClient:
                     h.close()
             return self._status(r, f"result of job {job_id}")
 
+    def reuse(self, job_id: str, attempt: int, worker_id: str, key: str, seconds: float) -> Reused | None:
+        """Ask the API to answer the job from an earlier result with reuse key ``key`` (hairlook.worker.reuse).
+        None: there is none (render it); else the job's new status and the job whose result it got."""
+        r = self._call("POST", f"/v1/internal/jobs/{job_id}/reuse", retry_s=REPORT_RETRY_S,
+                       json={"worker_id": worker_id, "attempt": attempt, "reuse_key": key, "seconds": seconds})
+        if r.status_code == 409:        # the lease is lost: whatever this worker does is discarded
+            return Reused(None, "")
+        if r.status_code != 200:
+            raise RuntimeError(f"reuse lookup of job {job_id}: {r.status_code} {self._detail(r)}")
+        body = r.json()
+        if not body.get("reused_from"):
+            return None
+        s = body.get("status")
+        return Reused(None if s is None else JobStatus(s), str(body["reused_from"]))
+
     def fetch_asset(self, asset: dict[str, Any], cache: Path) -> Path:
         """The uploaded asset in the worker's cache (downloaded once; its SHA-256 is its id)."""
         ident, filename = asset["id"], asset["file"]
@@ -216,6 +232,9 @@ class ApiPort:
 
     def canceled(self, job_id, worker_id):
         return self.client.canceled(job_id, worker_id, self._seconds())
+
+    def reuse(self, job, worker_id, key, work):
+        return self.client.reuse(job.id, job.attempts, worker_id, key, self._seconds())
 
     def publish(self, job, worker_id, work, timings, device):
         strip_non_outputs(work)

@@ -29,6 +29,7 @@ from hairlook.api.routes.assets import ASSET_PREFIX
 from hairlook.store import JobRecord, JobStatus
 from hairlook.worker import data_dirs
 from hairlook.worker.attempt import publish_outputs
+from hairlook.worker.reuse import publish_reused
 
 router = APIRouter(prefix="/v1/internal", tags=["internal"], dependencies=[Depends(require_worker)],
                    responses={401: {"description": "no or a bad worker token"}})
@@ -74,6 +75,13 @@ class Failure(_Strict):
     error: str = Field(max_length=1 << 20)
     kind: Annotated[str, Field(pattern=_CAP_RE)]
     transient: bool
+    seconds: float = Field(0.0, ge=0.0, le=1e9)
+
+
+class ReuseAsk(_Strict):
+    worker_id: Annotated[str, Field(pattern=_WORKER_RE)]
+    attempt: int = Field(ge=1)
+    reuse_key: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
     seconds: float = Field(0.0, ge=0.0, le=1e9)
 
 
@@ -269,3 +277,26 @@ async def upload_result(request: Request, job_id: JobId) -> dict[str, Any]:
         await anyio.to_thread.run_sync(_report, request, job, status, seconds)
     return {"status": None if status is None else status.value}
 
+
+
+@router.post("/jobs/{job_id}/reuse",
+             responses={**_NO_JOB, 409: {"description": "the worker does not hold this attempt's lease"}})
+async def reuse_result(request: Request, job_id: JobId, body: ReuseAsk) -> dict[str, Any]:
+    """Answer the claimed job from the result of an earlier job with the same reuse key (hairlook.worker.reuse),
+    when there is one: its outputs are linked and published as this attempt's result. ``reused_from`` null:
+    there is none; the worker renders."""
+    st = state(request)
+    store = get_store(request)
+    job = await anyio.to_thread.run_sync(store.get, job_id)
+    if job.status is not JobStatus.running or job.lease_owner != body.worker_id or job.attempts != body.attempt:
+        raise HTTPException(409, f"job {job_id}: worker {body.worker_id} does not hold the lease of attempt "
+                                 f"{body.attempt} (the job is {job.status.value}, attempt {job.attempts})")
+    dirs = data_dirs(st.settings)
+    staging = dirs["tmp"] / f"{job_id}-{body.attempt}-reuse-{uuid.uuid4().hex[:8]}"
+    found = await anyio.to_thread.run_sync(lambda: publish_reused(
+        store, dirs["outputs"], staging, job_id, body.attempt, body.worker_id, body.reuse_key))
+    if found is None:
+        return {"status": None, "reused_from": None}
+    if found.status is not None:
+        await anyio.to_thread.run_sync(_report, request, job, found.status, body.seconds)
+    return {"status": None if found.status is None else found.status.value, "reused_from": found.source}
