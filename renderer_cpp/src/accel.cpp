@@ -295,12 +295,10 @@ bool record_skinning(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandB
     const GroomData& d = scene.grooms[g];
     if (d.skin_mesh < 0 || d.skin.empty()) continue;
     if (!kernel) {
-      keep.kernels.push_back(std::make_unique<ComputeKernel>(
-          ctx, dir, "skin_hair.comp",
-          std::vector<uint32_t>{B_CS_HAIR_VERTS, B_CS_HAIR_TANGENTS, B_CS_REST_VERTS, B_CS_REST_TANGENTS, B_CS_STRANDS,
-                                B_CS_SKIN, B_CS_MESH_REST, B_CS_MESH_DEFORMED, B_CS_MESH_INDICES},
-          sizeof(HairComputePush), static_cast<uint32_t>(scene.grooms.size())));
-      kernel = keep.kernels.back().get();
+      kernel = &keep.kernel(ctx, dir, "skin_hair.comp",
+                            {B_CS_HAIR_VERTS, B_CS_HAIR_TANGENTS, B_CS_REST_VERTS, B_CS_REST_TANGENTS, B_CS_STRANDS,
+                             B_CS_SKIN, B_CS_MESH_REST, B_CS_MESH_DEFORMED, B_CS_MESH_INDICES},
+                            sizeof(HairComputePush), static_cast<uint32_t>(scene.grooms.size()));
     }
     const MeshData& m = scene.meshes[d.skin_mesh];
     const std::vector<vec4>& rest_pos = m.rest_positions.empty() ? m.positions : m.rest_positions;
@@ -393,11 +391,9 @@ void record_hair_geometry(Context& ctx, const Scene& scene, GpuScene& gpu, VkCom
     if (!has_inputs(gg)) continue;
     const uint32_t geometry = gg.info.x, nseg = gg.offsets.z, nprim = prims_of(gg);
     if (!kernel) {
-      keep.kernels.push_back(std::make_unique<ComputeKernel>(
-          ctx, dir, "hair_geometry.comp",
-          std::vector<uint32_t>{B_CS_HAIR_VERTS, B_CS_SEGMENTS, B_CS_AABBS, B_CS_DOTS_VERTS, B_CS_DOTS_INDICES},
-          sizeof(HairComputePush), std::max<uint32_t>(sets, static_cast<uint32_t>(scene.grooms.size()))));
-      kernel = keep.kernels.back().get();
+      kernel = &keep.kernel(ctx, dir, "hair_geometry.comp",
+                            {B_CS_HAIR_VERTS, B_CS_SEGMENTS, B_CS_AABBS, B_CS_DOTS_VERTS, B_CS_DOTS_INDICES},
+                            sizeof(HairComputePush), std::max<uint32_t>(sets, static_cast<uint32_t>(scene.grooms.size())));
     }
     Buffer& a = gpu.hair_inputs[2 * g];
     Buffer& b = gpu.hair_inputs[2 * g + 1];

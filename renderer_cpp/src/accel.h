@@ -3,6 +3,7 @@
 #include <string>
 #include <vector>
 
+#include <functional>
 #include <memory>
 
 #include "compute.h"
@@ -28,6 +29,17 @@ struct AccelStruct {
 struct BlasInputs {
   std::vector<Buffer> buffers;
   std::vector<std::unique_ptr<ComputeKernel>> kernels;
+  // Where the build's compute kernels come from: `provide` (a warm renderer's kernels, kept between renders), else
+  // created here and kept in `kernels` until the command buffer has run.
+  std::function<ComputeKernel&(const std::string& name, const std::vector<uint32_t>& bindings, uint32_t push_size,
+                               uint32_t sets)>
+      provide;
+  ComputeKernel& kernel(Context& ctx, const std::string& dir, const std::string& name,
+                        const std::vector<uint32_t>& bindings, uint32_t push_size, uint32_t sets) {
+    if (provide) return provide(name, bindings, push_size, sets);
+    kernels.push_back(std::make_unique<ComputeKernel>(ctx, dir, name, bindings, push_size, sets));
+    return *kernels.back();
+  }
 };
 
 struct GpuScene {

@@ -491,6 +491,9 @@ void Renderer::Impl::build_scene(const Scene& scene, uint32_t geometry, bool hai
   cs.timings_ms["upload"] = ms_since(t0);
   Timer timer(ctx, 16);
   BlasInputs keep, keep_tlas;
+  bool created = false;
+  keep.provide = [&](const std::string& name, const std::vector<uint32_t>& bindings, uint32_t push_size,
+                     uint32_t sets) -> ComputeKernel& { return kernel(name, bindings, push_size, sets, created); };
   DeletionQueue dq(ctx);  // the build inputs, whatever happens
   dq.push([&]() {
     for (auto& b : keep.buffers) ctx.destroy(b);

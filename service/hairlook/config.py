@@ -88,6 +88,13 @@ class Settings(BaseSettings):
         None, description="folder of the Vulkan pipeline caches the render workers pass to hairpt "
                           "(--pipeline-cache: one file per device, named after its UUID). Default "
                           "<data_dir>/pipeline-cache; 'off' or empty: no cache")
+    prepare_cache_dir: str | None = Field(
+        None, description="folder of the prepare cache (hairlook.prepare.cache: the geometry arrays of a prepared "
+                          "job, reused by jobs that differ only in materials, lights, render settings). Default "
+                          "<data_dir>/prepare-cache; 'off' or empty: no cache")
+    prepare_cache_bytes: int = Field(
+        2 << 30, ge=0, description="bytes of prepare cache entries kept (least recently used evicted first); "
+                                   "0: no cache")
     lease_s: float = Field(60.0, gt=0, le=86400,
                            description="a worker's lease on a running job; renewed every lease_s / 3, a job "
                                        "whose lease expires goes back to the queue")
@@ -136,6 +143,13 @@ class Settings(BaseSettings):
         if v is not None and v.strip().lower() in ("", "off"):
             return None
         return Path(v) if v is not None else Path(self.data_dir) / "pipeline-cache"
+
+    def prepare_cache_folder(self) -> Path | None:
+        """The prepare cache's folder (None: off)."""
+        v = self.prepare_cache_dir
+        if v is not None and v.strip().lower() in ("", "off"):
+            return None
+        return Path(v) if v is not None else Path(self.data_dir) / "prepare-cache"
 
     def tokens(self) -> tuple[str, ...]:
         return tuple(t.get_secret_value() for t in self.api_token)

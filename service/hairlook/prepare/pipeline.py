@@ -12,9 +12,11 @@ Per groom:
 from __future__ import annotations
 
 import hashlib
+import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pydantic import ValidationError
@@ -43,6 +45,9 @@ from hairlook.schema.job import Job, load_job
 from hairlook.schema.limits import Budget
 from hairlook.schema.scene import SCENE_FORMAT, SCENE_VERSION, PreparedScene, scene_json_text
 from hairlook.schema.sources import parse_groom_source
+
+if TYPE_CHECKING:
+    from hairlook.prepare.cache import PrepareCache
 
 MORTON_BITS = 21
 TARGET_BATCHES = 16
@@ -269,12 +274,94 @@ def prepare_groom(groom: Groom, strand_fraction: float = 1.0, max_strands: int |
 
 
 # ------------------------------------------------------------------------------------------------ scene
-def _write(path: Path, arr: np.ndarray, dtype: str) -> None:
+def _write(path: Path, arr: np.ndarray, dtype: str) -> np.ndarray:
+    """Write ``arr`` as raw ``dtype`` to a new file at ``path`` (an existing one is unlinked first, never written
+    through: it may be a hard link into the prepare cache); returns the array as written."""
     a = np.ascontiguousarray(arr, dtype=dtype)
     try:
+        path.unlink(missing_ok=True)
         a.tofile(path)
     except OSError as e:   # a full disk or a file-size limit: say which file and how much
         raise OSError(e.errno, f"cannot write {a.nbytes} bytes to {path}: {e.strerror or e}") from None
+    return a
+
+
+class _GeometryOut:
+    """Writes the geometry arrays of a prepared scene into ``out`` and hashes them as written, with the geometry
+    fields of their records (the geometry digest, see geometry_key)."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.files: list[str] = []
+        self._h = hashlib.blake2b(digest_size=16, person=b"hairlook-geom")
+
+    def _update(self, tag: str, data) -> None:
+        t = tag.encode()
+        self._h.update(len(t).to_bytes(8, "little") + t)
+        self._h.update(len(memoryview(data).cast("B")).to_bytes(8, "little"))
+        self._h.update(data)
+
+    def write(self, name: str, tag: str, arr: np.ndarray, dtype: str) -> None:
+        a = _write(self.out / name, arr, dtype)
+        self.files.append(name)
+        self._update(f"{tag} {a.dtype.str} {a.shape}", a.reshape(-1).view(np.uint8))
+
+    def absent(self, tag: str) -> None:
+        self._update(f"{tag} absent", b"")
+
+    def fields(self, tag: str, rec: dict[str, Any], names: tuple[str, ...]) -> None:
+        self._update(tag, json.dumps({k: rec.get(k) for k in names}, sort_keys=True).encode())
+
+    def digest(self) -> str:
+        return self._h.hexdigest()
+
+
+# Record fields that are geometry (hashed into the geometry key with the arrays); the others are per job (names,
+# materials, albedo: PER_JOB_*) or reports (lod, segment_order_impl).
+GROOM_GEOMETRY_FIELDS = ("strands_in", "strands", "strands_emitted", "segments_in", "segments", "segments_emitted",
+                         "vertices", "bounds", "max_radius", "segment_order", "segments_per_box",
+                         "boxes_per_segment", "skin_mesh", "deformed_bounds")
+MESH_GEOMETRY_FIELDS = ("vertices", "triangles", "bounds", "animated")
+PER_JOB_GROOM_FIELDS = ("name", "source", "material")
+PER_JOB_MESH_FIELDS = ("name", "albedo", "time")
+
+
+@dataclass
+class PreparedGeometry:
+    """What geometry preparation produced: the array files written into the output folder (``files``), the groom
+    and mesh records without their per-job fields (PER_JOB_*_FIELDS) and the digest of the arrays and the
+    records' geometry fields. The prepare cache keeps exactly this."""
+    grooms: list[dict[str, Any]]
+    meshes: list[dict[str, Any]]
+    files: list[str]
+    digest: str
+
+
+def geometry_key(digest: str, job: Job) -> str:
+    """scene.json's ``geometry_key``: the geometry digest (every array file's bytes and the records' geometry
+    fields, GROOM_GEOMETRY_FIELDS / MESH_GEOMETRY_FIELDS) with the meshes' ``time`` and geometry.mode and
+    geometry.end_caps. Equal keys mean equal device geometry (buffers and BLAS): hairpt may keep them across
+    scenes that differ only in materials, mesh albedo, lights, environment, names and the render block."""
+    h = hashlib.blake2b(digest_size=16, person=b"hairlook-gkey")
+    h.update(json.dumps({"digest": digest, "mode": job.geometry.mode, "end_caps": job.geometry.end_caps,
+                         "mesh_time": [float(job.render.time)] * len(job.scene.meshes)},
+                        sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def groom_job_fields(job: Job, gi: int) -> dict[str, Any]:
+    """The per-job fields of groom gi's record (PER_JOB_GROOM_FIELDS)."""
+    g = job.scene.grooms[gi]
+    src = parse_groom_source(g.source)
+    return {"name": g.name or (f"groom{gi}" if src.kind == "builtin" else Path(src.name).stem),
+            "source": g.source, "material": material_record(g.material)}
+
+
+def mesh_job_fields(job: Job, mi: int) -> dict[str, Any]:
+    """The per-job fields of mesh mi's record (PER_JOB_MESH_FIELDS)."""
+    m = job.scene.meshes[mi]
+    return {"name": m.name or _mesh_name(m, mi), "albedo": [float(a) for a in m.albedo],
+            "time": float(job.render.time)}
 
 
 def camera_record(job: Job) -> dict[str, Any]:
@@ -313,16 +400,35 @@ def _mesh_name(m, mi: int) -> str:
 
 
 def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path, *, policy: AccessPolicy | None = None,
-                budget: Budget | None = None) -> Path:
+                budget: Budget | None = None, cache: PrepareCache | None = None,
+                cache_report: dict[str, Any] | None = None) -> Path:
     """Write ``out_dir/scene.json`` and the binary arrays for an already validated job.
 
     ``policy``: which files the job may read (None: HAIRLOOK_ASSET_ROOTS, unrestricted when unset); ``budget``:
-    points and bytes for the whole job (one per job, so every asset counts against the same total)."""
+    points and bytes for the whole job (one per job, so every asset counts against the same total). ``cache``: a
+    hairlook.prepare.cache.PrepareCache; the geometry arrays then come from it when an earlier job prepared the
+    same geometry (hard links, byte-identical to preparing again) and a prepared geometry is stored in it;
+    ``cache_report`` (a dict) receives the outcome (hit, key, bytes, ms)."""
     limits = budget if budget is not None else Budget.from_settings()
     job_path = Path(job_path).resolve()
     base = job_path.parent
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if cache is None:
+        geo = prepare_geometry(job, base, out, policy=policy, budget=limits)
+    else:
+        geo, outcome = cache.geometry(job, base, out, policy=policy, budget=limits, build=prepare_geometry)
+        if cache_report is not None:
+            cache_report.update(outcome)
+    return _write_scene(job, job_path, out, geo, policy=policy, budget=limits)
+
+
+def prepare_geometry(job: Job, base: Path, out: Path, *, policy: AccessPolicy | None,
+                     budget: Budget) -> PreparedGeometry:
+    """Load the assets, place them in render space, LOD, order; write the geometry arrays into ``out``. Depends on
+    the inputs hairlook.prepare.cache.geometry_inputs lists, and on nothing else of the job."""
+    limits = budget
+    w = _GeometryOut(out)
     # Render space: world coordinates minus the camera position, formed in float64 before anything is rounded to
     # float32. Precision then follows the distance from the camera (as pixel footprints do) rather than from the
     # world origin: a groom 1e6 units from the origin, seen from nearby, keeps its sub-millimetre strands.
@@ -349,18 +455,20 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path, *, policy: 
         ones = np.ones((v, 1), np.float32)
         names = {"positions_file": f"mesh{mi}_positions.f32", "normals_file": f"mesh{mi}_normals.f32",
                  "indices_file": f"mesh{mi}_indices.u32", "rest_positions_file": f"mesh{mi}_rest_positions.f32"}
-        _write(out / names["positions_file"], np.concatenate([mesh.positions, ones], axis=1), "<f4")
-        _write(out / names["normals_file"], np.concatenate([mesh.normals, 0 * ones], axis=1), "<f4")
-        _write(out / names["indices_file"], mesh.indices, "<u4")
-        _write(out / names["rest_positions_file"], np.concatenate([rest.positions, ones], axis=1), "<f4")
-        meshes.append({
-            "name": m.name or _mesh_name(m, mi),
+        w.write(names["positions_file"], f"mesh{mi}.positions", np.concatenate([mesh.positions, ones], axis=1),
+                "<f4")
+        w.write(names["normals_file"], f"mesh{mi}.normals", np.concatenate([mesh.normals, 0 * ones], axis=1), "<f4")
+        w.write(names["indices_file"], f"mesh{mi}.indices", mesh.indices, "<u4")
+        w.write(names["rest_positions_file"], f"mesh{mi}.rest_positions",
+                np.concatenate([rest.positions, ones], axis=1), "<f4")
+        mrec = {
             "vertices": v, "triangles": mesh.num_triangles, **names,
-            "albedo": [float(a) for a in m.albedo],
             "bounds": [mesh.positions.min(axis=0).astype(float).tolist(),
                        mesh.positions.max(axis=0).astype(float).tolist()],
-            "animated": anim, "time": float(job.render.time),
-        })
+            "animated": anim,
+        }
+        w.fields(f"mesh{mi}", mrec, MESH_GEOMETRY_FIELDS)
+        meshes.append(mrec)
 
     # ---- grooms, pass 1: assets, skin binding, culling, camera classification, LOD requests
     plans = []
@@ -432,15 +540,15 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path, *, policy: 
             raise AssetError(f"{g.source}: too many vertices for 32-bit indices")
         names = {k: f"groom{gi}_{k}.{ext}" for k, ext in (("vertices", "f32"), ("tangents", "f32"),
                                                            ("segments", "u32"))}
-        _write(out / names["vertices"], pg["vertices"], "<f4")
-        _write(out / names["tangents"], pg["tangents"], "<f4")
-        _write(out / names["segments"], pg["segments"], "<u4")
+        w.write(names["vertices"], f"groom{gi}.vertices", pg["vertices"], "<f4")
+        w.write(names["tangents"], f"groom{gi}.tangents", pg["tangents"], "<f4")
+        w.write(names["segments"], f"groom{gi}.segments", pg["segments"], "<u4")
         if pg["box_table"] is not None:
             names["box_table"] = f"groom{gi}_box_table.u32"
-            _write(out / names["box_table"], pg["box_table"], "<u4")
+            w.write(names["box_table"], f"groom{gi}.box_table", pg["box_table"], "<u4")
+        else:
+            w.absent(f"groom{gi}.box_table")
         rec = {
-            "name": g.name or (f"groom{gi}" if src.kind == "builtin" else Path(src.name).stem),
-            "source": g.source,
             "strands_in": pg["strands_in"], "strands": pg["live_strands"],
             "strands_emitted": int(emit.shape[0]),
             "segments_in": pg["segments_in"], "segments": pg["live_segments"],
@@ -453,7 +561,6 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path, *, policy: 
             "boxes_per_segment": job.geometry.boxes_per_segment,
             "box_table_file": names.get("box_table"),  # split boxes in their own order (else consecutive)
             "segment_order_impl": pg["segment_order_impl"],
-            "material": material_record(g.material),
         }
         rec["lod"] = {
             "strand_fraction_applied": n_keep / p["n_alive"], "strands_kept": int(n_keep),
@@ -472,15 +579,30 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path, *, policy: 
             rec["skin_file"] = f"groom{gi}_skin.u32"
             rec["strand_offsets_file"] = f"groom{gi}_strand_offsets.u32"
             skin_rows = p["skin"][emit]
-            _write(out / rec["skin_file"], skin_rows, "<u4")
-            _write(out / rec["strand_offsets_file"], off_local, "<u4")
+            w.write(rec["skin_file"], f"groom{gi}.skin", skin_rows, "<u4")
+            w.write(rec["strand_offsets_file"], f"groom{gi}.strand_offsets", off_local, "<u4")
             if animated[mi]:
                 rec["deformed_reference_file"] = f"groom{gi}_deformed_reference.f32"
                 ref = skin_strands_reference(pg["vertices"], off_local, skin_rows, rest_meshes[mi],
                                              deformed_meshes[mi])
-                _write(out / rec["deformed_reference_file"], ref, "<f4")
+                w.write(rec["deformed_reference_file"], f"groom{gi}.deformed_reference", ref, "<f4")
                 rec["deformed_bounds"] = p["world_bounds"]
+        w.fields(f"groom{gi}", rec, GROOM_GEOMETRY_FIELDS)
         grooms.append(rec)
+    return PreparedGeometry(grooms, meshes, w.files, w.digest())
+
+
+def _write_scene(job: Job, job_path: Path, out: Path, geo: PreparedGeometry, *, policy: AccessPolicy | None,
+                 budget: Budget) -> Path:
+    """scene.json of ``job`` around its prepared geometry: the per-job record fields, camera, lights,
+    environment, render and geometry blocks, geometry_key."""
+    limits = budget
+    base = job_path.parent
+    origin = np.asarray(job.scene.camera.position, np.float64)
+    cam = camera_record(job)
+    cam["position"] = [0.0, 0.0, 0.0]
+    grooms = [{**rec, **groom_job_fields(job, gi)} for gi, rec in enumerate(geo.grooms)]
+    meshes = [{**rec, **mesh_job_fields(job, mi)} for mi, rec in enumerate(geo.meshes)]
 
     lights = []
     for light in job.scene.lights:
@@ -515,6 +637,7 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path, *, policy: 
                    "hair_primary_bounds": r.hair_primary_bounds, "path_loop": r.path_loop},
         "geometry": {"mode": job.geometry.mode, "smooth_tangents": job.geometry.smooth_tangents,
                      "end_caps": job.geometry.end_caps},
+        "geometry_key": geometry_key(geo.digest, job),
     }
     try:
         text = scene_json_text(PreparedScene.model_validate(scene))

@@ -29,6 +29,7 @@ from typing import Any
 from hairlook.assets.access import AccessPolicy
 from hairlook.images.denoise import DenoiseError, denoise_exr, read_denoised
 from hairlook.images.io import read_beauty, tonemap_preview, write_png
+from hairlook.prepare.cache import PrepareCache
 from hairlook.prepare.pipeline import prepare_job
 from hairlook.renderer.errors import RenderFailed
 from hairlook.renderer.process import Progress, run_hairpt
@@ -115,14 +116,16 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
                previews: bool = True, on_progress: Callable[[Progress], None] | None = None,
                timeout_s: float | None = None, cancel: threading.Event | None = None,
                exe: str | None = None, policy: AccessPolicy | None = None,
-               pipeline_cache: str | Path | None = None) -> RenderResult:
+               pipeline_cache: str | Path | None = None, prepare_cache: PrepareCache | None = None) -> RenderResult:
     """Render ``job`` (a Job, a job dict or a job file) into ``out``.
 
     ``job_path``: where a Job or dict came from (relative ``file:`` sources resolve against its folder).
     ``prepared``: a scene.json already prepared from this very job (a benchmark repeating one job); skips
     preparing. ``policy``: the files the job may read (hairlook.assets.access; the service confines them to its
     asset roots). ``pipeline_cache``: a folder (created if missing) where hairpt keeps a Vulkan pipeline cache
-    per device (``--pipeline-cache``; the service's workers pass Settings.pipeline_cache_folder()). Raises
+    per device (``--pipeline-cache``; the service's workers pass Settings.pipeline_cache_folder()).
+    ``prepare_cache``: a hairlook.prepare.cache.PrepareCache (PrepareCache.from_settings()) the geometry arrays are
+    taken from and stored in; metrics.json then reports ``cache.prepare`` {hit, key, bytes, ms}. Raises
     JobError / AssetError for bad input, RendererNotFound, RenderFailed (typed, see hairlook.renderer.errors),
     DenoiseError when the job asked for denoising and it failed."""
     t_start = time.perf_counter()
@@ -135,7 +138,8 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
         try:
             result = _render_into(job, base_path, stage, prepared, device=device, exposure=exposure,
                                   previews=previews, on_progress=on_progress, timeout_s=timeout_s, cancel=cancel,
-                                  exe=exe, policy=policy, pipeline_cache=pipeline_cache)
+                                  exe=exe, policy=policy, pipeline_cache=pipeline_cache,
+                                  prepare_cache=prepare_cache)
             _publish(stage, out)
         finally:
             shutil.rmtree(stage, ignore_errors=True)
@@ -149,11 +153,14 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
 
 
 def _render_into(job: Job, base_path: Path, stage: Path, prepared: str | Path | None, *, device, exposure,
-                 previews, on_progress, timeout_s, cancel, exe, policy, pipeline_cache) -> RenderResult:
+                 previews, on_progress, timeout_s, cancel, exe, policy, pipeline_cache,
+                 prepare_cache=None) -> RenderResult:
     seconds: dict[str, float] = {}
     t = time.perf_counter()
+    prepare_report: dict[str, Any] = {}
     scene = Path(prepared) if prepared is not None else prepare_job(job, base_path, stage / "prepared",
-                                                                    policy=policy)
+                                                                    policy=policy, cache=prepare_cache,
+                                                                    cache_report=prepare_report)
     seconds["prepare"] = time.perf_counter() - t
 
     args = ["render", str(scene), "--out", str(stage)]
@@ -189,8 +196,20 @@ def _render_into(job: Job, base_path: Path, stage: Path, prepared: str | Path | 
         except OSError as e:
             raise RenderFailed("internal", f"the render finished but its preview failed: {e}") from e
         seconds["previews"] = time.perf_counter() - t
+    if prepare_report:
+        _merge_metrics(metrics_path, {"prepare": prepare_report})
     result.metrics = json.loads(metrics_path.read_text(encoding="utf-8"))
     return result
+
+
+def _merge_metrics(path: Path, cache: dict[str, Any]) -> None:
+    """Add ``cache`` entries to metrics.json's ``cache`` object (keeping those hairpt wrote); atomic rewrite."""
+    metrics = json.loads(path.read_text(encoding="utf-8"))
+    merged = metrics.get("cache") if isinstance(metrics.get("cache"), dict) else {}
+    metrics["cache"] = {**merged, **cache}
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
 
 
 __all__ = ["DenoiseError", "OutputInUse", "RenderResult", "render_job"]

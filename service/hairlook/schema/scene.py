@@ -161,6 +161,12 @@ class PreparedScene(_Record):
     environment: SceneEnvironment
     render: SceneRender
     geometry: SceneGeometry
+    # Content hash (hex) of everything hairpt uploads or builds as geometry: every groom's and mesh's array files
+    # as written and their records' geometry fields (counts, bounds, max_radius, box grouping, skin_mesh,
+    # segment order), the meshes' time, geometry.mode and geometry.end_caps; nothing of materials, mesh albedo,
+    # names, lights, environment or the render block (hairlook.prepare.pipeline.geometry_key). hairpt may keep
+    # device buffers and BLAS across scenes of equal keys. Optional for hairpt (null or absent: no reuse).
+    geometry_key: str | None = None
 
 
 SKIN_FIELDS = ("skin_mesh", "skin_file", "strand_offsets_file", "deformed_reference_file", "deformed_bounds")
