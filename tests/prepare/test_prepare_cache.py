@@ -237,7 +237,7 @@ def test_geometry_key_across_a_wedge(tmp_path):
                        "budget": _set(BASE, "lod.segment_budget", 3000)}.items():
         _prepare(data, tmp_path, tmp_path / name)
         keys[name] = _scene(tmp_path / name)["geometry_key"]
-    assert isinstance(keys["base"], str) and len(keys["base"]) == 32 and int(keys["base"], 16) >= 0
+    assert isinstance(keys["base"], str) and len(keys["base"]) == 64 and int(keys["base"], 16) >= 0
     for same in ("material", "albedo", "lights", "spp", "seed", "names"):
         assert keys[same] == keys["base"], same
     for other in ("order", "mode", "end_caps", "budget"):

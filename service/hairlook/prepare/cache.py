@@ -94,7 +94,7 @@ def _file_identity(st: os.stat_result) -> tuple:
 
 
 def _file_digest(real: Path, max_bytes: int | None) -> tuple[str, tuple]:
-    """(blake2b of the file's bytes, its identity): read through open_regular (a regular file, no symlink as the
+    """(sha256 of the file's bytes, its identity): read through open_regular (a regular file, no symlink as the
     last component, at most max_bytes); remembered per identity (device, inode, size, mtime, ctime) in this
     process."""
     f, _ = open_regular(real, max_bytes, nofollow=True)
@@ -104,7 +104,7 @@ def _file_digest(real: Path, max_bytes: int | None) -> tuple[str, tuple]:
             known = _file_digests.get(ident)
         if known is not None:
             return known, ident
-        h = hashlib.blake2b(digest_size=16)
+        h = hashlib.sha256()
         while chunk := f.read(_CHUNK):
             h.update(chunk)
     digest = h.hexdigest()
@@ -123,7 +123,7 @@ def code_version() -> dict[str, Any]:
     segment order implementation (with the native library's bytes)."""
     global _code_digest
     if _code_digest is None:
-        h = hashlib.blake2b(digest_size=16)
+        h = hashlib.sha256()
         pkg = Path(__file__).resolve().parents[1]
         for sub in _CODE_PACKAGES:
             for p in sorted((pkg / sub).rglob("*.py")):
@@ -211,8 +211,8 @@ def geometry_inputs(job: Job, base: str | Path, *, policy: AccessPolicy | None =
 
 
 def cache_key(doc: dict[str, Any]) -> str:
-    return hashlib.blake2b(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode(), digest_size=16,
-                           person=b"hairlook-prep").hexdigest()
+    return hashlib.sha256(b"hairlook prepare cache key\0" +
+                          json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def _unchanged(files: list[tuple]) -> bool:

@@ -293,7 +293,7 @@ class _GeometryOut:
     def __init__(self, out: Path):
         self.out = out
         self.files: list[str] = []
-        self._h = hashlib.blake2b(digest_size=16, person=b"hairlook-geom")
+        self._h = hashlib.sha256(b"hairlook geometry digest\0")   # sha256: the fastest hash here (SHA-NI)
 
     def _update(self, tag: str, data) -> None:
         t = tag.encode()
@@ -342,7 +342,7 @@ def geometry_key(digest: str, job: Job) -> str:
     fields, GROOM_GEOMETRY_FIELDS / MESH_GEOMETRY_FIELDS) with the meshes' ``time`` and geometry.mode and
     geometry.end_caps. Equal keys mean equal device geometry (buffers and BLAS): hairpt may keep them across
     scenes that differ only in materials, mesh albedo, lights, environment, names and the render block."""
-    h = hashlib.blake2b(digest_size=16, person=b"hairlook-gkey")
+    h = hashlib.sha256(b"hairlook geometry key\0")
     h.update(json.dumps({"digest": digest, "mode": job.geometry.mode, "end_caps": job.geometry.end_caps,
                          "mesh_time": [float(job.render.time)] * len(job.scene.meshes)},
                         sort_keys=True).encode())
