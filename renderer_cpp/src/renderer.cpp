@@ -78,7 +78,10 @@ struct Timer {
     qi.queryCount = capacity;
     VK_CHECK(vkCreateQueryPool(ctx.device, &qi, nullptr, &pool));
   }
-  ~Timer() { vkDestroyQueryPool(ctx.device, pool, nullptr); }
+  ~Timer() {
+    vkDeviceWaitIdle(ctx.device);  // (an exception may leave a submit running)
+    vkDestroyQueryPool(ctx.device, pool, nullptr);
+  }
   uint32_t begin(VkCommandBuffer cmd) {
     const uint32_t q = next;
     next += 2;
@@ -421,7 +424,10 @@ Scene warm_up_scene(const std::string& mode, const std::string& loop) {
 // measured (reported again by every render that uses them).
 struct CachedScene {
   explicit CachedScene(Context& c) : ctx(c) {}
-  ~CachedScene() { destroy_gpu_scene(ctx, gpu); }
+  ~CachedScene() {
+    vkDeviceWaitIdle(ctx.device);
+    destroy_gpu_scene(ctx, gpu);
+  }
   CachedScene(const CachedScene&) = delete;
   CachedScene& operator=(const CachedScene&) = delete;
   Context& ctx;
@@ -491,6 +497,7 @@ void Renderer::Impl::build_scene(const Scene& scene, uint32_t geometry, bool hai
   cs.timings_ms["upload"] = ms_since(t0);
   Timer timer(ctx, 16);
   BlasInputs keep, keep_tlas;
+  std::vector<AccelStruct> uncompacted;  // the originals of compacted copies
   bool created = false;
   keep.provide = [&](const std::string& name, const std::vector<uint32_t>& bindings, uint32_t push_size,
                      uint32_t sets) -> ComputeKernel& { return kernel(name, bindings, push_size, sets, created); };
@@ -499,6 +506,7 @@ void Renderer::Impl::build_scene(const Scene& scene, uint32_t geometry, bool hai
     for (auto& b : keep.buffers) ctx.destroy(b);
     for (auto& b : keep_tlas.buffers) ctx.destroy(b);
     keep.kernels.clear();
+    for (AccelStruct& a : uncompacted) destroy_as(ctx, a);
   });
   VkCommandBuffer cmd = ctx.begin_commands();
   const uint32_t q_skin = timer.begin(cmd);
@@ -534,10 +542,6 @@ void Renderer::Impl::build_scene(const Scene& scene, uint32_t geometry, bool hai
   keep.buffers.clear();
   keep.kernels.clear();
   const char* force_env = std::getenv("HAIRPT_FORCE_BLAS_COMPACTION");  // tests: copy even when not smaller
-  std::vector<AccelStruct> uncompacted;
-  dq.push([&]() {
-    for (AccelStruct& a : uncompacted) destroy_as(ctx, a);
-  });
   cmd = ctx.begin_commands();
   const uint32_t q_compact = timer.begin(cmd);
   const uint32_t copies = record_blas_compaction(ctx, gpu, cmd, compact_sizes, force_env && *force_env == '1',
@@ -685,7 +689,8 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   const double compute_ms0 = ctx.compute_pipeline_ms;
   for (auto& [name, k] : kernels) k->reset_sets();
   bool created_pipelines = false;
-  DeletionQueue dq(ctx);  // the frame's buffers and pools (declared first: destroyed last, the device idle)
+  std::unique_ptr<CachedScene> uncached;  // this render's own geometry when it is not cached
+  DeletionQueue dq(ctx);  // the frame's buffers and pools (destroyed before anything declared above, device idle)
   RenderResult res;
   res.width = scene.width;
   res.height = scene.height;
@@ -767,7 +772,6 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
 
   // ---- acceleration structures: built, or the cached ones of this geometry ------------------------------
   check_cancel(cancel, "before the acceleration structures");
-  std::unique_ptr<CachedScene> uncached;  // this render's own geometry when it is not cached
   dq.push([&uncached]() { uncached.reset(); });
   GpuScene& gpu = acquire_scene(scene, geometry, hair_in_bvh, res, uncached).gpu;
   auto t0 = Clock::now();

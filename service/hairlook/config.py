@@ -95,6 +95,13 @@ class Settings(BaseSettings):
     prepare_cache_bytes: int = Field(
         2 << 30, ge=0, description="bytes of prepare cache entries kept (least recently used evicted first); "
                                    "0: no cache")
+    warm_renderer: bool = Field(
+        True, description="render workers keep one long-lived renderer per device (hairpt serve: pipelines and "
+                          "recent scene geometry stay on the device between jobs); false: a hairpt process per job")
+    scene_cache_bytes: int | None = Field(
+        None, ge=0, description="bytes of scene geometry (device buffers, BLAS, TLAS) a warm renderer keeps "
+                                "between jobs, least recently used evicted first. Default: a quarter of the "
+                                "device's memory (of system memory on lavapipe); 0: none")
     lease_s: float = Field(60.0, gt=0, le=86400,
                            description="a worker's lease on a running job; renewed every lease_s / 3, a job "
                                        "whose lease expires goes back to the queue")

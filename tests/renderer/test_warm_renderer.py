@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from hairlook.renderer import RenderFailed, RendererSession, render_job
+from hairlook.renderer import RendererSession, RenderFailed, render_job
 from support import read_exr, write_job_file
 
 SKINNED = {"scene": {"grooms": [{"source": "builtin:wavy?strands=300&segments=8&seed=2", "skin_to": 0},

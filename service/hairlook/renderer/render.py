@@ -33,6 +33,7 @@ from hairlook.prepare.cache import PrepareCache
 from hairlook.prepare.pipeline import prepare_job
 from hairlook.renderer.errors import RenderFailed
 from hairlook.renderer.process import Progress, run_hairpt
+from hairlook.renderer.session import RendererSession
 from hairlook.schema.job import Job, load_job, validate_job
 
 
@@ -116,7 +117,8 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
                previews: bool = True, on_progress: Callable[[Progress], None] | None = None,
                timeout_s: float | None = None, cancel: threading.Event | None = None,
                exe: str | None = None, policy: AccessPolicy | None = None,
-               pipeline_cache: str | Path | None = None, prepare_cache: PrepareCache | None = None) -> RenderResult:
+               pipeline_cache: str | Path | None = None, prepare_cache: PrepareCache | None = None,
+               session: RendererSession | None = None) -> RenderResult:
     """Render ``job`` (a Job, a job dict or a job file) into ``out``.
 
     ``job_path``: where a Job or dict came from (relative ``file:`` sources resolve against its folder).
@@ -125,7 +127,9 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
     asset roots). ``pipeline_cache``: a folder (created if missing) where hairpt keeps a Vulkan pipeline cache
     per device (``--pipeline-cache``; the service's workers pass Settings.pipeline_cache_folder()).
     ``prepare_cache``: a hairlook.prepare.cache.PrepareCache (PrepareCache.from_settings()) the geometry arrays are
-    taken from and stored in; metrics.json then reports ``cache.prepare`` {hit, key, bytes, ms}. Raises
+    taken from and stored in; metrics.json then reports ``cache.prepare`` {hit, key, bytes, ms}.
+    ``session``: a warm renderer (hairlook.renderer.session) to render with instead of a ``hairpt render``
+    process; ``device``, ``exe`` and ``pipeline_cache`` are then the session's own. Raises
     JobError / AssetError for bad input, RendererNotFound, RenderFailed (typed, see hairlook.renderer.errors),
     DenoiseError when the job asked for denoising and it failed."""
     t_start = time.perf_counter()
@@ -139,7 +143,7 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
             result = _render_into(job, base_path, stage, prepared, device=device, exposure=exposure,
                                   previews=previews, on_progress=on_progress, timeout_s=timeout_s, cancel=cancel,
                                   exe=exe, policy=policy, pipeline_cache=pipeline_cache,
-                                  prepare_cache=prepare_cache)
+                                  prepare_cache=prepare_cache, session=session)
             _publish(stage, out)
         finally:
             shutil.rmtree(stage, ignore_errors=True)
@@ -154,7 +158,7 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
 
 def _render_into(job: Job, base_path: Path, stage: Path, prepared: str | Path | None, *, device, exposure,
                  previews, on_progress, timeout_s, cancel, exe, policy, pipeline_cache,
-                 prepare_cache=None) -> RenderResult:
+                 prepare_cache=None, session=None) -> RenderResult:
     seconds: dict[str, float] = {}
     t = time.perf_counter()
     prepare_report: dict[str, Any] = {}
@@ -163,11 +167,15 @@ def _render_into(job: Job, base_path: Path, stage: Path, prepared: str | Path | 
                                                                     cache_report=prepare_report)
     seconds["prepare"] = time.perf_counter() - t
 
-    args = ["render", str(scene), "--out", str(stage)]
-    if pipeline_cache is not None:   # a folder: hairpt keeps one cache file per device in it
-        Path(pipeline_cache).mkdir(parents=True, exist_ok=True)
-        args += ["--pipeline-cache", str(pipeline_cache)]
-    run = run_hairpt(args, exe=exe, device=device, on_progress=on_progress, timeout_s=timeout_s, cancel=cancel)
+    if session is not None:
+        run = session.render(scene, stage, on_progress=on_progress, timeout_s=timeout_s, cancel=cancel)
+    else:
+        args = ["render", str(scene), "--out", str(stage)]
+        if pipeline_cache is not None:   # a folder: hairpt keeps one cache file per device in it
+            Path(pipeline_cache).mkdir(parents=True, exist_ok=True)
+            args += ["--pipeline-cache", str(pipeline_cache)]
+        run = run_hairpt(args, exe=exe, device=device, on_progress=on_progress, timeout_s=timeout_s,
+                         cancel=cancel)
     seconds["render"] = run.seconds
     if run.done is None:
         raise RenderFailed("protocol", "the renderer exited 0 without a done event", exit_code=0,

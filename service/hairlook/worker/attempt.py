@@ -31,6 +31,7 @@ from hairlook.images.denoise import DenoiseError
 from hairlook.renderer import Progress, RendererNotFound, RenderFailed, render_job
 from hairlook.schema.job import JobError, validate_job
 from hairlook.store import Heartbeat, JobRecord, JobStatus, Store
+from hairlook.worker.renderers import WorkerRenderer
 from hairlook.worker.reuse import Reused, publish_reused, stored_key, try_reuse
 
 log = logging.getLogger("hairlook.worker")
@@ -212,9 +213,12 @@ def result_timings(result: Any) -> dict[str, Any]:
 
 
 def run_attempt(job: JobRecord, port: JobPort, worker_id: str, *, device: str | None, work: Path,
-                lease_s: float, policy: AccessPolicy, job_path: Path, cancel: threading.Event) -> JobStatus | None:
+                lease_s: float, policy: AccessPolicy, job_path: Path, cancel: threading.Event,
+                renderer: WorkerRenderer | None = None) -> JobStatus | None:
     """Render ``job`` (already claimed by ``worker_id``) into ``work`` and report its outcome. Returns the job's
-    new status, or None when the lease was lost (nothing was reported). Never raises for a job's own failure."""
+    new status, or None when the lease was lost (nothing was reported). Never raises for a job's own failure.
+    ``renderer``: the worker's warm renderer and caches (hairlook.worker.renderers); None: a ``hairpt render``
+    process for this job, with the pipeline cache of the settings."""
     lease = Lease(port, job, worker_id, lease_s, cancel)
     lease.start()
     status: JobStatus | None = None
@@ -225,7 +229,11 @@ def run_attempt(job: JobRecord, port: JobPort, worker_id: str, *, device: str | 
         try:
             result = render_job(validate_job(job.document), work, job_path=job_path, device=device,
                                 on_progress=lease.on_progress, timeout_s=job.time_limit_s, cancel=cancel,
-                                policy=policy, pipeline_cache=settings().pipeline_cache_folder())
+                                policy=policy,
+                                pipeline_cache=(renderer.pipeline_cache if renderer is not None
+                                                else settings().pipeline_cache_folder()),
+                                prepare_cache=renderer.prepare_cache if renderer is not None else None,
+                                session=renderer.session if renderer is not None else None)
         except (JobError, AssetError) as e:
             status = port.fail(job.id, worker_id, str(e), kind="bad_input", transient=False)
         except RenderFailed as e:

@@ -31,6 +31,7 @@ from hairlook.worker.attempt import run_attempt
 from hairlook.worker.distributed import TASK_NAME, make_celery, queues_for
 from hairlook.worker.embedded import IDLE_BEAT_S, DeviceSlot, discover_devices
 from hairlook.worker.remote import ApiClient, ApiPort, localize_assets
+from hairlook.worker.renderers import WorkerRenderer
 
 log = logging.getLogger("hairlook.worker.celery")
 
@@ -52,6 +53,7 @@ class WorkerRuntime:
             p.mkdir(parents=True, exist_ok=True)
         self.policy = AccessPolicy.within([self.assets, *(settings.asset_roots or [])])
         self.current: str | None = None
+        self.renderer = WorkerRenderer.for_device(settings, slot.uuid)
         self._registered = threading.Event()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._beat, name="worker-heartbeat", daemon=True)
@@ -70,6 +72,7 @@ class WorkerRuntime:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2)
+        self.renderer.close()
         self.client.close()
 
     def _register(self) -> None:
@@ -78,6 +81,9 @@ class WorkerRuntime:
         log.info("%s registered with %s (queues %s)", self.id, self.client.server, ", ".join(self.queues))
 
     def _beat(self) -> None:
+        # the warm renderer compiles its pipelines before this worker registers (here, not in the process-init
+        # signal, which Celery times out after a few seconds; a task that comes meanwhile waits for it)
+        self.renderer.start()
         while not self._stop.is_set():
             try:
                 if not self._registered.is_set():
@@ -113,7 +119,8 @@ class WorkerRuntime:
             job = replace(job, document=localize_assets(job.document, files),
                           time_limit_s=job.time_limit_s or self.settings.max_time_limit_s)
             status = run_attempt(job, port, self.id, device=self.slot.uuid, work=work, lease_s=job.lease_s,
-                                 policy=self.policy, job_path=self.assets / "job.json", cancel=threading.Event())
+                                 policy=self.policy, job_path=self.assets / "job.json", cancel=threading.Event(),
+                                 renderer=self.renderer)
         finally:
             shutil.rmtree(work, ignore_errors=True)
             self.current = None

@@ -32,6 +32,7 @@ from hairlook.renderer import RendererNotFound, RenderFailed, list_devices
 from hairlook.store import JobRecord, JobStatus, Store
 from hairlook.worker.attempt import OutcomeHooks, StorePort, run_attempt
 from hairlook.worker.batches import BatchSheetHook
+from hairlook.worker.renderers import WorkerRenderer
 
 log = logging.getLogger("hairlook.worker")
 
@@ -106,6 +107,7 @@ class Worker:
         self.name = f"embedded worker {index} on {slot.name}"
         self.current: str | None = None
         self._cancel: threading.Event | None = None
+        self.renderer = WorkerRenderer.for_device(pool.settings, slot.uuid)
         self._thread = threading.Thread(target=self._loop, name=f"worker-{index}", daemon=True)
 
     # ------------------------------------------------------------------------------------------ lifecycle
@@ -122,10 +124,13 @@ class Worker:
 
     def join(self, timeout: float) -> None:
         self._thread.join(timeout)
+        if not self._thread.is_alive():
+            self.renderer.close()
 
     # ------------------------------------------------------------------------------------------ the loop
     def _loop(self) -> None:
         pool = self.pool
+        self.renderer.start()   # pipelines compiled before the first claim
         last_beat = time.monotonic()
         while not pool.stopping.is_set():
             try:
@@ -171,7 +176,8 @@ class Worker:
         try:
             status = run_attempt(job, pool.port, self.id, device=self.slot.uuid, work=work,
                                  lease_s=pool.settings.lease_s, policy=pool.policy,
-                                 job_path=pool.dirs["assets"] / "job.json", cancel=cancel)
+                                 job_path=pool.dirs["assets"] / "job.json", cancel=cancel,
+                                 renderer=self.renderer)
         finally:
             shutil.rmtree(work, ignore_errors=True)
         seconds = time.perf_counter() - t0
