@@ -46,7 +46,7 @@ def standard_job(strands: int, segments: int, width: int, height: int, spp: int,
         # no per-frame budget: the bench measures the segment count it asks for
         "lod": {"segment_budget": None},
         "render": {"width": width, "height": height, "spp": spp, "spp_per_batch": spp, "max_bounces": bounces,
-                   "max_opaque_bounces": 2, "seed": 1,
+                   "max_opaque_bounces": 2, "seed": 1, "reuse": False,   # a timing: always rendered
                    "aovs": ["Z"]},  # Z keeps the hair-only visibility pass, whose time the table reports
     }
     job["render"].update(render or {})

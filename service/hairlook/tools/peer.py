@@ -101,7 +101,7 @@ def peer_job(strands: int, segments: int, width: int, height: int, spp: int, bou
             "environment": {"type": "uniform", "radiance": [0.5, 0.5, 0.5]},
         },
         "render": {"width": width, "height": height, "spp": spp, "max_bounces": bounces,
-                   "max_opaque_bounces": bounces, "seed": 1, "aovs": [],
+                   "max_opaque_bounces": bounces, "seed": 1, "aovs": [], "reuse": False,   # a timing
                    "roulette_start": 1},  # Cycles: RR after min_light_bounces = 0, i.e. from bounce 1
     }
 

@@ -64,7 +64,7 @@ def small_job(width: int = 32, height: int = 32, spp: int = 2) -> dict[str, Any]
         },
         "geometry": {"mode": "lss_emulated"},
         "render": {"width": width, "height": height, "spp": spp, "max_bounces": 2, "max_opaque_bounces": 1,
-                   "seed": 1},
+                   "seed": 1, "reuse": False},   # every run renders (the service would answer a repeat at once)
     }
 
 
@@ -190,6 +190,7 @@ def run_overhead(runs: int, work: Path, poll_ms: float = 10.0, job: dict | None 
     import httpx
 
     job = job or small_job()
+    job = {**job, "render": {**job.get("render", {}), "reuse": False}}   # a given job is timed too: rendered
     job_path = work / "job.json"
     job_path.write_text(json.dumps(job))
     direct: list[float] = []

@@ -228,6 +228,7 @@ def render_one(exe: str, job: dict, out_dir: Path, device: int | str | None = No
     """render_job (prepare, hairpt, denoise when the job asks); returns the image that is compared."""
     out_dir.mkdir(parents=True, exist_ok=True)
     jp = out_dir / "job.json"
+    job = {**job, "render": {**job.get("render", {}), "reuse": False}}   # a timing: always rendered
     jp.write_text(json.dumps(job, indent=1))
     t0 = time.perf_counter()
     r = render_job(jp, out_dir, device=device, previews=False, exe=exe)
