@@ -245,7 +245,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
 
 # ------------------------------------------------------------------------------------------------ job show / cancel
 _SHOW = ("id", "status", "progress", "priority", "tags", "batch_id", "requires", "attempts", "device", "worker",
-         "created_at", "started_at", "finished_at", "time_limit_s", "error", "timings", "outputs")
+         "created_at", "started_at", "finished_at", "time_limit_s", "error", "reused_from", "timings", "outputs")
 
 
 def format_job(job: dict[str, Any]) -> str:
