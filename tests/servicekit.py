@@ -46,6 +46,25 @@ def processes_mentioning(text: str) -> list[int]:
     return pids
 
 
+def renderer_processes(data_dir: Path) -> list[int]:
+    """Pids of the hairpt processes of the service whose data folder is ``data_dir``: its warm renderers
+    (``hairpt serve --pipeline-cache <data_dir>/pipeline-cache``) and one-shot renders (``--out <data_dir>/tmp/...``)."""
+    return [pid for pid in processes_mentioning(str(data_dir)) if _is_hairpt(pid)]
+
+
+def _is_hairpt(pid: int) -> bool:
+    try:
+        argv0 = (Path("/proc") / str(pid) / "cmdline").read_bytes().split(b"\0")[0]
+    except OSError:
+        return False
+    return Path(argv0.decode(errors="replace")).name == "hairpt"
+
+
+def rendering(job: dict) -> bool:
+    """The job is running and its renderer has reported progress (it is really rendering)."""
+    return job["status"] == "running" and (job.get("progress") or 0) > 0
+
+
 class Server:
     def __init__(self, data_dir: Path, *, workers: int | None = 1, **env: str):
         self.data_dir = data_dir

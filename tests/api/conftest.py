@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from servicekit import FINAL, Server, free_port, processes_mentioning, tiny_job
+from servicekit import FINAL, Server, free_port, processes_mentioning, renderer_processes, rendering, tiny_job
 
-__all__ = ["FINAL", "Server", "free_port", "processes_mentioning", "tiny_job"]
+__all__ = ["FINAL", "Server", "free_port", "processes_mentioning", "renderer_processes", "rendering", "tiny_job"]
 
 
 @pytest.fixture
@@ -41,5 +41,6 @@ def kit():
     """The helpers above for the test modules (conftest modules are not importable by name)."""
     from types import SimpleNamespace
 
-    return SimpleNamespace(tiny_job=tiny_job, processes_mentioning=processes_mentioning, FINAL=FINAL,
+    return SimpleNamespace(tiny_job=tiny_job, processes_mentioning=processes_mentioning, renderer_processes=renderer_processes,
+                           rendering=rendering, FINAL=FINAL,
                            Server=Server)

@@ -146,8 +146,7 @@ def test_cancel_a_long_render_stops_hairpt_then_retry(server, kit):
     job = server.submit(kit.tiny_job(width=32, height=32, spp=100000))
     marker = str(server.data_dir / "tmp" / f"{job['id']}-")
     t0 = time.monotonic()
-    server.wait(job["id"], until=lambda j: j["status"] == "running" and kit.processes_mentioning(marker),
-                timeout=60)
+    server.wait(job["id"], until=kit.rendering, timeout=60)
     print(f"running after {time.monotonic() - t0:.2f} s")
     t0 = time.monotonic()
     r = c.post(f"/v1/jobs/{job['id']}/cancel")
@@ -160,6 +159,11 @@ def test_cancel_a_long_render_stops_hairpt_then_retry(server, kit):
     while kit.processes_mentioning(marker) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not kit.processes_mentioning(marker), "hairpt still runs after the cancel"
+    # the warm renderer stopped the render and serves on: the worker is idle and a job renders at once
+    deadline = time.monotonic() + 10
+    while any(w.get("current_job") == job["id"] for w in c.get("/v1/workers").json()["workers"]):
+        assert time.monotonic() < deadline, "the worker still holds the canceled job"
+        time.sleep(0.1)
     # retry: canceled -> queued (attempts reset); cancel again while queued or running
     r = c.post(f"/v1/jobs/{job['id']}/retry")
     assert r.status_code == 200 and r.json()["status"] in ("queued", "running") and r.json()["attempts"] <= 1

@@ -169,15 +169,13 @@ def test_restart_with_queued_jobs_finishes_each_once(pg, kit, tmp_path):
     try:
         s.start()
         first = s.submit(kit.tiny_job(width=32, height=32, spp=400))
-        marker = str(s.data_dir / "tmp" / f"{first['id']}-")
-        s.wait(first["id"], until=lambda j: j["status"] == "running" and kit.processes_mentioning(marker),
-               timeout=60)
+        s.wait(first["id"], until=kit.rendering, timeout=60)
         rest = [s.submit(kit.tiny_job(seed=20 + k), tag=["pg-restart"])["id"] for k in range(3)]
         assert {s.client.get(f"/v1/jobs/{i}").json()["status"] for i in rest} == {"queued"}
         t0 = time.monotonic()
         assert s.stop() == 0                                    # Ctrl-C mid-render: the job goes back
         print(f"stopped in {time.monotonic() - t0:.2f} s")
-        assert not kit.processes_mentioning(marker), "hairpt outlived the service"
+        assert not kit.renderer_processes(s.data_dir), "hairpt outlived the service"
         ids = [first["id"], *rest]
         assert {st for i, st in _job_rows(pg, name) if i in ids} <= {"queued", "running"}
 

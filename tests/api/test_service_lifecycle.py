@@ -74,11 +74,10 @@ def test_a_crashing_renderer_fails_the_job_and_the_service_keeps_serving(make_se
 def test_kill_9_mid_render_then_restart_finishes_the_job_exactly_once(make_server, kit):
     s = make_server("kill9", HAIRLOOK_LEASE_S="2")
     job = s.submit(kit.tiny_job(width=32, height=32, spp=120))
-    marker = str(s.data_dir / "tmp" / f"{job['id']}-1")
-    s.wait(job["id"], until=lambda j: j["status"] == "running" and kit.processes_mentioning(marker), timeout=60)
+    s.wait(job["id"], until=kit.rendering, timeout=60)
     time.sleep(0.5)
     s.kill9()
-    for pid in kit.processes_mentioning(marker):   # the orphaned hairpt of the killed server
+    for pid in kit.renderer_processes(s.data_dir):   # an orphaned hairpt of the killed server (none expected)
         try:
             os.kill(pid, signal.SIGKILL)
         except ProcessLookupError:
@@ -95,12 +94,11 @@ def test_kill_9_mid_render_then_restart_finishes_the_job_exactly_once(make_serve
 def test_ctrl_c_during_a_render_stops_the_renderer_and_requeues_the_job(make_server, kit):
     s = make_server("sigint", HAIRLOOK_LEASE_S="3")
     job = s.submit(kit.tiny_job(width=32, height=32, spp=100000))
-    marker = str(s.data_dir / "tmp" / f"{job['id']}-")
-    s.wait(job["id"], until=lambda j: j["status"] == "running" and kit.processes_mentioning(marker), timeout=60)
+    s.wait(job["id"], until=kit.rendering, timeout=60)
     t0 = time.monotonic()
     assert s.stop() == 0
     assert time.monotonic() - t0 < 20
-    assert not kit.processes_mentioning(marker), "hairpt outlived the service"
+    assert not kit.renderer_processes(s.data_dir), "hairpt outlived the service"
     assert "stopping the workers" in s.log
     s.start()   # the job was handed back: queued again, with the interrupted attempt counted
     j = s.client.get(f"/v1/jobs/{job['id']}").json()

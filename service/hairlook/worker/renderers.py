@@ -43,7 +43,14 @@ class WorkerRenderer:
             return None
         try:
             self.session.start()
-        except (RenderFailed, RendererNotFound) as e:
+        except RenderFailed as e:
+            if e.kind == "usage":   # a renderer without `hairpt serve`: a process per job, as before
+                log.warning("the renderer has no warm mode (%s); one hairpt process per job", e)
+                self.session = None
+            else:
+                log.error("the warm renderer did not start: %s", e)
+            return None
+        except RendererNotFound as e:
             log.error("the warm renderer did not start: %s", e)
             return None
         warm = self.session.warmed_up or {}
