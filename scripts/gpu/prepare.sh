@@ -17,9 +17,13 @@ for pair in "head:$src" "new:$root"; do
   cp -r "/tmp/gpu-build-$name"/{hairpt,libhairlook_order.so,shaders} ".gpu/build_$name/"
 done
 mkdir -p .gl .whl
-if ! ls .gl/libvulkan1_*.deb >/dev/null 2>&1; then
+# the Vulkan loader, and the GL libraries the NVIDIA ICD links against (libglvnd and its dispatchers)
+gl_pkgs="libvulkan1 libglvnd0 libglx0 libegl1 libgl1 libopengl0 libgles2"
+missing=""
+for p in $gl_pkgs; do ls .gl/${p}_*.deb >/dev/null 2>&1 || missing="$missing $p"; done
+if [ -n "$missing" ]; then
   o='-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp/amd64'
-  mkdir -p /tmp/amd64/partial && apt-get $o update >/dev/null && (cd .gl && apt-get $o download libvulkan1)
+  mkdir -p /tmp/amd64/partial && apt-get $o update >/dev/null && (cd .gl && apt-get $o download $missing)
 fi
 pkgs=$(.venv/bin/python -m pip list --format=freeze 2>/dev/null | grep -iE '^(pydantic|pydantic.core|pydantic.settings|python.dotenv|annotated.types|typing.extensions|typing.inspection)==')
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
