@@ -369,8 +369,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_trade)
 
-    from hairlook.tools.bench import add_bench_parser
     from hairlook.tools.batch_bench import add_batch_bench_parser
+    from hairlook.tools.bench import add_bench_parser
     from hairlook.tools.service_bench import add_service_bench_parser
 
     add_bench_parser(sub)

@@ -93,6 +93,13 @@ def test02_material_light_and_samples_change_reuses_geometry(tmp_path, session):
         assert warm.metrics["cache"]["geometry"]["hit"] is True, name
         one = render_job(job, tmp_path / f"o_{name}", previews=False)
         _assert_same(one.exr, warm.exr, f"{name} on cached geometry")
+    # a camera move keeps the geometry (render space's origin stays at the groom; LOD keeps every strand)
+    cam = _job(tmp_path, "c", {}, scene={"camera": {"position": [2.0, -4.0, 0.9], "look_at": [0.0, 0.0, 0.2],
+                                                    "up": [0.0, 0.0, 1.0], "focal_length_mm": 40.0,
+                                                    "sensor_width_mm": 36.0}})
+    warm = render_job(cam, tmp_path / "w_cam", previews=False, session=session)
+    assert warm.metrics["cache"]["geometry"]["hit"] is True
+    _assert_same(render_job(cam, tmp_path / "o_cam", previews=False).exr, warm.exr, "camera move on cached geometry")
     # a geometry change misses
     moved = _job(tmp_path, "g", {}, geometry={"mode": "lss_emulated", "segment_order": "strand"})
     r = render_job(moved, tmp_path / "w_moved", previews=False, session=session)

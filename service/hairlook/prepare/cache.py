@@ -19,8 +19,11 @@ What the key holds, i.e. what invalidates an entry (anything else of the job doe
   computed and the uncached prepare refuses the job exactly as without a cache); ``builtin:`` sources are their
   own content (their parameters are in the source string); uploaded ``asset:ID`` sources reach prepare as
   ``file:`` paths of content-named files and are hashed like any file;
-* the camera (all of it) and render.width / render.height: render space has its origin at the camera and LOD
-  (frustum, projected area, distance, vertex skip) uses the view and its aspect, so a turntable's frames miss;
+* the camera (all of it) and render.width / render.height: LOD (frustum, projected area, distance, vertex skip)
+  uses the view and its aspect, and the camera picks render space's origin (the placement nearest it,
+  pipeline.render_origin), so a turntable's frames miss here. Their arrays are often equal all the same (the
+  origin stays on the groom, LOD keeps the same strands): then scene.json's geometry_key is equal, and hairpt's
+  scene cache builds the BLAS once;
 * render.time, only when a mesh is animated (the deformed pose and the skinned reference follow it);
 * the whole ``lod`` block and geometry.segment_order / segments_per_box / boxes_per_segment (geometry.mode,
   end_caps and smooth_tangents change no array: scene.json's geometry_key takes mode and end_caps);

@@ -423,18 +423,30 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path, *, policy: 
     return _write_scene(job, job_path, out, geo, policy=policy, budget=limits)
 
 
+def render_origin(job: Job) -> np.ndarray:
+    """Render space's origin in world coordinates: the placement (a groom's transform.translate, a mesh's
+    center) nearest the camera, else the camera position. Positions are formed in float64 relative to it before
+    anything is rounded to float32, so precision follows the distance from the scene's own objects rather than
+    from the world origin: a groom 1e6 units from the origin, seen from nearby, keeps its sub-millimetre strands.
+    It does not move with the camera (unless another placement becomes the nearest), so a camera wedge or a camera
+    turntable keeps the same geometry arrays wherever LOD keeps the same strands: the same geometry_key, one BLAS."""
+    cam = np.asarray(job.scene.camera.position, np.float64)
+    places = [np.asarray(g.transform.translate, np.float64) for g in job.scene.grooms]
+    places += [np.asarray(m.center, np.float64) for m in job.scene.meshes]
+    if not places:
+        return cam
+    return min(places, key=lambda p: float(np.sum((p - cam) ** 2)))
+
+
 def prepare_geometry(job: Job, base: Path, out: Path, *, policy: AccessPolicy | None,
                      budget: Budget) -> PreparedGeometry:
     """Load the assets, place them in render space, LOD, order; write the geometry arrays into ``out``. Depends on
     the inputs hairlook.prepare.cache.geometry_inputs lists, and on nothing else of the job."""
     limits = budget
     w = _GeometryOut(out)
-    # Render space: world coordinates minus the camera position, formed in float64 before anything is rounded to
-    # float32. Precision then follows the distance from the camera (as pixel footprints do) rather than from the
-    # world origin: a groom 1e6 units from the origin, seen from nearby, keeps its sub-millimetre strands.
-    origin = np.asarray(job.scene.camera.position, np.float64)
+    origin = render_origin(job)
     cam = camera_record(job)
-    cam["position"] = [0.0, 0.0, 0.0]
+    cam["position"] = (np.asarray(cam["position"], np.float64) - origin).tolist()
     view = View.from_record(cam)
     lod = job.lod
 
@@ -598,9 +610,9 @@ def _write_scene(job: Job, job_path: Path, out: Path, geo: PreparedGeometry, *, 
     environment, render and geometry blocks, geometry_key."""
     limits = budget
     base = job_path.parent
-    origin = np.asarray(job.scene.camera.position, np.float64)
+    origin = render_origin(job)
     cam = camera_record(job)
-    cam["position"] = [0.0, 0.0, 0.0]
+    cam["position"] = (np.asarray(cam["position"], np.float64) - origin).tolist()
     grooms = [{**rec, **groom_job_fields(job, gi)} for gi, rec in enumerate(geo.grooms)]
     meshes = [{**rec, **mesh_job_fields(job, mi)} for mi, rec in enumerate(geo.meshes)]
 

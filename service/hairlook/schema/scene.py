@@ -1,7 +1,7 @@
 """The prepared scene (``scene.json``): what ``hairlook prepare`` writes and ``hairpt render`` reads.
 
 This is the one declaration of that file; ``api/scene.schema.json`` is generated from it. Positions are in render
-space (world minus ``origin``, the camera position), arrays live in raw little-endian files next to scene.json
+space (world minus ``origin``: the groom or mesh placement nearest the camera, hairlook.prepare.pipeline.render_origin), arrays live in raw little-endian files next to scene.json
 (``*_file`` fields, relative to it). hairpt rejects a ``format`` or ``version`` it does not know and a missing
 field (docs/RENDERER.md); a change of meaning or layout bumps ``SCENE_VERSION``.
 """
