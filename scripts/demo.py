@@ -281,7 +281,8 @@ def report(svc: Service, jobs: list[tuple[str, str]], states: dict[str, dict], b
 
 
 def print_addresses(svc: Service) -> None:
-    say(f"web page: {svc.url}/  (the page itself is not built yet; the API is live)")
+    say(f"open the artist page: {svc.url}/   (job form, wedges, turntables, live progress; the CI dashboard: "
+        f"{svc.url}/dashboard)")
     say(f"API docs: {svc.url}/docs   jobs: {svc.url}/v1/jobs   health: {svc.url}/healthz")
 
 

@@ -99,12 +99,21 @@ class Server:
             if self.proc.poll() is not None:
                 pytest.fail(f"{what} exited with {self.proc.returncode}:\n{self.log[-4000:]}")
             try:
-                if self.client.get("/healthz").status_code == 200:
+                if self.client.get("/healthz").status_code == 200 and self._workers_ready():
                     return self
             except httpx.TransportError:
                 pass
             time.sleep(0.1)
-        pytest.fail(f"{what} did not answer /healthz in {timeout} s:\n{self.log[-4000:]}")
+        pytest.fail(f"{what} did not answer /healthz (with its workers registered) in {timeout} s:\n"
+                    f"{self.log[-4000:]}")
+
+    def _workers_ready(self) -> bool:
+        """Every embedded worker has registered (its renderer warmed up first)."""
+        expected = self.client.get("/healthz").json().get("workers", 0)
+        if not expected:
+            return True
+        listed = self.client.get("/v1/workers").json()["workers"]
+        return sum(1 for w in listed if w.get("embedded")) >= expected
 
     def stop(self, timeout: float = 30.0) -> int | None:
         """Ctrl-C (SIGINT); returns the exit code (SIGKILL after ``timeout``: then a failure is raised)."""

@@ -81,7 +81,7 @@ def test_demo_exit_renders_every_job_and_stops_the_service(tmp_path):
     assert proc.returncode == 0, f"{proc.stdout}\n{proc.stderr}\n{(data / 'serve.log').read_text()[-3000:]}"
     out = proc.stdout
     url = f"http://127.0.0.1:{port}"
-    assert f"web page: {url}/" in out and f"{url}/docs" in out
+    assert f"open the artist page: {url}/ " in out and f"{url}/docs" in out and "not built yet" not in out
     assert "5 jobs ended" in out and "5 succeeded" in out and "service stopped" in out
 
     job_urls = re.findall(rf"{re.escape(url)}/v1/jobs/(\w+)/outputs/render\.png", out)

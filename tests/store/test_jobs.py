@@ -135,6 +135,23 @@ def test_claim_order_priority_then_age(store):
     assert store.claim("w", set(), 30) is None
 
 
+def test_claim_prefers_the_workers_batches_within_a_priority(store):
+    a = store.create_batch("wedge", {"n": 1})
+    b = store.create_batch("wedge", {"n": 2})
+    names = {}
+    # interleaved: a, b, a, b; one b job of higher priority; one job of no batch
+    for name, batch, prio in [("a1", a.id, 0), ("b1", b.id, 0), ("a2", a.id, 0), ("b2", b.id, 0),
+                              ("b-urgent", b.id, 5), ("loose", None, 0)]:
+        names[store.submit(DOC, batch_id=batch, priority=prio)[0].id] = name
+    order = []
+    while (job := store.claim("w", set(), 30, prefer_batches=[a.id])) is not None:
+        order.append(names[job.id])
+    # priority first, then the preferred batch, then age
+    assert order == ["b-urgent", "a1", "a2", "b1", "b2", "loose"]
+    with pytest.raises(ValueError):
+        store.claim("w", set(), 30, prefer_batches=["x" * 65])
+
+
 def test_claim_sets_the_lease_and_counts_the_attempt(store, clock):
     job, _ = store.submit(DOC)
     before = clock.peek()

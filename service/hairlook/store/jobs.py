@@ -169,11 +169,14 @@ class JobOps:
 
     # -------------------------------------------------------------------------------------- worker side
 
-    def claim(self, worker_id: str, capabilities: Iterable[str], lease_s: float) -> JobRecord | None:
-        """Take the next queued job this worker can run: highest priority, then oldest (then id). A job whose
-        ``requires`` is not among ``capabilities`` is never given to this worker. The job becomes running,
+    def claim(self, worker_id: str, capabilities: Iterable[str], lease_s: float,
+              prefer_batches: Iterable[str] = ()) -> JobRecord | None:
+        """Take the next queued job this worker can run: highest priority, then (affinity) a job of one of
+        ``prefer_batches`` (the batches whose geometry this worker's renderer holds), then oldest (then id). A job
+        whose ``requires`` is not among ``capabilities`` is never given to this worker. The job becomes running,
         leased to ``worker_id`` for ``lease_s`` seconds, attempts += 1, started_at = now. None: nothing to do."""
         text_arg("worker_id", worker_id)
+        prefer = sorted({text_arg("batch", b, limit=64) for b in prefer_batches})
         lease = seconds_arg("lease_s", lease_s)
         caps = sorted({text_arg("capability", c, limit=64) for c in capabilities})
         check_transition(S.queued, S.running)
@@ -183,8 +186,9 @@ class JobOps:
             now = self._now()
             # PostgreSQL: FOR UPDATE SKIP LOCKED lets concurrent claimers pick different rows; SQLite ignores
             # it (its writers are serialised, the statement is atomic). The outer status guard is the CAS.
+            affinity = (case((C.batch_id.in_(prefer), 0), else_=1),) if prefer else ()
             pick = (select(C.id).where(claimable)
-                    .order_by(C.priority.desc(), C.created_at.asc(), C.id.asc())
+                    .order_by(C.priority.desc(), *affinity, C.created_at.asc(), C.id.asc())
                     .limit(1).with_for_update(skip_locked=True).scalar_subquery())
             stmt = (update(JOBS).where(C.id == pick, C.status == S.queued)
                     .values(status=S.running.value, attempts=C.attempts + 1, lease_owner=worker_id,

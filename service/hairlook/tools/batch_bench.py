@@ -12,8 +12,8 @@ geometry. Two ways to run it, alternated ``runs`` times so that drift of a share
 Measures (milliseconds, wall clock): ``wall`` of the batch; ``render_work``: the sum over its jobs of the frame's
 GPU passes (``opaque_primary + hair_primary + path_tracing``: what no cache can save); ``wall / render_work``;
 ``overhead_per_job`` = (wall - render_work) / jobs; and, for the warm runs, the geometry cache's hit rate. The
-first job of a warm service run includes the renderer's start and warm-up only if it was not ready when the batch
-came (the service is started, then given ``ready_s`` to warm up). Results are BMF JSON as in bench.py.
+batch is sent once the service's workers have registered (they register after their renderer's warm-up), so
+neither configuration pays a start-up in the timed wall. Results are BMF JSON as in bench.py.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import os
 import statistics
 import tempfile
 import time
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -101,28 +102,36 @@ def run_service(width: int, height: int, spp: int, warm: bool, work: Path, worke
     from hairlook.tools.service_bench import Service
 
     os.environ["HAIRLOOK_WARM_RENDERER"] = "true" if warm else "false"
+    work.mkdir(parents=True, exist_ok=True)
     try:
         with Service(work / ("warm" if warm else "cold"), workers) as svc, \
                 httpx.Client(base_url=svc.url, timeout=30.0) as c:
+            deadline = time.monotonic() + 120   # the workers register once their renderer is warm
+            while sum(1 for w in c.get("/v1/workers").json()["workers"] if w.get("embedded")) < workers:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the workers did not register:\n{svc.log_tail()}")
+                time.sleep(0.05)
             if ready_s > 0:
                 time.sleep(ready_s)
-            t0 = time.perf_counter()
+            t0_wall = time.time()
             r = c.post("/v1/batches", json={"job": demo_job(width, height, spp), "wedge": WEDGE})
             r.raise_for_status()
-            ids = r.json()["job_ids"]
+            batch, ids = r.json()["id"], r.json()["job_ids"]
             deadline = time.monotonic() + JOB_TIMEOUT_S
-            left = set(ids)
-            while left:
-                for jid in list(left):
-                    st = c.get(f"/v1/jobs/{jid}").json()["status"]
-                    if st in ("succeeded", "failed", "canceled"):
-                        if st != "succeeded":
-                            raise RuntimeError(f"job {jid} ended {st}:\n{svc.log_tail()}")
-                        left.discard(jid)
+            # Polled slowly (the API shares the machine's cores with the renderer); the batch's end is the last
+            # job's finished_at, the service's own clock (this machine's), not when the client looked.
+            while True:
+                page = c.get("/v1/jobs", params={"batch": batch, "limit": 100}).json()
+                states = [j["status"] for j in page["jobs"]]
+                if any(st in ("failed", "canceled") for st in states):
+                    raise RuntimeError(f"a job of the batch did not succeed: {states}\n{svc.log_tail()}")
+                if len(states) == len(ids) and all(st == "succeeded" for st in states):
+                    break
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"the batch did not end in {JOB_TIMEOUT_S:.0f} s")
-                time.sleep(0.02)
-            wall = (time.perf_counter() - t0) * 1e3
+                time.sleep(0.25)
+            end = max(datetime.fromisoformat(j["finished_at"]).timestamp() for j in page["jobs"])
+            wall = (end - t0_wall) * 1e3
             metrics = [c.get(f"/v1/jobs/{jid}/outputs/metrics.json").json() for jid in ids]
     finally:
         os.environ.pop("HAIRLOOK_WARM_RENDERER", None)

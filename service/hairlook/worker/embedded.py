@@ -21,6 +21,7 @@ import socket
 import threading
 import time
 import uuid
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +39,7 @@ log = logging.getLogger("hairlook.worker")
 
 IDLE_POLL_S = 1.0             # how often an idle worker looks for work when nobody wakes it
 IDLE_BEAT_S = 10.0            # how often an idle worker tells the store it is alive
+AFFINITY_BATCHES = 8          # the most recent batches a worker's claims prefer
 STOP_GRACE_S = 15.0           # how long stop() waits for the workers to hand their jobs back
 
 # What a job's outcome callback gets: (job, final status or None when the lease was lost, render seconds).
@@ -108,14 +110,18 @@ class Worker:
         self.current: str | None = None
         self._cancel: threading.Event | None = None
         self.renderer = WorkerRenderer.for_device(pool.settings, slot.uuid)
+        # affinity: the batches this worker rendered last, whose geometry its warm renderer most likely still
+        # holds; its claims take their queued jobs first (within a priority)
+        self.recent_batches: deque[str] = deque(maxlen=AFFINITY_BATCHES)
         self._thread = threading.Thread(target=self._loop, name=f"worker-{index}", daemon=True)
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def start(self) -> None:
-        store = self.pool.store
-        store.upsert_worker(self.id, name=self.name, devices=self.slot.describe(),
-                            queues=sorted(self.slot.capabilities))
         self._thread.start()
+
+    def _register(self) -> None:
+        self.pool.store.upsert_worker(self.id, name=self.name, devices=self.slot.describe(),
+                                      queues=sorted(self.slot.capabilities))
 
     def interrupt(self) -> None:
         cancel = self._cancel
@@ -130,11 +136,19 @@ class Worker:
     # ------------------------------------------------------------------------------------------ the loop
     def _loop(self) -> None:
         pool = self.pool
-        self.renderer.start()   # pipelines compiled before the first claim
+        self.renderer.start()   # pipelines compiled before the worker registers and claims
+        while not pool.stopping.is_set():
+            try:
+                self._register()
+                break
+            except Exception:
+                log.exception("%s: registration failed", self.id)
+                pool.stopping.wait(IDLE_POLL_S)
         last_beat = time.monotonic()
         while not pool.stopping.is_set():
             try:
-                job = pool.store.claim(self.id, self.slot.capabilities, pool.settings.lease_s)
+                job = pool.store.claim(self.id, self.slot.capabilities, pool.settings.lease_s,
+                                       prefer_batches=self.recent_batches if self.renderer.session else ())
             except Exception:
                 log.exception("%s: claim failed", self.id)
                 job = None
@@ -147,6 +161,10 @@ class Worker:
                         log.exception("%s: worker heartbeat failed", self.id)
                 pool.wait_for_work()
                 continue
+            if job.batch_id is not None:
+                if job.batch_id in self.recent_batches:
+                    self.recent_batches.remove(job.batch_id)
+                self.recent_batches.append(job.batch_id)
             try:
                 self._run(job)
             except Exception:   # never let one job end the worker
