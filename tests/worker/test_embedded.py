@@ -18,6 +18,11 @@ def tiny(**render) -> dict:
     return build_job(render={"width": 24, "height": 24, "spp": 2, "reuse": False, **render})
 
 
+def rendering(j) -> bool:
+    """The job runs and its renderer has reported progress (warm renderer or a process per job alike)."""
+    return j.status is JobStatus.running and (j.progress or 0) > 0
+
+
 def hairpt_of(tmp: Path, job_id: str) -> list[int]:
     marker = str(tmp / f"{job_id}-").encode()
     pids = []
@@ -128,9 +133,8 @@ def test_time_limit_is_a_typed_failure(service):
 def test_a_lost_lease_stops_the_render_and_discards_it(service):
     settings, store, start = service
     start()
-    job, _ = store.submit(tiny(width=32, height=32, spp=60))
-    tmp = settings.data_dir / "tmp"
-    wait(store, job.id, until=lambda j: j.status is JobStatus.running and hairpt_of(tmp, job.id))
+    job, _ = store.submit(tiny(width=32, height=32, spp=1200, spp_per_batch=20))
+    wait(store, job.id, until=rendering)
     # the lease "expires" (as if this worker had stalled): requeued, and the worker must notice and stop
     assert store.requeue_expired(now=datetime.now(UTC) + timedelta(hours=1)) == [job.id]
     done = wait(store, job.id)
@@ -143,7 +147,7 @@ def test_stop_hands_the_running_job_back(service):
     pool = start()
     job, _ = store.submit(tiny(width=32, height=32, spp=100000))
     tmp = settings.data_dir / "tmp"
-    wait(store, job.id, until=lambda j: j.status is JobStatus.running and hairpt_of(tmp, job.id))
+    wait(store, job.id, until=rendering)
     t0 = time.monotonic()
     pool.stop()
     assert time.monotonic() - t0 < 10
@@ -151,3 +155,5 @@ def test_stop_hands_the_running_job_back(service):
     assert j.status is JobStatus.queued and j.error_kind == "interrupted" and j.attempts == 1, j
     assert not hairpt_of(tmp, job.id)
     assert not any(w._thread.is_alive() for w in pool.workers)
+    assert not any(w.renderer.session is not None and w.renderer.session.alive for w in pool.workers), \
+        "a warm renderer outlived its worker"
