@@ -231,6 +231,7 @@ int cmd_serve(const Args& a) {
   if (!a.pipeline_cache_given)
     if (const char* e = std::getenv("HAIRPT_PIPELINE_CACHE")) cache = e;
   ctx.open_pipeline_cache(cache);
+  ctx.keep_host_buffers = true;
   // The scene cache's budget: given, else a quarter of the device's memory (lavapipe reports system memory).
   const uint64_t budget =
       a.scene_cache_bytes.empty() ? ctx.info().device_local_bytes / 4 : std::stoull(a.scene_cache_bytes);
@@ -305,7 +306,7 @@ int cmd_serve(const Args& a) {
                   {"ms", std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count()}});
       } else if (op == "stats") {
         out.emit({{"event", "stats"}, {"id", id}, {"cache", renderer.cache_json()}, {"rss_bytes", resident_bytes()},
-                  {"device_bytes_now", ctx.bytes_now()}});
+                  {"device_bytes_now", ctx.device_bytes_now()}, {"host_visible_bytes_now", ctx.host_visible_bytes_now()}});
       } else if (op == "clear_cache") {
         renderer.clear_cache();
         out.emit({{"event", "cleared"}, {"id", id}});

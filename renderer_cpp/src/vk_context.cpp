@@ -116,6 +116,7 @@ Context::Context() {
 Context::~Context() {
   if (device) {
     vkDeviceWaitIdle(device);
+    for (KeptBuffer& k : kept_host_) destroy(k.buffer);
     if (pipeline_cache) vkDestroyPipelineCache(device, pipeline_cache, nullptr);
     if (allocator) vmaDestroyAllocator(allocator);
     if (pool) vkDestroyCommandPool(device, pool, nullptr);
@@ -628,6 +629,7 @@ void Context::name_object(uint64_t handle, VkObjectType type, const char* name) 
 Buffer Context::create_buffer(VkDeviceSize size, VkBufferUsageFlags usage, MemUse use, const char* name) {
   Buffer b;
   b.size = std::max<VkDeviceSize>(size, 16);
+  b.usage = usage;
   VkBufferCreateInfo bci{VK_STRUCTURE_TYPE_BUFFER_CREATE_INFO};
   bci.size = b.size;
   bci.usage = usage | VK_BUFFER_USAGE_SHADER_DEVICE_ADDRESS_BIT | VK_BUFFER_USAGE_TRANSFER_DST_BIT |
@@ -712,13 +714,52 @@ void Context::download(const Buffer& b, void* data, VkDeviceSize size) {
     std::memcpy(data, b.mapped, size);
     return;
   }
-  Buffer staging = create_buffer(size, VK_BUFFER_USAGE_TRANSFER_DST_BIT, MemUse::Readback, "readback");
-  VkCommandBuffer cmd = begin_commands();
-  VkBufferCopy region{0, 0, size};
-  vkCmdCopyBuffer(cmd, b.buffer, staging.buffer, 1, &region);
-  submit_and_wait(cmd);
-  std::memcpy(data, staging.mapped, size);
-  destroy(staging);
+  Buffer staging = host_buffer(size, VK_BUFFER_USAGE_TRANSFER_DST_BIT, MemUse::Readback, "readback");
+  try {
+    VkCommandBuffer cmd = begin_commands();
+    VkBufferCopy region{0, 0, size};
+    vkCmdCopyBuffer(cmd, b.buffer, staging.buffer, 1, &region);
+    submit_and_wait(cmd);
+    std::memcpy(data, staging.mapped, size);
+  } catch (...) {
+    destroy(staging);
+    throw;
+  }
+  release_host_buffer(staging);
+}
+
+// The largest transfer buffer a warm renderer keeps (a larger one is freed after its transfer).
+static constexpr VkDeviceSize kKeepHostBufferMax = VkDeviceSize(256) << 20;
+
+Buffer Context::host_buffer(VkDeviceSize size, VkBufferUsageFlags usage, MemUse use, const char* name) {
+  for (size_t i = 0; i < kept_host_.size(); ++i)
+    if (kept_host_[i].usage == usage && kept_host_[i].buffer.size >= size) {
+      Buffer b = kept_host_[i].buffer;
+      kept_host_.erase(kept_host_.begin() + long(i));
+      return b;
+    }
+  return create_buffer(size, usage, use, name);
+}
+
+void Context::release_host_buffer(Buffer& b) {
+  if (!b.buffer) return;
+  const VkBufferUsageFlags usage = b.usage;
+  if (!keep_host_buffers || b.size > kKeepHostBufferMax) {
+    destroy(b);
+    return;
+  }
+  for (size_t i = 0; i < kept_host_.size(); ++i)
+    if (kept_host_[i].usage == usage) {  // one of each usage: the larger stays
+      if (kept_host_[i].buffer.size >= b.size) {
+        destroy(b);
+        return;
+      }
+      destroy(kept_host_[i].buffer);
+      kept_host_.erase(kept_host_.begin() + long(i));
+      break;
+    }
+  kept_host_.push_back({b, usage});
+  b = Buffer{};
 }
 
 // Tests lower the staging budget with HAIRPT_TEST_STAGING_BUDGET=BYTES (never raise it), so that the flush-and-reuse
@@ -746,7 +787,7 @@ Uploader::~Uploader() {
     vkEndCommandBuffer(cmd_);
     vkFreeCommandBuffers(ctx_.device, ctx_.pool, 1, &cmd_);
   }
-  ctx_.destroy(staging_);
+  ctx_.release_host_buffer(staging_);
 }
 
 void Uploader::upload(Buffer& dst, const void* data, VkDeviceSize size, VkDeviceSize offset) {
@@ -766,7 +807,13 @@ void Uploader::upload(Buffer& dst, const void* data, VkDeviceSize size, VkDevice
       ctx_.destroy(staging_);
       const VkDeviceSize grown =
           std::min(budget_, std::max({want, 2 * staging_.size, expected_, VkDeviceSize(1) << 16}));  // (budget: <= 64 KiB only in tests)
-      staging_ = ctx_.create_buffer(grown, VK_BUFFER_USAGE_TRANSFER_SRC_BIT, MemUse::Readback, "staging");
+      // written once, in order, by the host: write-combined memory where the device has it (a warm renderer's
+      // kept staging buffer when it is large enough)
+      staging_ = ctx_.host_buffer(grown, VK_BUFFER_USAGE_TRANSFER_SRC_BIT, MemUse::Upload, "staging");
+      if (staging_.size > budget_) {  // a kept buffer larger than this upload's budget (tests lower it): not used
+        ctx_.destroy(staging_);
+        staging_ = ctx_.create_buffer(grown, VK_BUFFER_USAGE_TRANSFER_SRC_BIT, MemUse::Upload, "staging");
+      }
     }
     const VkDeviceSize n = std::min(size, staging_.size - used_);
     std::memcpy(static_cast<char*>(staging_.mapped) + used_, src, n);

@@ -71,6 +71,7 @@ struct Buffer {
   void* mapped = nullptr;
   VkDeviceSize bytes = 0;      // the allocation's size (what the memory accounting counts)
   bool device_local = false;   // counted as device-local memory (else host-visible)
+  VkBufferUsageFlags usage = 0;
 };
 
 // Where a buffer lives. GpuOnly: device-local memory the host never maps (scene buffers, acceleration structures,
@@ -111,6 +112,15 @@ class Context {
   uint64_t bytes_now() const { return bytes_now_; }
   uint64_t device_bytes_peak() const { return device_peak_; }
   uint64_t host_visible_bytes_peak() const { return host_peak_; }
+  uint64_t device_bytes_now() const { return device_now_; }
+  uint64_t host_visible_bytes_now() const { return host_now_; }
+  // Host-visible transfer buffers (upload staging, readback): a warm renderer keeps one of each usage between
+  // transfers (`keep_host_buffers`), since allocating and first touching them costs more than the copies;
+  // otherwise they are freed when released. `host_buffer` returns a kept one of that usage that is large enough, or
+  // a new one.
+  bool keep_host_buffers = false;
+  Buffer host_buffer(VkDeviceSize size, VkBufferUsageFlags usage, MemUse use, const char* name);
+  void release_host_buffer(Buffer& b);
   // The peaks start again from what is allocated now (a warm renderer reports each render's own peak).
   void reset_peaks() { bytes_peak_ = bytes_now_, device_peak_ = device_now_, host_peak_ = host_now_; }
 
@@ -165,6 +175,11 @@ class Context {
   uint64_t bytes_now_ = 0, bytes_peak_ = 0;
   uint64_t device_now_ = 0, device_peak_ = 0, host_now_ = 0, host_peak_ = 0;
   std::vector<uint8_t> pipeline_cache_loaded_;
+  struct KeptBuffer {
+    Buffer buffer;
+    VkBufferUsageFlags usage = 0;
+  };
+  std::vector<KeptBuffer> kept_host_;
 };
 
 // Batched uploads into buffers: a mapped destination is written directly; any other gets a copy from a

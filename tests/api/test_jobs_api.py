@@ -185,7 +185,8 @@ def test_invalid_transitions_are_409_with_the_reason(server, kit):
 
 def test_listing_filters_and_pages(server, kit):
     c = server.client
-    ids = [server.submit(kit.tiny_job(), tag=["page-test"])["id"] for _ in range(3)]
+    # long renders: every cancel lands before its job could finish (a warm renderer ends a tiny job in ~0.1 s)
+    ids = [server.submit(kit.tiny_job(width=32, height=32, spp=100000), tag=["page-test"])["id"] for _ in range(3)]
     for i in ids:
         c.post(f"/v1/jobs/{i}/cancel")
     got, cursor = [], None

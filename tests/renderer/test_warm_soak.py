@@ -4,8 +4,9 @@ its device memory bounded (a long-lived process makes every leak fatal).
 The jobs cycle through frame sizes, geometry modes, both path loops, skinned and animated grooms, a tiled frame, a
 groom and a mesh read from files, scenes that fail (a bad scene), cancelled renders, and a scene cache small enough
 to evict. The bound: after the first ``WARM`` jobs (pipelines, kernels, allocator pools and the cache have reached
-their working size), the resident set grows by less than ``RSS_SLACK`` over the rest, and the device bytes held
-between jobs never exceed the scene cache's budget.
+their working size), the resident set grows by less than ``RSS_SLACK`` over the rest, the device-local bytes held
+between jobs never exceed the scene cache's budget, and the host-visible ones (the kept staging and readback
+buffers) the staging budget.
 """
 
 from __future__ import annotations
@@ -93,6 +94,8 @@ def _soak(tmp_path, hairpt_path, n):
                 device.append(st["device_bytes_now"])
                 assert st["cache"]["bytes"] <= CACHE_BYTES
                 assert st["device_bytes_now"] <= CACHE_BYTES + (1 << 20), st
+                # the kept staging (at most the 64 MiB staging budget) and readback buffers
+                assert st["host_visible_bytes_now"] <= (64 << 20) + (1 << 20), st
         starts = s.starts
     return rss, device, starts
 

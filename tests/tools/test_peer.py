@@ -17,8 +17,11 @@ from hairlook.tools import peer
 
 def test_export_puts_camera_and_groom_in_one_space(tmp_path):
     job = peer.peer_job(strands=50, segments=4, width=32, height=32, spp=1, bounces=1)
-    job["scene"]["camera"]["position"] = [1000.0, -4.5, 0.6]   # far from the origin: render space != world
-    job["scene"]["camera"]["look_at"] = [0.0, 0.0, 0.2]
+    t = np.array([5000.0, 0.0, 0.0])   # the whole scene far from the world origin: render space != world
+    job["scene"]["grooms"][0]["transform"] = {"translate": t.tolist()}
+    job["scene"]["meshes"][0]["center"] = t.tolist()
+    job["scene"]["camera"]["position"] = (t + [1000.0, -4.5, 0.6]).tolist()   # 1000 units from the groom
+    job["scene"]["camera"]["look_at"] = (t + [0.0, 0.0, 0.2]).tolist()
     (tmp_path / "job.json").write_text(json.dumps(job))
     scene_json = prepare(tmp_path / "job.json", tmp_path / "prepared")
     scene = json.loads(scene_json.read_text())
@@ -27,14 +30,14 @@ def test_export_puts_camera_and_groom_in_one_space(tmp_path):
     origin = np.asarray(scene["origin"], np.float64)
     assert np.abs(origin).max() > 100, "the test needs a render space away from the world origin"
     cam = cfg["camera"]
-    np.testing.assert_allclose(np.asarray(cam["position"]) + origin, [1000.0, -4.5, 0.6], atol=1e-9)
-    np.testing.assert_allclose(np.asarray(cam["look_at"]) + origin, [0.0, 0.0, 0.2], atol=1e-9)
-    # the groom around the head sphere at the world origin: about 1000 units in front of the exported camera
+    np.testing.assert_allclose(np.asarray(cam["position"]) + origin, t + [1000.0, -4.5, 0.6], atol=1e-9)
+    np.testing.assert_allclose(np.asarray(cam["look_at"]) + origin, t + [0.0, 0.0, 0.2], atol=1e-9)
+    # the groom around the head sphere: about 1000 units in front of the exported camera
     pts = np.load(tmp_path / "peer" / cfg["grooms"][0]["points"]).astype(np.float64)
     rel = pts - np.asarray(cam["position"])
     assert np.abs(np.linalg.norm(rel.mean(axis=0)) - 1000.0) < 5.0
     mesh = np.load(tmp_path / "peer" / cfg["meshes"][0]["positions"]).astype(np.float64)
-    np.testing.assert_allclose(mesh.mean(axis=0) + origin, [0.0, 0.0, 0.0], atol=0.05)
+    np.testing.assert_allclose(mesh.mean(axis=0) + origin, t, atol=0.05)
 
 
 # ------------------------------------------------------------------------------------------------------------
