@@ -43,16 +43,20 @@ std::string resolve_geometry_mode(const std::string& requested, const Context& c
   return requested;
 }
 
-std::string resolve_path_loop(const std::string& requested, const Context& ctx) {
+std::string resolve_path_loop(const std::string& requested, const Context& ctx, const std::string& geometry_mode) {
   if (requested != "auto" && requested != "megakernel" && requested != "wavefront")
     throw SceneError("render.path_loop '" + requested + "' is not one of auto, megakernel, wavefront");
   const DeviceInfo& d = ctx.info();
   if (requested == "wavefront" && !d.trace_rays_indirect)
     throw NoDeviceError("render.path_loop 'wavefront' needs rayTracingPipelineTraceRaysIndirect; device '" + d.name +
                         "' does not offer it: use 'auto' or 'megakernel'");
-  // auto: the wavefront loop where it was measured faster, a CPU device (lavapipe, docs/PERFORMANCE.md); a GPU
-  // keeps the megakernel until the wavefront loop is measured there
-  if (requested == "auto") return d.type == "cpu" && d.trace_rays_indirect ? "wavefront" : "megakernel";
+  // auto: the loop measured faster (docs/PERFORMANCE.md): wavefront on a CPU device (lavapipe, 0.84-0.90x), and on a
+  // GPU for emulated LSS, whose intersection shader gains from sorted rays (H100: 0.90x); the megakernel for DOTS on
+  // a GPU (H100: the wavefront loop 1.07x) and for native LSS (not measured)
+  if (requested == "auto") {
+    if (!d.trace_rays_indirect) return "megakernel";
+    return d.type == "cpu" || geometry_mode == "lss_emulated" ? "wavefront" : "megakernel";
+  }
   return requested;
 }
 
@@ -719,7 +723,7 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   // a batch in chunks of at most 2^22 paths (a frame of more pixels: one sample per chunk), buffers per tile.
   const char* loop_env = std::getenv("HAIRPT_PATH_LOOP");  // A/B runs of one prepared scene
   const std::string path_loop_req = loop_env && *loop_env ? std::string(loop_env) : scene.path_loop;
-  bool wavefront = resolve_path_loop(path_loop_req, ctx) == "wavefront";
+  bool wavefront = resolve_path_loop(path_loop_req, ctx, res.geometry_mode) == "wavefront";
   uint64_t wave_max_slots = uint64_t(1) << 22;
   if (const char* v = std::getenv("HAIRPT_TEST_WAVE_SLOTS"); v && *v) {  // tests: smaller chunks (never larger)
     char* end = nullptr;

@@ -43,9 +43,9 @@ using ProgressFn = std::function<void(uint32_t batch, uint32_t batches, uint32_t
 // Resolves geometry.mode ("auto" -> "lss" when native, else "lss_emulated"); throws when "lss" is not native.
 std::string resolve_geometry_mode(const std::string& requested, const Context& ctx);
 
-// Resolves render.path_loop ("auto" -> "wavefront" on a CPU device, else "megakernel"); throws when "wavefront"
-// lacks indirect trace launches.
-std::string resolve_path_loop(const std::string& requested, const Context& ctx);
+// Resolves render.path_loop ("auto" -> "wavefront" on a CPU device and for lss_emulated on a GPU, else "megakernel";
+// the resolved geometry mode decides); throws when "wavefront" lacks indirect trace launches.
+std::string resolve_path_loop(const std::string& requested, const Context& ctx, const std::string& geometry_mode);
 
 // A device's renderer, for one render (hairpt render) or many (hairpt serve): it keeps the ray-tracing pipeline,
 // the frame's compute kernels and, within `scene_cache_bytes`, the geometry of recent scenes (device buffers, BLAS

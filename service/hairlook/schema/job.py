@@ -406,8 +406,8 @@ class Render(_Model):
                             "its paths to the end; wavefront: one launch per path vertex over the live paths, "
                             "sorted between launches by direction octant and origin cell (a CPU device runs eight "
                             "paths in lockstep, and similar rays walk the same BVH nodes). The images are the same "
-                            "bit for bit. auto: wavefront on a CPU device (lavapipe), where it is faster, megakernel "
-                            "on a GPU (docs/PERFORMANCE.md).")
+                            "bit for bit. auto: the loop measured faster (docs/PERFORMANCE.md): wavefront on a CPU "
+                            "device (lavapipe) and for lss_emulated on a GPU, megakernel for dots and lss on a GPU.")
     time: SFloat = Field(0.0, ge=-1.0e6, le=1.0e6, allow_inf_nan=False,
                          description="Frame time: mesh animations are evaluated here.")
     denoise: SBool = Field(
