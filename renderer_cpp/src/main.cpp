@@ -243,8 +243,13 @@ int cmd_serve(const Args& a) {
             {"device", {{"name", dev.name}, {"uuid", dev.uuid}, {"index", dev.index}, {"backend", dev.backend},
                         {"native_lss", dev.native_lss}}},
             {"scene_cache_budget_bytes", budget}});
+  // A request's id as the key of `current` / `cancelled`: a string as is, any other JSON value as its text.
+  auto id_of = [](const nlohmann::json& r) {
+    const nlohmann::json id = r.value("id", nlohmann::json());
+    return id.is_string() ? id.get<std::string>() : id.dump();
+  };
   // The reader: requests into the queue; cancel acts at once (the render in progress checks the flag).
-  std::thread reader([&q, &out]() {
+  std::thread reader([&q, &out, &id_of]() {
     std::string line;
     while (std::getline(std::cin, line)) {
       if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
@@ -263,7 +268,7 @@ int cmd_serve(const Args& a) {
       }
       std::lock_guard<std::mutex> lock(q.mu);
       if (r["op"] == "cancel") {
-        const std::string id = r.value("id", nlohmann::json("")).is_string() ? r.value("id", "") : r.value("id", nlohmann::json()).dump();
+        const std::string id = id_of(r);
         if (id == q.current) q.cancel = true;
         else q.cancelled.insert(id);
         continue;
@@ -277,10 +282,6 @@ int cmd_serve(const Args& a) {
     q.cv.notify_one();
   });
   reader.detach();
-  auto id_of = [](const nlohmann::json& r) {
-    const nlohmann::json id = r.value("id", nlohmann::json());
-    return id.is_string() ? id.get<std::string>() : id.dump();
-  };
   for (;;) {
     nlohmann::json r;
     {

@@ -677,7 +677,8 @@ nlohmann::json Renderer::warm_up() {
       impl_->render(warm_up_scene(mode, loop), nullptr, nullptr);
       runs.push_back({{"geometry_mode", mode}, {"path_loop", loop}, {"ms", ms_since(t0)}});
     }
-  impl_->renders -= runs.size();
+  impl_->renders -= runs.size();  // (the built-in scenes have no geometry_key: misses, not counted)
+  impl_->misses -= runs.size();
   return runs;
 }
 

@@ -218,3 +218,14 @@ def test09_scene_cache_is_bounded_by_its_budget(tmp_path, hairpt_path):
         st = s.stats()
     cache = st["cache"]
     assert cache["bytes"] <= 12 << 20 and cache["evictions"] >= 1 and cache["entries"] >= 1
+
+
+def test10_a_progress_callback_that_raises_stops_the_render(tmp_path, session):
+    def boom(_p):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        render_job(_slow_job(tmp_path), tmp_path / "o1", previews=False, session=session, on_progress=boom)
+    assert not session.alive   # not left rendering for nobody
+    r = render_job(_job(tmp_path, "next", {}), tmp_path / "o2", previews=False, session=session)
+    assert r.exr.is_file() and session.starts == 2

@@ -87,6 +87,30 @@ def _progress(ev: dict) -> Progress:
                     elapsed_s=float(ev.get("elapsed_s", 0.0)))
 
 
+def parse_event(line: str) -> dict | None:
+    """One stdout line of hairpt as an event object; None for a blank line or one that is not a JSON object."""
+    line = line.strip()
+    if not line:
+        return None
+    try:
+        ev = json.loads(line)
+    except json.JSONDecodeError:
+        return None
+    return ev if isinstance(ev, dict) else None
+
+
+def exit_failure(rc: int | None, seconds: float, stderr: str, during: str = "") -> RenderFailed:
+    """The failure of a renderer that ended with ``rc`` and no error event: ``signal`` (rc < 0) or ``protocol``."""
+    what = f" ({during})" if during else ""
+    if rc is not None and rc < 0:
+        tail = stderr.strip().splitlines()[-3:]
+        msg = f"renderer terminated by {signal_name(-rc)} after {seconds:.1f} s{what}"
+        return RenderFailed("signal", msg + (": " + " | ".join(tail) if tail else ""), exit_code=rc,
+                            seconds=seconds, stderr=stderr)
+    return RenderFailed("protocol", (stderr.strip() or "no output") + f" (renderer exit code {rc}{what}, no error "
+                        "event)", exit_code=rc, seconds=seconds, stderr=stderr)
+
+
 def _kill_group(proc: subprocess.Popen, sig: int) -> None:
     try:
         os.killpg(proc.pid, sig)
@@ -156,16 +180,10 @@ def run_hairpt(args: Sequence[str], *, exe: str | None = None, device: int | str
                 out_lines.append(line)
                 if not line.startswith('{"event"'):
                     continue
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                ev = json.loads(line)
-            except json.JSONDecodeError:
-                if not capture_stdout:
-                    err_lines.append(line + "\n")   # not an event: keep it with the diagnostics
-                continue
-            if not isinstance(ev, dict):
+            ev = parse_event(line)
+            if ev is None:
+                if line.strip() and not capture_stdout:
+                    err_lines.append(line.strip() + "\n")   # not an event: keep it with the diagnostics
                 continue
             events.append(ev)
             kind = ev.get("event")
@@ -191,14 +209,10 @@ def run_hairpt(args: Sequence[str], *, exe: str | None = None, device: int | str
         raise RenderFailed(stopped[0], f"renderer stopped after {secs:.1f} s: {what}", exit_code=rc,
                            seconds=secs, stderr=stderr)
     if rc < 0:
-        msg = f"renderer terminated by {signal_name(-rc)} after {secs:.1f} s"
-        tail = stderr.strip().splitlines()[-3:]
-        raise RenderFailed("signal", msg + (": " + " | ".join(tail) if tail else ""), exit_code=rc, seconds=secs,
-                           stderr=stderr)
+        raise exit_failure(rc, secs, stderr)
     if rc != 0:
         if error is not None and error.get("kind") in RENDERER_KINDS:
             raise RenderFailed(str(error["kind"]), str(error.get("message", "")), exit_code=rc, seconds=secs,
                                stderr=stderr)
-        raise RenderFailed("protocol", (stderr.strip() or "no output") + f" (renderer exit code {rc}, no error "
-                           "event)", exit_code=rc, seconds=secs, stderr=stderr)
+        raise exit_failure(rc, secs, stderr)
     return HairptRun(done=done, events=events, stderr=stderr, seconds=secs, stdout="".join(out_lines))

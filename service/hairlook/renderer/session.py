@@ -31,9 +31,17 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from hairlook.renderer.errors import RENDERER_KINDS, RenderFailed, signal_name
+from hairlook.renderer.errors import RENDERER_KINDS, RenderFailed
 from hairlook.renderer.locate import require_hairpt
-from hairlook.renderer.process import STDERR_KEEP, HairptRun, Progress, _die_with_parent, _progress
+from hairlook.renderer.process import (
+    STDERR_KEEP,
+    HairptRun,
+    Progress,
+    _die_with_parent,
+    _progress,
+    exit_failure,
+    parse_event,
+)
 
 PROTOCOL = 1
 START_TIMEOUT_S = 60.0       # from spawning to the ready line (instance and device creation)
@@ -161,16 +169,11 @@ class RendererSession:
     def _read_stdout(self, proc: subprocess.Popen, events: queue.Queue) -> None:
         assert proc.stdout is not None
         for line in proc.stdout:
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                ev = json.loads(line)
-            except json.JSONDecodeError:
-                self._note_stderr(line + "\n")
-                continue
-            if isinstance(ev, dict):
+            ev = parse_event(line)
+            if ev is not None:
                 events.put(ev)
+            elif line.strip():
+                self._note_stderr(line.strip() + "\n")   # not an event: kept with the diagnostics
         events.put(_EOF)
 
     def _read_stderr(self, proc: subprocess.Popen) -> None:
@@ -249,13 +252,7 @@ class RendererSession:
         secs = time.monotonic() - since
         stderr = "".join(self._stderr)
         self._discard()
-        if rc is not None and rc < 0:
-            tail = stderr.strip().splitlines()[-3:]
-            msg = f"renderer terminated by {signal_name(-rc)} after {secs:.1f} s ({what})"
-            return RenderFailed("signal", msg + (": " + " | ".join(tail) if tail else ""), exit_code=rc,
-                                seconds=secs, stderr=stderr)
-        return RenderFailed("protocol", (stderr.strip() or "no output") + f" (the renderer exited with code {rc} "
-                            f"during {what}, no error event)", exit_code=rc, seconds=secs, stderr=stderr)
+        return exit_failure(rc, secs, stderr, during=what)
 
     def _fail_from(self, ev: dict[str, Any], what: str) -> None:
         kind = str(ev.get("kind", ""))
@@ -319,57 +316,68 @@ class RendererSession:
                 self._send({"op": "render", "id": rid, "scene": str(scene), "out": str(out)})
             except OSError:
                 raise self._dead("a render", t0) from None
-            events: list[dict] = []
-            stopped: str | None = None
-            kill_at: float | None = None
-            deadline = None if timeout_s is None else t0 + timeout_s
-            while True:
-                now = time.monotonic()
-                if stopped is None:
-                    if cancel is not None and cancel.is_set():
-                        stopped = "cancelled"
-                    elif deadline is not None and now >= deadline:
-                        stopped = "timeout"
-                    if stopped is not None:
-                        kill_at = now + CANCEL_GRACE_S
-                        try:
-                            self._send({"op": "cancel", "id": rid})
-                        except OSError:
-                            pass
-                if kill_at is not None and now >= kill_at:
-                    self._discard()   # it did not stop in time: the next render starts a new process
+            try:
+                return self._await_render(rid, t0, err_mark, on_progress, timeout_s, cancel)
+            except RenderFailed:
+                raise
+            except BaseException:   # the caller's callback raised, or an interrupt: stop the render with it
+                self._discard()
+                raise
+
+    def _await_render(self, rid: str, t0: float, err_mark: int, on_progress: Callable[[Progress], None] | None,
+                      timeout_s: float | None, cancel: threading.Event | None) -> HairptRun:
+        """The events of render ``rid`` until it ends (the rules of ``render``)."""
+        events: list[dict] = []
+        stopped: str | None = None
+        kill_at: float | None = None
+        deadline = None if timeout_s is None else t0 + timeout_s
+        while True:
+            now = time.monotonic()
+            if stopped is None:
+                if cancel is not None and cancel.is_set():
+                    stopped = "cancelled"
+                elif deadline is not None and now >= deadline:
+                    stopped = "timeout"
+                if stopped is not None:
+                    kill_at = now + CANCEL_GRACE_S
+                    try:
+                        self._send({"op": "cancel", "id": rid})
+                    except OSError:
+                        pass
+            if kill_at is not None and now >= kill_at:
+                self._discard()   # it did not stop in time: the next render starts a new process
+                raise self._stopped(stopped, timeout_s, t0, self._stderr_since(err_mark))
+            try:
+                ev = self._events.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            if ev is _EOF:
+                if stopped is not None:
+                    self._discard()
                     raise self._stopped(stopped, timeout_s, t0, self._stderr_since(err_mark))
-                try:
-                    ev = self._events.get(timeout=0.05)
-                except queue.Empty:
-                    continue
-                if ev is _EOF:
-                    if stopped is not None:
-                        self._discard()
-                        raise self._stopped(stopped, timeout_s, t0, self._stderr_since(err_mark))
-                    raise self._dead("a render", t0)
-                if ev.get("id") != rid:
-                    continue
-                events.append(ev)
-                kind = ev.get("event")
-                if kind == "progress":
-                    if on_progress is not None and stopped is None:
-                        on_progress(_progress(ev))
-                elif kind == "done":
-                    if stopped is not None:
-                        raise self._stopped(stopped, timeout_s, t0, self._stderr_since(err_mark))
-                    stderr = self._stderr_since(err_mark)
-                    if ev.get("warning"):
-                        stderr += f"hairpt: warning: {ev['warning']}\n"
-                    return HairptRun(done=ev, events=events, stderr=stderr, seconds=time.monotonic() - t0)
-                elif kind == "error":
-                    if ev.get("kind") == "cancelled" or stopped is not None:
-                        raise self._stopped(stopped or "cancelled", timeout_s, t0, self._stderr_since(err_mark))
-                    err_kind = str(ev.get("kind"))
-                    if err_kind not in RENDERER_KINDS:
-                        err_kind = "protocol"
-                    raise RenderFailed(err_kind, str(ev.get("message", "")), exit_code=None,
-                                       seconds=time.monotonic() - t0, stderr=self._stderr_since(err_mark))
+                raise self._dead("a render", t0)
+            if ev.get("id") != rid:
+                continue
+            events.append(ev)
+            kind = ev.get("event")
+            if kind == "progress":
+                if on_progress is not None and stopped is None:
+                    on_progress(_progress(ev))
+            elif kind == "done":
+                if stopped is not None:
+                    raise self._stopped(stopped, timeout_s, t0, self._stderr_since(err_mark))
+                stderr = self._stderr_since(err_mark)
+                if ev.get("warning"):
+                    stderr += f"hairpt: warning: {ev['warning']}\n"
+                return HairptRun(done=ev, events=events, stderr=stderr, seconds=time.monotonic() - t0)
+            elif kind == "error":
+                if ev.get("kind") == "cancelled" or stopped is not None:
+                    raise self._stopped(stopped or "cancelled", timeout_s, t0, self._stderr_since(err_mark))
+                err_kind = str(ev.get("kind"))
+                if err_kind not in RENDERER_KINDS:
+                    err_kind = "protocol"
+                raise RenderFailed(err_kind, str(ev.get("message", "")), exit_code=None,
+                                   seconds=time.monotonic() - t0, stderr=self._stderr_since(err_mark))
 
     @staticmethod
     def _stopped(reason: str | None, timeout_s: float | None, t0: float, stderr: str) -> RenderFailed:
