@@ -21,7 +21,7 @@ find_program(GLSLANG glslangValidator REQUIRED)
 
 # Shaders: one entry point per file, compiled to SPIR-V at build time; every include is a dependency.
 set(SHADERS opaque_primary.rgen hair_primary.rgen pathtrace.rgen pathtrace_wave.rgen sky.rmiss shadow.rmiss mesh.rchit hair.rchit
-            round_cone.rint lss_probe.comp hair_geometry.comp skin_hair.comp bsdf_probe.comp hair_rect.comp
+            round_cone.rint lss_probe.comp hair_geometry.comp skin_hair.comp bsdf_probe.comp env_probe.comp hair_rect.comp
             wave_scan.comp wave_scatter.comp wave_resolve.comp)
 file(GLOB SHADER_INCLUDES ${SHADER_SRC}/*.glsl ${SHADER_SRC}/*.h)
 set(SPV_FILES)
@@ -39,7 +39,7 @@ endforeach()
 add_custom_target(shaders ALL DEPENDS ${SPV_FILES})
 
 add_executable(hairpt src/main.cpp src/vk_context.cpp src/scene.cpp src/accel.cpp src/renderer.cpp src/output.cpp
-                      src/probes.cpp src/compute.cpp src/limits.cpp src/vma.cpp src/layouts.cpp)
+                      src/probes.cpp src/compute.cpp src/limits.cpp src/vma.cpp src/layouts.cpp src/lighting.cpp)
 target_compile_options(hairpt PRIVATE -Wall -Wextra -Wno-missing-field-initializers)
 # AMD's Vulkan Memory Allocator (one header, vendored; its implementation is src/vma.cpp): a system include, so
 # that the header's own warnings stay out of hairpt's.

@@ -318,6 +318,16 @@ float hair_pdf(HairParams p, vec3 wo, vec3 wi, float h)
     return pdf;
 }
 
+// f(wo, wi) (no cosine) and the density with which hair_sample draws wi, in one pass.
+void hair_eval_pdf(HairParams p, vec3 wo, vec3 wi, float h, out vec3 f, out float pdf)
+{
+    HairWo c = hair_wo_setup(p, wo);
+    vec3 fcos;
+    float cos_i;
+    hair_eval_pdf_cached(p, c, wi, h, fcos, pdf, cos_i);
+    f = fcos / max(cos_i, 1e-6);
+}
+
 // u.x: far-field node (then rescaled) and lobe choice; u.y, u.z: longitudinal; u.w: azimuthal.
 bool hair_sample(HairParams p, vec3 wo, float h, vec4 u, out vec3 wi, out vec3 weight, out float pdf)
 {

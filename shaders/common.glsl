@@ -20,6 +20,7 @@ layout(set = 0, binding = B_MESH_INDICES, std430) readonly buffer MeshIdxBlock {
 layout(set = 0, binding = B_MESHES, std430) readonly buffer MeshBlock { MeshGpu meshes[]; };
 layout(set = 0, binding = B_LIGHTS, std430) readonly buffer LightBlock { LightGpu lights[]; };
 layout(set = 0, binding = B_ENVMAP, std430) readonly buffer EnvBlock { vec4 env_texels[]; };
+layout(set = 0, binding = B_ENV_MARGINAL, std430) readonly buffer EnvMarginalBlock { float env_marginal[]; };
 layout(set = 0, binding = B_HAIR_RECT, std430) readonly buffer HairRectBlock { uvec4 hair_rect; };
 layout(set = 0, binding = B_COUNTERS, std430) buffer CountersBlock { RenderCounters counters; };
 

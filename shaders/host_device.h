@@ -34,7 +34,9 @@ struct uvec4 { uint32_t x, y, z, w; };
 #define B_MESH_INDICES   12   // uint, three per triangle (global buffer)
 #define B_MESHES         13   // MeshGpu per mesh (instance custom index = HL_MESH_INDEX_BASE + mesh index)
 #define B_LIGHTS         14   // LightGpu per light
-#define B_ENVMAP         15   // vec4 per texel of the lat-long environment (w unused)
+#define B_ENVMAP         15   // vec4 per texel of the lat-long environment: rgb radiance; w: the importance-sampling
+                              // distribution's conditional CDF of the texel's row at the texel's right edge
+                              // (EnvDistribution in renderer_cpp/src/envmap.h builds it; 1 at the row's last texel)
 #define B_HAIR_RECT      16   // uvec4: the hair's screen rectangle (hair_rect.comp): min x, min y, ~max x, ~max y
 #define B_COUNTERS       17   // RenderCounters: what the passes count (atomically)
 // The wavefront path loop (render.path_loop "wavefront", pathtrace_wave.rgen and the wave_*.comp kernels): one
@@ -43,7 +45,9 @@ struct uvec4 { uint32_t x, y, z, w; };
 #define B_WAVE_KEYS      19   // uint per slot: the sort key of the slot's next ray (WAVE_KEY_DEAD once it has ended)
 #define B_WAVE_ORDER     20   // uint per slot: the live slots sorted by key (what the next wave's launch index reads)
 #define B_WAVE_HIST      21   // uint per key (WAVE_KEYS), then the number of live paths: counts, then offsets
-#define B_COUNT          22   // number of bindings in the ray-tracing set
+#define B_ENV_MARGINAL   22   // float per row of the lat-long map: the marginal CDF over rows at the row's lower edge
+                              // (1 at the last row); one float 0 when the environment is not importance-sampled
+#define B_COUNT          23   // number of bindings in the ray-tracing set
 
 // ---- descriptor set 0, probe compute pipelines (issue tests run the shipped shader code through these) ----
 #define B_PROBE_IN        0   // ProbeRay[]
@@ -54,6 +58,13 @@ struct uvec4 { uint32_t x, y, z, w; };
 #define B_BSDF_PROBE_IN       0   // BsdfProbeIn[]
 #define B_BSDF_PROBE_MATERIAL 1   // HairMaterialGpu[] (usually one; BsdfProbeIn.mode.y picks the record)
 #define B_BSDF_PROBE_OUT      2   // BsdfProbeOut[]
+
+// ---- descriptor set 0, environment probe (env_probe.comp: envmap.glsl's sampling on a map hairpt loaded) ------
+#define HL_HAS_ENV_PROBE
+#define B_ENV_PROBE_IN        0   // EnvProbeIn[]
+#define B_ENV_PROBE_TEXELS    1   // the map's texels with their conditional CDFs (as B_ENVMAP)
+#define B_ENV_PROBE_MARGINAL  2   // its marginal CDF (as B_ENV_MARGINAL)
+#define B_ENV_PROBE_OUT       3   // EnvProbeOut[]
 
 // ---- descriptor set 0, hair compute passes (skin_hair.comp, hair_geometry.comp) ---------------------------
 #define B_CS_HAIR_VERTS     0   // vec4[] hair vertices of all grooms (skinning writes, geometry reads)
@@ -147,6 +158,20 @@ HL_CONST FLAG_WRITE_AOVS      = 8u;
 HL_CONST FLAG_HAIR_RECT       = 16u;  // hair_primary traces only inside B_HAIR_RECT
 HL_CONST FLAG_END_CAPS_NONE   = 32u;  // geometry.end_caps "none": lss_emulated round cones without their end
                                       // spheres (open cones), as native LSS END_CAPS_MODE_NONE; clear: "chained"
+HL_CONST FLAG_AREA_LIGHTS     = 64u;  // some light can be hit by a ray (sphere, rect, or directional with an angular
+                                      // radius): path vertices test the lights against each ray they trace
+HL_CONST FLAG_ENV_SAMPLING    = 128u; // the lat-long map is sampled by next-event estimation (B_ENVMAP's CDFs,
+                                      // B_ENV_MARGINAL; FrameParams.env_info.w its selection probability)
+
+// ---- light sampling strategies (FrameParams.path.y; render.light_sampling) ------------------------------
+HL_CONST LIGHT_SAMPLING_MIS   = 0u;   // next-event estimation and BSDF sampling, power heuristic
+HL_CONST LIGHT_SAMPLING_BSDF  = 1u;   // BSDF sampling only (delta lights, which no ray can hit, still by NEE)
+HL_CONST LIGHT_SAMPLING_LIGHT = 2u;   // next-event estimation only (the uniform environment, no light, by BSDF)
+
+// ---- LightGpu.info.x -------------------------------------------------------------------------------------
+HL_CONST LIGHT_DIRECTIONAL = 0u;
+HL_CONST LIGHT_SPHERE      = 1u;      // radius 0: a point light (delta)
+HL_CONST LIGHT_RECT        = 2u;
 
 // ---- environment types (FrameParams.env_info.x) --------------------------------------------------------
 HL_CONST ENV_UNIFORM = 0u;
@@ -168,10 +193,11 @@ struct FrameParams {
   uvec4 config;      // spp_in_batch, max_bounces (hair paths), max_opaque_bounces, flags
   uvec4 counts;      // num_lights, num_grooms, num_meshes, seed
   vec4 env_radiance; // uniform environment radiance rgb (also a multiplier of the lat-long map), w unused
-  uvec4 env_info;    // type, width, height, unused
+  uvec4 env_info;    // type, width, height, w: probability that next-event estimation picks the environment
+                     // (float bits; 0 unless FLAG_ENV_SAMPLING)
   vec4 misc;         // x: hair ray-offset fraction of thickness (0.1), y: ray offset relative to the hit's own magnitude
                      // (ray_offset.glsl), z: radiance clamp (0 = off), w: env rotation (radians about +z)
-  uvec4 path;        // x: Russian roulette start bounce (ROULETTE_OFF = never), yzw unused
+  uvec4 path;        // x: Russian roulette start bounce (ROULETTE_OFF = never), y: LIGHT_SAMPLING_*, zw unused
   vec4 bounds_min;   // the scene's bounds in render space (the wavefront loop's sort key): min xyz, w unused
   vec4 bounds_scale; // 1 / extent per axis xyz, w unused
 };
@@ -195,7 +221,7 @@ HL_CONST WAVE_LAUNCH_WIDTH = 4096u;  // a wave's launch: rows of this many paths
 // One path of the wavefront loop, between two waves.
 struct PathState {
   vec4 origin_alpha; // the next ray's origin xyz; w: alpha (1 once the path has hit something)
-  vec4 dir;          // the next ray's direction xyz, w unused
+  vec4 dir;          // the next ray's direction xyz, w: the BSDF's density of it (0: a camera ray; MIS)
   vec4 radiance;     // L rgb so far, w unused
   vec4 beta;         // throughput rgb, w unused
   uvec4 info;        // x: random-number state, y: bounce limit, z: 1 while the path goes on, w unused
@@ -260,9 +286,36 @@ struct MeshGpu {
   vec4 albedo;       // Lambert albedo rgb, w unused
 };
 
+// One light (scene.json "lights", render space). Next-event estimation picks one light, or the environment, per
+// path vertex with probability proportional to its power (select); the probabilities of all lights and of the
+// environment sum to 1.
 struct LightGpu {
-  vec4 direction;    // unit direction to the light xyz, w = cos(angular radius) (1 = delta)
-  vec4 irradiance;   // rgb irradiance at normal incidence, w unused
+  vec4 direction;    // directional: unit direction to the light, w = cos(angular radius) (1 = delta);
+                     // rect: unit normal of the emitting face, w = 1 if both faces emit; sphere: unused
+  vec4 irradiance;   // directional: irradiance at normal incidence rgb (a cone of radiance irradiance / solid
+                     // angle); sphere of radius 0: intensity rgb (W/sr); sphere and rect: radiance rgb;
+                     // w: the probability that next-event estimation picks this light
+  vec4 position;     // sphere: centre xyz, radius w; rect: centre xyz, area w
+  vec4 axis_u;       // rect: half the width along its width direction xyz, w unused
+  vec4 axis_v;       // rect: half the height along its height direction xyz (cross(axis_u, axis_v) along the normal)
+  uvec4 info;        // x: LIGHT_*, yzw unused
+};
+
+// Probe of the environment's importance sampling: mode 0 samples a direction from two uniforms, mode 1 evaluates
+// the density and the looked-up radiance of a given direction.
+struct EnvProbeIn {
+  vec4 q;            // mode 0: uniforms xy in [0, 1); mode 1: direction xyz (unit)
+  uvec4 mode;        // x: 0 = sample, 1 = pdf of q.xyz; yzw unused
+};
+
+struct EnvProbeOut {
+  vec4 dir_pdf;      // the direction (sampled or given) xyz, its density in solid angle w (mode 0: as env_sample returned)
+  vec4 radiance_pdf; // the map's radiance there rgb (no multiplier), w: env_pdf(dir) re-evaluated
+};
+
+struct EnvProbePush {
+  uvec4 size;        // x: queries, y: map width, z: map height, w: first query of this dispatch
+  vec4 params;       // x: rotation (radians about +z), yzw unused
 };
 
 // Probe of the round-cone (emulated LSS) intersection: the same GLSL function the intersection shader runs.
@@ -318,12 +371,15 @@ static_assert(sizeof(HairRectPush) == 96, "HairRectPush layout");
 static_assert(sizeof(GroomGpu) == 32, "GroomGpu layout");
 static_assert(sizeof(HairMaterialGpu) == 112, "HairMaterialGpu layout");
 static_assert(sizeof(MeshGpu) == 32, "MeshGpu layout");
-static_assert(sizeof(LightGpu) == 32, "LightGpu layout");
+static_assert(sizeof(LightGpu) == 96, "LightGpu layout");
 static_assert(sizeof(ProbeRay) == 64, "ProbeRay layout");
 static_assert(sizeof(ProbeHit) == 32, "ProbeHit layout");
 static_assert(sizeof(ProbePush) == 16, "ProbePush layout");
 static_assert(sizeof(BsdfProbeIn) == 64, "BsdfProbeIn layout");
 static_assert(sizeof(BsdfProbeOut) == 64, "BsdfProbeOut layout");
+static_assert(sizeof(EnvProbeIn) == 32, "EnvProbeIn layout");
+static_assert(sizeof(EnvProbeOut) == 32, "EnvProbeOut layout");
+static_assert(sizeof(EnvProbePush) == 32, "EnvProbePush layout");
 }  // namespace hl
 #endif
 

@@ -42,7 +42,8 @@ LssGeometry lss_geometry(const GroomData& d, bool end_caps_none) {
   return l;
 }
 
-void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene& gpu) {
+void upload_scene(Context& ctx, const Scene& scene, const std::vector<LightGpu>& lights, uint32_t geometry,
+                  GpuScene& gpu) {
   std::vector<vec4> verts, tangents;
   std::vector<SegmentRef> segs;
   // With hair out of the BVH (geometry.mode off) nothing reads the hair arrays: upload none of them.
@@ -153,12 +154,13 @@ void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene&
   gpu.mesh_verts = make_buffer(ctx, up, mv, kAsInput, "mesh vertices");
   gpu.mesh_normals = make_buffer(ctx, up, mn, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "mesh normals");
   gpu.mesh_indices = make_buffer(ctx, up, mi, kAsInput, "mesh indices");
-  upload_shading(ctx, scene, hair, gpu, up);
+  upload_shading(ctx, scene, lights, hair, gpu, up);
   up.flush();
   gpu.upload_submits += up.submits();
 }
 
-void upload_shading(Context& ctx, const Scene& scene, bool hair, GpuScene& gpu, Uploader& up) {
+void upload_shading(Context& ctx, const Scene& scene, const std::vector<LightGpu>& lights, bool hair, GpuScene& gpu,
+                    Uploader& up) {
   for (Buffer* b : {&gpu.materials, &gpu.meshes, &gpu.lights}) ctx.destroy(*b);
   std::vector<HairMaterialGpu> mats;
   for (uint32_t g = 0; hair && g < scene.grooms.size(); ++g) mats.push_back(scene.grooms[g].material);
@@ -174,14 +176,13 @@ void upload_shading(Context& ctx, const Scene& scene, bool hair, GpuScene& gpu, 
     mt.push_back(g);
   }
   gpu.meshes = make_buffer(ctx, up, mt, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "meshes");
-  std::vector<LightGpu> lights = scene.lights;
   gpu.lights = make_buffer(ctx, up, lights, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, "lights");
 }
 
-void upload_shading(Context& ctx, const Scene& scene, bool hair, GpuScene& gpu) {
+void upload_shading(Context& ctx, const Scene& scene, const std::vector<LightGpu>& lights, bool hair, GpuScene& gpu) {
   Uploader up(ctx, 4096 + scene.grooms.size() * sizeof(HairMaterialGpu) + scene.meshes.size() * sizeof(MeshGpu) +
-                       scene.lights.size() * sizeof(LightGpu));
-  upload_shading(ctx, scene, hair, gpu, up);
+                       lights.size() * sizeof(LightGpu));
+  upload_shading(ctx, scene, lights, hair, gpu, up);
   up.flush();
   gpu.upload_submits += up.submits();
 }

@@ -73,12 +73,15 @@ struct LssGeometry {
 LssGeometry lss_geometry(const GroomData& groom, bool end_caps_none);
 
 // Uploads the scene's buffers; `geometry` is GEOM_* for hair, or UINT32_MAX for hair not in the BVH.
-void upload_scene(Context& ctx, const Scene& scene, uint32_t geometry, GpuScene& gpu);
+void upload_scene(Context& ctx, const Scene& scene, const std::vector<LightGpu>& lights, uint32_t geometry,
+                  GpuScene& gpu);
 
 // (Re)creates the buffers a render shades with rather than builds: the hair materials, the mesh table (offsets and
 // albedo) and the lights. upload_scene calls it; a warm renderer calls it alone for a scene whose geometry it holds.
-void upload_shading(Context& ctx, const Scene& scene, bool hair, GpuScene& gpu);
-void upload_shading(Context& ctx, const Scene& scene, bool hair, GpuScene& gpu, Uploader& up);
+// `lights`: the scene's lights with their selection probabilities (lighting.h assign_light_selection).
+void upload_shading(Context& ctx, const Scene& scene, const std::vector<LightGpu>& lights, bool hair, GpuScene& gpu);
+void upload_shading(Context& ctx, const Scene& scene, const std::vector<LightGpu>& lights, bool hair, GpuScene& gpu,
+                    Uploader& up);
 
 // Records the skinning compute pass for every skinned groom (rest pose -> vertex cache); false if none is skinned.
 bool record_skinning(Context& ctx, const Scene& scene, GpuScene& gpu, VkCommandBuffer cmd, const std::string& shader_dir,

@@ -64,6 +64,14 @@ nlohmann::json layouts_json() {
                         HL_SIZE(BsdfProbeOut, albedo) ==
                     sizeof(BsdfProbeOut),
                 "layouts.cpp: BsdfProbeOut's member list is not complete");
+  structs["EnvProbeIn"] = {{"size", sizeof(EnvProbeIn)},
+                           {"fields", {HL_MEMBER(EnvProbeIn, q), HL_MEMBER(EnvProbeIn, mode)}}};
+  static_assert(HL_SIZE(EnvProbeIn, q) + HL_SIZE(EnvProbeIn, mode) == sizeof(EnvProbeIn),
+                "layouts.cpp: EnvProbeIn's member list is not complete");
+  structs["EnvProbeOut"] = {{"size", sizeof(EnvProbeOut)},
+                            {"fields", {HL_MEMBER(EnvProbeOut, dir_pdf), HL_MEMBER(EnvProbeOut, radiance_pdf)}}};
+  static_assert(HL_SIZE(EnvProbeOut, dir_pdf) + HL_SIZE(EnvProbeOut, radiance_pdf) == sizeof(EnvProbeOut),
+                "layouts.cpp: EnvProbeOut's member list is not complete");
   const nlohmann::json constants = {{"HAIR_MODEL_CHIANG", HAIR_MODEL_CHIANG},
                                     {"HAIR_MODEL_FAR_FIELD", HAIR_MODEL_FAR_FIELD},
                                     {"HAIR_FLAG_VARY_MELANIN", HAIR_FLAG_VARY_MELANIN}};

@@ -6,6 +6,7 @@
 //   hairpt probe-lss RAYS.bin HITS.bin [--end-caps chained|none] [--device N|UUID]
 //   hairpt probe-lss-geometry SCENE.json OUT.json
 //   hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]
+//   hairpt probe-env MAP QUERIES.bin RESULTS.bin [ROTATION_RAD] [--device N|UUID]
 //   hairpt probe-skin SCENE.json VERTICES.f32 [--device N|UUID]
 #include <unistd.h>
 
@@ -27,6 +28,7 @@
 #include "accel.h"
 #include "layouts.h"
 #include "output.h"
+#include "lighting.h"
 #include "probes.h"
 #include "renderer.h"
 #include "scene.h"
@@ -43,6 +45,7 @@ const char* const kUsage =
     "       hairpt probe-lss RAYS.bin HITS.bin [--end-caps chained|none] [--device N|UUID]\n"
     "       hairpt probe-lss-geometry SCENE.json OUT.json\n"
     "       hairpt probe-bsdf QUERIES.bin MATERIAL.bin RESULTS.bin [--device N|UUID]\n"
+    "       hairpt probe-env MAP QUERIES.bin RESULTS.bin [ROTATION_RAD] [--device N|UUID]\n"
     "       hairpt probe-skin SCENE.json VERTICES.f32 [--device N|UUID]\n"
     "       hairpt layouts --json\n"
     "SCENE.json is a prepared scene (hairlook prepare JOB --out DIR); see docs/RENDERER.md.\n";
@@ -72,10 +75,10 @@ Args parse_args(int argc, char** argv) {
     return a;
   }
   static const std::set<std::string> commands = {"devices", "render", "serve", "probe-lss", "probe-lss-geometry",
-                                                 "probe-bsdf", "probe-skin", "layouts"};
+                                                 "probe-bsdf", "probe-env", "probe-skin", "layouts"};
   if (!commands.count(a.command))
     throw hl::UsageError("unknown command '" + a.command +
-                         "' (devices, render, probe-lss, probe-lss-geometry, probe-bsdf, probe-skin, layouts)");
+                         "' (devices, render, probe-lss, probe-lss-geometry, probe-bsdf, probe-env, probe-skin, layouts)");
   const std::set<std::string> allowed = a.command == "devices"  ? std::set<std::string>{"--json", "--device"}
                                         : a.command == "render" ? std::set<std::string>{"--out", "--device", "--pipeline-cache"}
                                         : a.command == "serve"  ? std::set<std::string>{"--device", "--pipeline-cache",
@@ -359,7 +362,7 @@ int cmd_probe_skin(const Args& a) {
   hl::Context ctx;
   ctx.open_device(a.device, false);
   hl::GpuScene gpu;
-  hl::upload_scene(ctx, scene, hl::GEOM_AABB, gpu);
+  hl::upload_scene(ctx, scene, scene.lights, hl::GEOM_AABB, gpu);
   hl::BlasInputs keep;
   VkCommandBuffer cmd = ctx.begin_commands();
   hl::record_skinning(ctx, scene, gpu, cmd, shader_dir(), keep);
@@ -445,6 +448,42 @@ int cmd_probe_bsdf(const Args& a) {
   return 0;
 }
 
+// The environment's importance sampling (envmap.glsl) on the map hairpt loads as a render would: queries
+// EnvProbeIn[], results EnvProbeOut[]; one JSON line on stdout with the map's size, the distribution's integral and
+// its build time.
+int cmd_probe_env(const Args& a) {
+  if (a.positional.size() != 3 && a.positional.size() != 4)
+    throw hl::UsageError("usage: hairpt probe-env MAP QUERIES.bin RESULTS.bin [ROTATION_RAD] [--device N|UUID]");
+  float rot = 0.f;
+  if (a.positional.size() == 4) {
+    char* end = nullptr;
+    rot = std::strtof(a.positional[3].c_str(), &end);
+    if (!end || *end || !std::isfinite(rot)) throw hl::UsageError("ROTATION_RAD must be a finite number (got '" + a.positional[3] + "')");
+  }
+  std::ifstream f(a.positional[1], std::ios::binary | std::ios::ate);
+  if (!f) throw hl::UsageError("cannot open " + a.positional[1]);
+  const size_t bytes = static_cast<size_t>(f.tellg());
+  if (bytes == 0 || bytes % sizeof(hl::EnvProbeIn))
+    throw hl::UsageError(a.positional[1] + ": size is not a positive multiple of sizeof(EnvProbeIn) = " +
+                         std::to_string(sizeof(hl::EnvProbeIn)));
+  std::vector<hl::EnvProbeIn> queries(bytes / sizeof(hl::EnvProbeIn));
+  f.seekg(0);
+  f.read(reinterpret_cast<char*>(queries.data()), static_cast<std::streamsize>(bytes));
+  hl::Context ctx;
+  ctx.open_device(a.device, false);
+  uint32_t w = 0, h = 0;
+  std::vector<hl::vec4> texels = hl::load_latlong_map(a.positional[0], ctx.info(), w, h);
+  const hl::EnvDistribution d = hl::build_env_distribution(texels, w, h);
+  const std::vector<float> marginal = d.marginal.empty() ? std::vector<float>(h, 0.f) : d.marginal;
+  std::vector<hl::EnvProbeOut> res = hl::probe_env(ctx, queries, texels, marginal, w, h, rot, shader_dir());
+  std::ofstream o(a.positional[2], std::ios::binary);
+  o.write(reinterpret_cast<const char*>(res.data()), static_cast<std::streamsize>(res.size() * sizeof(hl::EnvProbeOut)));
+  if (!o) throw hl::Error("cannot write " + a.positional[2]);
+  std::cout << nlohmann::json({{"event", "probe"}, {"width", w}, {"height", h}, {"integral", d.integral},
+                               {"sampled", !d.marginal.empty()}, {"build_ms", d.build_ms}}).dump() << std::endl;
+  return 0;
+}
+
 // The one place failures are reported: one JSON line on stdout (the stream that carries the progress events),
 // one human line on stderr, and the kind's exit code.
 int report_error(hl::ErrorKind kind, const std::string& message) {
@@ -477,6 +516,7 @@ int main(int argc, char** argv) {
     if (a.command == "probe-lss") return cmd_probe_lss(a);
     if (a.command == "probe-skin") return cmd_probe_skin(a);
     if (a.command == "probe-lss-geometry") return cmd_probe_lss_geometry(a);
+    if (a.command == "probe-env") return cmd_probe_env(a);
     return cmd_probe_bsdf(a);
   } catch (const hl::Error& e) {
     return report_error(e.kind, e.what());

@@ -60,4 +60,32 @@ std::vector<BsdfProbeOut> probe_bsdf(Context& ctx, const std::vector<BsdfProbeIn
   return out;
 }
 
+std::vector<EnvProbeOut> probe_env(Context& ctx, const std::vector<EnvProbeIn>& queries, const std::vector<vec4>& texels,
+                                   const std::vector<float>& marginal, uint32_t w, uint32_t h, float rotation,
+                                   const std::string& dir) {
+  std::vector<EnvProbeOut> out(queries.size());
+  if (queries.empty()) return out;
+  if (queries.size() > 0xFFFFFFFFull - 64) throw UsageError("too many environment probe queries for one call");
+  Buffer in = upload_array(ctx, queries, "env probe in");
+  Buffer tex = upload_array(ctx, texels, "env probe texels");
+  Buffer marg = upload_array(ctx, marginal, "env probe marginal");
+  Buffer res = ctx.create_buffer(out.size() * sizeof(EnvProbeOut), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                 MemUse::Readback, "env probe out");
+  {
+    ComputeKernel k(ctx, dir, "env_probe.comp",
+                    {B_ENV_PROBE_IN, B_ENV_PROBE_TEXELS, B_ENV_PROBE_MARGINAL, B_ENV_PROBE_OUT}, sizeof(EnvProbePush), 1);
+    VkDescriptorSet set = k.make_set({{B_ENV_PROBE_IN, &in}, {B_ENV_PROBE_TEXELS, &tex},
+                                      {B_ENV_PROBE_MARGINAL, &marg}, {B_ENV_PROBE_OUT, &res}});
+    EnvProbePush push{};
+    push.size = {static_cast<uint32_t>(queries.size()), w, h, 0};
+    push.params = {rotation, 0, 0, 0};
+    VkCommandBuffer cmd = ctx.begin_commands();
+    k.dispatch(cmd, set, &push, push.size.x, 64, 3);  // size.w (uint slot 3) gets each chunk's first query
+    ctx.submit_and_wait(cmd);
+  }
+  std::memcpy(out.data(), res.mapped, out.size() * sizeof(EnvProbeOut));
+  for (Buffer* b : {&in, &tex, &marg, &res}) ctx.destroy(*b);
+  return out;
+}
+
 }  // namespace hl

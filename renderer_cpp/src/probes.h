@@ -18,4 +18,9 @@ std::vector<ProbeHit> probe_lss(Context& ctx, const std::vector<ProbeRay>& rays,
 std::vector<BsdfProbeOut> probe_bsdf(Context& ctx, const std::vector<BsdfProbeIn>& queries,
                                      const std::vector<HairMaterialGpu>& materials, const std::string& shader_dir);
 
+// Runs env_probe.comp on `queries` over a map's texels (with their conditional CDFs in w) and marginal CDF.
+std::vector<EnvProbeOut> probe_env(Context& ctx, const std::vector<EnvProbeIn>& queries, const std::vector<vec4>& texels,
+                                   const std::vector<float>& marginal, uint32_t w, uint32_t h, float rotation,
+                                   const std::string& shader_dir);
+
 }  // namespace hl

@@ -20,6 +20,7 @@
 #include <set>
 #include <unistd.h>
 
+#include "lighting.h"
 #include "limits.h"
 
 namespace hl {
@@ -462,9 +463,19 @@ struct Renderer::Impl {
   RenderResult render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel);
   ComputeKernel& kernel(const std::string& name, const std::vector<uint32_t>& bindings, uint32_t push_size,
                         uint32_t sets, bool& created);
-  CachedScene& acquire_scene(const Scene& scene, uint32_t geometry, bool hair_in_bvh, RenderResult& res,
-                             std::unique_ptr<CachedScene>& uncached);
-  void build_scene(const Scene& scene, uint32_t geometry, bool hair_in_bvh, CachedScene& cs);
+  CachedScene& acquire_scene(const Scene& scene, const std::vector<LightGpu>& lights, uint32_t geometry,
+                             bool hair_in_bvh, RenderResult& res, std::unique_ptr<CachedScene>& uncached);
+  void build_scene(const Scene& scene, const std::vector<LightGpu>& lights, uint32_t geometry, bool hair_in_bvh,
+                   CachedScene& cs);
+  // The last lat-long map a render loaded, with its sampling distribution, under its path, size and mtime: a
+  // wedge or turntable under one map decodes it and builds its CDFs once (held only by a renderer with a cache).
+  struct EnvEntry {
+    std::string key;
+    uint32_t w = 0, h = 0;
+    std::vector<vec4> texels;
+    EnvDistribution dist;
+  };
+  std::unique_ptr<EnvEntry> env_cache;
   void evict_until(uint64_t room);
   nlohmann::json cache_json() const {
     nlohmann::json keys = nlohmann::json::array();
@@ -494,10 +505,11 @@ void Renderer::Impl::evict_until(uint64_t room) {
 
 // Everything a render builds from the scene's geometry: the uploads, skinning, the BLAS inputs, the BLAS (compacted
 // where that makes them smaller) and the TLAS.
-void Renderer::Impl::build_scene(const Scene& scene, uint32_t geometry, bool hair_in_bvh, CachedScene& cs) {
+void Renderer::Impl::build_scene(const Scene& scene, const std::vector<LightGpu>& lights, uint32_t geometry,
+                                 bool hair_in_bvh, CachedScene& cs) {
   GpuScene& gpu = cs.gpu;
   auto t0 = Clock::now();
-  upload_scene(ctx, scene, hair_in_bvh ? geometry : UINT32_MAX, gpu);
+  upload_scene(ctx, scene, lights, hair_in_bvh ? geometry : UINT32_MAX, gpu);
   cs.timings_ms["upload"] = ms_since(t0);
   Timer timer(ctx, 16);
   BlasInputs keep, keep_tlas;
@@ -584,8 +596,9 @@ void Renderer::Impl::build_scene(const Scene& scene, uint32_t geometry, bool hai
 
 // The scene's geometry on the device: the cached entry of its key (the shading tables re-uploaded for this job), or
 // built now, and kept when the cache has room (else owned by `uncached` for this render only).
-CachedScene& Renderer::Impl::acquire_scene(const Scene& scene, uint32_t geometry, bool hair_in_bvh,
-                                           RenderResult& res, std::unique_ptr<CachedScene>& uncached) {
+CachedScene& Renderer::Impl::acquire_scene(const Scene& scene, const std::vector<LightGpu>& lights, uint32_t geometry,
+                                           bool hair_in_bvh, RenderResult& res,
+                                           std::unique_ptr<CachedScene>& uncached) {
   const std::string key = scene.geometry_key.empty() || cache_budget == 0
                               ? std::string()
                               : scene.geometry_key + "|" + res.geometry_mode + "|" + scene.end_caps +
@@ -602,7 +615,7 @@ CachedScene& Renderer::Impl::acquire_scene(const Scene& scene, uint32_t geometry
   if (hit) {
     ++hits;
     const auto t0 = Clock::now();
-    upload_shading(ctx, scene, hair_in_bvh && geometry != UINT32_MAX, cs->gpu);
+    upload_shading(ctx, scene, lights, hair_in_bvh && geometry != UINT32_MAX, cs->gpu);
     res.timings_ms["shading_upload"] = ms_since(t0);
     res.skipped.push_back("upload and acceleration-structure builds (geometry cache hit; timings_ms of the builds are "
                           "those measured when this geometry was built)");
@@ -612,14 +625,14 @@ CachedScene& Renderer::Impl::acquire_scene(const Scene& scene, uint32_t geometry
     fresh->key = key;
     const uint64_t before = ctx.bytes_now();
     try {
-      build_scene(scene, geometry, hair_in_bvh, *fresh);
+      build_scene(scene, lights, geometry, hair_in_bvh, *fresh);
     } catch (const Error& e) {
       if (e.kind != ErrorKind::OutOfMemory || scenes.empty()) throw;
       fresh.reset();  // out of memory with other scenes cached: drop them and build once more
       evict_until(cache_budget + 1);
       fresh = std::make_unique<CachedScene>(ctx);
       fresh->key = key;
-      build_scene(scene, geometry, hair_in_bvh, *fresh);
+      build_scene(scene, lights, geometry, hair_in_bvh, *fresh);
     }
     fresh->bytes = ctx.bytes_now() > before ? ctx.bytes_now() - before : 0;
     if (!key.empty() && fresh->bytes <= cache_budget) {
@@ -682,6 +695,10 @@ nlohmann::json Renderer::warm_up() {
   return runs;
 }
 
+std::vector<vec4> load_latlong_map(const std::string& path, const DeviceInfo& dev, uint32_t& w, uint32_t& h) {
+  return load_latlong(path, dev, w, h);
+}
+
 RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_dir, const ProgressFn& progress) {
   Renderer r(ctx, shader_dir, 0);
   return r.render(scene, progress);
@@ -715,8 +732,38 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   // per-pixel buffers in tiles of rows within the device's binding, allocation and dispatch limits, and the memory
   // of all of them against the device's and the host's. The scene's own arrays are checked as they are uploaded.
   uint32_t env_w = 0, env_h = 0;
-  std::vector<vec4> env_px;
-  if (scene.env_type == "latlong") env_px = load_latlong(scene.env_file, ctx.info(), env_w, env_h);
+  std::vector<vec4> env_own;             // this render's map when it is not cached
+  const std::vector<vec4>* env_texels = &env_own;
+  const EnvDistribution* env_dist = nullptr;
+  EnvDistribution env_own_dist;
+  if (scene.env_type == "latlong") {
+    std::error_code ec;
+    const auto mtime = fs::last_write_time(scene.env_file, ec);
+    const auto fsize = fs::file_size(scene.env_file, ec);
+    const std::string key = ec ? std::string() : scene.env_file + "|" + std::to_string(fsize) + "|" +
+                                                     std::to_string(mtime.time_since_epoch().count());
+    if (!key.empty() && env_cache && env_cache->key == key) {
+      res.skipped.push_back("environment map decode and CDF build (kept by the warm renderer)");
+    } else {
+      std::vector<vec4> px = load_latlong(scene.env_file, ctx.info(), env_w, env_h);
+      EnvDistribution d = build_env_distribution(px, env_w, env_h);
+      res.timings_ms["env_cdf_build"] = d.build_ms;
+      if (cache_budget > 0 && !key.empty() && px.size() * sizeof(vec4) <= cache_budget) {
+        env_cache = std::make_unique<EnvEntry>(EnvEntry{key, env_w, env_h, std::move(px), std::move(d)});
+      } else {
+        env_cache.reset();
+        env_own = std::move(px);
+        env_own_dist = std::move(d);
+        env_dist = &env_own_dist;
+      }
+    }
+    if (!env_dist) {
+      env_texels = &env_cache->texels;
+      env_dist = &env_cache->dist;
+      env_w = env_cache->w, env_h = env_cache->h;
+    }
+  }
+  const std::vector<vec4>& env_px = *env_texels;
   std::vector<PerPixelBuffer> frame_bufs = {{"accumulation", uint32_t(sizeof(vec4))}};
   if (want_aov_accum) frame_bufs.push_back({"first-hit AOV", uint32_t(sizeof(AovAccum))});
   if (want_vis) frame_bufs.push_back({"visibility", uint32_t(sizeof(Visibility))});
@@ -739,7 +786,7 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   // samples per chunk: within the slot cap, and a row of the tile's states within one binding
   uint64_t chunk_fit = std::min<uint64_t>(scene.spp_per_batch, std::max<uint64_t>(1, wave_max_slots / npix));
   chunk_fit = std::min<uint64_t>(chunk_fit, max_binding_bytes(ctx.info()) / (uint64_t(scene.width) * wave_bytes));
-  uint64_t scene_bytes = env_px.size() * sizeof(vec4);
+  uint64_t scene_bytes = env_px.size() * sizeof(vec4) + (env_dist ? env_dist->marginal.size() * sizeof(float) : 0);
   for (const GroomData& g : scene.grooms)
     scene_bytes += g.vertices.size() * 2 * sizeof(vec4) + g.segs.size() * sizeof(SegmentRef);
   for (const MeshData& m : scene.meshes)
@@ -775,10 +822,50 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   const uint32_t batches = (scene.spp + scene.spp_per_batch - 1) / scene.spp_per_batch;
   Timer timer(ctx, static_cast<uint32_t>(16 + 2 * batches + 4 * ntiles));
 
+  // ---- the scene's bounds and the lights' selection probabilities -------------------------------------------
+  // The bounds in render space: the wavefront loop's sort key cells (a point outside is clamped), and the radius
+  // of the disc through which directional lights and the environment send their power (light selection).
+  float bounds_lo[3] = {1e30f, 1e30f, 1e30f}, bounds_hi[3] = {-1e30f, -1e30f, -1e30f}, bounds_scale[3];
+  {
+    auto grow = [&](const vec4& v) {
+      const float c[3] = {v.x, v.y, v.z};
+      for (int k = 0; k < 3; ++k)
+        if (std::isfinite(c[k])) bounds_lo[k] = std::min(bounds_lo[k], c[k]), bounds_hi[k] = std::max(bounds_hi[k], c[k]);
+    };
+    for (const GroomData& g : scene.grooms)
+      for (const vec4& v : g.vertices) grow(v);
+    for (const MeshData& m : scene.meshes)
+      for (const vec4& v : m.positions) grow(v);
+    for (int k = 0; k < 3; ++k) {
+      if (bounds_lo[k] > bounds_hi[k]) bounds_lo[k] = bounds_hi[k] = 0.f;
+      const float ext = bounds_hi[k] - bounds_lo[k];
+      bounds_scale[k] = ext > 0.f ? 1.f / ext : 1.f;
+    }
+  }
+  double scene_radius = 0.0;
+  for (int k = 0; k < 3; ++k) scene_radius += 0.25 * double(bounds_hi[k] - bounds_lo[k]) * (bounds_hi[k] - bounds_lo[k]);
+  scene_radius = std::max(std::sqrt(scene_radius), 1e-6);
+  std::vector<LightGpu> lights = scene.lights;
+  const bool env_sampling = env_dist && !env_dist->marginal.empty();
+  if (scene.env_type != "latlong") res.skipped.push_back("environment importance sampling (no lat-long map)");
+  else if (!env_sampling) res.skipped.push_back("environment importance sampling (the map is black)");
+  const float env_select = assign_light_selection(
+      lights, env_sampling ? environment_power(*env_dist, scene.env_radiance.data(), scene_radius) : 0.0, scene_radius);
+  bool area_lights = false;
+  for (const LightGpu& l : lights)
+    area_lights |= l.info.x == LIGHT_RECT || (l.info.x == LIGHT_SPHERE && l.position.w > 0.f) ||
+                   (l.info.x == LIGHT_DIRECTIONAL && l.direction.w < 1.f);
+  if (!area_lights) res.skipped.push_back("light hit tests (no sphere, rect or wide directional light)");
+  res.counts["lights"] = double(lights.size());
+  if (env_dist) {
+    res.memory_bytes["env_map"] = double(env_px.size() * sizeof(vec4) + env_dist->marginal.size() * sizeof(float));
+    res.counts["env_texels"] = double(env_px.size());
+  }
+
   // ---- acceleration structures: built, or the cached ones of this geometry ------------------------------
   check_cancel(cancel, "before the acceleration structures");
   dq.push([&uncached]() { uncached.reset(); });
-  GpuScene& gpu = acquire_scene(scene, geometry, hair_in_bvh, res, uncached).gpu;
+  GpuScene& gpu = acquire_scene(scene, lights, geometry, hair_in_bvh, res, uncached).gpu;
   auto t0 = Clock::now();
   double strands = 0, segments = 0, strands_in = 0, segments_in = 0;
   for (auto& g : scene.grooms) {
@@ -848,6 +935,11 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   Buffer envmap = dq.own(ctx.create_buffer(std::max<size_t>(env_px.size(), 1) * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
                                     MemUse::GpuOnly, "environment"));
   ctx.upload(envmap, env_px.data(), env_px.size() * sizeof(vec4));
+  const std::vector<float> no_marginal = {0.f};
+  const std::vector<float>& marginal = env_sampling ? env_dist->marginal : no_marginal;
+  Buffer env_marginal = dq.own(ctx.create_buffer(marginal.size() * sizeof(float), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                                 MemUse::GpuOnly, "environment marginal"));
+  ctx.upload(env_marginal, marginal.data(), marginal.size() * sizeof(float));
 
   FrameParams fp{};
   fp.cam_pos = {scene.cam_pos[0], scene.cam_pos[1], scene.cam_pos[2], 0};
@@ -862,34 +954,20 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   if (want_aov_accum) flags |= FLAG_WRITE_AOVS;
   if (hair_rect) flags |= FLAG_HAIR_RECT;
   if (scene.end_caps_none()) flags |= FLAG_END_CAPS_NONE;
+  if (area_lights) flags |= FLAG_AREA_LIGHTS;
+  if (env_sampling) flags |= FLAG_ENV_SAMPLING;
   fp.config = {scene.spp_per_batch, scene.max_bounces, scene.max_opaque_bounces, flags};
   fp.counts = {static_cast<uint32_t>(scene.lights.size()), static_cast<uint32_t>(scene.grooms.size()),
                static_cast<uint32_t>(scene.meshes.size()), scene.seed};
   fp.env_radiance = {scene.env_radiance[0], scene.env_radiance[1], scene.env_radiance[2], 0};
-  fp.env_info = {scene.env_type == "latlong" ? ENV_LATLONG : ENV_UNIFORM, env_w, env_h, 0};
+  uint32_t env_select_bits = 0;
+  std::memcpy(&env_select_bits, &env_select, sizeof env_select_bits);
+  fp.env_info = {scene.env_type == "latlong" ? ENV_LATLONG : ENV_UNIFORM, env_w, env_h, env_sampling ? env_select_bits : 0u};
   // Ray offsets follow each hit's own magnitudes (shaders/ray_offset.glsl): 2^-17 (~64 ulps) of them.
   fp.misc = {0.1f, 1.f / 131072.f, scene.clamp, scene.env_rotation};
-  fp.path = {scene.roulette_start, 0, 0, 0};
-  {  // the scene's bounds in render space: the wavefront loop's sort key cells (a point outside is clamped)
-    float lo[3] = {1e30f, 1e30f, 1e30f}, hi[3] = {-1e30f, -1e30f, -1e30f};
-    auto grow = [&](const vec4& v) {
-      const float c[3] = {v.x, v.y, v.z};
-      for (int k = 0; k < 3; ++k)
-        if (std::isfinite(c[k])) lo[k] = std::min(lo[k], c[k]), hi[k] = std::max(hi[k], c[k]);
-    };
-    for (const GroomData& g : scene.grooms)
-      for (const vec4& v : g.vertices) grow(v);
-    for (const MeshData& m : scene.meshes)
-      for (const vec4& v : m.positions) grow(v);
-    float scale[3];
-    for (int k = 0; k < 3; ++k) {
-      if (lo[k] > hi[k]) lo[k] = hi[k] = 0.f;
-      const float ext = hi[k] - lo[k];
-      scale[k] = ext > 0.f ? 1.f / ext : 1.f;
-    }
-    fp.bounds_min = {lo[0], lo[1], lo[2], 0};
-    fp.bounds_scale = {scale[0], scale[1], scale[2], 0};
-  }
+  fp.path = {scene.roulette_start, scene.light_sampling, 0, 0};
+  fp.bounds_min = {bounds_lo[0], bounds_lo[1], bounds_lo[2], 0};
+  fp.bounds_scale = {bounds_scale[0], bounds_scale[1], bounds_scale[2], 0};
   // (the one buffer the host writes for the passes: host-visible; every other scene buffer is device-local)
   Buffer frame = dq.own(ctx.create_buffer(sizeof(FrameParams), VK_BUFFER_USAGE_UNIFORM_BUFFER_BIT, MemUse::Upload, "frame"));
   ctx.upload(frame, &fp, sizeof(fp));
@@ -974,6 +1052,7 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
     bufs[B_MESHES] = &gpu.meshes;
     bufs[B_LIGHTS] = &gpu.lights;
     bufs[B_ENVMAP] = &envmap;
+    bufs[B_ENV_MARGINAL] = &env_marginal;
     bufs[B_HAIR_RECT] = &rect;
     bufs[B_COUNTERS] = &counters;
     bufs[B_WAVE_PATHS] = &wave_paths;

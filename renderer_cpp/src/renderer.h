@@ -40,6 +40,10 @@ struct RenderResult {
 
 using ProgressFn = std::function<void(uint32_t batch, uint32_t batches, uint32_t samples, double elapsed_s)>;
 
+// Loads a lat-long map as a render does (checks: a regular image file within one binding, finite texels >= 0);
+// rgb in xyz, w 0 (build_env_distribution fills it).
+std::vector<vec4> load_latlong_map(const std::string& path, const DeviceInfo& dev, uint32_t& w, uint32_t& h);
+
 // Resolves geometry.mode ("auto" -> "lss" when native, else "lss_emulated"); throws when "lss" is not native.
 std::string resolve_geometry_mode(const std::string& requested, const Context& ctx);
 

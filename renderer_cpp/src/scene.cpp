@@ -281,9 +281,41 @@ Scene load_scene(const std::string& path) {
     const Node lights = root.at("lights");
     for (size_t li = 0; li < lights.size(); ++li) {
       const Node l = lights[li];
+      const std::string type = l.at("type").one_of({"directional", "sphere", "rect"});
       const auto dir = l.at("direction").vec3();
       const auto e = l.at("irradiance").vec3();
-      s.lights.push_back({{dir[0], dir[1], dir[2], l.at("cos_angle").number()}, {e[0], e[1], e[2], 0.f}});
+      const auto rad = l.at("radiance").vec3();
+      const auto pos = l.at("position").vec3();
+      const auto au = l.at("axis_u").vec3();
+      const auto av = l.at("axis_v").vec3();
+      const float radius = l.at("radius").number(0.f);
+      const bool two_sided = l.at("two_sided").boolean();
+      LightGpu g{};
+      if (type == "directional") {
+        const float c = l.at("cos_angle").number();
+        if (!(c > -1.f && c <= 1.f)) l.at("cos_angle").fail("cos_angle must be in (-1, 1]");
+        g.direction = {dir[0], dir[1], dir[2], c};
+        g.irradiance = {e[0], e[1], e[2], 0.f};
+        g.info = {LIGHT_DIRECTIONAL, 0, 0, 0};
+      } else if (type == "sphere") {
+        const auto& v = radius > 0.f ? rad : e;  // radius 0: a point light of intensity `irradiance`
+        g.direction = {0, 0, 1, 1};
+        g.irradiance = {v[0], v[1], v[2], 0.f};
+        g.position = {pos[0], pos[1], pos[2], radius};
+        g.info = {LIGHT_SPHERE, 0, 0, 0};
+      } else {
+        // area from the half extents: |2u x 2v|
+        const double cx = double(au[1]) * av[2] - double(au[2]) * av[1], cy = double(au[2]) * av[0] - double(au[0]) * av[2],
+                     cz = double(au[0]) * av[1] - double(au[1]) * av[0];
+        const float area = float(4.0 * std::sqrt(cx * cx + cy * cy + cz * cz));
+        g.direction = {dir[0], dir[1], dir[2], two_sided ? 1.f : 0.f};
+        g.irradiance = {rad[0], rad[1], rad[2], 0.f};
+        g.position = {pos[0], pos[1], pos[2], area};
+        g.axis_u = {au[0], au[1], au[2], 0};
+        g.axis_v = {av[0], av[1], av[2], 0};
+        g.info = {LIGHT_RECT, 0, 0, 0};
+      }
+      s.lights.push_back(g);
     }
 
     const Node env = root.at("environment");
@@ -307,6 +339,8 @@ Scene load_scene(const std::string& path) {
     s.hair_primary_bounds = r.at("hair_primary_bounds").boolean();
     // optional (a scene prepared before it existed renders as "auto"; the images do not depend on it)
     if (r.has("path_loop")) s.path_loop = r.at("path_loop").one_of({"auto", "megakernel", "wavefront"});
+    const std::string ls = r.at("light_sampling").one_of({"mis", "bsdf", "light"});
+    s.light_sampling = ls == "mis" ? LIGHT_SAMPLING_MIS : ls == "bsdf" ? LIGHT_SAMPLING_BSDF : LIGHT_SAMPLING_LIGHT;
     const int64_t rr = r.at("roulette_start").integer(-1, INT32_MAX);  // -1: no Russian roulette
     s.roulette_start = rr < 0 ? ROULETTE_OFF : static_cast<uint32_t>(rr);
     const Node aovs = r.at("aovs");

@@ -13,7 +13,7 @@ namespace hl {
 // scene.json's "format" and the one "version" this hairpt reads (hairlook.schema.scene SCENE_FORMAT / SCENE_VERSION;
 // docs/RENDERER.md has the versioning rule).
 inline constexpr const char* kSceneFormat = "hairlook-prepared";
-inline constexpr int kSceneVersion = 2;
+inline constexpr int kSceneVersion = 3;
 
 struct GroomData {
   std::string name, source;
@@ -66,6 +66,7 @@ struct Scene {
   uint32_t width = 0, height = 0, spp = 0, spp_per_batch = 1, max_bounces = 0, max_opaque_bounces = 0, seed = 0;
   float clamp = 0.f;
   uint32_t roulette_start = ROULETTE_OFF;  // unless the prepared scene names a start bounce
+  uint32_t light_sampling = LIGHT_SAMPLING_MIS;  // render.light_sampling (LIGHT_SAMPLING_*)
   std::vector<std::string> aovs;
   std::string geometry_mode;
   // lss / lss_emulated shape (geometry.end_caps): "chained" = every strand vertex's sphere (native
