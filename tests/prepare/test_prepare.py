@@ -23,7 +23,7 @@ def test_scene_json_fields_and_files(demo_job_path, tmp_path):
     path = prepare(demo_job_path, tmp_path / "p")
     assert path == tmp_path / "p" / "scene.json"
     d = json.loads(path.read_text())
-    assert d["format"] == "hairlook-prepared" and d["version"] == 2
+    assert d["format"] == "hairlook-prepared" and d["version"] == 3
     assert d["job_path"] == str(demo_job_path.resolve())
     assert d["job"] == load_job(demo_job_path).model_dump(mode="json")
     assert d["job"]["render"]["aovs"] and d["job"]["scene"]["grooms"][0]["material"]["r_mult"] == 1.0
@@ -71,6 +71,9 @@ def test_scene_json_fields_and_files(demo_job_path, tmp_path):
     light = d["lights"][0]
     assert np.allclose(light["direction"], np.array([1, -1, 2]) / math.sqrt(6))
     assert light["cos_angle"] == 1.0 and light["irradiance"] == [3.0, 3.0, 3.0]
+    assert light["type"] == "directional" and light["radiance"] == [0, 0, 0] and light["position"] == [0, 0, 0]
+    assert light["radius"] == 0 and light["axis_u"] == light["axis_v"] == [0, 0, 0] and light["two_sided"] is False
+    assert d["render"]["light_sampling"] == "mis"
     assert d["environment"] == {"type": "uniform", "radiance": [0.5, 0.5, 0.5], "file": None, "rotation_rad": 0.0}
     # 16 spp at 256 x 256: 16 batches would be 65 536 pixel samples each, below MIN_BATCH_SAMPLES (2^18): 4 spp
     assert d["render"]["spp_per_batch"] == 4 and d["render"]["seed"] == 1

@@ -176,6 +176,15 @@ def _base(a):
     return typing.get_args(a)[0] if typing.get_origin(a) is typing.Annotated else a
 
 
+def _union_models(ann) -> list[type[BaseModel]]:
+    """The models of a (possibly Annotated, tagged) union of models; [] for anything else."""
+    ann = _base(ann)
+    if typing.get_origin(ann) not in (typing.Union, types.UnionType):
+        return []
+    models = [_base(m) for m in typing.get_args(ann)]
+    return models if all(isinstance(m, type) and issubclass(m, BaseModel) for m in models) else []
+
+
 def _scalar_fields(model: type[BaseModel] = Job, prefix: tuple = ()) -> list[tuple[tuple, str, typing.Any]]:
     """(location, kind, default) of every int / float / bool field of the schema, walked from the models (lists
     of models get index 0; a tuple field is tested through its first component, location ending in 0)."""
@@ -183,6 +192,13 @@ def _scalar_fields(model: type[BaseModel] = Job, prefix: tuple = ()) -> list[tup
     for name, info in model.model_fields.items():
         for a in _members(info.annotation):
             a = _base(a)
+            if typing.get_origin(a) is list and _union_models(typing.get_args(a)[0]):
+                # a list of a union of models (the lights): every member, with its 'type' in the document
+                for member in _union_models(typing.get_args(a)[0]):
+                    tag = member.model_fields["type"].annotation.__args__[0] if "type" in member.model_fields \
+                        else None
+                    out += _scalar_fields(member, prefix + (name, 0) + ((("type", tag),) if tag else ()))
+                break
             if typing.get_origin(a) is list and isinstance(typing.get_args(a)[0], type) \
                     and issubclass(typing.get_args(a)[0], BaseModel):
                 out += _scalar_fields(typing.get_args(a)[0], prefix + (name, 0))
@@ -204,15 +220,18 @@ def _scalar_fields(model: type[BaseModel] = Job, prefix: tuple = ()) -> list[tup
 SCALARS = _scalar_fields()
 
 
-def _job_with(loc: tuple, value) -> dict:
+def _job_with(loc: tuple, value, length: int = 3) -> dict:
     """A job document holding ``value`` at ``loc`` (containers created; an animation gets a bend unless the path
     goes into its keyframes; a keyframe gets a time)."""
     doc: dict = {}
     node: typing.Any = doc
     if isinstance(loc[-1], int):          # a tuple component: the rest of the tuple from the default
-        loc, value = loc[:-1], [value, 1.0, 1.0]
+        loc, value = loc[:-1], [value] + [1.0] * (length - 1)
     for i, part in enumerate(loc[:-1]):
         nxt = loc[i + 1]
+        if isinstance(part, tuple):       # ("type", member) of a union element
+            node[part[0]] = part[1]
+            continue
         if isinstance(nxt, int):
             node[part] = [{}]
             node = node[part][0]
@@ -229,7 +248,11 @@ def _job_with(loc: tuple, value) -> dict:
 
 
 def _loc_text(loc: tuple) -> str:
-    return ".".join(str(p) for p in loc)
+    return ".".join(str(p) for p in loc if not isinstance(p, tuple))
+
+
+def _loc_id(loc: tuple) -> str:
+    return ".".join(str(p) if not isinstance(p, tuple) else f"<{p[1]}>" for p in loc)
 
 
 def test_the_schema_walk_finds_the_strict_fields():
@@ -239,19 +262,24 @@ def test_the_schema_walk_finds_the_strict_fields():
                    ("scene.meshes.0.animation.bend.angle_deg", "float"), ("lod.segment_budget", "int")]:
         assert expect in kinds
     assert ("scene.grooms.0.material.tint.0", "float") in kinds and ("scene.lights.0.irradiance", "float") in kinds
+    for expect in [("scene.lights.0.radius", "float"), ("scene.lights.0.size.0", "float"),
+                   ("scene.lights.0.two_sided", "bool"), ("scene.lights.0.power", "float"),
+                   ("scene.rig.strength", "float"), ("scene.rig.rim", "bool")]:
+        assert expect in kinds, expect
     assert len(SCALARS) > 50
     assert Bend and Keyframe   # models the walk goes through
 
 
-@pytest.mark.parametrize("loc, kind, default", SCALARS, ids=[_loc_text(s[0]) for s in SCALARS])
+@pytest.mark.parametrize("loc, kind, default", SCALARS, ids=[_loc_id(s[0]) for s in SCALARS])
 def test_booleans_and_integers_are_strict_floats_take_integers(loc, kind, default):
     bad = {"int": [True, False, "2", 2.5, 3.0, [1]],
            "bool": ["yes", "true", 1, 0, "on", 1.0, None],
            "float": [True, False, "0.5", "1"]}[kind]
     path = _loc_text(loc)
+    n = len(default) if isinstance(default, tuple) else 3
     for value in bad:
         with pytest.raises(JobError) as ei:
-            validate_job(_job_with(loc, value))
+            validate_job(_job_with(loc, value, n))
         lines = [e for e in ei.value.errors if e.startswith(path + ":")]
         assert lines, (path, value, ei.value.errors)
         assert f"(got {json.dumps(value)})" in lines[0]
@@ -259,7 +287,7 @@ def test_booleans_and_integers_are_strict_floats_take_integers(loc, kind, defaul
         # a JSON integer for a float field stays valid (0 for 0.0, 1 for 1.0 ...)
         validate_job(_job_with(loc, int(default)))
     if kind == "float" and isinstance(loc[-1], int):
-        validate_job(_job_with(loc, 1))
+        validate_job(_job_with(loc, 1, n))
     if kind in ("int", "bool") and default is not None:
         validate_job(_job_with(loc, default))
 

@@ -166,6 +166,14 @@ def _resolve(schema: dict, node: dict, value=None) -> dict:
                         if (b.get("type") == want if want else b.get("type") != "null")]
             assert len(branches) == 1, node
             node = branches[0]
+        elif "oneOf" in node:   # a tagged union (the lights): the branch whose 'type' is the value's
+            branches = [_resolve(schema, b) for b in node["oneOf"]]
+            tag = value.get("type") if isinstance(value, dict) else None
+            chosen = [b for b in branches
+                      if (b["properties"]["type"].get("const") == tag if tag is not None
+                          else "type" not in b.get("required", []))]
+            assert len(chosen) == 1, (node, value)
+            node = chosen[0]
         else:
             return node
 

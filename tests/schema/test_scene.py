@@ -54,7 +54,7 @@ def test_geometry_end_caps_is_required_and_written(demo_job_path, tmp_path):
     s = scene_json_schema()
     geo = s["$defs"]["SceneGeometry"]
     assert "end_caps" in geo["required"] and geo["properties"]["end_caps"]["enum"] == ["chained", "none"]
-    assert SCENE_VERSION == 2
+    assert SCENE_VERSION >= 2
     data = json.loads(prepare(demo_job_path, tmp_path / "p").read_text())
     assert data["geometry"]["end_caps"] == "chained"
     del data["geometry"]["end_caps"]

@@ -41,7 +41,16 @@ from hairlook.prepare.lod import (
 )
 from hairlook.prepare.materials import material_record
 from hairlook.prepare.skinning import bind_strands, skin_strands_reference
-from hairlook.schema.job import Job, load_job
+from hairlook.schema.job import (
+    AnyLight,
+    DirectionalLight,
+    Job,
+    SphereLight,
+    load_job,
+    point_intensity,
+    rect_radiance,
+    sphere_radiance,
+)
 from hairlook.schema.limits import Budget
 from hairlook.schema.scene import SCENE_FORMAT, SCENE_VERSION, PreparedScene, scene_json_text
 from hairlook.schema.sources import parse_groom_source
@@ -604,6 +613,58 @@ def prepare_geometry(job: Job, base: Path, out: Path, *, policy: AccessPolicy | 
     return PreparedGeometry(grooms, meshes, w.files, w.digest())
 
 
+def _rgb(v: float | tuple[float, float, float]) -> list[float]:
+    return [float(v)] * 3 if isinstance(v, int | float) else [float(x) for x in v]
+
+
+def light_record(light: AnyLight, origin: np.ndarray) -> dict[str, Any]:
+    """scene.json's record of one job light (SceneLight), in render space, with Blender Cycles' units converted to
+    radiometric ones. Measured with Cycles 5.0 (bpy 5.0.1: a diffuse plane of albedo 0.5 lit from 2 m, 256 spp,
+    the pixel compared with E albedo / pi; tests/prepare/cycles_light_units.py, ratios in docs/JOBS.md):
+
+    * directional: irradiance = Strength (W/m^2) at normal incidence (measured 1.000, at 60 deg 1.000 x cos);
+    * sphere, radius r > 0: radiance L = P / (4 pi^2 r^2), the flux of a sphere of radiance L being 4 pi^2 r^2 L
+      (measured 1.000 with the light's soft falloff off; Blender's default soft falloff gives 0.941 at d = 4 r);
+    * sphere, radius 0: intensity I = P / (4 pi) W/sr (measured 1.000);
+    * rect w x h: L = P / (pi w h) per emitting face, the flux of a Lambertian face being pi A L (measured 1.000
+      for 0.5 x 0.5, 0.8 x 0.3 and 2 x 1 m; P / (4 A), the other candidate, is off by 4 / pi = 1.273). Cycles' area
+      light is one-sided (its back measured 0); an emissive mesh emits the same radiance from both faces (measured
+      1.000 either way up), which is what two_sided does, with the power counted per face;
+    * the environment's radiance multiplies the map, as Background Strength does (measured 1.000).
+    """
+    zero = [0.0, 0.0, 0.0]
+    rec: dict[str, Any] = {"type": light.type, "direction": [0.0, 0.0, 1.0], "cos_angle": 1.0, "irradiance": zero,
+                           "radiance": zero, "position": zero, "radius": 0.0, "axis_u": zero, "axis_v": zero,
+                           "two_sided": False}
+    if isinstance(light, DirectionalLight):
+        d = np.asarray(light.direction_to_light, np.float64)
+        rec.update(direction=(d / np.linalg.norm(d)).tolist(), irradiance=_rgb(light.irradiance),
+                   cos_angle=math.cos(math.radians(light.angular_radius_deg)))
+        return rec
+    rec["position"] = (np.asarray(light.position, np.float64) - origin).tolist()
+    if isinstance(light, SphereLight):
+        r = float(light.radius)
+        rec["radius"] = r
+        if r == 0.0:
+            rec["irradiance"] = [point_intensity(p) for p in _rgb(light.power)]
+        elif light.radiance is not None:
+            rec["radiance"] = _rgb(light.radiance)
+        else:
+            rec["radiance"] = [sphere_radiance(p, r) for p in _rgb(light.power)]
+        return rec
+    w, h = (float(x) for x in light.size)
+    n = np.asarray(light.facing(), np.float64)
+    up = np.asarray(light.up, np.float64)
+    v = up - np.dot(up, n) * n
+    v /= np.linalg.norm(v)
+    u = np.cross(v, n)   # cross(u, v) = n: u across 'up', v along it
+    rec.update(direction=n.tolist(), axis_u=(u * (w / 2.0)).tolist(), axis_v=(v * (h / 2.0)).tolist(),
+               two_sided=bool(light.two_sided),
+               radiance=_rgb(light.radiance) if light.radiance is not None
+               else [rect_radiance(p, w, h) for p in _rgb(light.power)])
+    return rec
+
+
 def _write_scene(job: Job, job_path: Path, out: Path, geo: PreparedGeometry, *, policy: AccessPolicy | None,
                  budget: Budget) -> Path:
     """scene.json of ``job`` around its prepared geometry: the per-job record fields, camera, lights,
@@ -616,13 +677,7 @@ def _write_scene(job: Job, job_path: Path, out: Path, geo: PreparedGeometry, *, 
     grooms = [{**rec, **groom_job_fields(job, gi)} for gi, rec in enumerate(geo.grooms)]
     meshes = [{**rec, **mesh_job_fields(job, mi)} for mi, rec in enumerate(geo.meshes)]
 
-    lights = []
-    for light in job.scene.lights:
-        d = np.asarray(light.direction_to_light, np.float64)
-        irr = light.irradiance
-        irr3 = [float(irr)] * 3 if isinstance(irr, int | float) else [float(x) for x in irr]
-        lights.append({"direction": (d / np.linalg.norm(d)).tolist(),
-                       "cos_angle": math.cos(math.radians(light.angular_radius_deg)), "irradiance": irr3})
+    lights = [light_record(light, origin) for light in job.scene.lights]
 
     env = job.scene.environment
     env_file = None
@@ -646,7 +701,8 @@ def _write_scene(job: Job, job_path: Path, out: Path, geo: PreparedGeometry, *, 
                    "max_bounces": r.max_bounces, "max_opaque_bounces": r.max_opaque_bounces, "seed": r.seed,
                    "aovs": list(r.aovs), "clamp": r.clamp,
                    "roulette_start": -1 if r.roulette_start is None else r.roulette_start,
-                   "hair_primary_bounds": r.hair_primary_bounds, "path_loop": r.path_loop},
+                   "hair_primary_bounds": r.hair_primary_bounds, "path_loop": r.path_loop,
+                   "light_sampling": r.light_sampling},
         "geometry": {"mode": job.geometry.mode, "smooth_tangents": job.geometry.smooth_tangents,
                      "end_caps": job.geometry.end_caps},
         "geometry_key": geometry_key(geo.digest, job),

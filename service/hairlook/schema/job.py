@@ -26,9 +26,11 @@ from pydantic import (
     BaseModel,
     BeforeValidator,
     ConfigDict,
+    Discriminator,
     Field,
     Strict,
     StrictBool,
+    Tag,
     ValidationError,
     ValidationInfo,
     field_validator,
@@ -246,7 +248,8 @@ class Camera(_Model):
     def _look_at_differs(cls, v: Any, info: ValidationInfo) -> Any:
         pos = info.data.get("position")
         if pos is not None and _norm(tuple(a - b for a, b in zip(v, pos, strict=True))) < 1e-9:
-            raise ValueError(f"look_at must differ from position {list(pos)}")
+            raise ValueError(f"look_at must differ from position {list(pos)} (a rect light given neither "
+                             "direction nor look_at aims at scene.camera.look_at)")
         return v
 
     @field_validator("up")
@@ -268,12 +271,82 @@ class Camera(_Model):
 
 
 # ---------------------------------------------------------------------------------------------------- lights
+# Units are Blender Cycles' (world units are metres), converted to radiometric quantities in prepare
+# (hairlook.prepare.pipeline._write_scene, with the helpers below); measured against Cycles 5.0 (the job
+# documentation, docs/JOBS.md, lists the measurements).
+MAX_LIGHTS = 16
+LIGHT_TYPES = ("directional", "sphere", "rect")
+RIG_ROLES = ("key", "fill", "rim")
+DEFAULT_LIGHT_POWER = 100.0      # W, a sphere or rect light given neither power nor radiance
+
+Power = Annotated[float, Strict(), Field(ge=0.0, le=1.0e12, allow_inf_nan=False)]
+RGBPower = tuple[Power, Power, Power]
+LightSize = Annotated[float, Strict(), Field(gt=0.0, le=1.0e6, allow_inf_nan=False)]
+
+_NAME_DOC = "Optional display name (at most 64 characters)."
+_RIG_DOC = ("The rig role ('key', 'fill', 'rim') of a light made by scene.rig; set only by the rig's expansion. "
+            "Every light with a role is dropped and made again from scene.rig whenever the job is validated.")
+_POWER_DOC = ("Emitted power in W (Blender's light 'Power'), float or RGB, >= 0. Exclusive with 'radiance'; with "
+              f"neither, {DEFAULT_LIGHT_POWER:g} W.")
+
+
+def sphere_radiance(power: float, radius: float) -> float:
+    """Radiance (W m^-2 sr^-1) of a sphere light of ``power`` W and ``radius`` > 0: P / (4 pi^2 r^2), the flux of a
+    sphere of radiance L being 4 pi^2 r^2 L (Cycles' point light with a radius, soft falloff off)."""
+    return power / (4.0 * math.pi ** 2 * radius * radius)
+
+
+def point_intensity(power: float) -> float:
+    """Radiant intensity (W/sr) of a point light (radius 0) of ``power`` W: P / (4 pi) (Cycles)."""
+    return power / (4.0 * math.pi)
+
+
+def rect_radiance(power: float, width: float, height: float) -> float:
+    """Radiance (W m^-2 sr^-1) of each emitting face of a rect light of ``power`` W: P / (pi w h), the flux of one
+    Lambertian face of radiance L being pi A L (Cycles' area light; measured, not P / (4 A))."""
+    return power / (math.pi * width * height)
+
+
+def rect_irradiance_factor(width: float, height: float, distance: float) -> float:
+    """E / L on the axis of a w x h Lambertian rectangle at ``distance``, on a receiver facing it:
+    2 [x / sqrt(1 + x^2) atan(y / sqrt(1 + x^2)) + y / sqrt(1 + y^2) atan(x / sqrt(1 + y^2))] with x = w / (2 d),
+    y = h / (2 d) (four corner form factors; tends to the inverse-square law A / d^2 far away)."""
+    x, y = width / (2.0 * distance), height / (2.0 * distance)
+    sx, sy = math.sqrt(1.0 + x * x), math.sqrt(1.0 + y * y)
+    return 2.0 * (x / sx * math.atan(y / sx) + y / sy * math.atan(x / sy))
+
+
+def _sub(a: Any, b: Any) -> tuple[float, float, float]:
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _cross(a: Any, b: Any) -> tuple[float, float, float]:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _unit(v: Any) -> tuple[float, float, float]:
+    n = _norm(v)
+    return (v[0] / n, v[1] / n, v[2] / n)
+
+
+def _parallel(a: Any, b: Any) -> bool:
+    """Whether non-zero ``a`` and ``b`` are parallel (or anti-parallel) within 1e-6 (the camera's own test)."""
+    return _norm(_cross(a, b)) / (_norm(a) * _norm(b)) < 1e-6
+
+
+def _rounded(v: Any) -> list[float]:
+    return [round(float(x), 6) for x in v]
+
+
 class DirectionalLight(_Model):
-    # More light types join later as a discriminated union on 'type'.
-    type: Literal["directional"] = "directional"
+    type: Literal["directional"] = Field("directional", description="A distant light (Blender's sun); the "
+                                                                    "default when 'type' is left out.")
     direction_to_light: Vec3 = Field((1.0, -1.0, 2.0), description="Direction towards the light (non-zero).")
-    irradiance: NonNeg | RGBNonNeg = Field(3.0, description="Irradiance at normal incidence: float or RGB, >= 0.")
+    irradiance: NonNeg | RGBNonNeg = Field(
+        3.0, description="Irradiance at normal incidence in W/m^2 (Blender's sun 'Strength'): float or RGB, >= 0.")
     angular_radius_deg: SFloat = Field(0.0, ge=0.0, le=45.0, description="Angular radius; 0 = delta light.")
+    name: str | None = Field(None, min_length=1, max_length=64, description=_NAME_DOC)
+    rig: Literal["key", "fill", "rim"] | None = Field(None, description=_RIG_DOC)
 
     @field_validator("direction_to_light")
     @classmethod
@@ -283,13 +356,151 @@ class DirectionalLight(_Model):
         return v
 
 
-# The light list is discriminated by "type"; with one type so far it is the model itself.
-Light = DirectionalLight
+def _power_xor_radiance(v: Any, info: ValidationInfo) -> Any:
+    if v is not None and info.data.get("power") is not None:
+        raise ValueError(f"'power' and 'radiance' are mutually exclusive: give either power or radiance, not "
+                         f"both (power is {_fmt_value(info.data['power'])})")
+    return v
+
+
+class SphereLight(_Model):
+    type: Literal["sphere"] = Field(description="A sphere light (Blender's point light with a radius; radius 0: "
+                                                "a point light).")
+    position: Vec3 = Field((2.0, -2.0, 2.0), description="Centre, world coordinates (metres).")
+    radius: SFloat = Field(0.1, ge=0.0, le=1.0e6, allow_inf_nan=False,
+                           description="Radius in metres, >= 0; 0 = a point light (then only 'power' is allowed).")
+    power: Power | RGBPower | None = Field(
+        None, description=_POWER_DOC + " Radiance P / (4 pi^2 r^2); radius 0: intensity P / (4 pi) W/sr.")
+    radiance: Power | RGBPower | None = Field(
+        None, description="Emitted radiance in W m^-2 sr^-1 (float or RGB, >= 0) instead of 'power'; needs "
+                          "radius > 0.")
+    name: str | None = Field(None, min_length=1, max_length=64, description=_NAME_DOC)
+    rig: Literal["key", "fill", "rim"] | None = Field(None, description=_RIG_DOC)
+
+    @field_validator("radiance")
+    @classmethod
+    def _radiance(cls, v: Any, info: ValidationInfo) -> Any:
+        v = _power_xor_radiance(v, info)
+        if v is not None and info.data.get("radius") == 0.0:
+            raise ValueError("radiance needs radius > 0 (a point light, radius 0, has no surface to be bright: "
+                             "give its power in W)")
+        return v
+
+    @model_validator(mode="after")
+    def _default_power(self) -> SphereLight:
+        if self.power is None and self.radiance is None:
+            self.power = DEFAULT_LIGHT_POWER
+        return self
+
+
+class RectLight(_Model):
+    type: Literal["rect"] = Field(description="A rectangular area light (Blender's area light, shape "
+                                              "'Rectangle').")
+    position: Vec3 = Field((-2.0, -2.0, 2.0), description="Centre, world coordinates (metres).")
+    direction: Vec3 | None = Field(
+        None, description="The way the emitting face looks (its normal; non-zero). Exclusive with 'look_at'; "
+                          "with neither, the light aims at scene.camera.look_at.")
+    look_at: Vec3 | None = Field(
+        None, description="A point the emitting face aims at (not the position). Exclusive with 'direction'.")
+    up: Vec3 = Field((0.0, 0.0, 1.0), validate_default=True,
+                     description="Orients the rectangle: its height runs along 'up' projected onto its plane, its "
+                                 "width across; must not be parallel to the facing direction.")
+    size: tuple[LightSize, LightSize] = Field((1.0, 1.0), description="[width, height] in metres, each in "
+                                                                      "(0, 1e6].")
+    two_sided: SBool = Field(False, description="Both faces emit the same radiance (the back face looks the "
+                                                "opposite way), as a Cycles emissive mesh does; 'power' is per "
+                                                "face. false: the back is dark (Blender's area light).")
+    power: Power | RGBPower | None = Field(None, description=_POWER_DOC + " Radiance P / (pi w h) per face.")
+    radiance: Power | RGBPower | None = Field(
+        None, description="Emitted radiance in W m^-2 sr^-1 (float or RGB, >= 0) instead of 'power'.")
+    name: str | None = Field(None, min_length=1, max_length=64, description=_NAME_DOC)
+    rig: Literal["key", "fill", "rim"] | None = Field(None, description=_RIG_DOC)
+
+    @field_validator("direction")
+    @classmethod
+    def _nonzero(cls, v: Any) -> Any:
+        if v is not None and _norm(v) < 1e-12:
+            raise ValueError("direction must be a non-zero vector")
+        return v
+
+    @field_validator("look_at")
+    @classmethod
+    def _look_at(cls, v: Any, info: ValidationInfo) -> Any:
+        if v is None:
+            return v
+        if info.data.get("direction") is not None:
+            raise ValueError(f"'direction' and 'look_at' are mutually exclusive: give either direction (got "
+                             f"{_fmt_value(list(info.data['direction']))}) or look_at, not both")
+        pos = info.data.get("position")
+        if pos is not None and _norm(_sub(v, pos)) < 1e-9:
+            raise ValueError(f"look_at must differ from position {list(pos)} (a rect light given neither "
+                             "direction nor look_at aims at scene.camera.look_at)")
+        return v
+
+    @field_validator("up")
+    @classmethod
+    def _up(cls, v: Any, info: ValidationInfo) -> Any:
+        if _norm(v) < 1e-12:
+            raise ValueError("up must be a non-zero vector")
+        facing = _facing(info.data.get("position"), info.data.get("direction"), info.data.get("look_at"))
+        if facing is not None and _parallel(v, facing):
+            raise ValueError(f"up must not be parallel to the facing direction {_rounded(_unit(facing))} (give "
+                             "another up)")
+        return v
+
+    @field_validator("radiance")
+    @classmethod
+    def _radiance(cls, v: Any, info: ValidationInfo) -> Any:
+        return _power_xor_radiance(v, info)
+
+    @model_validator(mode="after")
+    def _default_power(self) -> RectLight:
+        if self.power is None and self.radiance is None:
+            self.power = DEFAULT_LIGHT_POWER
+        return self
+
+    def facing(self) -> tuple[float, float, float]:
+        """Unit normal of the emitting face (world)."""
+        f = _facing(self.position, self.direction, self.look_at)
+        if f is None:
+            raise ValueError("a rect light without 'direction' or 'look_at' (validate it inside a scene)")
+        return _unit(f)
+
+
+def _facing(position: Any, direction: Any, look_at: Any) -> tuple[float, float, float] | None:
+    if direction is not None:
+        return tuple(direction)   # type: ignore[return-value]
+    if look_at is not None and position is not None:
+        f = _sub(look_at, position)
+        return f if _norm(f) >= 1e-9 else None
+    return None
+
+
+def _light_tag(v: Any) -> str | None:
+    """The union member of a light: its 'type', 'directional' when left out; None (an error naming the type)
+    for anything else."""
+    if isinstance(v, dict):
+        t = v.get("type", "directional")
+        return t if isinstance(t, str) and t in LIGHT_TYPES else None
+    t = getattr(v, "type", None)
+    return t if t in LIGHT_TYPES else "directional"
+
+
+# The light list is discriminated by "type" (left out: "directional", as before there were other types).
+Light = Annotated[
+    Annotated[DirectionalLight, Tag("directional")] | Annotated[SphereLight, Tag("sphere")]
+    | Annotated[RectLight, Tag("rect")],
+    Discriminator(_light_tag, custom_error_type="light_type",
+                  custom_error_message="unknown light type; allowed: 'directional' (the default), 'sphere', "
+                                       "'rect'")]
+AnyLight = DirectionalLight | SphereLight | RectLight
 
 
 class Environment(_Model):
     type: Literal["uniform", "latlong"] = "uniform"
-    radiance: RGBNonNeg = Field((0.5, 0.5, 0.5), description="Uniform radiance, or multiplier of the lat-long map.")
+    radiance: RGBNonNeg = Field((0.5, 0.5, 0.5),
+                                description="Uniform radiance (W m^-2 sr^-1), or multiplier of the lat-long map "
+                                            "(Blender's Background 'Strength').")
     file: str | None = Field(None, min_length=1, max_length=4096, validate_default=True,
                              description="HDR lat-long map (relative to the job file); required for 'latlong'.")
     rotation_deg: SFloat = Field(0.0, ge=-360.0, le=360.0, description="Rotation of the map about +z, degrees.")
@@ -302,12 +513,130 @@ class Environment(_Model):
         return v
 
 
+# ---------------------------------------------------------------------------------------------------- lookdev rig
+RIG_KEY_IRRADIANCE = 3.0   # W/m^2 at the subject from the key per unit strength (the default directional light's)
+# role: (azimuth deg about camera.up from the camera's side, elevation deg above the plane normal to camera.up,
+#        width / d, height / d), d the camera's distance from its look_at; every rig light sits at distance d.
+RIG_LAYOUT: dict[str, tuple[float, float, float, float]] = {
+    "key": (45.0, 30.0, 0.5, 0.5),
+    "fill": (-60.0, 10.0, 1.0, 1.0),
+    "rim": (180.0, 35.0, 0.15, 0.6),
+}
+
+
+class Rig(_Model):
+    preset: Literal["studio", "hdri"] = Field(
+        "studio", description="studio: key, fill and rim rect lights placed from the camera; hdri: the "
+                              "environment map lights the scene (scene.environment.type must be 'latlong'), plus "
+                              "the rim when 'rim'.")
+    strength: SFloat = Field(1.0, gt=0.0, le=1000.0,
+                             description=f"Scales the rig: the key gives {RIG_KEY_IRRADIANCE:g} W/m^2 x strength "
+                                         "at the subject (camera.look_at).")
+    rotation_deg: SFloat = Field(0.0, ge=-360.0, le=360.0,
+                                 description="Azimuth of the whole rig about camera.up around camera.look_at, "
+                                             "degrees (right-handed); what a turntable with orbit 'rig' turns.")
+    rim: SBool = Field(True, description="Add the rim light (a narrow strip behind the subject).")
+    fill_ratio: SFloat = Field(0.25, ge=0.0, le=10.0,
+                               description="Irradiance of the fill at the subject over the key's (studio); 0: no "
+                                           "fill light.")
+    rim_ratio: SFloat = Field(1.5, ge=0.0, le=10.0,
+                              description="Irradiance of the rim at the subject over the key's; 0: no rim light.")
+
+
+def _rig_roles(rig: Rig) -> list[tuple[str, float]]:
+    """(role, irradiance at the subject) of the lights the rig makes."""
+    key = RIG_KEY_IRRADIANCE * rig.strength
+    roles = []
+    if rig.preset == "studio":
+        roles.append(("key", key))
+        if rig.fill_ratio > 0:
+            roles.append(("fill", key * rig.fill_ratio))
+    if rig.rim and rig.rim_ratio > 0:
+        roles.append(("rim", key * rig.rim_ratio))
+    return roles
+
+
+def rig_lights(rig: Rig, camera: Camera) -> list[RectLight]:
+    """The rect lights of ``rig`` for ``camera``, in the job's own terms. Subject S = camera.look_at, d = |camera
+    position - S|, u = camera.up (unit), h = the camera's direction from S with its u part removed (unit). A light
+    of azimuth a and elevation e sits at S + d (cos e R_u(a + rotation_deg) h + sin e u) and looks at S (up = the
+    camera's up); its power gives irradiance E at S on a surface facing it: P = pi w h E / F(w, h, d), the
+    verified rect convention L = P / (pi w h) times the on-axis factor F = rect_irradiance_factor (w h / d^2 far
+    away). Raises ValueError naming the light when one cannot be placed."""
+    s = camera.look_at
+    offset = _sub(camera.position, s)
+    d = _norm(offset)
+    u = _unit(camera.up)
+    v = _unit(offset)
+    along = sum(a * b for a, b in zip(v, u, strict=True))
+    h = _unit(tuple(v[i] - along * u[i] for i in range(3)))
+    out = []
+    for role, irradiance in _rig_roles(rig):
+        az, el, wf, hf = RIG_LAYOUT[role]
+        t = math.radians(az + rig.rotation_deg)
+        c, sn = math.cos(t), math.sin(t)
+        # Rodrigues about u (h is perpendicular to u)
+        hu = _cross(u, h)
+        ring = tuple(h[i] * c + hu[i] * sn for i in range(3))
+        ce, se = math.cos(math.radians(el)), math.sin(math.radians(el))
+        pos = [round(s[i] + d * (ce * ring[i] + se * u[i]), 9) + 0.0 for i in range(3)]
+        w, hh = wf * d, hf * d
+        power = math.pi * w * hh * irradiance / rect_irradiance_factor(w, hh, d)
+        try:
+            out.append(RectLight.model_validate({
+                "type": "rect", "position": pos, "look_at": list(s), "up": list(camera.up), "size": [w, hh],
+                "power": power, "name": f"rig {role}", "rig": role}))
+        except ValidationError as e:
+            first = e.errors(include_url=False)[0]
+            where = ".".join(str(p) for p in first["loc"])
+            raise ValueError(f"the rig's {role} light cannot be placed (camera distance {d:.6g}): its {where} "
+                             f"{_fmt_value(first.get('input'))}: {first['msg']}") from None
+    return out
+
+
+def _plain_vec3(v: Any) -> bool:
+    return (isinstance(v, list | tuple) and len(v) == 3
+            and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v))
+
+
 class Scene(_Model):
     meshes: list[Mesh] = Field(default_factory=list, max_length=64)
     grooms: list[Groom] = Field(default_factory=list, max_length=64)
     camera: Camera = Field(default_factory=Camera)
-    lights: list[Light] = Field(default_factory=lambda: [DirectionalLight()], max_length=16)
+    lights: list[Light] = Field(
+        default_factory=lambda: [DirectionalLight()], max_length=MAX_LIGHTS,
+        description=f"At most {MAX_LIGHTS} lights, the rig's included. Left out: one directional light, or none "
+                    "when scene.rig is given. Lights with 'rig' set are the rig's: dropped and made again from "
+                    "scene.rig on every validation, so a validated job lists exactly the lights rendered.")
     environment: Environment = Field(default_factory=Environment)
+    rig: Rig | None = Field(
+        None, description="A lookdev light rig, expanded into rect lights appended to scene.lights (each with "
+                          "'rig' set to its role and named 'rig <role>').")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _light_defaults(cls, data: Any) -> Any:
+        """Defaults that depend on other scene fields: no default directional light beside a rig, and a rect light
+        with neither 'direction' nor 'look_at' aims at camera.look_at (written into the validated job)."""
+        if not isinstance(data, dict):
+            return data
+        if data.get("rig") is not None and "lights" not in data:
+            data = {**data, "lights": []}
+        lights = data.get("lights")
+        if not isinstance(lights, list):
+            return data
+        camera = data.get("camera", {})
+        target = camera.get("look_at", Camera.model_fields["look_at"].default) if isinstance(camera, dict) else None
+        if not _plain_vec3(target):
+            return data   # the camera's own error is reported
+        filled = []
+        for light in lights:
+            if (isinstance(light, dict) and light.get("type") == "rect" and light.get("direction") is None
+                    and light.get("look_at") is None):
+                light = {**light, "look_at": list(target)}
+                light.pop("direction", None)
+            filled.append(light)
+        return {**data, "lights": filled}
 
     @field_validator("grooms")
     @classmethod
@@ -319,6 +648,35 @@ class Scene(_Model):
             if g.skin_to is not None and g.skin_to >= len(meshes):
                 raise ValueError(f"grooms[{i}].skin_to = {g.skin_to} but the scene has {len(meshes)} mesh(es)")
         return v
+
+    @field_validator("rig")
+    @classmethod
+    def _check_rig(cls, v: Any, info: ValidationInfo) -> Any:
+        if v is None:
+            return v
+        env = info.data.get("environment")
+        if v.preset == "hdri" and env is not None and env.type != "latlong":
+            raise ValueError(f"preset 'hdri' lights the scene with an environment map: scene.environment.type must "
+                             f"be 'latlong' (got {env.type!r}; give scene.environment.file), or use preset "
+                             "'studio'")
+        camera, lights = info.data.get("camera"), info.data.get("lights")
+        if camera is None:
+            return v
+        made = rig_lights(v, camera)
+        if lights is not None:
+            own = sum(1 for light in lights if light.rig is None)
+            if own + len(made) > MAX_LIGHTS:
+                raise ValueError(f"the {v.preset} rig adds {len(made)} light(s) to the {own} of scene.lights: "
+                                 f"{own + len(made)} in all, more than the {MAX_LIGHTS} allowed")
+        return v
+
+    @model_validator(mode="after")
+    def _expand_rig(self) -> Scene:
+        lights: list[AnyLight] = [light for light in self.lights if light.rig is None]
+        if self.rig is not None:
+            lights += rig_lights(self.rig, self.camera)
+        self.lights = lights
+        return self
 
 
 # ---------------------------------------------------------------------------------------------------- options
@@ -410,6 +768,13 @@ class Render(_Model):
                             "device (lavapipe) and for lss_emulated on a GPU, megakernel for dots and lss on a GPU.")
     time: SFloat = Field(0.0, ge=-1.0e6, le=1.0e6, allow_inf_nan=False,
                          description="Frame time: mesh animations are evaluated here.")
+    light_sampling: Literal["mis", "bsdf", "light"] = Field(
+        "mis", description="How paths find the lights (sphere, rect, directional and the environment). mis: "
+                           "next-event estimation and BSDF sampling, combined by the power heuristic; bsdf: BSDF "
+                           "sampling only (delta lights, points and zero-angle directional lights, are then never "
+                           "hit); light: next-event estimation only (area lights and the environment are not "
+                           "counted when a BSDF-sampled ray hits them). All three converge to the same image; "
+                           "bsdf and light are for tests.")
     denoise: SBool = Field(
         False, description="Run OIDN (through pyoidn) on the beauty after the render, guided by the albedo and N "
                            "AOVs where the job writes them; adds denoised.R, denoised.G, denoised.B to the EXR "
@@ -514,8 +879,9 @@ def _field_range(loc: tuple[Any, ...]) -> str | None:
     for i, part in enumerate(loc):
         if isinstance(part, int):
             continue
-        cands = [c for c in _unwrap(model) if isinstance(c, type) and issubclass(c, BaseModel)]
-        if not cands or part not in cands[0].model_fields:
+        cands = [c for c in _unwrap(model) if isinstance(c, type) and issubclass(c, BaseModel)
+                 and part in c.model_fields]   # a union of models (the lights): the first that has the field
+        if not cands:
             return _annotation_constraints(info.annotation) if info is not None else None
         info = cands[0].model_fields[part]
         if i == len(loc) - 1:
@@ -587,6 +953,11 @@ def _is_union_tag(part: Any) -> bool:
     return isinstance(part, str) and (any(c in part for c in "[-(") or part in ("float", "int", "str", "bool"))
 
 
+def _is_light_tag(loc: tuple[Any, ...], i: int) -> bool:
+    # the light union's member (its type) follows the light's index: scene.lights.<i>.<type>.<field>
+    return (i >= 2 and loc[i] in LIGHT_TYPES and isinstance(loc[i - 1], int) and loc[i - 2] == "lights")
+
+
 def format_validation_error(err: ValidationError) -> list[str]:
     errors = err.errors(include_url=False)
     for e in errors:
@@ -595,7 +966,12 @@ def format_validation_error(err: ValidationError) -> list[str]:
         # only the parts above it can be union tags
         named = e["type"] == "extra_forbidden" and bool(loc)
         body = loc[:-1] if named else loc
+        body = tuple(p for i, p in enumerate(body) if not _is_light_tag(body, i))
         e["loc"] = tuple(p for p in body if not _is_union_tag(p)) + (loc[-1:] if named else ())
+        if e["type"] == "light_type":   # a light's 'type' names no light: the error is the type's
+            e["loc"] = e["loc"] + ("type",)
+            inp = e.get("input")
+            e["input"] = inp.get("type") if isinstance(inp, dict) else inp
     # For unions (e.g. irradiance: float or RGB), keep the error of the member that matched the input's kind.
     # A type error is shadowed when another kind of error lies at or below its location (one pass over the
     # locations' prefixes, so a job with many errors costs linear time).

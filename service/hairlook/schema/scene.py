@@ -4,6 +4,12 @@ This is the one declaration of that file; ``api/scene.schema.json`` is generated
 space (world minus ``origin``: the groom or mesh placement nearest the camera, hairlook.prepare.pipeline.render_origin), arrays live in raw little-endian files next to scene.json
 (``*_file`` fields, relative to it). hairpt rejects a ``format`` or ``version`` it does not know and a missing
 field (docs/RENDERER.md); a change of meaning or layout bumps ``SCENE_VERSION``.
+
+Version 3 (lookdev lighting): every light record carries ``type`` ("directional", "sphere" or "rect") and the
+fields of all three (``direction``, ``cos_angle``, ``irradiance``, ``radiance``, ``position``, ``radius``,
+``axis_u``, ``axis_v``, ``two_sided``; the ones a type does not use are zero), in radiometric units converted from
+the job's Blender Cycles units by prepare (hairlook.prepare.pipeline.light_record); ``render.light_sampling`` is
+new. A version-2 hairpt would read every light as a directional one.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from hairlook.schema.job import Job
 
 SCENE_FORMAT = "hairlook-prepared"
-SCENE_VERSION = 2
+SCENE_VERSION = 3
 
 Vec3 = tuple[float, float, float]
 Bounds = tuple[Vec3, Vec3]
@@ -112,9 +118,22 @@ class SceneCamera(_Record):
 
 
 class SceneLight(_Record):
-    direction: Vec3                  # unit vector towards the light
-    cos_angle: float                 # cosine of the angular radius
-    irradiance: Vec3
+    """One light in render space (version 3). Units: W/m^2, W/sr, W m^-2 sr^-1; fields a type does not use are 0
+    (``direction`` [0, 0, 1] for a sphere)."""
+    type: Literal["directional", "sphere", "rect"]
+    direction: Vec3                  # directional: unit vector towards the light; rect: unit normal of its emitting
+                                     # face; sphere: [0, 0, 1]
+    cos_angle: float                 # directional: cosine of the angular radius (1 = delta); others 1.0
+    irradiance: Vec3                 # directional: irradiance at normal incidence (W/m^2); sphere of radius 0:
+                                     # intensity (W/sr); others [0, 0, 0]
+    radiance: Vec3                   # sphere (radius > 0) and rect: emitted radiance (W m^-2 sr^-1), per face
+                                     # for a two-sided rect; else [0, 0, 0]
+    position: Vec3                   # sphere and rect: centre (render space); directional [0, 0, 0]
+    radius: float                    # sphere; else 0
+    axis_u: Vec3                     # rect: half the width along the width direction; else [0, 0, 0]
+    axis_v: Vec3                     # rect: half the height along the height direction, cross(axis_u, axis_v)
+                                     # along ``direction``; else [0, 0, 0]
+    two_sided: bool                  # rect: both faces emit ``radiance``; else false
 
 
 class SceneEnvironment(_Record):
@@ -137,6 +156,8 @@ class SceneRender(_Record):
     roulette_start: int              # -1: no Russian roulette
     hair_primary_bounds: bool
     path_loop: Literal["auto", "megakernel", "wavefront"]
+    # mis: next-event estimation + BSDF sampling, power heuristic; bsdf / light: one strategy only. Version 3.
+    light_sampling: Literal["mis", "bsdf", "light"]
 
 
 class SceneGeometry(_Record):
@@ -150,7 +171,7 @@ class SceneGeometry(_Record):
 
 class PreparedScene(_Record):
     format: Literal["hairlook-prepared"] = SCENE_FORMAT
-    version: Literal[2] = SCENE_VERSION
+    version: Literal[3] = SCENE_VERSION
     job: Job                         # the validated job it came from (with every default filled in)
     job_path: str
     grooms: list[SceneGroom]
