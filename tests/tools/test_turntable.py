@@ -1,5 +1,6 @@
 """Turntable orbit math (hairlook.tools.turntable): frame angles, the camera orbiting its target with distance and
-height kept, a light's direction turned, frame 0 the base job, and specs refused naming the field."""
+height kept, a light's direction (or a sphere / rect light's position and facing) turned, the environment map and
+the lookdev rig turned, frame 0 the base job, and specs refused naming the field."""
 
 from __future__ import annotations
 
@@ -176,3 +177,106 @@ def test_spec_defaults_round_trip():
     assert parse_spec(spec.to_json()) == spec
     with pytest.raises(TurntableError, match="frame 12"):
         frame_job(build_job(), spec, 12)
+
+
+# ------------------------------------------------------------------------------------------------ environment, rig
+LATLONG = {"type": "latlong", "file": "sky.hdr", "rotation_deg": 300.0}
+
+
+def test_environment_orbit_turns_the_map_and_wraps():
+    base = build_job(scene={"environment": dict(LATLONG)})
+    spec = parse_spec({"frames": 4, "orbit": "environment"})
+    check_job(spec, validate_job(base))
+    got = [frame_job(base, spec, k)["scene"]["environment"]["rotation_deg"] for k in range(4)]
+    assert got == [300.0, 30.0, 120.0, 210.0]          # 390 and 480 and 570 wrapped into [-360, 360]
+    job = frame_job(base, spec, 1)
+    assert job["scene"]["camera"] == base["scene"]["camera"] and job["scene"]["lights"] == base["scene"]["lights"]
+    validate_job(job)
+    base["scene"]["environment"]["rotation_deg"] = -300.0
+    neg = parse_spec({"frames": 4, "orbit": "environment", "degrees": -360, "axis": "z"})
+    assert frame_job(base, neg, 1)["scene"]["environment"]["rotation_deg"] == -30.0     # -390 wrapped
+    whole = parse_spec({"frames": 2, "orbit": "environment", "degrees": -720})
+    assert frame_job(base, whole, 1) == base   # a whole number of turns is the base itself
+    # the map left at its default rotation (0)
+    base["scene"]["environment"].pop("rotation_deg")
+    assert frame_job(base, spec, 1)["scene"]["environment"]["rotation_deg"] == 90.0
+
+
+def test_rig_orbit_turns_the_rig_and_validation_moves_its_lights():
+    base = build_job(scene={"rig": {"preset": "studio", "rotation_deg": 10.0}})
+    del base["scene"]["lights"]
+    spec = parse_spec({"frames": 4, "orbit": "rig"})
+    check_job(spec, validate_job(base))
+    jobs = [validate_job(frame_job(base, spec, k)) for k in range(4)]
+    assert [j.scene.rig.rotation_deg for j in jobs] == [10.0, 100.0, 190.0, 280.0]
+    target = np.array(jobs[0].scene.camera.look_at)
+    k0 = np.array(jobs[0].scene.lights[0].position) - target
+    k1 = np.array(jobs[1].scene.lights[0].position) - target
+    assert jobs[0].scene.lights[0].rig == "key"
+    assert np.allclose(k1, rotate(tuple(k0), (0.0, 0.0, 1.0), 90.0), atol=1e-7)
+    assert jobs[1].scene.camera == jobs[0].scene.camera
+
+
+def test_environment_and_rig_orbits_are_checked_against_the_job():
+    with pytest.raises(TurntableError, match=r"turntable\.orbit: got 'environment'; .*'uniform'.*latlong"):
+        check_job(parse_spec({"frames": 4, "orbit": "environment"}), validate_job(build_job()))
+    with pytest.raises(TurntableError, match=r"turntable\.orbit: got 'rig'; the job has no scene\.rig"):
+        check_job(parse_spec({"frames": 4, "orbit": "rig"}), validate_job(build_job()))
+
+
+@pytest.mark.parametrize(("raw", "words"), [
+    ({"frames": 4, "orbit": "environment", "axis": "x"}, "allowed with orbit 'environment': up | z"),
+    ({"frames": 4, "orbit": "rig", "axis": "z"}, "allowed with orbit 'rig': up"),
+])
+def test_environment_and_rig_orbits_turn_about_their_own_axis(raw, words):
+    with pytest.raises(TurntableError) as e:
+        parse_spec(raw)
+    assert str(e.value).startswith("turntable.axis:") and words in str(e.value) and repr(raw["axis"]) in str(e.value)
+    with pytest.raises(TurntableError, match=r"turntable\.light: .*only with orbit 'light' \(orbit is 'rig'\)"):
+        parse_spec({"frames": 4, "orbit": "rig", "light": 0})
+
+
+def test_light_orbit_turns_sphere_and_rect_lights_about_the_target():
+    lights = [{"type": "sphere", "position": [1.0, 0.0, 0.2], "radius": 0.2},
+              {"type": "rect", "position": [0.0, -2.0, 1.0], "direction": [0.0, 1.0, 0.0]},
+              {"type": "rect", "position": [0.0, -2.0, 1.0], "look_at": [1.0, 0.0, 0.2], "up": [0.0, 0.1, 1.0]},
+              {"type": "rect", "position": [2.0, 0.0, 0.2]}]
+    base = build_job(scene={"lights": lights})
+    target = base["scene"]["camera"]["look_at"]
+    assert target == [0.0, 0.0, 0.2]
+    for i in range(4):
+        spec = parse_spec({"frames": 4, "orbit": "light", "light": i})
+        check_job(spec, validate_job(base))
+        job = frame_job(base, spec, 1)
+        assert [lt for j, lt in enumerate(job["scene"]["lights"]) if j != i] == \
+            [lt for j, lt in enumerate(lights) if j != i]
+        validate_job(job)
+    turn = lambda i: frame_job(base, parse_spec({"frames": 4, "orbit": "light", "light": i}), 1)["scene"]["lights"][i]  # noqa: E731
+    assert turn(0)["position"] == pytest.approx([0.0, 1.0, 0.2], abs=1e-12)
+    assert turn(0)["radius"] == 0.2
+    rect = turn(1)
+    assert rect["position"] == pytest.approx([2.0, 0.0, 1.0], abs=1e-12)
+    assert rect["direction"] == pytest.approx([-1.0, 0.0, 0.0], abs=1e-12) and rect["up"] == [0.0, 0.0, 1.0]
+    aimed = turn(2)
+    assert aimed["look_at"] == pytest.approx([0.0, 1.0, 0.2], abs=1e-12)
+    assert aimed["up"] == pytest.approx([-0.1, 0.0, 1.0], abs=1e-12) and "direction" not in aimed
+    # aiming at the target by default: only the position turns, the facing follows on validation
+    default = turn(3)
+    assert default["position"] == pytest.approx([0.0, 2.0, 0.2], abs=1e-12) and "look_at" not in default
+
+
+def test_light_orbit_refuses_the_rigs_lights_and_counts_the_jobs_own():
+    base = build_job(scene={"rig": {}, "lights": [{"type": "sphere"}]})
+    job = validate_job(base)
+    assert [lt.rig for lt in job.scene.lights] == [None, "key", "fill", "rim"]
+    with pytest.raises(TurntableError, match=r"turntable\.light: got 1; that is the rig's key light .*orbit 'rig'"
+                                             r".*own: 0\.\.0"):
+        check_job(parse_spec({"frames": 4, "orbit": "light", "light": 1}), job)
+    spec = parse_spec({"frames": 4, "orbit": "light", "light": 0})
+    check_job(spec, job)
+    # a validated document (rig lights listed, here first) still turns the job's own light
+    doc = job.model_dump(mode="json")
+    doc["scene"]["lights"].append(doc["scene"]["lights"].pop(0))
+    frame = frame_job(doc, spec, 1)
+    assert frame["scene"]["lights"][3]["position"] != doc["scene"]["lights"][3]["position"]
+    assert frame["scene"]["lights"][:3] == doc["scene"]["lights"][:3]

@@ -1,6 +1,8 @@
-"""Turntables: N frames of one job with the camera, or one light, orbiting the groom.
+"""Turntables: N frames of one job with the camera, one light, the environment map or the lookdev rig orbiting
+the groom.
 
-A spec is ``{"frames": N, "orbit": "camera" | "light", "degrees": 360, "axis": "up", "light": 0, "fps": 24}``:
+A spec is ``{"frames": N, "orbit": "camera" | "light" | "environment" | "rig", "degrees": 360, "axis": "up",
+"light": 0, "fps": 24}``:
 
 * frame k (0 <= k < N) is the base job turned by ``k * degrees / N`` degrees (right-handed about the axis), so a
   full turn does not repeat its first frame and loops seamlessly; frame 0 is the base job itself;
@@ -9,11 +11,17 @@ A spec is ``{"frames": N, "orbit": "camera" | "light", "degrees": 360, "axis": "
 * ``orbit: camera`` turns the camera rigidly about the axis through its ``look_at`` point: the position turns,
   the target stays, the up vector turns with it (it is the axis itself for ``"up"``), so the distance to the
   target and the height along the axis are kept;
-* ``orbit: light`` turns ``scene.lights[light].direction_to_light`` about the axis (a directional light has no
-  position); the camera stays.
+* ``orbit: light`` turns ``scene.lights[light]``: a directional light's ``direction_to_light`` about the axis (it
+  has no position); a sphere or rect light rigidly about the axis through ``camera.look_at`` (its position, and a
+  rect's ``direction`` or ``look_at`` and ``up``). A light made by ``scene.rig`` is refused (orbit ``rig``);
+* ``orbit: environment`` adds the angle to ``scene.environment.rotation_deg`` (the map turns about +z, so the axis
+  is ``"up"`` or ``"z"``), wrapped into [-360, 360]; the job's environment must be a ``latlong`` map;
+* ``orbit: rig`` adds the angle to ``scene.rig.rotation_deg`` (the rig turns about ``camera.up`` around
+  ``camera.look_at``, so the axis is ``"up"``), wrapped likewise; validation moves the rig's lights.
 
-``parse_spec`` checks a spec (TurntableError naming the field, the value and what is allowed), ``check_job``
-checks it against a validated job (the light index), ``frame_job`` builds frame k's job document. Pure: no I/O.
+The camera stays in every orbit but ``camera``. ``parse_spec`` checks a spec (TurntableError naming the field, the
+value and what is allowed), ``check_job`` checks it against a validated job (the light index, the environment, the
+rig), ``frame_job`` builds frame k's job document. Pure: no I/O.
 """
 
 from __future__ import annotations
@@ -24,14 +32,16 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from hairlook.schema.job import Camera, DirectionalLight, Job
+from hairlook.schema.job import Camera, DirectionalLight, Job, RectLight, SphereLight
 
 MIN_FRAMES = 2
 MAX_FRAMES = 360
 MAX_DEGREES = 3600.0
 MAX_FPS = 50
-ORBITS = ("camera", "light")
-AXES = ("up", "x", "y", "z")
+AXES = AXES_ALL = ("up", "x", "y", "z")
+ORBITS = ("camera", "light", "environment", "rig")
+# the axes each orbit can turn about (environment maps turn about +z, the rig about camera.up)
+ORBIT_AXES = {"camera": AXES_ALL, "light": AXES_ALL, "environment": ("up", "z"), "rig": ("up",)}
 WORLD_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 FIELDS = ("frames", "orbit", "degrees", "axis", "light", "fps")
 DIGITS = 12          # decimals kept in the rotated vectors (no 1e-16 noise in the frame documents)
@@ -104,10 +114,15 @@ def parse_spec(raw: Any, max_frames: int | None = None, where: str = "turntable"
     if axis not in AXES:
         raise TurntableError(f"{where}.axis: got {_show(axis)}; allowed: {' | '.join(AXES)} "
                              "(up: the camera's up vector)")
+    if axis not in ORBIT_AXES[orbit]:
+        raise TurntableError(f"{where}.axis: got {_show(axis)}; allowed with orbit {orbit!r}: "
+                             f"{' | '.join(ORBIT_AXES[orbit])} ("
+                             + ("the map turns about +z, environment.rotation_deg)" if orbit == "environment"
+                                else "the rig turns about camera.up, rig.rotation_deg)"))
     light = raw.get("light")
-    if orbit == "camera" and light is not None:
+    if orbit != "light" and light is not None:
         raise TurntableError(f"{where}.light: got {_show(light)}; allowed only with orbit 'light' "
-                             "(orbit is 'camera')")
+                             f"(orbit is {orbit!r})")
     if orbit == "light":
         light = 0 if light is None else light
         if not _is_int(light) or light < 0:
@@ -119,7 +134,8 @@ def parse_spec(raw: Any, max_frames: int | None = None, where: str = "turntable"
 
 
 def check_job(spec: TurntableSpec, job: Job, where: str = "turntable") -> None:
-    """The parts of ``spec`` that depend on the (validated) job: the light index."""
+    """The parts of ``spec`` that depend on the (validated) job: the light index (not a rig's light), a lat-long
+    environment for orbit 'environment', a rig for orbit 'rig'."""
     if spec.orbit == "light":
         n = len(job.scene.lights)
         if n == 0:
@@ -128,6 +144,19 @@ def check_job(spec: TurntableSpec, job: Job, where: str = "turntable") -> None:
         if spec.light is None or spec.light >= n:
             raise TurntableError(f"{where}.light: got {spec.light}; allowed: 0..{n - 1} (the job has {n} "
                                  "light(s) in scene.lights)")
+        role = job.scene.lights[spec.light].rig
+        if role is not None:
+            own = sum(1 for light in job.scene.lights if light.rig is None)
+            allowed = f"0..{own - 1}" if own else "none"
+            raise TurntableError(f"{where}.light: got {spec.light}; that is the rig's {role} light (made from "
+                                 f"scene.rig): use orbit 'rig' to turn the rig; lights of the job's own: {allowed}")
+    elif spec.orbit == "environment" and job.scene.environment.type != "latlong":
+        raise TurntableError(f"{where}.orbit: got 'environment'; the job's scene.environment.type is "
+                             f"{job.scene.environment.type!r}, which looks the same at every rotation: orbit "
+                             "'environment' needs a 'latlong' map")
+    elif spec.orbit == "rig" and job.scene.rig is None:
+        raise TurntableError(f"{where}.orbit: got 'rig'; the job has no scene.rig to turn (give scene.rig, e.g. "
+                             "{\"preset\": \"studio\"})")
 
 
 # ------------------------------------------------------------------------------------------------ the math
@@ -180,9 +209,10 @@ def _camera_defaults() -> dict[str, Vec]:
 
 
 def frame_job(base: dict[str, Any], spec: TurntableSpec, k: int) -> dict[str, Any]:
-    """Frame k's job document: a copy of ``base`` (a valid job document) with the camera or the light turned by
-    ``spec.angle(k)``. Frame 0, and any whole number of turns, is ``base`` unchanged. A camera or light list the
-    base leaves to its defaults is written out (with the schema's defaults) before it is turned."""
+    """Frame k's job document: a copy of ``base`` (a valid job document) with the camera, the light, the
+    environment map or the rig turned by ``spec.angle(k)``. Frame 0, and any whole number of turns, is ``base``
+    unchanged. A camera or light list the base leaves to its defaults is written out (with the schema's defaults)
+    before it is turned. ``spec.light`` counts the job's own lights (those without 'rig'), as check_job does."""
     if not 0 <= k < spec.frames:
         raise TurntableError(f"frame {k}: allowed 0..{spec.frames - 1}")
     data = copy.deepcopy(base)
@@ -204,14 +234,48 @@ def frame_job(base: dict[str, Any], spec: TurntableSpec, k: int) -> dict[str, An
             camera["look_at"] = list(target)
         camera["up"] = list(up) if spec.axis == "up" else _clean(rotate(up, axis, angle))
         return data
+    if spec.orbit in ("environment", "rig"):
+        block = scene.get(spec.orbit)
+        if not isinstance(block, dict):
+            block = scene[spec.orbit] = {}
+        base_deg = block.get("rotation_deg", 0.0)
+        if not _is_number(base_deg):
+            raise TurntableError(f"scene.{spec.orbit}.rotation_deg: got {_show(base_deg)}; a number is required")
+        block["rotation_deg"] = wrap_degrees(base_deg + angle)
+        return data
     lights = scene.get("lights")
     if lights is None:
         lights = scene["lights"] = [DirectionalLight().model_dump(mode="json")]
-    light = lights[spec.light or 0]
-    default_dir = tuple(DirectionalLight.model_fields["direction_to_light"].default)
-    direction = _vec(light.get("direction_to_light"), default_dir)   # type: ignore[arg-type]
-    light["direction_to_light"] = _clean(rotate(direction, axis, angle))
+    # the job's own lights come first in the validated list (the rig's follow): index among those of the document
+    own = [light for light in lights if not (isinstance(light, dict) and light.get("rig") is not None)]
+    light = own[spec.light or 0]
+    kind = light.get("type", "directional")
+    if kind == "directional":
+        default_dir = tuple(DirectionalLight.model_fields["direction_to_light"].default)
+        direction = _vec(light.get("direction_to_light"), default_dir)   # type: ignore[arg-type]
+        light["direction_to_light"] = _clean(rotate(direction, axis, angle))
+        return data
+    pivot = _vec(camera.get("look_at"), defaults["look_at"])
+    position = _vec(light.get("position"), _light_default(kind, "position"))
+    light["position"] = _clean(orbit_point(position, pivot, axis, angle))
+    if kind == "rect":
+        if light.get("direction") is not None:
+            light["direction"] = _clean(rotate(_vec(light["direction"], (0.0, 0.0, 1.0)), axis, angle))
+        elif light.get("look_at") is not None:   # (absent: camera.look_at, on the axis)
+            light["look_at"] = _clean(orbit_point(_vec(light["look_at"], pivot), pivot, axis, angle))
+        light["up"] = _clean(rotate(_vec(light.get("up"), _light_default(kind, "up")), axis, angle))
     return data
+
+
+def wrap_degrees(deg: float) -> float:
+    """``deg`` brought into [-360, 360] by whole turns (the range of the rotation_deg fields), sign kept."""
+    out = math.fmod(deg, 360.0) if abs(deg) > 360.0 else deg
+    return round(out, DIGITS) + 0.0
+
+
+def _light_default(kind: str, name: str) -> Vec:
+    model = RectLight if kind == "rect" else SphereLight
+    return tuple(model.model_fields[name].default)   # type: ignore[return-value]
 
 
 def iter_frames(base: dict[str, Any], spec: TurntableSpec) -> Iterator[tuple[int, float, dict[str, Any]]]:

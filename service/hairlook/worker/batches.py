@@ -148,7 +148,8 @@ def _wedge_layout(batch: BatchRecord, spec: dict[str, Any], by_index: dict[int |
 
 def _turntable_title(tt: dict[str, Any]) -> str:
     """Short, so that it fits above a grid of two small cells: 'turntable 360 deg camera'."""
-    what = "camera" if tt.get("orbit") != "light" else f"light {tt.get('light', 0)}"
+    orbit = tt.get("orbit") or "camera"
+    what = f"light {tt.get('light') or 0}" if orbit == "light" else str(orbit)
     axis = tt.get("axis", "up")
     return f"turntable {tt.get('degrees', 360.0):g} deg {what}" + (f" about {axis}" if axis != "up" else "")
 

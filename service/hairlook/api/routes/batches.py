@@ -8,7 +8,7 @@ with the semantics of ``hairlook wedge`` (hairlook.tools.wedge): dotted paths in
 combination and the field). Each combination becomes a job of the batch, tagged ``wedge``, ``wedge:NNN`` and its
 settings label.
 
-``POST /v1/batches`` with ``{"job": <job document>, "turntable": {"frames": N, "orbit": "camera" | "light",
+``POST /v1/batches`` with ``{"job": <job document>, "turntable": {"frames": N, "orbit": "camera" | "light" | ...,
 "degrees": 360, "axis": "up" | "x" | "y" | "z", "light": 0, "fps": 24}}`` (hairlook.tools.turntable) makes N frames,
 frame k the job turned by k * degrees / N about the axis (through the camera's look_at for the camera); N is
 2..360 and at most max_wedge_combinations, every frame validated before any job is queued. Each frame is a job
@@ -34,6 +34,7 @@ from hairlook.config import Settings
 from hairlook.schema.job import MAX_ERRORS, Job, JobError, validate_job
 from hairlook.store import FINAL_STATES, BatchRecord, JobRecord, JobStatus
 from hairlook.tools.turntable import (
+    ORBITS,
     TurntableError,
     TurntableSpec,
     check_job,
@@ -62,9 +63,10 @@ _TURNTABLE = {
         "frames": {"type": "integer", "minimum": 2, "maximum": 360,
                    "description": "number of frames (also at most max_wedge_combinations); frame k is turned by "
                                   "k * degrees / frames"},
-        "orbit": {"type": "string", "enum": ["camera", "light"], "default": "camera",
+        "orbit": {"type": "string", "enum": list(ORBITS), "default": "camera",
                   "description": "camera: the camera orbits its look_at point; light: scene.lights[light] "
-                                 "turns"},
+                                 "turns; environment: scene.environment.rotation_deg (a latlong map); rig: "
+                                 "scene.rig.rotation_deg"},
         "degrees": {"type": "number", "default": 360, "minimum": -3600, "maximum": 3600,
                     "description": "the whole turn (non-zero; negative turns clockwise about the axis)"},
         "axis": {"type": "string", "enum": ["up", "x", "y", "z"], "default": "up",
