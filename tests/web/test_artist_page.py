@@ -18,6 +18,7 @@ import time
 import numpy as np
 import pytest
 
+from hairlook.schema.job import validate_job
 from servicekit import Server
 from support import build_job
 
@@ -379,3 +380,88 @@ def test_edit_a_job_in_the_form(page, svc, two_jobs):
     assert page.input_value("#f-render-width") == "32"
     assert page.input_value("#groom-kind") == "builtin:wavy"
     assert page.input_value("#f-groom-strands") == "300"
+
+
+def test_studio_rig_expands_into_the_submitted_lights(page, shot, svc):
+    """The lighting section: the default light's card, the studio rig picked with a rotation, the lights rendered
+    listed from the schema's expansion, a sphere light added; the submitted job names its own light and the rig's
+    key, fill and rim, as validation makes them; loading it back shows the rig and only the job's own light."""
+    with_token(page)
+    page.goto(svc.url + "/")
+    fill_tiny(page)
+    assert page.input_value("#light-0-type") == "directional"
+    page.wait_for_function("() => document.querySelector('#lights-summary').dataset.count === '1'")
+    page.select_option("#rig-preset", "studio")
+    page.fill("#f-scene-rig-rotation_deg", "30")
+    # the rig replaces the default light; its three lights are listed
+    page.wait_for_function("""() => { const rows = [...document.querySelectorAll('#lights-table tbody tr')];
+        return rows.map((r) => r.dataset.rig).join(',') === 'key,fill,rim'; }""")
+    assert page.locator(".light-card").count() == 0
+    page.select_option("#add-light-type", "sphere")
+    page.click("#add-light")
+    assert page.input_value("#light-0-type") == "sphere"
+    page.fill("#f-scene-lights-0-power", "40")
+    page.fill("#f-scene-lights-0-name", "practical")
+    page.wait_for_function("""() => { const rows = [...document.querySelectorAll('#lights-table tbody tr')];
+        return rows.map((r) => r.dataset.rig).join(',') === ',key,fill,rim'
+            && rows[0].textContent.includes('practical') && rows[0].textContent.includes('40 W'); }""")
+    summary = page.inner_text("#lights-summary")
+    assert "rig key" in summary and "rig fill" in summary and "rig rim" in summary and " W" in summary
+    shot(page, "21_studio_rig")
+    with page.expect_request(lambda r: r.url.startswith(svc.url + "/v1/jobs") and r.method == "POST") as req, \
+            page.expect_response(lambda r: r.url.startswith(svc.url + "/v1/jobs")
+                                 and r.request.method == "POST") as resp:
+        page.click("#submit-button")
+    assert resp.value.status == 201, resp.value.text()
+    sent = req.value.post_data_json
+    job_id = resp.value.json()["id"]
+    doc = svc.client.get(f"/v1/jobs/{job_id}").json()["document"]
+    svc.client.post(f"/v1/jobs/{job_id}/cancel")
+    assert sent["scene"]["rig"] == {"preset": "studio", "rotation_deg": 30}
+    lights = doc["scene"]["lights"]
+    assert [(lt["type"], lt.get("rig"), lt.get("name")) for lt in lights] == [
+        ("sphere", None, "practical"), ("rect", "key", "rig key"), ("rect", "fill", "rig fill"),
+        ("rect", "rim", "rig rim")]
+    assert lights[0]["power"] == 40
+    # the document lists exactly the lights its validation renders
+    validated = validate_job(doc)
+    assert [lt.model_dump(mode="json") for lt in validated.scene.lights][1:] == lights[1:]
+    # the key: +45 deg (camera right) + 30 deg of rig rotation about the camera's up, at the camera's distance
+    cam = validated.scene.camera
+    key = np.array(lights[1]["position"]) - np.array(cam.look_at)
+    assert np.linalg.norm(key) == pytest.approx(np.linalg.norm(np.array(cam.position) - np.array(cam.look_at)))
+
+    page.goto(f"{svc.url}/?from={job_id}")
+    page.wait_for_function("() => document.querySelector('#rig-preset').value === 'studio'")
+    assert page.input_value("#f-scene-rig-rotation_deg") == "30"
+    assert page.locator(".light-card").count() == 1 and page.input_value("#light-0-type") == "sphere"
+    page.wait_for_function("() => document.querySelector('#lights-summary').dataset.count === '4'")
+
+
+def test_rig_errors_show_at_the_rig(page, svc):
+    with_token(page)
+    page.goto(svc.url + "/")
+    fill_tiny(page)
+    page.select_option("#rig-preset", "hdri")    # the default environment is uniform: refused
+    page.wait_for_function("() => document.querySelector('#lights-summary').textContent.includes('latlong')")
+    page.click("#submit-button")
+    err = page.locator('[data-error-for="scene.rig"]')
+    err.wait_for(state="visible")
+    assert "scene.rig:" in err.inner_text() and "latlong" in err.inner_text()
+
+
+def test_the_lights_endpoint_answers_the_schemas_expansion(svc):
+    """POST /ui/lights (the page's check): the lights a document renders, or the job's own error lines; only the
+    lighting is read (an asset:ID groom the endpoint never resolves does not matter)."""
+    doc = {"scene": {"grooms": [{"source": "asset:" + "0" * 64}], "rig": {"rim": False},
+                     "lights": [{"type": "sphere", "radius": 0, "power": 5}]}}
+    r = svc.client.post("/ui/lights", json=doc)
+    assert r.status_code == 200, r.text
+    lights = r.json()["lights"]
+    assert [(lt["type"], lt["rig"]) for lt in lights] == [("sphere", None), ("rect", "key"), ("rect", "fill")]
+    assert lights == [lt.model_dump(mode="json") for lt in validate_job({"scene": {k: doc["scene"][k] for k in (
+        "rig", "lights")}}).scene.lights]
+    r = svc.client.post("/ui/lights", json={"scene": {"lights": [{"type": "rect", "size": [0, 1]}]}})
+    assert r.status_code == 200 and r.json()["errors"][0].startswith("scene.lights.0.size.0:")
+    assert svc.client.post("/ui/lights", content=b"{ nope", headers={"Content-Type": "application/json"}
+                           ).status_code == 400

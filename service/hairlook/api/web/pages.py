@@ -5,7 +5,14 @@ templates/ and static/ folders; nothing is loaded from elsewhere, so the pages w
 The form is built in the browser from the job JSON Schema embedded in the page (the same document as
 ``GET /v1/schema/job``), the builtin groom parameters from ``hairlook.schema.sources.GROOM_PARAMS`` and the
 turntable options from the batch endpoint's own schema, so defaults, ranges, enums and descriptions have one
-source. The pages are not part of the OpenAPI document.
+source. The lights are a list of the schema's light union (a card per light, its fields those of its type).
+
+``POST /ui/lights`` (for the page) validates the lighting of a job document (``scene.camera``, ``scene.lights``,
+``scene.rig``, ``scene.environment``; nothing else is read) with the job schema itself and answers
+``{"lights": [...]}``, the lights the job would render: its own, then the ones scene.rig expands into. The page
+lists them and, for a job with a rig, submits that list, so the job document names exactly the lights rendered.
+An invalid lighting is answered ``{"errors": [...]}``, the job's own error lines (a 200: the answer of a check
+the page makes while the artist types). The pages are not part of the OpenAPI document.
 """
 
 from __future__ import annotations
@@ -18,12 +25,13 @@ from typing import Any
 
 import anyio
 from fastapi import APIRouter, HTTPException, Request
-from fastapi.responses import HTMLResponse, Response
+from fastapi.responses import HTMLResponse, JSONResponse, Response
 from jinja2 import Environment, PackageLoader, select_autoescape
 
 from hairlook.api.deps import get_store, state
 from hairlook.api.routes.batches import _TURNTABLE
-from hairlook.schema.job import job_json_schema
+from hairlook.api.routes.jobs import _parse_json, _read_body
+from hairlook.schema.job import JobError, job_json_schema, validate_job
 from hairlook.schema.sources import BUILTIN_GROOMS, GROOM_PARAMS
 from hairlook.store import NotFound
 
@@ -94,6 +102,29 @@ async def job_page(request: Request, job_id: str) -> HTMLResponse:
     except NotFound as e:
         return _page("error.html", request, status=404, title="No such job", message=str(e))
     return _page("job.html", request, job_id=job_id)
+
+
+LIGHTING_KEYS = ("camera", "lights", "rig", "environment")
+
+
+def lighting_of(document: Any) -> dict[str, Any]:
+    """The lights a job document renders (its own, then its rig's), as the validated job lists them; raises
+    JobError for an invalid lighting. Only scene.camera / lights / rig / environment are read."""
+    scene = document.get("scene") if isinstance(document, dict) else None
+    if not isinstance(scene, dict):
+        scene = {}
+    job = validate_job({"scene": {k: scene[k] for k in LIGHTING_KEYS if k in scene}})
+    return {"lights": [light.model_dump(mode="json") for light in job.scene.lights]}
+
+
+@router.post("/ui/lights")
+async def lights_of_a_document(request: Request) -> Response:
+    document = _parse_json(await _read_body(request, state(request).settings.max_job_bytes))
+    try:
+        return JSONResponse(lighting_of(document))
+    except JobError as e:
+        # a check's answer, not a refused request: the page asks while the artist types (no console noise)
+        return JSONResponse({"detail": f"invalid lighting: {e.count} error(s)", "errors": e.errors})
 
 
 @router.get("/static/{name}")

@@ -16,7 +16,6 @@
 
   const G = "scene.grooms.0";
   const M = "scene.meshes.0";
-  const L = "scene.lights.0";
 
   function register(field, container, isJob) {
     if (!field) return null;
@@ -153,10 +152,217 @@
   LOD_MAIN.forEach((k) => jobField("lod." + k, $("lod-fields")));
   remaining("lod", LOD_MAIN).forEach((k) => jobField("lod." + k, $("lod-more")));
 
-  // ---------------------------------------------------------------------------------------------- camera, light, env
+  // ---------------------------------------------------------------------------------------------- camera, env
   remaining("scene.camera", []).forEach((k) => jobField("scene.camera." + k, $("camera-fields"), { label: "camera " + k.replace(/_/g, " ") }));
-  remaining(L, ["type"]).forEach((k) => jobField(`${L}.${k}`, $("light-fields"), { label: "key light " + k.replace(/_/g, " ") }));
   remaining("scene.environment", []).forEach((k) => jobField("scene.environment." + k, $("environment-fields"), { label: "environment " + k.replace(/_/g, " ") }));
+
+  // ---------------------------------------------------------------------------------------------- lighting
+  /* The lights: one card per light of the job's own, its fields those of its type in the schema's light union
+     (scene.lights items: {"oneOf": [directional, sphere, rect]}); the rig: scene.rig's fields, "none" = no rig.
+     The lights a job renders (its own, then the rig's) come from the service (POST /ui/lights, the schema's own
+     expansion) and are listed under the cards; a job with a rig is submitted with that list. */
+  const LIGHT_TYPES = {};
+  for (const m of R.members(R.deref(R.at("scene.lights").items))) {
+    const t = R.deref(m.properties.type);
+    LIGHT_TYPES[t.const !== undefined ? t.const : t.default] = m;
+  }
+  const MAX_LIGHTS = R.at("scene.lights").maxItems || 16;
+  const LIGHT_SKIP = ["type", "rig"];
+  const lightCards = [];            // {type, fields: [field], el}
+  const LIGHT_PATHS = new Set();    // the card fields' paths in FIELDS
+
+  function lightCard(i, type, values) {
+    const member = LIGHT_TYPES[type];
+    const base = `scene.lights.${i}`;
+    const typeSel = el("select", { id: `light-${i}-type`, "aria-label": `light ${i + 1} type` },
+      Object.keys(LIGHT_TYPES).map((t) => el("option", { value: t, text: t })));
+    typeSel.value = type;
+    const remove = el("button", { type: "button", class: "remove-light", id: `light-${i}-remove`, text: "Remove" });
+    const grid = el("div", { class: "grid" });
+    const err = el("div", { class: "error-text", dataset: { errorFor: base } });
+    const card = { type, fields: [], el: el("div", { class: "light-card", dataset: { path: base, type } },
+      el("div", { class: "light-head" }, el("b", { text: `Light ${i + 1}` }), typeSel, el("span", { class: "spacer" }), remove), err, grid) };
+    for (const [k, node] of Object.entries(member.properties)) {
+      if (LIGHT_SKIP.includes(k)) continue;
+      const f = SchemaForm.makeField(`${base}.${k}`, node, R.deref, { label: k.replace(/_/g, " ") });
+      if (!f) continue;
+      f.set(values ? values[k] : undefined);
+      grid.append(f.el);
+      FIELDS.set(f.path, f);
+      LIGHT_PATHS.add(f.path);
+      card.fields.push(f);
+    }
+    const pseudo = {
+      path: base, el: card.el,
+      showError(t) { card.el.classList.add("has-error"); err.textContent = err.textContent ? err.textContent + "\n" + t : t; },
+      clearError() { card.el.classList.remove("has-error"); err.textContent = ""; },
+      focus() { typeSel.focus(); },
+    };
+    FIELDS.set(base, pseudo);
+    LIGHT_PATHS.add(base);
+    typeSel.addEventListener("change", () => {   // keep what the new type also has (position, power, name ...)
+      const docs = lightDocs(true);
+      const keep = Object.fromEntries(Object.entries(docs[i]).filter(([k]) => k in LIGHT_TYPES[typeSel.value].properties));
+      docs[i] = Object.assign(keep, { type: typeSel.value });
+      setLights(docs);
+    });
+    remove.addEventListener("click", () => { const docs = lightDocs(true); docs.splice(i, 1); setLights(docs); });
+    return card;
+  }
+
+  /* the cards' light documents: the type and what differs from the schema's defaults (lenient: unparsable
+     values are left out, for rebuilding the cards) */
+  function lightDocs(lenient) {
+    return lightCards.map((c) => {
+      const doc = { type: c.type };
+      for (const f of c.fields) {
+        let v;
+        try { v = f.value(); } catch (e) { if (!lenient) throw e; v = undefined; }
+        if (v !== undefined) doc[f.path.split(".").pop()] = v;
+      }
+      return doc;
+    });
+  }
+
+  function setLights(docs) {
+    for (const p of LIGHT_PATHS) FIELDS.delete(p);
+    LIGHT_PATHS.clear();
+    lightCards.length = 0;
+    const list = $("lights-list");
+    list.replaceChildren();
+    docs.forEach((d, i) => {
+      const type = LIGHT_TYPES[d.type || "directional"] ? (d.type || "directional") : "directional";
+      const card = lightCard(i, type, d);
+      lightCards.push(card);
+      list.append(card.el);
+    });
+    if (!docs.length) list.append(el("p", { class: "muted small", text: "No lights of the job's own." }));
+    $("lights-count").textContent = `${docs.length} light(s) of the job's own; at most ${MAX_LIGHTS} with the rig's`;
+    $("add-light").disabled = docs.length >= MAX_LIGHTS;
+    refreshLights();
+  }
+  const DEFAULT_LIGHTS = [{ type: "directional" }];
+  const isDefaultLights = (docs) => SchemaForm.same(docs, DEFAULT_LIGHTS);
+
+  $("add-light-type").append(...Object.keys(LIGHT_TYPES).map((t) => el("option", { value: t, text: t })));
+  $("add-light-type").value = LIGHT_TYPES.rect ? "rect" : Object.keys(LIGHT_TYPES)[0];
+  $("add-light").addEventListener("click", () => setLights([...lightDocs(true), { type: $("add-light-type").value }]));
+
+  // the rig: a preset select (none = no scene.rig) and the rest of scene.rig's fields
+  const RIG = R.solid(R.at("scene.rig"));
+  const rigPreset = el("select", { id: "rig-preset", name: "scene.rig.preset" },
+    el("option", { value: "", text: "none" }), R.deref(RIG.properties.preset).enum.map((p) => el("option", { value: p, text: p })));
+  const rigErr = el("div", { class: "error-text", dataset: { errorFor: "scene.rig" } });
+  const rigWrap = el("div", { class: "field", dataset: { path: "scene.rig" } },
+    el("label", { for: "rig-preset", text: "Lookdev rig" }), el("div", { class: "control" }, rigPreset), rigErr,
+    el("p", { class: "help", text: R.deref(RIG.properties.preset).description || RIG.description || "" }));
+  $("rig-fields").append(rigWrap);
+  const rigPseudo = {
+    path: "scene.rig", aliases: ["scene.rig.preset"], el: rigWrap,
+    showError(t) { rigWrap.classList.add("has-error"); rigErr.textContent = rigErr.textContent ? rigErr.textContent + "\n" + t : t; },
+    clearError() { rigWrap.classList.remove("has-error"); rigErr.textContent = ""; },
+    focus() { rigPreset.focus(); },
+  };
+  FIELDS.set("scene.rig", rigPseudo);
+  FIELDS.set("scene.rig.preset", rigPseudo);
+  const RIG_FIELDS = [];
+  for (const k of Object.keys(RIG.properties)) {
+    if (k === "preset") continue;
+    const f = register(SchemaForm.makeField("scene.rig." + k, R.at("scene.rig." + k), R.deref, { label: "rig " + k.replace(/_/g, " ") }), $("rig-fields"), false);
+    if (f) RIG_FIELDS.push(f);
+  }
+  const showRig = () => { RIG_FIELDS.forEach((f) => { f.el.hidden = !rigPreset.value; }); };
+  rigPreset.addEventListener("change", () => {
+    // a rig replaces the default light, as in the schema (scene.lights left out beside scene.rig: none)
+    if (rigPreset.value && isDefaultLights(lightDocs(true))) setLights([]);
+    showRig();
+    refreshLights();
+  });
+
+  function rigDocument() {
+    if (!rigPreset.value) return undefined;
+    const rig = { preset: rigPreset.value };
+    for (const f of RIG_FIELDS) { const v = f.value(); if (v !== undefined) rig[f.path.split(".").pop()] = v; }
+    return rig;
+  }
+  function setRig(rig) {
+    rigPreset.value = rig && typeof rig === "object" ? (rig.preset || R.deref(RIG.properties.preset).default) : "";
+    RIG_FIELDS.forEach((f) => f.set(rig && typeof rig === "object" ? rig[f.path.split(".").pop()] : undefined));
+    showRig();
+  }
+
+  /* the lighting part of the form's document: scene.lights (left out while it is the one default light) and
+     scene.rig */
+  function lightingDocument(doc) {
+    const own = lightDocs(false);
+    const rig = rigDocument();
+    if (rig || !isDefaultLights(own)) setPath(doc, "scene.lights", own);
+    if (rig) setPath(doc, "scene.rig", rig);
+    return doc;
+  }
+
+  /* POST /ui/lights with the lighting of `doc`: {lights} or {errors} (no token, nothing stored) */
+  async function renderedLights(doc) {
+    const scene = doc.scene || {};
+    const body = { scene: Object.fromEntries(["camera", "lights", "rig", "environment"].filter((k) => k in scene).map((k) => [k, scene[k]])) };
+    let r;
+    try {
+      r = await fetch("/ui/lights", { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+    } catch (e) {
+      return { errors: ["the service cannot be reached (" + e.message + ")"] };
+    }
+    const data = await r.json().catch(() => ({ errors: [`HTTP ${r.status}`] }));
+    if (!r.ok || data.errors) return { errors: data.errors && data.errors.length ? data.errors : [data.detail || `HTTP ${r.status}`] };
+    return data;
+  }
+
+  const vec = (v) => Array.isArray(v) ? "[" + v.map((x) => fmt.num(x)).join(", ") + "]" : fmt.num(v);
+  function lightSummary(lt) {
+    const amount = lt.type === "directional" ? `${vec(lt.irradiance)} W/m²`
+      : lt.power !== null && lt.power !== undefined ? `${vec(lt.power)} W` : `${vec(lt.radiance)} W/(m²·sr)`;
+    const where = lt.type === "directional" ? `towards ${vec(lt.direction_to_light)}`
+      : lt.type === "sphere" ? `at ${vec(lt.position)}, radius ${fmt.num(lt.radius)}`
+      : `at ${vec(lt.position)}, ${fmt.num(lt.size[0])} × ${fmt.num(lt.size[1])}, ` + (lt.direction ? `facing ${vec(lt.direction)}` : `aimed at ${vec(lt.look_at)}`) + (lt.two_sided ? ", two-sided" : "");
+    return [lt.name || "", lt.type, lt.rig ? "rig " + lt.rig : "own", amount, where];
+  }
+
+  let lightsSeq = 0, lightsTimer = null;
+  function refreshLights() {
+    clearTimeout(lightsTimer);
+    lightsTimer = setTimeout(showRenderedLights, 250);
+  }
+  async function showRenderedLights() {
+    const seq = ++lightsSeq;
+    const box = $("lights-summary");
+    let doc;
+    try { doc = lightingDocument(cameraEnvironmentDocument()); } catch (e) {
+      if (!(e instanceof SchemaForm.ClientError)) throw e;
+      box.replaceChildren(el("p", { class: "error-text", text: e.message }));
+      return;
+    }
+    const res = await renderedLights(doc);
+    if (seq !== lightsSeq) return;
+    if (res.errors) { box.replaceChildren(el("ul", { class: "error-text" }, res.errors.map((t) => el("li", { text: t })))); return; }
+    box.dataset.count = String(res.lights.length);
+    if (!res.lights.length) { box.replaceChildren(el("p", { class: "muted", text: "No lights: only the environment lights the scene." })); return; }
+    box.replaceChildren(el("table", { class: "lights", id: "lights-table" },
+      el("thead", {}, el("tr", {}, ["#", "name", "type", "from", "power / irradiance", "where"].map((h) => el("th", { text: h })))),
+      el("tbody", {}, res.lights.map((lt, i) => el("tr", { dataset: { rig: lt.rig || "" } },
+        el("td", { text: String(i) }), ...lightSummary(lt).map((t) => el("td", { text: t })))))));
+  }
+  function cameraEnvironmentDocument() {
+    const doc = {};
+    for (const f of JOB_FIELDS) {
+      if (!f.path.startsWith("scene.camera.") && !f.path.startsWith("scene.environment.")) continue;
+      const v = f.value();
+      if (v !== undefined) setPath(doc, f.path, v);
+    }
+    return doc;
+  }
+  for (const id of ["sec-lighting", "camera-fields", "environment-fields"]) {
+    $(id).addEventListener("input", refreshLights);
+    $(id).addEventListener("change", refreshLights);
+  }
 
   // ---------------------------------------------------------------------------------------------- submission options
   const OPTIONS = {
@@ -180,6 +386,9 @@
     if (!["enum", "bool", "int", "number", "vec", "numOrVec"].includes(f.info.kind)) continue;
     const wedgePath = f.path.startsWith(MAT + ".") ? "material." + f.path.slice(MAT.length + 1) : f.path;
     WEDGE_CHOICES.push({ path: wedgePath, label: f.label, field: f });
+  }
+  for (const f of RIG_FIELDS) {
+    if (["bool", "int", "number"].includes(f.info.kind)) WEDGE_CHOICES.push({ path: f.path, label: f.label, field: f });
   }
   const wedgeAxes = [];
   function wedgeAxis(i) {
@@ -295,11 +504,26 @@
       const v = f.value();
       if (v !== undefined) setPath(doc, f.path, v);
     }
-    return doc;
+    return lightingDocument(doc);
+  }
+
+  /* a document with a rig gets the lights the rig expands into (from the service), after its own, so that it
+     names exactly the lights rendered; returns the errors when the lighting is invalid */
+  async function withRigLights(doc) {
+    if (!doc.scene || !doc.scene.rig) return null;
+    const res = await renderedLights(doc);
+    if (res.errors) return res.errors;
+    doc.scene.lights = [...(doc.scene.lights || []), ...res.lights.filter((lt) => lt.rig)];
+    return null;
   }
 
   function loadDocument(doc) {
     JOB_FIELDS.forEach((f) => f.set(getPath(doc, f.path)));
+    const lights = getPath(doc, "scene.lights");
+    const rig = getPath(doc, "scene.rig");
+    setRig(rig);
+    setLights(Array.isArray(lights) ? lights.filter((lt) => lt && typeof lt === "object" && !lt.rig)
+      : (rig ? [] : DEFAULT_LIGHTS));
     setGroomSource(getPath(doc, G + ".source"));
     const ms = getPath(doc, M + ".source");
     if (!ms) meshKind.value = "none";
@@ -314,6 +538,8 @@
 
   function resetForm() {
     JOB_FIELDS.forEach((f) => f.reset());
+    setRig(null);
+    setLights(DEFAULT_LIGHTS);
     Object.values(OPT).forEach((f) => f.reset());
     setGroomSource(null);
     meshKind.value = "builtin:sphere";
@@ -401,6 +627,8 @@
     btn.disabled = true;
     $("submit-state").textContent = "submitting…";
     try {
+      const rigErrors = await withRigLights(doc);
+      if (rigErrors) { $("submit-state").textContent = "not sent"; showErrors(rigErrors, 422); return; }
       if (k === "job") {
         const params = {};
         for (const name of ["priority", "time_limit_s", "max_attempts", "time_budget_ms"]) {

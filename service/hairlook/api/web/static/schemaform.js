@@ -19,10 +19,18 @@ const SchemaForm = (() => {
       }
       return n;
     };
-    /* the schema node at a dotted path ("scene.grooms.0.material.melanin"); null when there is none */
+    /* the one object (or array) of an optional node: {"anyOf": [{"$ref": ...}, {"type": "null"}]} */
+    const solid = (node) => {
+      if (!node || !node.anyOf || node.properties || node.items) return node;
+      const alts = node.anyOf.map(deref).filter((a) => a.type !== "null");
+      return alts.length === 1 ? Object.assign({}, alts[0], node.description ? { description: node.description } : {}) : node;
+    };
+    /* the schema node at a dotted path ("scene.grooms.0.material.melanin"); null when there is none. A union of
+       objects (the lights, {"oneOf": [...]}) is not stepped into: members() lists its alternatives. */
     const at = (path) => {
       let node = deref(root);
       for (const part of path.split(".")) {
+        node = solid(node);
         if (!node) return null;
         if (/^\d+$/.test(part)) {
           node = deref(node.items || (node.prefixItems && node.prefixItems[+part]));
@@ -32,7 +40,9 @@ const SchemaForm = (() => {
       }
       return node;
     };
-    return { deref, at };
+    /* the alternatives of a union node ({"oneOf": [...]}), dereferenced; [] for anything else */
+    const members = (node) => (node && node.oneOf ? node.oneOf.map(deref) : []);
+    return { deref, at, solid, members };
   }
 
   /* What kind of input a schema node needs, with its range and default. */
@@ -194,7 +204,7 @@ const SchemaForm = (() => {
       };
     } else if (info.kind === "numOrVec") {
       const input = el("input", { id, name: path, type: "text", inputmode: "decimal", spellcheck: "false",
-                                  placeholder: String(info.default) + "  (or R, G, B)" });
+                                  placeholder: (info.default === null || info.default === undefined ? "none" : String(info.default)) + "  (or R, G, B)" });
       control.append(input);
       get = () => {
         const t = input.value.trim();
