@@ -86,12 +86,15 @@ vec3 emitter_sample(uint e, float sel, vec3 p, vec2 u, out vec3 wi, out float di
 
 // The NEE estimate's weight for a sample drawn with density light_pdf (0: a delta light picked with probability
 // sel) whose MIS density is mis_pdf, against the BSDF's density bsdf_pdf of it: the division by the sampling
-// density and the MIS weight together; 0 where this strategy is not used.
-float nee_weight(float sel, float light_pdf, float mis_pdf, float bsdf_pdf) {
+// density and the MIS weight together; 0 where this strategy is not used. At the path's last vertex (`last`) no
+// BSDF ray follows under MIS, so next-event estimation alone covers the light that reaches it (weight 1); under
+// BSDF sampling alone the last vertex still traces its BSDF ray to find that light (path_vertex), so every
+// strategy sums the same paths.
+float nee_weight(float sel, float light_pdf, float mis_pdf, float bsdf_pdf, bool last) {
   const uint mode = frame.path.y;
   if (light_pdf <= 0.0) return 1.0 / sel;                // a delta light: next-event estimation only
   if (mode == LIGHT_SAMPLING_BSDF) return 0.0;
-  const float w = mode == LIGHT_SAMPLING_LIGHT ? 1.0 : power_heuristic(mis_pdf, bsdf_pdf);
+  const float w = mode == LIGHT_SAMPLING_LIGHT || last ? 1.0 : power_heuristic(mis_pdf, bsdf_pdf);
   return w / light_pdf;
 }
 
@@ -139,6 +142,8 @@ bool path_vertex(inout vec3 origin, inout vec3 dir, inout vec3 L, inout vec3 bet
     if (w > 0.0) L += beta * environment_radiance(dir) * w;
     return false;
   }
+  // BSDF sampling alone traces one ray past the last vertex, for the light it finds (above) and nothing else.
+  if (depth > bounce_limit) return false;
   const vec3 p = payload.position.xyz;  // from the primitive (ray_offset.glsl)
   const float p_scale = payload.position.w;
   const vec3 n = payload.normal_t.xyz;
@@ -158,6 +163,9 @@ bool path_vertex(inout vec3 origin, inout vec3 dir, inout vec3 L, inout vec3 bet
     beta /= q;
   }
   const bool nee = frame.counts.x > 0u || env_sampled();
+  const bool last = depth >= bounce_limit;
+  // the last vertex ends the path, except under BSDF sampling alone (see nee_weight)
+  const bool ends = last && frame.path.y != LIGHT_SAMPLING_BSDF;
   if (kind == HIT_HAIR) {
     SegmentRef seg = hair_segments[payload.ids.y];
     const float u = payload.tangent_u.w;
@@ -184,13 +192,13 @@ bool path_vertex(inout vec3 origin, inout vec3 dir, inout vec3 L, inout vec3 bet
         float pdf_b;
         hair_eval_pdf(hp, wo_l, wi_l, h, f, pdf_b);
         const float cos_i = sqrt(max(0.0, 1.0 - wi_l.x * wi_l.x));
-        const vec3 c = beta * f * cos_i * Le * nee_weight(sel, light_pdf, mis_pdf, pdf_b);
+        const vec3 c = beta * f * cos_i * Le * nee_weight(sel, light_pdf, mis_pdf, pdf_b, last);
         if (max(c.r, max(c.g, c.b)) > 0.0 &&
             light_unoccluded(hair_ray_origin(p, n, wi, radius, p_scale), wi, dist < 1e30 ? dist * 0.9999 : 1e30))
           L += c;
       }
     }
-    if (depth >= bounce_limit) return false;
+    if (ends) return false;
     vec3 wi_l, weight;
     float pdf;
     if (!hair_sample(hp, wo_l, h, ub, wi_l, weight, pdf)) return false;
@@ -213,13 +221,13 @@ bool path_vertex(inout vec3 origin, inout vec3 dir, inout vec3 L, inout vec3 bet
       const vec3 Le = emitter_sample(e, sel, p, ul, wi, dist, light_pdf, mis_pdf);
       const float cos_i = dot(n, wi);
       if (max(Le.r, max(Le.g, Le.b)) > 0.0 && cos_i > 0.0 && dot(ng, wi) > 0.0) {
-        const vec3 c = beta * albedo * INV_PI * cos_i * Le * nee_weight(sel, light_pdf, mis_pdf, cos_i * INV_PI);
+        const vec3 c = beta * albedo * INV_PI * cos_i * Le * nee_weight(sel, light_pdf, mis_pdf, cos_i * INV_PI, last);
         if (max(c.r, max(c.g, c.b)) > 0.0 &&
             light_unoccluded(mesh_ray_origin(p, ng, wi, p_scale), wi, dist < 1e30 ? dist * 0.9999 : 1e30))
           L += c;
       }
     }
-    if (depth >= bounce_limit) return false;
+    if (ends) return false;
     vec3 t, b;
     make_frame(n, t, b);
     vec3 c = sample_cosine_hemisphere(ub.xy);

@@ -813,7 +813,9 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   res.path_loop = wavefront ? "wavefront" : "megakernel";
   const uint32_t wave_chunk = wavefront ? uint32_t(std::max<uint64_t>(1, chunk_fit)) : 0;
   // a path makes at most max(bounce limits) + 1 vertices: the wavefront loop's launches per chunk
-  const uint32_t wave_depths = std::max(scene.max_bounces, scene.max_opaque_bounces) + 1;
+  // (BSDF sampling alone traces one more ray from the last vertex, for the light it finds: path_vertex.glsl)
+  const uint32_t wave_depths = std::max(scene.max_bounces, scene.max_opaque_bounces) + 1 +
+                               (scene.light_sampling == LIGHT_SAMPLING_BSDF ? 1 : 0);
   const size_t ntiles = plan.tiles.size();
   res.counts["frame_tiles"] = double(ntiles);
   res.frame_rows_per_tile = plan.rows_per_tile;

@@ -296,10 +296,12 @@ def test_ordinary_render_stays_half(tmp_path):
 
 # scene.json edits (past the schema, which stops these at 1e6) that make path samples or their sums non-finite
 def _infinite_light_sum(s: dict) -> None:
-    """Eight lights of 3e38 behind the camera on a white head: each light's term is finite, their sum at a hit
-    is not (float32 ends at 3.4e38), so the sample is infinite."""
+    """Eight lights of 3e38 behind the camera on a white head: next-event estimation picks one with probability
+    1/8 and divides by it, 2.4e39, past float32's 3.4e38, so the sample is infinite."""
     to_camera = [-x for x in s["camera"]["forward"]]
-    s["lights"] = [{"direction": to_camera, "cos_angle": 1.0, "irradiance": [3e38, 3e38, 3e38]}] * 8
+    s["lights"] = [{"type": "directional", "direction": to_camera, "cos_angle": 1.0, "irradiance": [3e38] * 3,
+                    "radiance": [0.0] * 3, "position": [0.0] * 3, "radius": 0.0, "axis_u": [0.0] * 3,
+                    "axis_v": [0.0] * 3, "two_sided": False}] * 8
     for m in s["meshes"]:
         m["albedo"] = [1.0, 1.0, 1.0]
 
