@@ -229,3 +229,29 @@ def test10_a_progress_callback_that_raises_stops_the_render(tmp_path, session):
     assert not session.alive   # not left rendering for nobody
     r = render_job(_job(tmp_path, "next", {}), tmp_path / "o2", previews=False, session=session)
     assert r.exr.is_file() and session.starts == 2
+
+
+def test11_environment_map_and_its_distribution_are_kept(tmp_path, session):
+    """A wedge under one map decodes it and builds its CDFs once: the second job reports the map kept (and no
+    CDF build), an edited map (new bytes, new mtime) is loaded again, and each warm image equals the one-shot's bit
+    for bit, under MIS with a sphere and a rect light."""
+    from lighting.maps import sun_and_sky
+
+    sky = sun_and_sky(tmp_path / "sky.exr", w=128, h=64, sun_radiance=500.0, sun_radius_deg=4.0)
+    scene = {"environment": {"type": "latlong", "file": str(sky), "radiance": [0.5, 0.5, 0.5]},
+             "lights": [{"type": "sphere", "position": [1.5, -2.0, 1.5], "radius": 0.5, "power": 300.0},
+                        {"type": "rect", "position": [-2.0, -1.0, 1.0], "size": [1.0, 1.0], "power": 200.0}]}
+    a = _job(tmp_path, "a", {}, scene=scene)
+    b = _job(tmp_path, "b", {}, scene=scene, render={"seed": 4})
+    ra = render_job(a, tmp_path / "wa", previews=False, session=session)
+    rb = render_job(b, tmp_path / "wb", previews=False, session=session)
+    assert "env_cdf_build" in ra.metrics["timings_ms"]
+    assert "env_cdf_build" not in rb.metrics["timings_ms"]
+    assert any("environment map decode and CDF build (kept" in s for s in rb.metrics["skipped"])
+    for name, job, warm in (("a", a, ra), ("b", b, rb)):
+        _assert_same(render_job(job, tmp_path / f"o{name}", previews=False).exr, warm.exr, f"map job {name}")
+    time.sleep(0.01)
+    sun_and_sky(sky, w=128, h=64, sun_radiance=900.0, sun_radius_deg=4.0)  # edited in place
+    rc = render_job(b, tmp_path / "wc", previews=False, session=session)
+    assert "env_cdf_build" in rc.metrics["timings_ms"]
+    _assert_same(render_job(b, tmp_path / "oc", previews=False).exr, rc.exr, "edited map")
