@@ -22,7 +22,7 @@ find_program(GLSLANG glslangValidator REQUIRED)
 # Shaders: one entry point per file, compiled to SPIR-V at build time; every include is a dependency.
 set(SHADERS opaque_primary.rgen hair_primary.rgen pathtrace.rgen pathtrace_wave.rgen sky.rmiss shadow.rmiss mesh.rchit hair.rchit
             round_cone.rint lss_probe.comp hair_geometry.comp skin_hair.comp bsdf_probe.comp env_probe.comp hair_rect.comp
-            wave_scan.comp wave_scatter.comp wave_resolve.comp)
+            wave_scan.comp wave_scatter.comp wave_resolve.comp adaptive_check.comp)
 file(GLOB SHADER_INCLUDES ${SHADER_SRC}/*.glsl ${SHADER_SRC}/*.h)
 set(SPV_FILES)
 foreach(s ${SHADERS})

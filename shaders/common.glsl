@@ -23,6 +23,7 @@ layout(set = 0, binding = B_ENVMAP, std430) readonly buffer EnvBlock { vec4 env_
 layout(set = 0, binding = B_ENV_MARGINAL, std430) readonly buffer EnvMarginalBlock { float env_marginal[]; };
 layout(set = 0, binding = B_HAIR_RECT, std430) readonly buffer HairRectBlock { uvec4 hair_rect; };
 layout(set = 0, binding = B_COUNTERS, std430) buffer CountersBlock { RenderCounters counters; };
+layout(set = 0, binding = B_ADAPTIVE, std430) buffer AdaptiveBlock { AdaptivePixel adaptive_px[]; };
 
 layout(push_constant) uniform PushBlock { PushConstants pc; };
 

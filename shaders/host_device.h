@@ -47,7 +47,8 @@ struct uvec4 { uint32_t x, y, z, w; };
 #define B_WAVE_HIST      21   // uint per key (WAVE_KEYS), then the number of live paths: counts, then offsets
 #define B_ENV_MARGINAL   22   // float per row of the lat-long map: the marginal CDF over rows at the row's lower edge
                               // (1 at the last row); one float 0 when the environment is not importance-sampled
-#define B_COUNT          23   // number of bindings in the ray-tracing set
+#define B_ADAPTIVE       23   // AdaptivePixel per pixel of the tile (render.adaptive; one record when off)
+#define B_COUNT          24   // number of bindings in the ray-tracing set
 
 // ---- descriptor set 0, probe compute pipelines (issue tests run the shipped shader code through these) ----
 #define B_PROBE_IN        0   // ProbeRay[]
@@ -92,13 +93,28 @@ struct uvec4 { uint32_t x, y, z, w; };
 #define B_WV_AOV_ACCUM     5   // AovAccum per pixel of the tile (B_AOV_ACCUM)
 #define B_WV_COUNTERS      6   // RenderCounters (B_COUNTERS)
 #define B_WV_INDIRECT      7   // uint[3]: the next wave's launch size (VkTraceRaysIndirectCommandKHR), by wave_scan
-#define B_WV_COUNT         8
+#define B_WV_ADAPTIVE      8   // AdaptivePixel per pixel of the tile (B_ADAPTIVE)
+#define B_WV_COUNT         9
+
+// ---- descriptor set 0, adaptive_check.comp (render.adaptive: which pixels have converged) ---------------------
+#define B_AD_ACCUM         0   // vec4 per pixel of the tile (B_ACCUM)
+#define B_AD_PIXELS        1   // AdaptivePixel per pixel of the tile (B_ADAPTIVE)
+#define B_AD_COUNTERS      2   // RenderCounters (B_COUNTERS): counts.y += pixels that converge
+#define B_AD_COUNT         3
+
+// Push constants of adaptive_check.comp.
+struct AdaptivePush {
+  uvec4 size;        // x: width, y: rows of the tile, z: noise threshold (float bits), w: first index of this dispatch
+  uvec4 params;      // x: min_spp, yzw unused
+};
 
 // Push constants of the wavefront kernels.
 struct WavePush {
-  uvec4 size;        // x: slots of the wave, y: pixels of the tile, z: samples of the chunk, w unused
-  uvec4 mode;        // wave_resolve: x = 1 to overwrite the accumulation (the frame's first chunk), y = 1 to write
-                     // the first-hit AOVs, z = radiance clamp (float bits, 0 = off); w: first index of this
+  uvec4 size;        // x: slots of the wave, y: pixels of the tile, z: samples of the chunk, w: wave_resolve: the
+                     // chunk's first sample index (the even ones go into AdaptivePixel.half_sum)
+  uvec4 mode;        // wave_resolve: x = 1 to overwrite the accumulation (the frame's first chunk), y: bit 0 to write
+                     // the first-hit AOVs, bit 1 render.adaptive (AdaptivePixel), z = radiance clamp (float bits,
+                     // 0 = off); w: first index of this
                      // dispatch chunk (ComputeKernel::dispatch)
 };
 
@@ -162,6 +178,8 @@ HL_CONST FLAG_AREA_LIGHTS     = 64u;  // some light can be hit by a ray (sphere,
                                       // radius): path vertices test the lights against each ray they trace
 HL_CONST FLAG_ENV_SAMPLING    = 128u; // the lat-long map is sampled by next-event estimation (B_ENVMAP's CDFs,
                                       // B_ENV_MARGINAL; FrameParams.env_info.w its selection probability)
+HL_CONST FLAG_ADAPTIVE        = 256u; // render.adaptive: B_ADAPTIVE keeps each pixel's even-sample sum and count, and
+                                      // a pixel adaptive_check.comp marked converged takes no more samples
 
 // ---- light sampling strategies (FrameParams.path.y; render.light_sampling) ------------------------------
 HL_CONST LIGHT_SAMPLING_MIS   = 0u;   // next-event estimation and BSDF sampling, power heuristic
@@ -197,7 +215,8 @@ struct FrameParams {
                      // (float bits; 0 unless FLAG_ENV_SAMPLING)
   vec4 misc;         // x: hair ray-offset fraction of thickness (0.1), y: ray offset relative to the hit's own magnitude
                      // (ray_offset.glsl), z: radiance clamp (0 = off), w: env rotation (radians about +z)
-  uvec4 path;        // x: Russian roulette start bounce (ROULETTE_OFF = never), y: LIGHT_SAMPLING_*, zw unused
+  uvec4 path;        // x: Russian roulette start bounce (ROULETTE_OFF = never), y: LIGHT_SAMPLING_*, z: adaptive
+                     // min_spp, w: adaptive noise threshold (float bits)
   vec4 bounds_min;   // the scene's bounds in render space (the wavefront loop's sort key): min xyz, w unused
   vec4 bounds_scale; // 1 / extent per axis xyz, w unused
 };
@@ -230,7 +249,17 @@ struct PathState {
 };
 
 struct RenderCounters {
-  uvec4 counts;      // x: path samples whose radiance was NaN or infinite (replaced by 0), yzw unused
+  uvec4 counts;      // x: path samples whose radiance was NaN or infinite (replaced by 0), y: pixels that have
+                     // converged (render.adaptive), zw unused
+};
+
+// One pixel's adaptive-sampling state (render.adaptive). Its error estimate is Cycles' two-buffer one: the
+// pixel's mean I of all its samples against the mean A of its even-indexed samples,
+// (|I.r - A.r| + |I.g - A.g| + |I.b - A.b|) / (1e-4 + sqrt(I.r + I.g + I.b)); a pixel converges once it and its four
+// neighbours (within the tile) are below the noise threshold after at least min_spp samples.
+struct AdaptivePixel {
+  vec4 half_sum;     // sum of the pixel's samples of even index: rgb, w unused
+  uvec4 state;       // x: samples taken, y: 1 once converged, zw unused
 };
 
 struct Visibility {
@@ -363,6 +392,8 @@ static_assert(sizeof(PathState) == 112, "PathState layout");
 static_assert(sizeof(WavePush) == 32, "WavePush layout");
 static_assert(sizeof(RenderCounters) == 16, "RenderCounters layout");
 static_assert(sizeof(Visibility) == 32, "Visibility layout");
+static_assert(sizeof(AdaptivePixel) == 32, "AdaptivePixel layout");
+static_assert(sizeof(AdaptivePush) == 32, "AdaptivePush layout");
 static_assert(sizeof(AovAccum) == 32, "AovAccum layout");
 static_assert(sizeof(SegmentRef) == 16, "SegmentRef layout");
 static_assert(sizeof(HairRootSkin) == 16, "HairRootSkin layout");

@@ -10,12 +10,17 @@ layout(set = 0, binding = B_WV_PATHS, std430) readonly buffer Paths { PathState 
 layout(set = 0, binding = B_WV_ACCUM, std430) buffer Accum { vec4 accum[]; };
 layout(set = 0, binding = B_WV_AOV_ACCUM, std430) buffer AovBlock { AovAccum aov_accum[]; };
 layout(set = 0, binding = B_WV_COUNTERS, std430) buffer CountersBlock { RenderCounters counters; };
+layout(set = 0, binding = B_WV_ADAPTIVE, std430) buffer AdaptiveBlock { AdaptivePixel adaptive_px[]; };
 layout(push_constant) uniform Push { WavePush pc; };
 
 void main() {
   const uint p = pc.mode.w + gl_GlobalInvocationID.x;
   if (p >= pc.size.y) return;
   const float clamp_to = uintBitsToFloat(pc.mode.z);
+  // render.adaptive (size.w: the chunk's first sample index; mode.y bit 1): a converged pixel is left as it is
+  const bool adaptive = (pc.mode.y & 2u) != 0u;
+  if (adaptive && pc.mode.x == 0u && adaptive_px[p].state.y != 0u) return;
+  vec3 half_sum = vec3(0.0);
   vec4 sum = vec4(0.0);
   AovAccum aov;
   aov.albedo_rough = vec4(0.0);
@@ -29,15 +34,25 @@ void main() {
     }
     if (clamp_to > 0.0) L = min(L, vec3(clamp_to));
     sum += vec4(L, st.origin_alpha.w);
+    if (((pc.size.w + s) & 1u) == 0u) half_sum += L;
     aov.albedo_rough += st.aov_albedo_rough;
     aov.spec_count += st.aov_spec_count;
   }
+  if (adaptive) {
+    if (pc.mode.x != 0u) {
+      adaptive_px[p].half_sum = vec4(half_sum, 0.0);
+      adaptive_px[p].state = uvec4(pc.size.z, 0u, 0u, 0u);
+    } else {
+      adaptive_px[p].half_sum.rgb += half_sum;
+      adaptive_px[p].state.x += pc.size.z;
+    }
+  }
   if (pc.mode.x != 0u) {
     accum[p] = sum;
-    if (pc.mode.y != 0u) aov_accum[p] = aov;
+    if ((pc.mode.y & 1u) != 0u) aov_accum[p] = aov;
   } else {
     accum[p] += sum;
-    if (pc.mode.y != 0u) {
+    if ((pc.mode.y & 1u) != 0u) {
       aov_accum[p].albedo_rough += aov.albedo_rough;
       aov_accum[p].spec_count += aov.spec_count;
     }

@@ -38,7 +38,8 @@ void write_exr(const std::string& path, const Scene& scene, const RenderResult& 
   std::vector<Channel> ch = {{"R", rgb_type}, {"G", rgb_type}, {"B", rgb_type}, {"A", Type::HALF}};
   const bool albedo = scene.wants_aov("albedo"), spec = scene.wants_aov("specular_albedo"),
              normal = scene.wants_aov("N"), rough = scene.wants_aov("roughness"), depth = scene.wants_aov("Z"),
-             prim = scene.wants_aov("hair.primitive_id"), model = scene.wants_aov("hair.model_id");
+             prim = scene.wants_aov("hair.primitive_id"), model = scene.wants_aov("hair.model_id"),
+             count = scene.wants_aov("sample_count") && !r.sample_count.empty();
   if (albedo) for (const char* c : {"albedo.R", "albedo.G", "albedo.B"}) ch.push_back({c, Type::HALF});
   if (spec) for (const char* c : {"specular_albedo.R", "specular_albedo.G", "specular_albedo.B"}) ch.push_back({c, Type::HALF});
   if (normal) for (const char* c : {"N.X", "N.Y", "N.Z"}) ch.push_back({c, Type::FLOAT});
@@ -47,6 +48,7 @@ void write_exr(const std::string& path, const Scene& scene, const RenderResult& 
   // Ids are float-exact below 2^24; -1 where the pixel's first hit is not hair.
   if (prim) ch.push_back({"hair.primitive_id", Type::FLOAT});
   if (model) ch.push_back({"hair.model_id", Type::FLOAT});
+  if (count) ch.push_back({"sample_count", Type::FLOAT});  // samples the pixel took (render.adaptive: its own)
 
   // Converted and written in bands of rows: the frame is never copied whole a second time (16384 x 16384 is
   // 4 GiB per 4 channels).
@@ -75,6 +77,7 @@ void write_exr(const std::string& path, const Scene& scene, const RenderResult& 
       if (depth) p[k++] = any ? v.normal_depth.w : kBackgroundDepth;
       if (prim) p[k++] = is_hair ? float(v.ids.y) : -1.f;
       if (model) p[k++] = is_hair ? float(v.ids.z) : -1.f;
+      if (count) p[k++] = float(r.sample_count[i]);
     }
   };
 #ifndef HAIRLOOK_WITH_OIIO

@@ -726,6 +726,8 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   // The visibility passes only feed the N, Z and hair id AOVs (path tracing traces its own jittered camera rays).
   const bool want_vis = scene.wants_aov("N") || scene.wants_aov("Z") || scene.wants_aov("hair.primitive_id") ||
                         scene.wants_aov("hair.model_id");
+  // render.adaptive: each pixel's even-sample sum and count (AdaptivePixel), checked after every batch
+  const bool adaptive = scene.adaptive_threshold >= 0.f;
 
   // ---- what the frame needs, before anything is allocated (limits.h) ----------------------------------
   // The environment map first (its file, its size against the binding limit, its texels), then the frame: its
@@ -765,6 +767,7 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   }
   const std::vector<vec4>& env_px = *env_texels;
   std::vector<PerPixelBuffer> frame_bufs = {{"accumulation", uint32_t(sizeof(vec4))}};
+  if (adaptive) frame_bufs.push_back({"adaptive sampling", uint32_t(sizeof(AdaptivePixel))});
   if (want_aov_accum) frame_bufs.push_back({"first-hit AOV", uint32_t(sizeof(AovAccum))});
   if (want_vis) frame_bufs.push_back({"visibility", uint32_t(sizeof(Visibility))});
   // The wavefront loop keeps one PathState, one key and one place in the order per path of a wave: the samples of
@@ -890,7 +893,7 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   struct Tile {
     FrameTile rows;
     size_t npix = 0;
-    Buffer accum, aov, vis;
+    Buffer accum, aov, vis, adapt;
     VkDescriptorSet set = VK_NULL_HANDLE;
   };
   std::vector<Tile> tiles(ntiles);
@@ -901,6 +904,8 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
     tl.accum = dq.own(ctx.create_buffer(tl.npix * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "accum"));
     tl.aov = dq.own(ctx.create_buffer(want_aov_accum ? tl.npix * sizeof(AovAccum) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
                                MemUse::GpuOnly, "aov accum"));
+    tl.adapt = dq.own(ctx.create_buffer(adaptive ? tl.npix * sizeof(AdaptivePixel) : sizeof(AdaptivePixel),
+                                        VK_BUFFER_USAGE_STORAGE_BUFFER_BIT, MemUse::GpuOnly, "adaptive"));
     tl.vis = dq.own(ctx.create_buffer(want_vis ? tl.npix * sizeof(Visibility) : 16, VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
                                MemUse::GpuOnly, "visibility"));
   }
@@ -958,6 +963,7 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   if (scene.end_caps_none()) flags |= FLAG_END_CAPS_NONE;
   if (area_lights) flags |= FLAG_AREA_LIGHTS;
   if (env_sampling) flags |= FLAG_ENV_SAMPLING;
+  if (adaptive) flags |= FLAG_ADAPTIVE;
   fp.config = {scene.spp_per_batch, scene.max_bounces, scene.max_opaque_bounces, flags};
   fp.counts = {static_cast<uint32_t>(scene.lights.size()), static_cast<uint32_t>(scene.grooms.size()),
                static_cast<uint32_t>(scene.meshes.size()), scene.seed};
@@ -967,7 +973,10 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   fp.env_info = {scene.env_type == "latlong" ? ENV_LATLONG : ENV_UNIFORM, env_w, env_h, env_sampling ? env_select_bits : 0u};
   // Ray offsets follow each hit's own magnitudes (shaders/ray_offset.glsl): 2^-17 (~64 ulps) of them.
   fp.misc = {0.1f, 1.f / 131072.f, scene.clamp, scene.env_rotation};
-  fp.path = {scene.roulette_start, scene.light_sampling, 0, 0};
+  uint32_t threshold_bits = 0;
+  std::memcpy(&threshold_bits, &scene.adaptive_threshold, sizeof threshold_bits);
+  fp.path = {scene.roulette_start, scene.light_sampling, adaptive ? scene.adaptive_min_spp : 0u,
+             adaptive ? threshold_bits : 0u};
   fp.bounds_min = {bounds_lo[0], bounds_lo[1], bounds_lo[2], 0};
   fp.bounds_scale = {bounds_scale[0], bounds_scale[1], bounds_scale[2], 0};
   // (the one buffer the host writes for the passes: host-visible; every other scene buffer is device-local)
@@ -996,14 +1005,26 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
     wave_scan = &kernel("wave_scan.comp", {B_WV_HIST, B_WV_INDIRECT}, sizeof(WavePush), 1, created_pipelines);
     wave_scatter = &kernel("wave_scatter.comp", {B_WV_KEYS, B_WV_ORDER, B_WV_HIST}, sizeof(WavePush), 1,
                            created_pipelines);
-    wave_resolve = &kernel("wave_resolve.comp", {B_WV_PATHS, B_WV_ACCUM, B_WV_AOV_ACCUM, B_WV_COUNTERS},
+    wave_resolve = &kernel("wave_resolve.comp", {B_WV_PATHS, B_WV_ACCUM, B_WV_AOV_ACCUM, B_WV_COUNTERS, B_WV_ADAPTIVE},
                            sizeof(WavePush), static_cast<uint32_t>(ntiles), created_pipelines);
     wave_sort_set = wave_scatter->make_set({{B_WV_KEYS, &wave_keys_buf}, {B_WV_ORDER, &wave_order},
                                             {B_WV_HIST, &wave_hist}});
     for (const Tile& tl : tiles)
       wave_resolve_sets.push_back(wave_resolve->make_set({{B_WV_PATHS, &wave_paths}, {B_WV_ACCUM, &tl.accum},
+                                                          {B_WV_ADAPTIVE, &tl.adapt},
                                                           {B_WV_AOV_ACCUM, &tl.aov}, {B_WV_COUNTERS, &counters}}));
     res.memory_bytes["wave_buffers"] = double(wave_paths.size + wave_keys_buf.size + wave_order.size + wave_hist.size);
+  }
+  ComputeKernel* adaptive_kernel = nullptr;
+  std::vector<VkDescriptorSet> adaptive_sets;
+  if (adaptive) {
+    adaptive_kernel = &kernel("adaptive_check.comp", {B_AD_ACCUM, B_AD_PIXELS, B_AD_COUNTERS}, sizeof(AdaptivePush),
+                              static_cast<uint32_t>(ntiles), created_pipelines);
+    for (const Tile& tl : tiles)
+      adaptive_sets.push_back(adaptive_kernel->make_set({{B_AD_ACCUM, &tl.accum}, {B_AD_PIXELS, &tl.adapt},
+                                                         {B_AD_COUNTERS, &counters}}));
+  } else {
+    res.skipped.push_back("adaptive sampling (render.adaptive off)");
   }
   VkDescriptorSet wave_scan_set =
       wavefront ? wave_scan->make_set({{B_WV_HIST, &wave_hist}, {B_WV_INDIRECT, &wave_launch}}) : VK_NULL_HANDLE;
@@ -1057,6 +1078,7 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
     bufs[B_ENV_MARGINAL] = &env_marginal;
     bufs[B_HAIR_RECT] = &rect;
     bufs[B_COUNTERS] = &counters;
+    bufs[B_ADAPTIVE] = &tl.adapt;
     bufs[B_WAVE_PATHS] = &wave_paths;
     bufs[B_WAVE_KEYS] = &wave_keys_buf;
     bufs[B_WAVE_ORDER] = &wave_order;
@@ -1203,6 +1225,7 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   // ---- path tracing, one submit per batch so progress can be reported ------------------------------------
   const auto t_pt = Clock::now();
   double pt_ms = 0;
+  uint32_t samples_done = 0;
   for (uint32_t b = 0; b < batches; ++b) {
     const uint32_t first = b * scene.spp_per_batch;
     const uint32_t count = std::min(scene.spp_per_batch, scene.spp - first);
@@ -1247,18 +1270,40 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
         float clamp_v = scene.clamp > 0.f ? scene.clamp : 0.f;
         uint32_t clamp_bits;
         std::memcpy(&clamp_bits, &clamp_v, sizeof clamp_bits);
-        const WavePush rp{{slots, npix_t, cn, 0}, {first + c0 == 0 ? 1u : 0u, want_aov_accum ? 1u : 0u, clamp_bits, 0}};
+        const WavePush rp{{slots, npix_t, cn, first + c0},
+                          {first + c0 == 0 ? 1u : 0u, (want_aov_accum ? 1u : 0u) | (adaptive ? 2u : 0u), clamp_bits, 0}};
         wave_resolve->dispatch(cmd, wave_resolve_sets[t], &rp, npix_t, 64, 7);
         wave_barrier(cmd);
         res.counts["wave_launches"] += wave_depths;
       }
     }
+    // render.adaptive: which pixels have converged after this batch (within the batch's timing: it is its cost)
+    if (adaptive && first + count >= scene.adaptive_min_spp && b + 1 < batches) {
+      wave_barrier(cmd);
+      uint32_t thr_bits;
+      std::memcpy(&thr_bits, &scene.adaptive_threshold, sizeof thr_bits);
+      for (size_t t = 0; t < ntiles; ++t) {
+        const AdaptivePush ap{{scene.width, tiles[t].rows.rows, thr_bits, 0}, {scene.adaptive_min_spp, 0, 0, 0}};
+        adaptive_kernel->dispatch(cmd, adaptive_sets[t], &ap, static_cast<uint32_t>(tiles[t].npix), 64, 3);
+      }
+      wave_barrier(cmd);
+    }
     timer.end(cmd, q);
     ctx.submit_and_wait(cmd);
     const double ms = timer.ms(q);
+    samples_done = first + count;
     res.batch_ms.push_back(ms);
     pt_ms += ms;
     if (progress) progress(b + 1, batches, first + count, ms_since(t_pt) * 1e-3);
+    if (adaptive && b + 1 < batches) {  // every pixel converged: the frame is done
+      RenderCounters rc{};
+      ctx.download(counters, &rc, sizeof(rc));
+      if (rc.counts.y >= npix) {
+        res.skipped.push_back("path-tracing batches after every pixel converged (render.adaptive; " +
+                              std::to_string(batches - b - 1) + " of " + std::to_string(batches) + ")");
+        break;
+      }
+    }
     if (b + 1 < batches) check_cancel(cancel, "between path-tracing batches");
   }
   res.timings_ms["path_tracing"] = pt_ms;
@@ -1296,20 +1341,49 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
     ++nonfinite;
   };
   auto finite4 = [&finite](vec4& v) { finite(v.x), finite(v.y), finite(v.z), finite(v.w); };
-  const float inv = 1.f / float(scene.spp);
+  // Each pixel's mean over the samples it took: spp for all of them, or under render.adaptive its own count (a
+  // pixel that converged stopped; every pixel stops at the samples the frame reached).
+  std::vector<uint32_t> taken;
+  if (adaptive) {
+    std::vector<AdaptivePixel> ap(npix);
+    for (const Tile& tl : tiles)
+      ctx.download(tl.adapt, ap.data() + size_t(tl.rows.y0) * scene.width, tl.npix * sizeof(AdaptivePixel));
+    taken.resize(npix);
+    double traced = 0, converged = 0;
+    for (size_t i = 0; i < npix; ++i) {
+      taken[i] = std::max(1u, ap[i].state.x);
+      traced += ap[i].state.x;
+      converged += ap[i].state.y != 0 ? 1 : 0;
+    }
+    res.counts["samples_traced"] = traced;
+    res.counts["adaptive_converged_pixels"] = converged;
+    res.counts["adaptive_mean_spp"] = traced / double(npix);
+  } else {
+    res.counts["samples_traced"] = double(npix) * samples_done;
+  }
+  const float inv_spp = 1.f / float(scene.spp);
+  auto inv_of = [&](size_t i) { return adaptive && taken[i] != scene.spp ? 1.f / float(taken[i]) : inv_spp; };
   float rgb_max = 0.f;
-  for (vec4& a : res.beauty) {
+  for (size_t i = 0; i < res.beauty.size(); ++i) {
+    vec4& a = res.beauty[i];
+    const float inv = inv_of(i);
     a = {a.x * inv, a.y * inv, a.z * inv, a.w * inv};
     finite4(a);
     rgb_max = std::max({rgb_max, std::fabs(a.x), std::fabs(a.y), std::fabs(a.z)});
   }
   res.rgb_max = rgb_max;
-  for (AovAccum& v : res.aov) {
+  for (size_t i = 0; i < res.aov.size(); ++i) {
+    AovAccum& v = res.aov[i];
+    const float inv = inv_of(i);
     v.albedo_rough = {v.albedo_rough.x * inv, v.albedo_rough.y * inv, v.albedo_rough.z * inv, v.albedo_rough.w * inv};
     v.spec_count = {v.spec_count.x * inv, v.spec_count.y * inv, v.spec_count.z * inv, v.spec_count.w * inv};
     finite4(v.albedo_rough), finite4(v.spec_count);
   }
   for (Visibility& v : res.vis) finite4(v.normal_depth);
+  if (scene.wants_aov("sample_count")) {
+    res.sample_count.assign(npix, samples_done);
+    if (adaptive) res.sample_count = taken;
+  }
   res.counts["nonfinite_values"] = double(nonfinite);
   res.memory_bytes["frame_buffers"] = frame_bytes;
   res.memory_bytes["device_peak"] = double(ctx.device_bytes_peak());         // device-local buffers only

@@ -18,6 +18,7 @@ struct RenderResult {
   std::vector<vec4> beauty;       // rgb, alpha (averaged)
   std::vector<AovAccum> aov;      // averaged: albedo rgb + roughness, specular albedo rgb + first-hit fraction
   std::vector<Visibility> vis;
+  std::vector<uint32_t> sample_count;         // samples each pixel took (the sample_count AOV; empty unless asked)
   std::map<std::string, double> timings_ms;   // GPU timestamps per pass, plus wall-clock figures
   std::map<std::string, double> memory_bytes;
   std::map<std::string, double> counts;

@@ -339,6 +339,11 @@ Scene load_scene(const std::string& path) {
     s.hair_primary_bounds = r.at("hair_primary_bounds").boolean();
     // optional (a scene prepared before it existed renders as "auto"; the images do not depend on it)
     if (r.has("path_loop")) s.path_loop = r.at("path_loop").one_of({"auto", "megakernel", "wavefront"});
+    if (r.has("adaptive") && !r.at("adaptive").is_null()) {
+      const Node ad = r.at("adaptive");
+      s.adaptive_threshold = ad.at("noise_threshold").number(0.f);
+      s.adaptive_min_spp = ad.at("min_spp").u32(1);
+    }
     const std::string ls = r.at("light_sampling").one_of({"mis", "bsdf", "light"});
     s.light_sampling = ls == "mis" ? LIGHT_SAMPLING_MIS : ls == "bsdf" ? LIGHT_SAMPLING_BSDF : LIGHT_SAMPLING_LIGHT;
     const int64_t rr = r.at("roulette_start").integer(-1, INT32_MAX);  // -1: no Russian roulette
@@ -346,7 +351,7 @@ Scene load_scene(const std::string& path) {
     const Node aovs = r.at("aovs");
     for (size_t i = 0; i < aovs.size(); ++i)
       s.aovs.push_back(aovs[i].one_of({"albedo", "specular_albedo", "N", "roughness", "Z", "hair.primitive_id",
-                                       "hair.model_id"}));
+                                       "hair.model_id", "sample_count"}));
 
     const Node g = root.at("geometry");
     s.geometry_mode = g.at("mode").one_of({"auto", "dots", "lss", "lss_emulated", "off"});

@@ -67,6 +67,10 @@ struct Scene {
   float clamp = 0.f;
   uint32_t roulette_start = ROULETTE_OFF;  // unless the prepared scene names a start bounce
   uint32_t light_sampling = LIGHT_SAMPLING_MIS;  // render.light_sampling (LIGHT_SAMPLING_*)
+  // render.adaptive (optional in scene.json: absent or null renders every pixel with spp samples): the noise
+  // threshold (-1: off; 0: the machinery on, no pixel ever converges) and the samples a pixel takes at least
+  float adaptive_threshold = -1.f;
+  uint32_t adaptive_min_spp = 0;
   std::vector<std::string> aovs;
   std::string geometry_mode;
   // lss / lss_emulated shape (geometry.end_caps): "chained" = every strand vertex's sphere (native

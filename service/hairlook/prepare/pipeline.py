@@ -387,13 +387,17 @@ def camera_record(job: Job) -> dict[str, Any]:
             "up": (up * half * aspect).tolist()}
 
 
-def resolve_spp_per_batch(spp: int, spp_per_batch: int | None, pixels: int = 1) -> int:
+def resolve_spp_per_batch(spp: int, spp_per_batch: int | None, pixels: int = 1, adaptive_min_spp: int | None = None) -> int:
     """Samples per path-tracing batch (one submit, one progress event each). Default: about TARGET_BATCHES
     batches, but no batch below MIN_BATCH_SAMPLES pixel samples: every dispatch ends with threads waiting for the
     last tile (on lavapipe, 256^2 at 16 spp: 1-spp batches take 1.04x the time of 4-spp ones, 1.08x that of one
-    16-spp batch; 2^18 keeps a few progress steps on small frames)."""
+    16-spp batch; 2^18 keeps a few progress steps on small frames). Under render.adaptive the pixels are checked
+    after each batch: then batches of at most half of min_spp, so the first check comes at min_spp and the next
+    ones every min_spp / 2 samples."""
     if spp_per_batch is None:
         spp_per_batch = max(math.ceil(spp / TARGET_BATCHES), math.ceil(MIN_BATCH_SAMPLES / max(1, pixels)))
+        if adaptive_min_spp is not None:
+            spp_per_batch = min(spp_per_batch, max(1, adaptive_min_spp // 2))
     return max(1, min(spp_per_batch, spp, 1024))
 
 
@@ -697,7 +701,10 @@ def _write_scene(job: Job, job_path: Path, out: Path, geo: PreparedGeometry, *, 
         "environment": {"type": env.type, "radiance": [float(x) for x in env.radiance], "file": env_file,
                         "rotation_rad": math.radians(env.rotation_deg)},
         "render": {"width": r.width, "height": r.height, "spp": r.spp,
-                   "spp_per_batch": resolve_spp_per_batch(r.spp, r.spp_per_batch, r.width * r.height),
+                   "spp_per_batch": resolve_spp_per_batch(r.spp, r.spp_per_batch, r.width * r.height,
+                                                          r.adaptive.min_spp if r.adaptive else None),
+                   "adaptive": None if r.adaptive is None else {"noise_threshold": r.adaptive.noise_threshold,
+                                                                "min_spp": r.adaptive.min_spp},
                    "max_bounces": r.max_bounces, "max_opaque_bounces": r.max_opaque_bounces, "seed": r.seed,
                    "aovs": list(r.aovs), "clamp": r.clamp,
                    "roulette_start": -1 if r.roulette_start is None else r.roulette_start,

@@ -42,8 +42,12 @@ from hairlook.schema.sources import parse_groom_source, parse_mesh_source
 
 SCHEMA_VERSION = 1
 
+# The AOVs a job writes unless it says otherwise; ALL_AOVS adds the ones it must ask for (sample_count: the samples
+# each pixel took, which render.adaptive makes differ).
 AOV_NAMES = ("albedo", "specular_albedo", "N", "roughness", "Z", "hair.primitive_id", "hair.model_id")
-AovName = Literal["albedo", "specular_albedo", "N", "roughness", "Z", "hair.primitive_id", "hair.model_id"]
+ALL_AOVS = (*AOV_NAMES, "sample_count")
+AovName = Literal["albedo", "specular_albedo", "N", "roughness", "Z", "hair.primitive_id", "hair.model_id",
+                  "sample_count"]
 
 
 def _exactly_one(v: Any) -> Any:
@@ -736,6 +740,19 @@ class Lod(_Model):
                                                 "builtin sphere.")
 
 
+class Adaptive(_Model):
+    """Adaptive sampling (Cycles' scheme): after each batch, a pixel whose noise estimate and its four neighbours'
+    are below the threshold, after at least min_spp samples, takes no more samples; render.spp is the cap."""
+    noise_threshold: SFloat = Field(
+        0.01, ge=0.0, le=1.0, allow_inf_nan=False,
+        description="Per-pixel noise estimate to stop at: the two-buffer estimate (the mean of all samples I against "
+                    "the mean of the even-indexed ones A: (|I.r - A.r| + |I.g - A.g| + |I.b - A.b|) / (1e-4 + "
+                    "sqrt(I.r + I.g + I.b))), as Cycles'. 0 keeps every pixel sampling (the uniform render, bit for "
+                    "bit). Cycles' default is 0.01.")
+    min_spp: SInt = Field(16, ge=2, le=1048576,
+                          description="Samples every pixel takes before it may stop (the estimate needs a few).")
+
+
 class Render(_Model):
     width: SInt = Field(256, ge=1, le=16384)
     height: SInt = Field(256, ge=1, le=16384)
@@ -746,7 +763,7 @@ class Render(_Model):
     spp_per_batch: SInt | None = Field(None, ge=1, le=1024,
                                        description="Samples per batch (one progress step each); default: about "
                                                   "16 batches of at least 2^18 pixel samples each.")
-    aovs: list[AovName] = Field(default_factory=lambda: list(AOV_NAMES), max_length=len(AOV_NAMES))
+    aovs: list[AovName] = Field(default_factory=lambda: list(AOV_NAMES), max_length=len(ALL_AOVS))
     clamp: SFloat = Field(0.0, ge=0.0, le=1.0e9, description="Radiance clamp per sample; 0 = off.")
     roulette_start: SInt | None = Field(
         3, ge=0, le=64,
@@ -768,6 +785,10 @@ class Render(_Model):
                             "device (lavapipe) and for lss_emulated on a GPU, megakernel for dots and lss on a GPU.")
     time: SFloat = Field(0.0, ge=-1.0e6, le=1.0e6, allow_inf_nan=False,
                          description="Frame time: mesh animations are evaluated here.")
+    adaptive: Adaptive | None = Field(
+        None, description="Adaptive sampling: pixels stop once their noise estimate is below a threshold; render.spp "
+                          "is the most any pixel takes. null: every pixel takes render.spp samples. The "
+                          "sample_count AOV shows what each pixel took.")
     light_sampling: Literal["mis", "bsdf", "light"] = Field(
         "mis", description="How paths find the lights (sphere, rect, directional and the environment). mis: "
                            "next-event estimation and BSDF sampling, combined by the power heuristic; bsdf: BSDF "
@@ -785,6 +806,15 @@ class Render(_Model):
                           "file it reads, the renderer build and the device's vendor, name and driver), marked "
                           "'reused_from' that job, instead of rendering it again. false: always render (what "
                           "benchmarks and timing runs need). 'hairlook render' always renders.")
+
+    @field_validator("adaptive")
+    @classmethod
+    def _min_below_cap(cls, v: Any, info: ValidationInfo) -> Any:
+        spp = info.data.get("spp")
+        if v is not None and spp is not None and v.min_spp > spp:
+            raise ValueError(f"adaptive.min_spp = {v.min_spp} is more than render.spp = {spp}, the most samples a "
+                             "pixel takes: give min_spp <= spp")
+        return v
 
     @field_validator("aovs")
     @classmethod

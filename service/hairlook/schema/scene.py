@@ -143,6 +143,11 @@ class SceneEnvironment(_Record):
     rotation_rad: float
 
 
+class SceneAdaptive(_Record):
+    noise_threshold: float
+    min_spp: int
+
+
 class SceneRender(_Record):
     width: int
     height: int
@@ -158,6 +163,10 @@ class SceneRender(_Record):
     path_loop: Literal["auto", "megakernel", "wavefront"]
     # mis: next-event estimation + BSDF sampling, power heuristic; bsdf / light: one strategy only. Version 3.
     light_sampling: Literal["mis", "bsdf", "light"]
+    # render.adaptive: {"noise_threshold": t >= 0, "min_spp": n >= 1}, or null: every pixel takes spp samples.
+    # prepare always writes it; hairpt reads it as optional (a hairpt that ignores it renders the uniform image,
+    # which is still right, so it needs no new version).
+    adaptive: SceneAdaptive | None
 
 
 class SceneGeometry(_Record):
