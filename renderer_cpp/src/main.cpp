@@ -1,7 +1,7 @@
 // hairpt: headless Vulkan strand path tracer. It renders prepared scenes only (hairlook prepare writes them);
 // the command-line contract (commands, stdout events, error kinds and exit codes) is docs/RENDERER.md.
 //   hairpt devices [--json] [--device N|UUID]
-//   hairpt render SCENE.json --out DIR [--device N|UUID] [--pipeline-cache PATH]
+//   hairpt render SCENE.json --out DIR [--device N|UUID] [--pipeline-cache PATH] [--preview PATH]
 //   hairpt serve [--device N|UUID] [--pipeline-cache PATH] [--scene-cache-bytes N]   (JSON lines on stdin/stdout)
 //   hairpt probe-lss RAYS.bin HITS.bin [--end-caps chained|none] [--device N|UUID]
 //   hairpt probe-lss-geometry SCENE.json OUT.json
@@ -40,7 +40,7 @@ namespace {
 
 const char* const kUsage =
     "usage: hairpt devices [--json] [--device N|UUID]\n"
-    "       hairpt render SCENE.json --out DIR [--device N|UUID] [--pipeline-cache PATH]\n"
+    "       hairpt render SCENE.json --out DIR [--device N|UUID] [--pipeline-cache PATH] [--preview PATH]\n"
     "       hairpt serve [--device N|UUID] [--pipeline-cache PATH] [--scene-cache-bytes N]\n"
     "       hairpt probe-lss RAYS.bin HITS.bin [--end-caps chained|none] [--device N|UUID]\n"
     "       hairpt probe-lss-geometry SCENE.json OUT.json\n"
@@ -59,6 +59,7 @@ struct Args {
   std::string pipeline_cache;        // render --pipeline-cache (a file, or a folder for one file per device)
   bool pipeline_cache_given = false;
   std::string scene_cache_bytes;     // serve --scene-cache-bytes (empty: a quarter of the device's memory)
+  std::string preview;               // render --preview PATH (progressive previews; empty: none)
   bool json = false;
   bool help = false;
 };
@@ -80,7 +81,7 @@ Args parse_args(int argc, char** argv) {
     throw hl::UsageError("unknown command '" + a.command +
                          "' (devices, render, probe-lss, probe-lss-geometry, probe-bsdf, probe-env, probe-skin, layouts)");
   const std::set<std::string> allowed = a.command == "devices"  ? std::set<std::string>{"--json", "--device"}
-                                        : a.command == "render" ? std::set<std::string>{"--out", "--device", "--pipeline-cache"}
+                                        : a.command == "render" ? std::set<std::string>{"--out", "--device", "--pipeline-cache", "--preview"}
                                         : a.command == "serve"  ? std::set<std::string>{"--device", "--pipeline-cache",
                                                                                        "--scene-cache-bytes"}
                                         : a.command == "probe-lss" ? std::set<std::string>{"--end-caps", "--device"}
@@ -117,7 +118,8 @@ Args parse_args(int argc, char** argv) {
           a.scene_cache_bytes = v;
           continue;
         }
-        (flag == "--out" ? a.out : flag == "--end-caps" ? a.end_caps : flag == "--pipeline-cache" ? a.pipeline_cache : a.device) = v;
+        (flag == "--out" ? a.out : flag == "--end-caps" ? a.end_caps : flag == "--pipeline-cache" ? a.pipeline_cache
+         : flag == "--preview" ? a.preview : a.device) = v;
       }
     } else {
       a.positional.push_back(s);
@@ -174,7 +176,15 @@ int cmd_render(const Args& a) {
                         {"samples", samples},  {"spp", scene.spp}, {"elapsed_s", elapsed}};
     std::cout << j.dump() << std::endl;
   };
-  hl::RenderResult r = hl::render(ctx, scene, shader_dir(), progress);
+  hl::PreviewRequest preview;
+  preview.path = a.preview;
+  preview.written = [&scene](const std::string& path, uint32_t samples, uint32_t batch) {
+    std::cout << nlohmann::json({{"event", "preview"}, {"path", path}, {"samples", samples}, {"batch", batch},
+                                 {"width", scene.width}, {"height", scene.height}})
+                     .dump(-1, ' ', false, nlohmann::json::error_handler_t::replace)
+              << std::endl;
+  };
+  hl::RenderResult r = hl::render(ctx, scene, shader_dir(), progress, a.preview.empty() ? nullptr : &preview);
   // Both files under temporary names, then renamed into place (metrics.json last); `done` only after both renames.
   const hl::Outputs out = hl::write_outputs(a.out, scene, r, ctx);
   if (r.counts.count("nonfinite_samples") && r.counts.at("nonfinite_samples") > 0)
@@ -327,7 +337,17 @@ int cmd_serve(const Args& a) {
           out.emit({{"event", "progress"}, {"id", id}, {"batch", batch}, {"batches", batches}, {"samples", samples},
                     {"spp", scene.spp}, {"elapsed_s", elapsed}});
         };
-        hl::RenderResult res = renderer.render(scene, progress, &q.cancel);
+        hl::PreviewRequest preview;
+        if (r.contains("preview")) {
+          if (!r["preview"].is_string() || r["preview"].get<std::string>().empty())
+            throw hl::UsageError("a render request's \"preview\" is a file path (a string)");
+          preview.path = r["preview"].get<std::string>();
+          preview.written = [&](const std::string& path, uint32_t samples, uint32_t batch) {
+            out.emit({{"event", "preview"}, {"id", id}, {"path", path}, {"samples", samples}, {"batch", batch},
+                      {"width", scene.width}, {"height", scene.height}});
+          };
+        }
+        hl::RenderResult res = renderer.render(scene, progress, &q.cancel, preview.path.empty() ? nullptr : &preview);
         const hl::Outputs o = hl::write_outputs(dir, scene, res, ctx);
         nlohmann::json done = {{"event", "done"}, {"id", id}, {"exr", o.exr}, {"metrics", o.metrics},
                                {"ms", std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count()},

@@ -460,7 +460,8 @@ struct Renderer::Impl {
   std::list<std::unique_ptr<CachedScene>> scenes;                 // most recently used first
   uint64_t cached_bytes = 0, hits = 0, misses = 0, evictions = 0, renders = 0;
 
-  RenderResult render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel);
+  RenderResult render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel,
+                      const PreviewRequest* preview);
   ComputeKernel& kernel(const std::string& name, const std::vector<uint32_t>& bindings, uint32_t push_size,
                         uint32_t sets, bool& created);
   CachedScene& acquire_scene(const Scene& scene, const std::vector<LightGpu>& lights, uint32_t geometry,
@@ -667,8 +668,9 @@ Renderer::Renderer(Context& ctx, std::string shader_dir, uint64_t scene_cache_by
     : impl_(std::make_unique<Impl>(ctx, std::move(shader_dir), scene_cache_bytes)) {}
 Renderer::~Renderer() = default;
 
-RenderResult Renderer::render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel) {
-  return impl_->render(scene, progress, cancel);
+RenderResult Renderer::render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel,
+                              const PreviewRequest* preview) {
+  return impl_->render(scene, progress, cancel, preview);
 }
 
 nlohmann::json Renderer::cache_json() const { return impl_->cache_json(); }
@@ -687,7 +689,7 @@ nlohmann::json Renderer::warm_up() {
   for (const std::string& loop : loops)
     for (const std::string& mode : modes) {
       const auto t0 = Clock::now();
-      impl_->render(warm_up_scene(mode, loop), nullptr, nullptr);
+      impl_->render(warm_up_scene(mode, loop), nullptr, nullptr, nullptr);
       runs.push_back({{"geometry_mode", mode}, {"path_loop", loop}, {"ms", ms_since(t0)}});
     }
   impl_->renders -= runs.size();  // (the built-in scenes have no geometry_key: misses, not counted)
@@ -699,12 +701,14 @@ std::vector<vec4> load_latlong_map(const std::string& path, const DeviceInfo& de
   return load_latlong(path, dev, w, h);
 }
 
-RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_dir, const ProgressFn& progress) {
+RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_dir, const ProgressFn& progress,
+                    const PreviewRequest* preview) {
   Renderer r(ctx, shader_dir, 0);
-  return r.render(scene, progress);
+  return r.render(scene, progress, nullptr, preview);
 }
 
-RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel) {
+RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel,
+                                    const PreviewRequest* preview) {
   const auto t_total = Clock::now();
   ++renders;
   ctx.reset_peaks();
@@ -1226,6 +1230,9 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   const auto t_pt = Clock::now();
   double pt_ms = 0;
   uint32_t samples_done = 0;
+  uint32_t previews = 0;
+  double preview_ms = 0;
+  auto t_last_preview = t_pt;
   for (uint32_t b = 0; b < batches; ++b) {
     const uint32_t first = b * scene.spp_per_batch;
     const uint32_t count = std::min(scene.spp_per_batch, scene.spp - first);
@@ -1295,6 +1302,39 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
     res.batch_ms.push_back(ms);
     pt_ms += ms;
     if (progress) progress(b + 1, batches, first + count, ms_since(t_pt) * 1e-3);
+    // a progressive preview of the frame so far (not after the last batch: the result follows)
+    if (preview && !preview->path.empty() && b + 1 < batches && npix <= kPreviewMaxPixels &&
+        (previews == 0 || ms_since(t_last_preview) >= preview->interval_ms)) {
+      const auto tp = Clock::now();
+      std::vector<vec4> px(npix);
+      std::vector<AdaptivePixel> ap(adaptive ? npix : 0);
+      for (const Tile& tl : tiles) {
+        const size_t at = size_t(tl.rows.y0) * scene.width;
+        ctx.download(tl.accum, px.data() + at, tl.npix * sizeof(vec4));
+        if (adaptive) ctx.download(tl.adapt, ap.data() + at, tl.npix * sizeof(AdaptivePixel));
+      }
+      const float inv_done = 1.f / float(first + count);
+      for (size_t i = 0; i < npix; ++i) {
+        const float inv = adaptive ? 1.f / float(std::max(1u, ap[i].state.x)) : inv_done;
+        vec4& v = px[i];
+        v = {v.x * inv, v.y * inv, v.z * inv, v.w * inv};
+        for (float* c : {&v.x, &v.y, &v.z, &v.w})
+          if (!std::isfinite(*c)) *c = 0.f;
+      }
+      const std::string tmp = preview->path + ".tmp";
+      {
+        std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
+        f.write(reinterpret_cast<const char*>(px.data()), static_cast<std::streamsize>(npix * sizeof(vec4)));
+        if (!f) throw Error("cannot write the preview " + tmp);
+      }
+      std::error_code ec;
+      fs::rename(tmp, preview->path, ec);
+      if (ec) throw Error("cannot rename the preview into " + preview->path + ": " + ec.message());
+      ++previews;
+      preview_ms += ms_since(tp);
+      t_last_preview = Clock::now();
+      if (preview->written) preview->written(preview->path, first + count, b + 1);
+    }
     if (adaptive && b + 1 < batches) {  // every pixel converged: the frame is done
       RenderCounters rc{};
       ctx.download(counters, &rc, sizeof(rc));
@@ -1309,6 +1349,11 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   res.timings_ms["path_tracing"] = pt_ms;
   res.timings_ms["path_tracing_per_spp"] = pt_ms / scene.spp;
   res.timings_ms["path_tracing_wall"] = ms_since(t_pt);
+  if (preview && !preview->path.empty()) {
+    res.counts["previews"] = previews;
+    res.timings_ms["previews"] = preview_ms;  // read-back and writes, inside path_tracing_wall
+    if (npix > kPreviewMaxPixels) res.skipped.push_back("previews (the frame is over 4 M pixels)");
+  }
 
   // ---- read back, tile by tile, into the whole frame -------------------------------------------------
   // Nothing non-finite leaves hairpt. NaN or infinite path samples were already dropped by pathtrace.rgen

@@ -41,6 +41,18 @@ struct RenderResult {
 
 using ProgressFn = std::function<void(uint32_t batch, uint32_t batches, uint32_t samples, double elapsed_s)>;
 
+// Progressive previews (hairpt render --preview PATH, serve's "preview"): after a batch, at most every
+// interval_ms, the frame so far (each pixel's mean over its samples, RGBA float32, little-endian, rows top to
+// bottom, width x height) is written to `path` (a temporary name, then renamed: a reader never sees half a file),
+// then `written` is called with the samples it holds (the most any pixel took) and the batch. The last batch writes
+// none (the result follows). Frames above kPreviewMaxPixels write none.
+struct PreviewRequest {
+  std::string path;
+  double interval_ms = 250.0;
+  std::function<void(const std::string& path, uint32_t samples, uint32_t batch)> written;
+};
+inline constexpr size_t kPreviewMaxPixels = size_t(1) << 22;
+
 // Loads a lat-long map as a render does (checks: a regular image file within one binding, finite texels >= 0);
 // rgb in xyz, w 0 (build_env_distribution fills it).
 std::vector<vec4> load_latlong_map(const std::string& path, const DeviceInfo& dev, uint32_t& w, uint32_t& h);
@@ -66,7 +78,8 @@ class Renderer {
   // The stages, in order: plan the frame (limits.h), acquire the scene's geometry (cache, or upload, skinning,
   // BLAS, compaction, TLAS), frame buffers, pipeline (kept), warm-up (once per loop and mode), visibility passes,
   // path tracing in batches, read back. `cancel` is checked between stages and batches (CancelledError).
-  RenderResult render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel = nullptr);
+  RenderResult render(const Scene& scene, const ProgressFn& progress, const std::atomic<bool>* cancel = nullptr,
+                      const PreviewRequest* preview = nullptr);
   // Renders a tiny built-in scene in every geometry mode and path loop the device has, so that the pipelines are
   // created and compiled before the first job; returns what each took.
   nlohmann::json warm_up();
@@ -79,6 +92,7 @@ class Renderer {
 };
 
 // One render with a fresh Renderer and no scene cache (hairpt render).
-RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_dir, const ProgressFn& progress);
+RenderResult render(Context& ctx, const Scene& scene, const std::string& shader_dir, const ProgressFn& progress,
+                    const PreviewRequest* preview = nullptr);
 
 }  // namespace hl
