@@ -246,6 +246,7 @@ struct PathState {
   uvec4 info;        // x: random-number state, y: bounce limit, z: 1 while the path goes on, w unused
   vec4 aov_albedo_rough;  // this path's first-hit AOVs (AovAccum.albedo_rough)
   vec4 aov_spec_count;    // (AovAccum.spec_count)
+  vec4 aov_normal;        // (AovAccum.normal)
 };
 
 struct RenderCounters {
@@ -270,6 +271,7 @@ struct Visibility {
 struct AovAccum {
   vec4 albedo_rough; // sum over samples: first-hit albedo rgb, roughness
   vec4 spec_count;   // sum over samples: first-hit specular albedo rgb, number of first hits
+  vec4 normal;       // sum over samples: first-hit shading normal xyz (world; the denoiser's normal guide), w unused
 };
 
 // Skinning record of one strand root, 16 bytes as the seed's hairRootSkinningInfo_t.
@@ -388,13 +390,13 @@ struct BsdfProbeOut {
 #ifdef __cplusplus
 static_assert(sizeof(FrameParams) == 208, "FrameParams layout");
 static_assert(sizeof(PushConstants) == 32, "PushConstants layout");
-static_assert(sizeof(PathState) == 112, "PathState layout");
+static_assert(sizeof(PathState) == 128, "PathState layout");
 static_assert(sizeof(WavePush) == 32, "WavePush layout");
 static_assert(sizeof(RenderCounters) == 16, "RenderCounters layout");
 static_assert(sizeof(Visibility) == 32, "Visibility layout");
 static_assert(sizeof(AdaptivePixel) == 32, "AdaptivePixel layout");
 static_assert(sizeof(AdaptivePush) == 32, "AdaptivePush layout");
-static_assert(sizeof(AovAccum) == 32, "AovAccum layout");
+static_assert(sizeof(AovAccum) == 48, "AovAccum layout");
 static_assert(sizeof(SegmentRef) == 16, "SegmentRef layout");
 static_assert(sizeof(HairRootSkin) == 16, "HairRootSkin layout");
 static_assert(sizeof(HairComputePush) == 32, "HairComputePush layout");

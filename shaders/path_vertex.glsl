@@ -180,6 +180,7 @@ bool path_vertex(inout vec3 origin, inout vec3 dir, inout vec3 L, inout vec3 bet
     if (depth == 0u && write_aovs) {
       aov.albedo_rough += vec4(hair_albedo_approx(hp), hp.beta_m);
       aov.spec_count += vec4(hair_specular_albedo_approx(hp), 1.0);
+      aov.normal += vec4(n, 0.0);
     }
     if (nee) {
       float sel, light_pdf, mis_pdf, dist;
@@ -213,6 +214,7 @@ bool path_vertex(inout vec3 origin, inout vec3 dir, inout vec3 L, inout vec3 bet
     if (depth == 0u && write_aovs) {
       aov.albedo_rough += vec4(albedo, 1.0);
       aov.spec_count += vec4(0.0, 0.0, 0.0, 1.0);
+      aov.normal += vec4(n, 0.0);
     }
     if (nee) {
       float sel, light_pdf, mis_pdf, dist;

@@ -25,6 +25,7 @@ void main() {
   AovAccum aov;
   aov.albedo_rough = vec4(0.0);
   aov.spec_count = vec4(0.0);
+  aov.normal = vec4(0.0);
   for (uint s = 0u; s < pc.size.z; ++s) {
     const PathState st = paths[s * pc.size.y + p];
     vec3 L = st.radiance.xyz;
@@ -37,6 +38,7 @@ void main() {
     if (((pc.size.w + s) & 1u) == 0u) half_sum += L;
     aov.albedo_rough += st.aov_albedo_rough;
     aov.spec_count += st.aov_spec_count;
+    aov.normal += st.aov_normal;
   }
   if (adaptive) {
     if (pc.mode.x != 0u) {
@@ -55,6 +57,7 @@ void main() {
     if ((pc.mode.y & 1u) != 0u) {
       aov_accum[p].albedo_rough += aov.albedo_rough;
       aov_accum[p].spec_count += aov.spec_count;
+      aov_accum[p].normal += aov.normal;
     }
   }
 }

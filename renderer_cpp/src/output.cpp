@@ -39,11 +39,15 @@ void write_exr(const std::string& path, const Scene& scene, const RenderResult& 
   const bool albedo = scene.wants_aov("albedo"), spec = scene.wants_aov("specular_albedo"),
              normal = scene.wants_aov("N"), rough = scene.wants_aov("roughness"), depth = scene.wants_aov("Z"),
              prim = scene.wants_aov("hair.primitive_id"), model = scene.wants_aov("hair.model_id"),
-             count = scene.wants_aov("sample_count") && !r.sample_count.empty();
+             count = scene.wants_aov("sample_count") && !r.sample_count.empty(),
+             nmean = scene.wants_aov("normal_mean");
   if (albedo) for (const char* c : {"albedo.R", "albedo.G", "albedo.B"}) ch.push_back({c, Type::HALF});
   if (spec) for (const char* c : {"specular_albedo.R", "specular_albedo.G", "specular_albedo.B"}) ch.push_back({c, Type::HALF});
   if (normal) for (const char* c : {"N.X", "N.Y", "N.Z"}) ch.push_back({c, Type::FLOAT});
   if (rough) ch.push_back({"roughness.Y", Type::HALF});
+  // the first-hit shading normal averaged over the pixel's samples (the denoiser's normal guide; N is the normal
+  // at the pixel's centre)
+  if (nmean) for (const char* c : {"normal_mean.X", "normal_mean.Y", "normal_mean.Z"}) ch.push_back({c, Type::HALF});
   if (depth) ch.push_back({"Z", Type::FLOAT});
   // Ids are float-exact below 2^24; -1 where the pixel's first hit is not hair.
   if (prim) ch.push_back({"hair.primitive_id", Type::FLOAT});
@@ -74,6 +78,10 @@ void write_exr(const std::string& path, const Scene& scene, const RenderResult& 
       }
       if (normal) p[k++] = v.normal_depth.x, p[k++] = v.normal_depth.y, p[k++] = v.normal_depth.z;
       if (rough) p[k++] = r.aov[i].albedo_rough.w;
+      if (nmean) {
+        const vec4& n = r.aov[i].normal;
+        p[k++] = n.x, p[k++] = n.y, p[k++] = n.z;
+      }
       if (depth) p[k++] = any ? v.normal_depth.w : kBackgroundDepth;
       if (prim) p[k++] = is_hair ? float(v.ids.y) : -1.f;
       if (model) p[k++] = is_hair ? float(v.ids.z) : -1.f;

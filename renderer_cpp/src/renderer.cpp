@@ -726,7 +726,8 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   const bool hair_in_bvh = geometry != UINT32_MAX && !scene.grooms.empty();
   const bool has_meshes = !scene.meshes.empty();
   const size_t npix = size_t(scene.width) * scene.height;
-  const bool want_aov_accum = scene.wants_aov("albedo") || scene.wants_aov("specular_albedo") || scene.wants_aov("roughness");
+  const bool want_aov_accum = scene.wants_aov("albedo") || scene.wants_aov("specular_albedo") ||
+                              scene.wants_aov("roughness") || scene.wants_aov("normal_mean");
   // The visibility passes only feed the N, Z and hair id AOVs (path tracing traces its own jittered camera rays).
   const bool want_vis = scene.wants_aov("N") || scene.wants_aov("Z") || scene.wants_aov("hair.primitive_id") ||
                         scene.wants_aov("hair.model_id");
@@ -1422,7 +1423,8 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
     const float inv = inv_of(i);
     v.albedo_rough = {v.albedo_rough.x * inv, v.albedo_rough.y * inv, v.albedo_rough.z * inv, v.albedo_rough.w * inv};
     v.spec_count = {v.spec_count.x * inv, v.spec_count.y * inv, v.spec_count.z * inv, v.spec_count.w * inv};
-    finite4(v.albedo_rough), finite4(v.spec_count);
+    v.normal = {v.normal.x * inv, v.normal.y * inv, v.normal.z * inv, 0.f};
+    finite4(v.albedo_rough), finite4(v.spec_count), finite4(v.normal);
   }
   for (Visibility& v : res.vis) finite4(v.normal_depth);
   if (scene.wants_aov("sample_count")) {

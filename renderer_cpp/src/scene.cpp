@@ -351,7 +351,7 @@ Scene load_scene(const std::string& path) {
     const Node aovs = r.at("aovs");
     for (size_t i = 0; i < aovs.size(); ++i)
       s.aovs.push_back(aovs[i].one_of({"albedo", "specular_albedo", "N", "roughness", "Z", "hair.primitive_id",
-                                       "hair.model_id", "sample_count"}));
+                                       "hair.model_id", "sample_count", "normal_mean"}));
 
     const Node g = root.at("geometry");
     s.geometry_mode = g.at("mode").one_of({"auto", "dots", "lss", "lss_emulated", "off"});

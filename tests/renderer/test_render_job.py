@@ -51,8 +51,16 @@ def test_denoise_is_honoured(tmp_path):
     r = render_job(job, tmp_path / "out")
     ch, _ = read_exr(r.exr)
     assert {"denoised.R", "denoised.G", "denoised.B", "R"} <= set(ch)
-    assert r.denoise["guides"] == ["albedo", "N"] and r.denoised_preview.is_file()
+    # the normal guide is the sample-averaged first-hit normal, which prepare asks for when a job denoises
+    assert r.denoise["guides"] == ["albedo", "normal_mean"] and r.denoised_preview.is_file()
+    assert {"normal_mean.X", "normal_mean.Y", "normal_mean.Z"} <= set(ch)
     assert np.array_equal(r.beauty()[..., 0], ch["denoised.R"]), "beauty() is the denoised image when denoised"
+    # averaged over the pixel's samples: unit length where every sample hit something, shorter at edges
+    nm = np.stack([ch[f"normal_mean.{c}"] for c in "XYZ"], -1).astype(np.float64)
+    length = np.linalg.norm(nm, axis=-1)
+    covered = ch["A"] > 0.999
+    assert covered.any() and np.all(length[ch["A"] == 0] == 0)
+    assert np.median(length[covered]) > 0.9 and length.max() <= 1.01
 
 
 def test_time_limit_on_the_real_renderer(tmp_path):

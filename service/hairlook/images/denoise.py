@@ -2,8 +2,9 @@
 
 ``hairlook render`` runs :func:`denoise_exr` after hairpt succeeds when the job sets ``render.denoise``; the C++
 renderer ignores the flag. The step reads ``render.exr`` (OpenImageIO), denoises the beauty ``R,G,B`` as HDR
-colour with the first-hit ``albedo.{R,G,B}`` and ``N.{X,Y,Z}`` AOVs as guides (each only where the job writes
-it; OIDN prefilters them, ``clean_aux`` off, since the albedo AOV is a per-sample average), and rewrites the EXR
+colour with the first-hit ``albedo.{R,G,B}`` and ``normal_mean.{X,Y,Z}`` AOVs as guides (both averaged over
+the pixel's samples as the beauty is; prepare asks for normal_mean when a job denoises; a render without it falls
+back to the pixel-centre ``N.{X,Y,Z}``; OIDN prefilters them, ``clean_aux`` off), and rewrites the EXR
 with three more half channels ``denoised.R``, ``denoised.G``, ``denoised.B``. Every existing channel keeps its
 name, pixel type and values and every header attribute is kept; ``hairlook:denoise`` (what ran, which guides)
 and ``hairlook:timings_ms:denoise`` are added. NaN / Inf never reach OIDN (they become 0; hairpt writes none).
@@ -117,8 +118,13 @@ def denoise_exr(exr_path: str | Path, metrics_path: str | Path | None = None, qu
 
     color = stack(("R", "G", "B"))
     albedo = stack(("albedo.R", "albedo.G", "albedo.B"))
-    normal = stack(("N.X", "N.Y", "N.Z"))
-    guides = [g for g, a in (("albedo", albedo), ("N", normal if albedo is not None else None)) if a is not None]
+    # the normal guide: the first-hit normal averaged over the pixel's samples (normal_mean, as the beauty and the
+    # albedo are averaged) where the render wrote it, else the pixel-centre normal N
+    normal, normal_name = stack(("normal_mean.X", "normal_mean.Y", "normal_mean.Z")), "normal_mean"
+    if normal is None:
+        normal, normal_name = stack(("N.X", "N.Y", "N.Z")), "N"
+    guides = [g for g, a in (("albedo", albedo), (normal_name, normal if albedo is not None else None))
+              if a is not None]
     t0 = time.perf_counter()
     den = denoise_arrays(color, albedo, normal, quality=quality)
     ms = (time.perf_counter() - t0) * 1e3

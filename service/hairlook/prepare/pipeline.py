@@ -706,7 +706,10 @@ def _write_scene(job: Job, job_path: Path, out: Path, geo: PreparedGeometry, *, 
                    "adaptive": None if r.adaptive is None else {"noise_threshold": r.adaptive.noise_threshold,
                                                                 "min_spp": r.adaptive.min_spp},
                    "max_bounces": r.max_bounces, "max_opaque_bounces": r.max_opaque_bounces, "seed": r.seed,
-                   "aovs": list(r.aovs), "clamp": r.clamp,
+                   # a denoised job's normal guide: the sample-averaged first-hit normal (images/denoise.py)
+                   "aovs": list(r.aovs) + (["normal_mean"] if r.denoise and "albedo" in r.aovs
+                                           and "normal_mean" not in r.aovs else []),
+                   "clamp": r.clamp,
                    "roulette_start": -1 if r.roulette_start is None else r.roulette_start,
                    "hair_primary_bounds": r.hair_primary_bounds, "path_loop": r.path_loop,
                    "light_sampling": r.light_sampling},

@@ -43,11 +43,12 @@ from hairlook.schema.sources import parse_groom_source, parse_mesh_source
 SCHEMA_VERSION = 1
 
 # The AOVs a job writes unless it says otherwise; ALL_AOVS adds the ones it must ask for (sample_count: the samples
-# each pixel took, which render.adaptive makes differ).
+# each pixel took, which render.adaptive makes differ; normal_mean: the first-hit normal averaged over the pixel's
+# samples, the denoiser's normal guide, where N is the normal at the pixel's centre).
 AOV_NAMES = ("albedo", "specular_albedo", "N", "roughness", "Z", "hair.primitive_id", "hair.model_id")
-ALL_AOVS = (*AOV_NAMES, "sample_count")
+ALL_AOVS = (*AOV_NAMES, "sample_count", "normal_mean")
 AovName = Literal["albedo", "specular_albedo", "N", "roughness", "Z", "hair.primitive_id", "hair.model_id",
-                  "sample_count"]
+                  "sample_count", "normal_mean"]
 
 
 def _exactly_one(v: Any) -> Any:
