@@ -42,7 +42,8 @@ def test_settings_and_knobs():
     job = trade.standard_job(quick=True)
     base = trade.knobs_of(job)
     assert base == {"mode": "lss_emulated", "bsdf": "chiang", "bounces": 6, "roulette": 3, "spp": 16,
-                    "strand_fraction": 1.0, "segment_budget": None, "smooth_tangents": True, "denoise": False}
+                    "strand_fraction": 1.0, "segment_budget": None, "smooth_tangents": True, "denoise": False,
+                    "adaptive": None}
     full = trade.sweep_settings(base, quick=False, native_lss=False, segments=32000)
     names = [s.name for s in full]
     assert len(names) == len(set(names))
@@ -56,10 +57,17 @@ def test_settings_and_knobs():
     assert j["scene"]["grooms"][0]["material"]["model"] == "far_field"
     assert j["render"]["spp"] == 3 and j["render"]["denoise"] and j["render"]["seed"] == 9
     assert j["lod"]["strand_fraction"] == 0.5
+    # adaptive rows: render.adaptive at the threshold, spp the cap, min_spp 16 (at most the cap)
+    assert {"adaptive_0.1", "adaptive_0.05", "adaptive_0.02", "adaptive_0.01"} <= set(names)
+    a = trade.apply_knobs(job, {"adaptive": 0.02, "spp": 256})
+    assert a["render"]["adaptive"] == {"noise_threshold": 0.02, "min_spp": 16} and a["render"]["spp"] == 256
+    assert trade.knobs_of(a)["adaptive"] == 0.02
+    assert trade.apply_knobs(job, {"adaptive": 0.05, "spp": 4})["render"]["adaptive"]["min_spp"] == 4
     ref = trade.reference_job(job, native_lss=False, ref_spp=512)
     assert ref["geometry"]["mode"] == "lss_emulated" and ref["render"]["max_bounces"] == 16
     assert ref["lod"]["segment_budget"] is None and ref["render"]["spp"] == 512
     assert ref["render"]["roulette_start"] is None  # the reference runs every path to its bounce limit
+    assert ref["render"]["adaptive"] is None  # and every pixel to its spp
 
 
 # ------------------------------------------------------------------------------------------------ denoise
@@ -74,7 +82,7 @@ def test_render_denoise_adds_layer(tmp_path, hairpt_path):
         assert c in ch, c
         assert np.isfinite(ch[c]).all()
     assert ch["denoised.R"].shape == (40, 48)
-    assert "guides=albedo,N" in attrs["hairlook:denoise"]
+    assert "guides=albedo,normal_mean" in attrs["hairlook:denoise"]  # the sample-averaged normal
     assert attrs["hairlook:spp"] == 2  # the renderer's header survives the rewrite
     # denoising smooths: the denoised image is much less noisy than the 2-spp beauty but keeps its level
     r, d = ch["R"].astype(np.float64), ch["denoised.R"].astype(np.float64)

@@ -45,8 +45,10 @@ from hairlook.renderer import list_devices, render_job, require_hairpt
 from hairlook.schema.job import load_job, validate_job
 
 KNOBS = ("mode", "bsdf", "bounces", "roulette", "spp", "strand_fraction", "segment_budget", "smooth_tangents",
-         "denoise")
+         "denoise", "adaptive")
+# adaptive: render.adaptive's noise threshold (None: off), with min_spp ADAPTIVE_MIN_SPP (at most spp) and spp the cap
 REL_EPS = 1e-2  # rel_mse denominator offset: (x - ref)^2 / (ref^2 + REL_EPS)
+ADAPTIVE_MIN_SPP = 16
 
 
 class TradeError(ValueError):
@@ -83,7 +85,8 @@ def knobs_of(job: dict) -> dict:
             "bounces": j.render.max_bounces, "roulette": j.render.roulette_start, "spp": j.render.spp,
             "strand_fraction": j.lod.strand_fraction,
             "segment_budget": j.lod.segment_budget, "smooth_tangents": j.geometry.smooth_tangents,
-            "denoise": j.render.denoise}
+            "denoise": j.render.denoise,
+            "adaptive": j.render.adaptive.noise_threshold if j.render.adaptive else None}
 
 
 def apply_knobs(job: dict, knobs: dict, seed: int | None = None) -> dict:
@@ -106,6 +109,10 @@ def apply_knobs(job: dict, knobs: dict, seed: int | None = None) -> dict:
         r["spp"] = int(knobs["spp"])
     if "denoise" in knobs:
         r["denoise"] = bool(knobs["denoise"])
+    if "adaptive" in knobs:
+        t = knobs["adaptive"]
+        r["adaptive"] = None if t is None else {"noise_threshold": float(t),
+                                                 "min_spp": max(2, min(ADAPTIVE_MIN_SPP, int(r.get("spp", 16))))}
     if seed is not None:
         r["seed"] = int(seed)
     lod = j.setdefault("lod", {})
@@ -121,7 +128,8 @@ def apply_knobs(job: dict, knobs: dict, seed: int | None = None) -> dict:
 
 def reference_knobs(native_lss: bool) -> dict:
     return {"mode": "lss" if native_lss else "lss_emulated", "bsdf": "chiang", "bounces": 16, "roulette": None,
-            "strand_fraction": 1.0, "segment_budget": None, "smooth_tangents": True, "denoise": False}
+            "strand_fraction": 1.0, "segment_budget": None, "smooth_tangents": True, "denoise": False,
+            "adaptive": None}
 
 
 def reference_job(job: dict, native_lss: bool, ref_spp: int) -> dict:
@@ -151,8 +159,14 @@ COMBOS: dict[str, dict] = {
     "interactive": {"mode": "lss_emulated", "bsdf": "far_field", "bounces": 4, "spp": 8, "denoise": True},
     "final_denoised": {"bsdf": "chiang", "bounces": 8, "spp": 32, "denoise": True},
     "dots_denoised": {"mode": "dots", "spp": 16, "denoise": True},
+    # adaptive sampling: pixels stop at the threshold, spp is the cap (does it belong on the Pareto front?)
+    "adaptive_0.1": {"adaptive": 0.1, "spp": 256},
+    "adaptive_0.05": {"adaptive": 0.05, "spp": 256},
+    "adaptive_0.02": {"adaptive": 0.02, "spp": 256},
+    "adaptive_0.01": {"adaptive": 0.01, "spp": 256},
+    "adaptive_0.02_denoised": {"adaptive": 0.02, "spp": 256, "denoise": True},
 }
-QUICK_COMBOS = ("preview", "interactive")
+QUICK_COMBOS = ("preview", "interactive", "adaptive_0.05")
 
 
 def sweep_settings(base: dict, quick: bool, native_lss: bool, segments: int | None) -> list[Setting]:
@@ -160,13 +174,13 @@ def sweep_settings(base: dict, quick: bool, native_lss: bool, segments: int | No
     if quick:
         values: dict[str, list] = {"mode": ["dots"], "bsdf": ["far_field"], "bounces": [0, 2, 16],
                                    "roulette": [None, 1], "spp": [4, 64], "strand_fraction": [0.5], "segment_budget": [],
-                                   "smooth_tangents": [False], "denoise": [True]}
+                                   "smooth_tangents": [False], "denoise": [True], "adaptive": []}
         combos = {k: COMBOS[k] for k in QUICK_COMBOS}
     else:
         values = {"mode": ["dots", "lss_emulated", "lss"], "bsdf": ["far_field", "chiang"],
                   "bounces": [0, 1, 2, 4, 6, 8, 16], "roulette": [None, 1, 2, 3], "spp": [1, 4, 16, 64, 256],
                   "strand_fraction": [0.25, 0.5, 1.0], "segment_budget": [],
-                  "smooth_tangents": [True, False], "denoise": [False, True]}
+                  "smooth_tangents": [True, False], "denoise": [False, True], "adaptive": []}
         combos = dict(COMBOS)
     if segments:
         values["segment_budget"] = [max(1, int(segments * f)) for f in ((0.5,) if quick else (0.25, 0.5))]
