@@ -89,7 +89,7 @@ def test_render_denoise_adds_layer(tmp_path, hairpt_path):
     assert abs(d.mean() - r.mean()) < 0.05 * r.mean()
     assert np.abs(np.diff(d, axis=1)).mean() < np.abs(np.diff(r, axis=1)).mean()
     m = json.loads((out / "metrics.json").read_text())
-    assert m["timings_ms"]["denoise"] > 0 and m["denoise"]["guides"] == ["albedo", "N"]
+    assert m["timings_ms"]["denoise"] > 0 and m["denoise"]["guides"] == ["albedo", "normal_mean"]
     assert (out / "render_denoised.png").is_file()
 
 
