@@ -1336,6 +1336,38 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
       t_last_preview = Clock::now();
       if (preview->written) preview->written(preview->path, first + count, b + 1);
     }
+    // render.target_error: the frame's rel-MSE estimated from the two-buffer sums, mean over pixels of
+    // (I - A)^2 / (I^2 + 0.01) per channel (I the mean of a pixel's samples, A that of its even-indexed ones:
+    // E[(I - A)^2] is I's variance, so this estimates rel-MSE against the converged image, with I for it)
+    if (scene.target_error > 0.f && samples_done >= scene.adaptive_min_spp) {
+      std::vector<vec4> acc(npix);
+      std::vector<AdaptivePixel> ap(npix);
+      for (const Tile& tl : tiles) {
+        const size_t at = size_t(tl.rows.y0) * scene.width;
+        ctx.download(tl.accum, acc.data() + at, tl.npix * sizeof(vec4));
+        ctx.download(tl.adapt, ap.data() + at, tl.npix * sizeof(AdaptivePixel));
+      }
+      double est = 0;
+      for (size_t i = 0; i < npix; ++i) {
+        const uint32_t n = ap[i].state.x;
+        if (n < 2) continue;
+        const double in = 1.0 / n, ia = 1.0 / ((n + 1) / 2);
+        const double I[3] = {acc[i].x * in, acc[i].y * in, acc[i].z * in};
+        const double A[3] = {ap[i].half_sum.x * ia, ap[i].half_sum.y * ia, ap[i].half_sum.z * ia};
+        for (int c = 0; c < 3; ++c)
+          if (std::isfinite(I[c]) && std::isfinite(A[c])) est += (I[c] - A[c]) * (I[c] - A[c]) / (I[c] * I[c] + 1e-2);
+      }
+      est /= 3.0 * double(npix);
+      res.counts["error_estimate"] = est;
+      res.counts["error_estimate_spp"] = samples_done;
+      if (est <= scene.target_error && b + 1 < batches) {
+        res.counts["target_error_reached"] = 1;
+        res.skipped.push_back("path-tracing batches after the estimated rel-MSE reached render.target_error (" +
+                              std::to_string(batches - b - 1) + " of " + std::to_string(batches) + ")");
+        break;
+      }
+      res.counts["target_error_reached"] = est <= scene.target_error ? 1 : 0;
+    }
     if (adaptive && b + 1 < batches) {  // every pixel converged: the frame is done
       RenderCounters rc{};
       ctx.download(counters, &rc, sizeof(rc));

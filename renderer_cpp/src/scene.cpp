@@ -344,6 +344,10 @@ Scene load_scene(const std::string& path) {
       s.adaptive_threshold = ad.at("noise_threshold").number(0.f);
       s.adaptive_min_spp = ad.at("min_spp").u32(1);
     }
+    if (r.has("target_error") && !r.at("target_error").is_null()) {
+      s.target_error = r.at("target_error").number(0.f);
+      if (s.adaptive_threshold < 0.f) s.adaptive_threshold = 0.f, s.adaptive_min_spp = std::min<uint32_t>(16, s.spp);
+    }
     const std::string ls = r.at("light_sampling").one_of({"mis", "bsdf", "light"});
     s.light_sampling = ls == "mis" ? LIGHT_SAMPLING_MIS : ls == "bsdf" ? LIGHT_SAMPLING_BSDF : LIGHT_SAMPLING_LIGHT;
     const int64_t rr = r.at("roulette_start").integer(-1, INT32_MAX);  // -1: no Russian roulette

@@ -71,6 +71,9 @@ struct Scene {
   // threshold (-1: off; 0: the machinery on, no pixel ever converges) and the samples a pixel takes at least
   float adaptive_threshold = -1.f;
   uint32_t adaptive_min_spp = 0;
+  // render.target_error (optional; <= 0: none): the frame's estimated rel-MSE to stop at, checked after each batch
+  // from min_spp samples on (the adaptive machinery's two-buffer sums, with threshold 0 when render.adaptive is off)
+  float target_error = 0.f;
   std::vector<std::string> aovs;
   std::string geometry_mode;
   // lss / lss_emulated shape (geometry.end_caps): "chained" = every strand vertex's sphere (native

@@ -701,10 +701,12 @@ def _write_scene(job: Job, job_path: Path, out: Path, geo: PreparedGeometry, *, 
         "environment": {"type": env.type, "radiance": [float(x) for x in env.radiance], "file": env_file,
                         "rotation_rad": math.radians(env.rotation_deg)},
         "render": {"width": r.width, "height": r.height, "spp": r.spp,
-                   "spp_per_batch": resolve_spp_per_batch(r.spp, r.spp_per_batch, r.width * r.height,
-                                                          r.adaptive.min_spp if r.adaptive else None),
+                   "spp_per_batch": resolve_spp_per_batch(
+                       r.spp, r.spp_per_batch, r.width * r.height,
+                       r.adaptive.min_spp if r.adaptive else (16 if r.target_error else None)),
                    "adaptive": None if r.adaptive is None else {"noise_threshold": r.adaptive.noise_threshold,
                                                                 "min_spp": r.adaptive.min_spp},
+                   "target_error": r.target_error,
                    "max_bounces": r.max_bounces, "max_opaque_bounces": r.max_opaque_bounces, "seed": r.seed,
                    # a denoised job's normal guide: the sample-averaged first-hit normal (images/denoise.py)
                    "aovs": list(r.aovs) + (["normal_mean"] if r.denoise and "albedo" in r.aovs

@@ -14,6 +14,7 @@ are kept.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -790,6 +791,14 @@ class Render(_Model):
         None, description="Adaptive sampling: pixels stop once their noise estimate is below a threshold; render.spp "
                           "is the most any pixel takes. null: every pixel takes render.spp samples. The "
                           "sample_count AOV shows what each pixel took.")
+    target_error: SFloat | None = Field(
+        None, gt=0.0, le=1.0, allow_inf_nan=False,
+        description="A quality target instead of a sample count: render until the frame's estimated rel-MSE "
+                    "against the converged image is at most this (the mean over pixels of (I - A)^2 / (I^2 + "
+                    "0.01), I a pixel's mean and A the mean of its even-indexed samples, whose expectation is I's "
+                    "variance), checked after every batch from adaptive.min_spp (or 16) samples on; render.spp is "
+                    "the cap. metrics.json reports counts.error_estimate and target_error_reached. With "
+                    "render.adaptive, pixels also stop on their own.")
     light_sampling: Literal["mis", "bsdf", "light"] = Field(
         "mis", description="How paths find the lights (sphere, rect, directional and the environment). mis: "
                            "next-event estimation and BSDF sampling, combined by the power heuristic; bsdf: BSDF "
@@ -1145,3 +1154,25 @@ def job_json_schema() -> dict[str, Any]:
 
 def job_json_schema_text() -> str:
     return json.dumps(job_json_schema(), indent=2, sort_keys=True) + "\n"
+
+
+# ?target_error= on POST /v1/jobs: a quality target instead of a sample count.
+TARGET_ERROR_SPP_CAP = 1024
+
+
+def with_target_error(document: Any, target: float) -> Any:
+    """The job document asking for ``target`` (render.target_error), with render.spp, the cap, raised to
+    TARGET_ERROR_SPP_CAP unless the document gives spp itself. A document that is not an object is returned as it
+    is (validation names what is wrong with it)."""
+    if not isinstance(document, dict):
+        return document
+    doc = copy.deepcopy(document)
+    render = doc.get("render")
+    if render is None:
+        render = doc["render"] = {}
+    if not isinstance(render, dict):
+        return doc
+    render["target_error"] = target
+    render.setdefault("spp", TARGET_ERROR_SPP_CAP)
+    return doc
+

@@ -167,6 +167,8 @@ class SceneRender(_Record):
     # prepare always writes it; hairpt reads it as optional (a hairpt that ignores it renders the uniform image,
     # which is still right, so it needs no new version).
     adaptive: SceneAdaptive | None
+    # render.target_error: the frame's estimated rel-MSE to stop at, or null. Optional for hairpt likewise.
+    target_error: float | None
 
 
 class SceneGeometry(_Record):
