@@ -231,3 +231,26 @@ def test_sun_and_sky_noise_at_16_spp(tmp_path, demo_job_data):
     dark = bsdf.mean() < 0.8 * ref.mean()
     fireflies = bsdf.max() > 10 * ref.max()
     assert (dark or fireflies) and e_bsdf > e_mis, (e_mis, e_bsdf, bsdf.mean(), ref.mean())
+
+
+@pytest.mark.parametrize("loop", ["megakernel", "wavefront"])
+def test_lights_and_map_with_roulette_in_tiles(tmp_path, loop):
+    """The lookdev scene with Russian roulette from the first bounce, traced in tiles of rows (lowered binding
+    limit) and in one piece: the same image bit for bit, in both path loops."""
+    import os
+
+    from support import prepare_scene, run_hairpt
+
+    job = _lookdev_scene(tmp_path, 4, "mis", size=96)
+    job["render"].update(max_bounces=6, roulette_start=1, path_loop=loop, aovs=["albedo"])
+    outs = {}
+    for name, env in (("one", None), ("tiled", {**os.environ, "HAIRPT_TEST_LIMIT_STORAGE_BUFFER_RANGE": "140000"})):
+        d = tmp_path / f"{loop}_{name}"
+        d.mkdir()
+        (d / "job.json").write_text(json.dumps(job))
+        scene = prepare_scene(d / "job.json", d / "out")
+        run_hairpt("render", scene, "--out", d / "out", check=True, env=env)
+        outs[name] = (read_exr(d / "out" / "render.exr")[0], json.loads((d / "out" / "metrics.json").read_text()))
+    assert outs["tiled"][1]["frame"]["tiles"] > 1 and outs["one"][1]["frame"]["tiles"] == 1
+    for c in outs["one"][0]:
+        assert np.array_equal(outs["one"][0][c], outs["tiled"][0][c]), c
