@@ -6,8 +6,18 @@
 # map (hairpt probe-env, RUNS times).
 #
 #   OIIO_SRC=GITDIR bash scripts/gpu/lighting.sh prepare-oiio   # here, once: OpenImageIO 3.1 to build against
-#   bash scripts/gpu/lighting.sh prepare   # here: the scenes into .gpu/scenes (and, with OIIO_PREFIX, OIIO builds)
+#   bash scripts/gpu/lighting.sh prepare [SRC]  # here: the scenes into .gpu/scenes, portable builds (and, with
+#                                           # OIIO_PREFIX, OIIO builds) of REV and of SRC (default: the working tree)
 #   bash scripts/gpu/lighting.sh           # on the GPU machine, carrying .gpu and .gl; writes into $OUT
+#
+# SRC is a directory holding renderer_cpp/ and shaders/, e.g. the committed HEAD alone:
+#   rm -rf /tmp/gpu-src-new && mkdir -p /tmp/gpu-src-new && git archive HEAD renderer_cpp shaders | tar -x -C /tmp/gpu-src-new
+#
+# Then adaptive sampling and the quality target, new build only (.gpu/scenes/adapt_*, the demo job at 256²): uniform
+# 64 spp, render.adaptive {noise_threshold 0.01, min_spp 16} with spp 256 as the cap, render.target_error 0.005 with
+# 1024 as the cap, ADAPT_RUNS (3) each, interleaved; total path-tracing GPU ms, counts.samples_traced,
+# adaptive_mean_spp, error_estimate(_spp), and the rel-MSE measured against a uniform 1024-spp render of seed 2
+# (adaptive.json; needs numpy and the wheel's OpenImageIO module there).
 #
 # Lat-long maps need OpenImageIO, which the GPU machine lacks and prepare.sh's portable builds leave out. With
 # OIIO_PREFIX=DIR (DIR/include: OpenImageIO 3.1 headers, DIR/lib: the libOpenImageIO*.so.3.1.* of the PyPI wheel
@@ -49,6 +59,7 @@ fi
 
 if [ "${1:-}" = prepare ]; then
   set -e
+  SRC=$(cd "${2:-$root}" && pwd)
   rm -rf $G/scenes && mkdir -p $G/scenes
   .venv/bin/python - <<'PY'
 import json, subprocess, sys
@@ -89,18 +100,45 @@ for res, spp in ((256, 16), (1024, 4)):
         (d / "scene.json").write_text(json.dumps(s))
         (d / "scene_v2.json").write_text(json.dumps(v2(s)))
         print(d, s["render"]["width"], s["render"]["spp"], s["environment"]["type"], len(s["lights"]))
+
+# adaptive sampling and the quality target (new only): the demo job at 256², as examples/demo_job.json gives it
+adapt = {"uniform": {"spp": 64}, "adaptive": {"spp": 256, "adaptive": {"noise_threshold": 0.01, "min_spp": 16}},
+         "target": {"spp": 1024, "target_error": 0.005}, "ref": {"spp": 1024, "seed": 2}}
+for kind, render in adapt.items():
+    job = json.loads(json.dumps(demo))
+    job["render"].update(width=256, height=256, **render)
+    d = scenes / f"adapt_{kind}"
+    d.mkdir(parents=True)
+    (d / "job.json").write_text(json.dumps(job))
+    subprocess.run([sys.executable, "-m", "hairlook", "prepare", str(d / "job.json"), "--out", str(d),
+                    "--quiet"], check=True)
+    s = json.loads((d / "scene.json").read_text())
+    assert s["version"] == 3, s["version"]
+    for blk in (s["environment"], s.get("job", {}).get("scene", {}).get("environment", {})):
+        if blk.get("file"):
+            blk["file"] = str(Path(blk["file"]).resolve().relative_to(root))
+    (d / "scene.json").write_text(json.dumps(s))
+    r = s["render"]
+    print(d, r["width"], r["spp"], r.get("spp_per_batch"), r.get("adaptive"), r.get("target_error"))
 PY
+  rev=${REV:-aea0293}; src=/tmp/gpu-src-head-oiio
+  rm -rf $src && mkdir -p $src && git archive "$rev" renderer_cpp shaders | tar -x -C $src
+  # build folders per source: one configured from the working tree is not reused for another SRC
+  tag=; [ "$SRC" = "$root" ] || tag=-$(echo "$SRC" | md5sum | cut -c1-8)
+  builds="head:$src:OFF:/tmp/gpu-build-head-$rev new:$SRC:OFF:/tmp/gpu-build-new-portable$tag"
   if [ -n "${OIIO_PREFIX:-}" ]; then
-    rev=${REV:-aea0293}; src=/tmp/gpu-src-head-oiio
-    rm -rf $src && mkdir -p $src && git archive "$rev" renderer_cpp shaders | tar -x -C $src
-    for pair in "head:$src" "new:$root"; do
-      name=${pair%%:*}; dir=${pair#*:}; b=/tmp/gpu-build-$name-oiio
-      PKG_CONFIG_LIBDIR=$OIIO_PREFIX/lib/pkgconfig cmake -S $dir/renderer_cpp -B $b -G Ninja \
-        -DCMAKE_BUILD_TYPE=Release -DHAIRLOOK_WITH_OIIO=ON >/dev/null
-      cmake --build $b >/dev/null
-      rm -rf $G/build_${name}_oiio && mkdir -p $G/build_${name}_oiio
-      cp -r $b/{hairpt,libhairlook_order.so,shaders} $G/build_${name}_oiio/
-    done
+    builds="$builds head_oiio:$src:ON:/tmp/gpu-build-head-oiio new_oiio:$SRC:ON:/tmp/gpu-build-new-oiio$tag"
+  fi
+  for spec in $builds; do
+    IFS=: read -r name dir oiio b <<<"$spec"
+    ( [ $oiio = ON ] && export PKG_CONFIG_LIBDIR=$OIIO_PREFIX/lib/pkgconfig
+      cmake -S $dir/renderer_cpp -B $b -G Ninja -DCMAKE_BUILD_TYPE=Release -DHAIRLOOK_WITH_OIIO=$oiio >/dev/null
+      cmake --build $b >/dev/null )
+    rm -rf $G/build_${name} && mkdir -p $G/build_${name}
+    cp -r $b/{hairpt,libhairlook_order.so,shaders} $G/build_${name}/
+    echo "$G/build_$name: $dir (HAIRLOOK_WITH_OIIO=$oiio)" | tee $G/build_$name/SOURCE
+  done
+  if [ -n "${OIIO_PREFIX:-}" ]; then
     rm -rf $G/oiio_py && mkdir -p $G/oiio_py && cp -r "$OIIO_WHEEL"/OpenImageIO $G/oiio_py/
   fi
   du -sh $G/*
@@ -125,7 +163,7 @@ if ! { $HEAD devices --json >/dev/null 2>&1 && $NEW devices --json > $OUT/device
 fi
 cat $OUT/devices.json
 export HEAD NEW MAPS RUNS OUT
-timeout ${BENCH_TIMEOUT:-420} python3 - <<'PY' 2>&1 | tee $OUT/lighting.log
+timeout ${BENCH_TIMEOUT:-380} python3 - <<'PY' 2>&1 | tee $OUT/lighting.log
 import json, os, statistics, subprocess, time
 from pathlib import Path
 
@@ -208,4 +246,87 @@ if maps:  # the CDF build of a 4k map, as bench_lighting.py (random texels in [0
 (out / "lighting.json").write_text(json.dumps(bmf, indent=1) + "\n")
 (out / "lighting_raw.json").write_text(json.dumps(raw, indent=1) + "\n")
 print("wrote lighting.json, lighting_raw.json")
+PY
+
+# adaptive sampling and the quality target, new build only: uniform 64 spp, adaptive (cap 256), target 0.005 (cap
+# 1024), interleaved U A T U A T ..., after one warm render of each; the error measured against a uniform 1024-spp
+# render of seed 2 (the wheel's OpenImageIO module reads the EXRs)
+export ADAPT_RUNS=${ADAPT_RUNS:-3}
+timeout ${ADAPT_TIMEOUT:-90} python3 - <<'PY' 2>&1 | tee -a $OUT/lighting.log
+import json, os, statistics, subprocess, sys, time
+from pathlib import Path
+
+new, runs, out = os.environ["NEW"], int(os.environ["ADAPT_RUNS"]), Path(os.environ["OUT"])
+work = Path("/tmp/lighting-work/adapt"); work.mkdir(parents=True, exist_ok=True)
+scenes = Path(".gpu/scenes")
+res = {"new": new, "runs": runs, "modes": {}, "rel_mse_eps": 1e-2}
+sys.path.insert(0, ".gpu/oiio_py")
+try:
+    import numpy as np
+    import OpenImageIO as oiio
+except Exception as e:  # noqa: BLE001
+    np = oiio = None
+    print(f"no numpy/OpenImageIO module here ({e}): no measured error")
+
+def read_rgb(path):
+    buf = oiio.ImageBuf(str(path))
+    px = np.asarray(buf.get_pixels(oiio.FLOAT), np.float64)
+    return px[..., :3]
+
+def render(name, o):
+    t0 = time.perf_counter()
+    r = subprocess.run([new, "render", str(scenes / name / "scene.json"), "--out", str(o)], capture_output=True, text=True)
+    wall = (time.perf_counter() - t0) * 1e3
+    if r.returncode != 0:
+        raise RuntimeError(f"{name}: rc {r.returncode}: {r.stderr.strip()[-600:]}")
+    m = json.loads((o / "metrics.json").read_text())
+    c, t = m["counts"], m["timings_ms"]
+    return {"path_tracing_ms": t["path_tracing"], "path_tracing_wall_ms": t.get("path_tracing_wall"),
+            "total_ms": t["total"], "wall_ms": wall, "batches": len(m.get("batch_ms", []) or []),
+            **{k: c.get(k) for k in ("samples_traced", "adaptive_mean_spp", "adaptive_converged_pixels",
+                                      "error_estimate", "error_estimate_spp", "target_error_reached")},
+            "skipped": [s for s in m.get("skipped", []) if "batches" in s], "device": m["device"]["name"],
+            "driver": m["device"].get("driver")}
+
+modes = ("uniform", "adaptive", "target")
+try:
+    ref = None
+    r0 = render("adapt_ref", work / "ref")
+    res["ref"] = r0
+    if np is not None:
+        ref = read_rgb(work / "ref" / "render.exr")
+    print(f"reference: uniform 1024 spp, seed 2: path tracing {r0['path_tracing_ms']:.1f} ms ({r0['device']})")
+    for k in modes:  # warm
+        render(f"adapt_{k}", work / f"{k}_warm")
+    for k in modes:
+        res["modes"][k] = []
+    for i in range(runs):
+        for k in modes:
+            o = work / f"{k}_{i}"
+            x = render(f"adapt_{k}", o)
+            if ref is not None:
+                img = read_rgb(o / "render.exr")
+                x["rel_mse_vs_ref"] = float(np.mean((img - ref) ** 2 / (ref * ref + 1e-2)))
+            res["modes"][k].append(x)
+            (out / "adaptive.json").write_text(json.dumps(res, indent=1) + "\n")  # so far, should the time run out
+except Exception as e:  # noqa: BLE001
+    print(f"adaptive: FAILED {e}")
+    res["error"] = str(e)
+r = json.loads((scenes / "adapt_uniform" / "scene.json").read_text())["render"]
+npix = r["width"] * r["height"]
+for k, xs in res["modes"].items():
+    if not xs:
+        continue
+    med = lambda key: statistics.median([x[key] for x in xs]) if all(x.get(key) is not None for x in xs) else None
+    pt, st = med("path_tracing_ms"), med("samples_traced")
+    line = (f"{k}: path tracing {pt:.2f} ms (median of {len(xs)}: {[round(x['path_tracing_ms'], 2) for x in xs]}), "
+            f"samples_traced {st:.0f} ({st / npix:.1f} per pixel)")
+    for key in ("adaptive_mean_spp", "error_estimate", "error_estimate_spp", "rel_mse_vs_ref"):
+        v = med(key)
+        if v is not None:
+            line += f", {key} {v:.5g}"
+    print(line)
+    print(f"  per run: {[{kk: x.get(kk) for kk in ('samples_traced', 'error_estimate', 'error_estimate_spp', 'rel_mse_vs_ref')} for x in xs]}")
+(out / "adaptive.json").write_text(json.dumps(res, indent=1) + "\n")
+print("wrote adaptive.json")
 PY
