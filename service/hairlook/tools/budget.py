@@ -6,11 +6,13 @@ The table is the trade's BMF (``trade/<setting>``: ``time_ms``, ``rel_mse``, ...
 upper_value}) plus, per setting, the knobs it names (``trade.json`` rows' ``settings``: mode, bsdf, bounces,
 roulette, spp, strand_fraction, segment_budget, smooth_tangents, denoise; see hairlook.tools.trade).
 
-Rule: among the settings on the Pareto front of (time_ms, rel_mse) (no other setting at least as fast and at
-least as accurate and strictly better in one), the one with the lowest rel_mse whose measured time_ms is at
-most the budget; ties go to the faster one. (The most accurate setting that fits is always on the front, so
-this equals "the most accurate setting that fits".) The time and error are predictions: they were measured
-on the trade's scene, not on the job's.
+Rule (:func:`choose_for_job`, what the service does): every setting of the table is applied to the job at
+hand and its time predicted by the device class's cost model (:mod:`hairlook.tools.cost_model`: the job's
+own pixels, samples, bounces, live segments, frame coverage, mode and passes); the one with the lowest
+rel_mse whose *predicted* time is at most the budget wins, ties to the faster one. The error is the trade's
+(measured on its scene); the time is the job's own. :func:`choose` is the rule without a model: among the
+Pareto settings of (time_ms, rel_mse) the most accurate whose *measured* time_ms fits (the trade scene's
+times, whatever the job), kept for a table whose scene no model can be fitted from.
 
 Device class: the ``backend`` hairpt reports for a device (``hairpt devices --json``: lavapipe, nvidia, ...),
 the same string workers register; a benchmark post names it, or it is inferred from the device name
@@ -25,7 +27,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from hairlook.tools.trade import KNOBS, apply_knobs, pareto_flags
+from hairlook.tools import cost_model
+from hairlook.tools.trade import KNOBS, apply_knobs, pareto_flags, standard_job
 
 TRADE_PREFIX = "trade/"
 TIME_MEASURE = "time_ms"
@@ -62,6 +65,8 @@ class Choice:
     predicted_ms: float
     predicted_error: float
     budget_ms: float
+    measured_ms: float | None = None          # the row's time on the trade scene
+    prediction: Mapping[str, Any] | None = None   # the cost model's parts (cost_model.Prediction.to_json())
 
 
 def infer_device_class(device: str) -> str | None:
@@ -113,10 +118,76 @@ def choose(rows: list[TradeRow], budget_ms: float) -> Choice:
                   float(budget_ms))
 
 
+def choose_for_job(rows: list[TradeRow], budget_ms: float, document: Mapping[str, Any],
+                   model: cost_model.CostModel) -> Choice:
+    """The most accurate setting whose time *predicted for this job* fits ``budget_ms``: each row's knobs
+    applied to ``document`` and the result timed by ``model``. BudgetError when none fits (naming the
+    fastest prediction) or no row can be applied."""
+    if not (isinstance(budget_ms, int | float) and math.isfinite(budget_ms) and budget_ms > 0):
+        raise BudgetError(f"time_budget_ms must be a finite number of milliseconds > 0, got {budget_ms!r}")
+    if not rows:
+        raise BudgetError("the trade table has no rows with a finite time_ms and rel_mse")
+    usable = [r for r in rows if r.knobs]
+    if not usable:
+        raise BudgetError("the trade table names no knobs for its settings (post trade.json, whose rows "
+                          "carry their settings, not only trade.bmf.json)")
+    predicted: list[tuple[TradeRow, cost_model.Prediction]] = []
+    for r in usable:
+        knobs = {k: v for k, v in r.knobs.items() if k in KNOBS}
+        try:
+            predicted.append((r, model.predict(apply_knobs(dict(document), knobs))))
+        except (ValueError, TypeError):   # a setting this job cannot take (JobError is a ValueError)
+            continue
+    if not predicted:
+        raise BudgetError("no setting of the trade table can be applied to this job")
+    fit = [(r, p) for r, p in predicted if p.total_ms <= budget_ms]
+    if not fit:
+        r, p = min(predicted, key=lambda x: x[1].total_ms)
+        raise BudgetError(f"no setting fits a time budget of {budget_ms:g} ms: the fastest setting, "
+                          f"{r.setting!r}, is predicted at {p.total_ms:.4g} ms for this job (measured at "
+                          f"{r.time_ms:.4g} ms on the trade scene)")
+    r, p = min(fit, key=lambda x: (x[0].error, x[1].total_ms))
+    return Choice(r.setting, {k: v for k, v in r.knobs.items() if k in KNOBS}, p.total_ms, r.error,
+                  float(budget_ms), r.time_ms, p.to_json())
+
+
+def trade_scene(meta: Mapping[str, Any] | None) -> dict | None:
+    """The job a trade run measured, when its meta says it was the standard scene (``hairlook trade``
+    without a job: meta.source "standard scene" or "standard scene (quick)", meta.size [w, h]); None for a
+    trade of a job of its own (its document was not posted)."""
+    meta = meta or {}
+    source = meta.get("source")
+    if source not in ("standard scene", "standard scene (quick)"):
+        return None
+    job = standard_job(quick=source.endswith("(quick)"))
+    size = meta.get("size")
+    if isinstance(size, list | tuple) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size):
+        job["render"].update(width=int(size[0]), height=int(size[1]))
+    return job
+
+
+def trade_samples(rows: list[TradeRow], meta: Mapping[str, Any] | None) -> list[cost_model.Sample]:
+    """The rows of a trade table as cost-model samples (the trade scene with each row's knobs and its
+    measured time); none when the scene is not known (:func:`trade_scene`)."""
+    scene = trade_scene(meta)
+    if scene is None:
+        return []
+    out = []
+    for r in rows:
+        if not r.knobs:
+            continue
+        try:
+            doc = apply_knobs(scene, {k: v for k, v in r.knobs.items() if k in KNOBS})
+            out.append(cost_model.Sample.from_trade_row(doc, r.time_ms, f"trade/{r.setting}"))
+        except (ValueError, TypeError):
+            continue
+    return out
+
+
 def apply_choice(document: Mapping[str, Any], choice: Choice) -> dict:
     """A copy of the job document with the chosen knobs set (hairlook.tools.trade.apply_knobs)."""
     return apply_knobs(dict(document), dict(choice.knobs))
 
 
-__all__ = ["BudgetError", "Choice", "DEVICE_CLASS_RE", "TradeRow", "apply_choice", "choose",
-           "infer_device_class", "trade_rows"]
+__all__ = ["BudgetError", "Choice", "DEVICE_CLASS_RE", "TradeRow", "apply_choice", "choose", "choose_for_job",
+           "infer_device_class", "trade_rows", "trade_samples", "trade_scene"]
