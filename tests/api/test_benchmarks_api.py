@@ -3,7 +3,7 @@
 Posting BMF results with and without the token, bad results named field by field (422) or too big (413),
 listing with filters and cursors, the JSON and CSV exports round-tripping what was posted, the regression rule
 over HTTP, `hairlook bench post` as CI runs it, and POST /v1/jobs?time_budget_ms= choosing from a posted
-trade table.
+trade table with each setting timed for the job by the cost model (more in test_budget_model.py).
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ import time
 
 import pytest
 
-from benchkit import TRADE, table_bmf, trade_doc
+from benchkit import table_bmf, trade_doc
+from hairlook.tools.trade import KNOBS, apply_knobs
 from servicekit import Server, tiny_job
 from support import REPO_ROOT, VENV_PYTHON
 
@@ -207,31 +208,50 @@ def test_time_budget_picks_the_pareto_row(svc, tmp_path):
     assert table["run"]["id"] == trade_run
     assert {r["setting"] for r in table["rows"] if r["pareto"]} == {"baseline", "spp=64", "preview", "interactive"}
 
-    r = _submit(svc, time_budget_ms=1000, device_class="lavapipe")
+    # each setting is timed for this job by the cost model fitted on the table (no job has finished)
+    rows, model = _trade_model()
+    doc = tiny_job()
+    predicted = {r.setting: model.predict(apply_knobs(doc, r.knobs)).total_ms for r in rows}
+    budget_ms = predicted["interactive"] * 1.01
+    fits = [r for r in rows if predicted[r.setting] <= budget_ms]
+    want = min(fits, key=lambda r: (r.error, predicted[r.setting]))
+    r = _submit(svc, time_budget_ms=budget_ms, device_class="lavapipe")
     assert r.status_code == 201, r.text
-    assert r.json()["budget"]["chosen"] == "interactive"
+    assert r.json()["budget"]["chosen"] == want.setting
     job = svc.client.get(f"/v1/jobs/{r.json()['id']}").json()
-    want = {r[0]: r for r in TRADE}["interactive"]
-    assert job["budget"] == {"chosen": "interactive", "settings": job["budget"]["settings"],
-                             "predicted_ms": want[1], "predicted_error": want[2], "trade_run": trade_run,
-                             "budget_ms": 1000.0, "device_class": "lavapipe", "actual_ms": None}
-    assert job["budget"]["settings"]["spp"] == 8 and job["budget"]["settings"]["bounces"] == 4
+    assert job["budget"] == {"chosen": want.setting, "settings": job["budget"]["settings"],
+                             "predicted_ms": pytest.approx(predicted[want.setting]), "predicted_error": want.error,
+                             "trade_run": trade_run, "budget_ms": budget_ms, "device_class": "lavapipe",
+                             "actual_ms": None, "actual_over_predicted": None}
+    assert job["budget"]["settings"] == {k: v for k, v in want.knobs.items() if k in KNOBS}
     doc = job["document"]
-    assert doc["render"]["spp"] == 8 and doc["render"]["max_bounces"] == 4
-    assert doc["geometry"]["mode"] == "lss_emulated"
-    assert all(g["material"]["model"] == "far_field" for g in doc["scene"]["grooms"])
+    assert doc["render"]["spp"] == want.knobs["spp"] and doc["render"]["max_bounces"] == want.knobs["bounces"]
+    assert doc["geometry"]["mode"] == want.knobs["mode"]
+    assert all(g["material"]["model"] == want.knobs["bsdf"] for g in doc["scene"]["grooms"])
 
-    big = _submit(svc, time_budget_ms=2500, device_class="lavapipe").json()
-    assert big["budget"]["chosen"] == "baseline" and big["budget"]["predicted_ms"] == 2000.0
+    big = _submit(svc, time_budget_ms=max(predicted.values()) * 1.01, device_class="lavapipe").json()
+    assert big["budget"]["chosen"] == "spp=64"                        # the most accurate, when all fit
+    assert big["budget"]["predicted_ms"] == pytest.approx(predicted["spp=64"])
     plain = svc.client.get(f"/v1/jobs/{_submit(svc).json()['id']}").json()
     assert plain["budget"] is None
 
-    r = _submit(svc, time_budget_ms=100, device_class="lavapipe")
+    fastest = min(predicted, key=predicted.get)
+    r = _submit(svc, time_budget_ms=predicted[fastest] * 0.5, device_class="lavapipe")
     assert r.status_code == 422
-    assert ("time_budget_ms: no setting fits a time budget of 100 ms: the fastest Pareto setting, 'preview', "
-            "was measured at 150 ms") in r.json()["detail"]
+    assert (f"time_budget_ms: no setting fits a time budget of {predicted[fastest] * 0.5:g} ms: the fastest "
+            f"setting, {fastest!r}, is predicted at {predicted[fastest]:.4g} ms for this job") in r.json()["detail"]
     assert _submit(svc, time_budget_ms=0, device_class="lavapipe").status_code == 422
     assert _submit(svc, time_budget_ms="inf", device_class="lavapipe").status_code == 422
+
+
+def _trade_model():
+    """The trade rows and the cost model the service fits on the posted table alone."""
+    from hairlook.tools import budget, cost_model
+    from hairlook.tools.bench_post import build_post
+
+    p = build_post(trade_doc(), commit="7ade", branch="main")
+    rows = budget.trade_rows(p["results"], p["settings"])
+    return rows, cost_model.fit(budget.trade_samples(rows, p["meta"]), "lavapipe")
 
 
 def test_time_budget_with_a_worker_defaults_to_its_device_class_and_reports_the_real_time(make_server):
@@ -241,8 +261,11 @@ def test_time_budget_with_a_worker_defaults_to_its_device_class_and_reports_the_
     body = {"commit": "7ade", "branch": "main", "device": DEVICE, **_trade_post_fields()}
     assert s.client.post("/v1/benchmarks", json=body, headers=AUTH).status_code == 201
     job = None
+    rows, model = _trade_model()
+    predicted = {r.setting: model.predict(apply_knobs(tiny_job(), r.knobs)).total_ms for r in rows}
     for _ in range(100):   # the worker registers itself shortly after the service answers
-        r = s.client.post("/v1/jobs", json=tiny_job(), params={"time_budget_ms": 450}, headers=AUTH)
+        r = s.client.post("/v1/jobs", json=tiny_job(), params={"time_budget_ms": predicted["interactive"] * 1.01},
+                          headers=AUTH)
         if r.status_code == 201:
             job = r.json()
             break
@@ -252,13 +275,17 @@ def test_time_budget_with_a_worker_defaults_to_its_device_class_and_reports_the_
     done = s.wait(job["id"], timeout=120)
     assert done["status"] == "succeeded", (done["error_kind"], done["error"])
     b = done["budget"]
-    assert b["chosen"] == "interactive" and b["predicted_ms"] == 400.0
+    assert b["predicted_ms"] == pytest.approx(predicted[b["chosen"]])
     assert isinstance(b["actual_ms"], float) and b["actual_ms"] > 0
     assert b["actual_ms"] == pytest.approx(done["timings"]["timings_ms"]["total"])
+    assert b["actual_over_predicted"] == pytest.approx(b["actual_ms"] / b["predicted_ms"])
+    # the finished job is the model's first job sample
+    m = s.client.get("/v1/benchmarks/cost-model", params={"device_class": "lavapipe"}).json()
+    assert m["jobs"] == 1 and m["newest_job"] == job["id"]
 
 
 def _trade_post_fields() -> dict:
     from hairlook.tools.bench_post import build_post
 
     p = build_post(trade_doc(), commit="7ade", branch="main")
-    return {"results": p["results"], "settings": p["settings"]}
+    return {"results": p["results"], "settings": p["settings"], "meta": p["meta"]}
