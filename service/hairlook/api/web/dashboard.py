@@ -3,7 +3,10 @@ CDN) and its plots, drawn on the server by matplotlib (Agg) as SVG: ``/dashboard
 the seed table's benchmarks over the runs of a device and branch, each run's lower/upper bounds, regressions
 marked) and ``/dashboard/pareto.svg`` (the speed-accuracy front of the latest ``hairlook trade`` table of a
 device class). The data is what POST /v1/benchmarks stored (hairlook.api.routes.benchmarks); the regression
-rule is hairlook.tools.regression.RULE, stated on the page.
+rule is hairlook.tools.regression.RULE, stated on the page. The "Time budgets" panel shows each device class's
+cost model (hairlook.tools.cost_model, what ?time_budget_ms= predicts with): what it was fitted on, its
+coefficients and its held-out error over the class's last finished jobs, and the budgeted jobs' recorded
+prediction against their real time.
 """
 
 from __future__ import annotations
@@ -20,9 +23,10 @@ from fastapi.responses import HTMLResponse, Response
 from jinja2 import Environment, PackageLoader, select_autoescape
 
 from hairlook.api.deps import get_store
-from hairlook.api.routes.benchmarks import regressions
+from hairlook.api.routes.benchmarks import MODEL_ERROR_JOBS, cost_models, regressions
 from hairlook.store import BenchRunRecord, Store
 from hairlook.tools import budget as budgets
+from hairlook.tools import cost_model
 from hairlook.tools.regression import BASELINE_RUNS, MIN_BASELINE_RUNS, RULE, THRESHOLD, Point, judge_series
 
 router = APIRouter(include_in_schema=False)
@@ -93,6 +97,49 @@ def _fmt(v: float | None, digits: int = 4) -> str:
     return f"{v:.{digits}g}"
 
 
+MODEL_TERMS = (("fixed_ms", "per job", "ms"), ("cold_start_ms", "a process of its own", "ms"),
+               ("build_us_per_segment", "build per live segment", "µs"), ("pixel_us", "per pixel", "µs"),
+               ("sample_us_environment", "per sample seeing the environment", "µs"),
+               ("sample_us_mesh", "per sample seeing a mesh", "µs"),
+               ("sample_us_hair", "per sample seeing hair (6 bounces, 32 k segments)", "µs"),
+               ("bounce_exponent", "exponent of (1 + hair bounces) / 7", ""),
+               ("segment_exponent", "exponent of segments / 32 000", ""),
+               ("denoise_us_per_pixel", "denoiser per pixel", "µs"))
+
+
+def _errors(pairs: list[tuple[float, float]]) -> dict[str, Any]:
+    errs = [abs(p / a - 1.0) for p, a in pairs if a > 0 and p > 0]
+    if not errs:
+        return {"jobs": 0, "median": None, "p90": None, "within_30pct": None}
+    return {"jobs": len(errs), "median": cost_model.quantile(errs, 0.5), "p90": cost_model.quantile(errs, 0.9),
+            "within_30pct": sum(e <= 0.3 for e in errs) / len(errs)}
+
+
+def cost_model_panel(store: Store, last: int = MODEL_ERROR_JOBS) -> list[dict[str, Any]]:
+    """Per device class (those with a trade table or finished jobs): its cost model's summary, the held-out
+    error over its last ``last`` finished jobs, and the budgeted ones among them (recorded prediction
+    against the real time)."""
+    models = cost_models(store)
+    _, by = models.job_samples(store)
+    classes = sorted(set(by) | {c for _, c, _ in store.bench_devices()
+                                if store.latest_bench_run(device_class=c, trade=True) is not None})
+    out = []
+    for c in classes:
+        run = store.latest_bench_run(device_class=c, trade=True)
+        m = models.model(store, c, run)
+        held = models.held_out(store, c, run, last)
+        budgeted = []
+        for s in by.get(c, [])[-last:]:
+            b = store.get_job_budget(s.ident) if s.ident else None
+            if b is not None:
+                budgeted.append((b.predicted_ms, s.actual_ms))
+        coef = m.explain()
+        out.append({"device_class": c, "jobs": m.jobs, "trade_rows": m.trade_rows, "cold": m.cold,
+                    "trade_run": run, "terms": [(label, coef[k], unit) for k, label, unit in MODEL_TERMS],
+                    "held_out": held, "budgeted": _errors(budgeted), "newest": m.newest})
+    return out
+
+
 def _page_data(store: Store, device: str | None, branch: str | None, device_class: str | None) -> dict:
     combos = store.bench_devices()
     devices = sorted({d for d, _, _ in combos})
@@ -125,7 +172,8 @@ def _page_data(store: Store, device: str | None, branch: str | None, device_clas
     return {"tables": tables, "devices": devices, "device": device, "branches": branches, "branch": branch,
             "selected": sel, "selected_regressions": [v for v in sel_verdicts if v["status"] == "regression"],
             "history_measures": history_measures, "device_classes": trade_classes, "device_class": device_class,
-            "trade": trade, "front": front, "empty": latest is None}
+            "trade": trade, "front": front, "empty": latest is None, "cost_models": cost_model_panel(store),
+            "model_error_jobs": MODEL_ERROR_JOBS}
 
 
 @router.get("/dashboard", response_class=HTMLResponse)
