@@ -371,11 +371,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     from hairlook.tools.batch_bench import add_batch_bench_parser
     from hairlook.tools.bench import add_bench_parser
+    from hairlook.tools.budget_bench import add_budget_bench_parser
     from hairlook.tools.service_bench import add_service_bench_parser
 
     add_bench_parser(sub)
     add_service_bench_parser(sub.choices["bench"])   # hairlook bench service
     add_batch_bench_parser(sub.choices["bench"])     # hairlook bench batch
+    add_budget_bench_parser(sub.choices["bench"])    # hairlook bench budget
     sv = sub.add_parser("serve", help="run the REST API and the embedded render workers")
     sv.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     sv.add_argument("--port", type=int, default=8000, help="port (default 8000; 0: any free port)")
