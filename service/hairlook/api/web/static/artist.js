@@ -141,9 +141,42 @@
   remaining(MAT, [...MATERIAL_MAIN, ...LOOKDEV]).forEach((k) => jobField(`${MAT}.${k}`, $("material-more")));
 
   // ---------------------------------------------------------------------------------------------- render
-  const RENDER_MAIN = ["width", "height", "spp", "max_bounces", "max_opaque_bounces", "denoise"];
+  /* The quality is set one of three ways (the "Quality" radio group): the settings themselves (spp, bounces,
+     adaptive sampling: QUALITY_PATHS), a time budget (?time_budget_ms=: the service picks the knobs) or a quality
+     target (?target_error=: render until the estimated rel-MSE is reached, render.spp the cap). Only the chosen
+     way's fields are submitted; the others keep what was typed in them. */
+  const RENDER_MAIN = ["width", "height", "denoise"];
+  const QUALITY_MAIN = ["spp", "max_bounces", "max_opaque_bounces"];
+  const QUALITY_PATHS = new Set(QUALITY_MAIN.map((k) => "render." + k));
   RENDER_MAIN.forEach((k) => jobField("render." + k, $("render-fields")));
-  remaining("render", RENDER_MAIN).forEach((k) => jobField("render." + k, $("render-more")));
+  QUALITY_MAIN.forEach((k) => jobField("render." + k, $("quality-settings-fields")));
+  remaining("render", [...RENDER_MAIN, ...QUALITY_MAIN, "adaptive", "target_error"])
+    .forEach((k) => jobField("render." + k, $("render-more")));
+
+  // adaptive sampling (render.adaptive: null, or {noise_threshold, min_spp}): a switch and the object's fields
+  const ADAPTIVE = R.solid(R.at("render.adaptive")) || {};
+  const adaptiveOn = register(SchemaForm.makeField("render.adaptive",
+    { type: "boolean", default: false, title: "Adaptive sampling", description: ADAPTIVE.description || "" }, (n) => n),
+    $("adaptive-fields"), false);
+  const ADAPTIVE_FIELDS = {};
+  for (const k of Object.keys(ADAPTIVE.properties || {})) {
+    const f = register(SchemaForm.makeField("render.adaptive." + k, R.at("render.adaptive." + k), R.deref,
+      { label: k.replace(/_/g, " ") }), $("adaptive-fields"), false);
+    if (f) ADAPTIVE_FIELDS[k] = f;
+  }
+  const showAdaptive = () => { Object.values(ADAPTIVE_FIELDS).forEach((f) => { f.el.hidden = !adaptiveOn.get(); }); };
+  adaptiveOn.el.querySelector("input").addEventListener("change", showAdaptive);
+  function adaptiveDocument() {
+    if (!adaptiveOn.get()) return undefined;
+    const out = {};
+    for (const [k, f] of Object.entries(ADAPTIVE_FIELDS)) { const v = f.get(); out[k] = v === undefined ? f.info.default : v; }
+    return out;
+  }
+  function setAdaptive(a) {
+    adaptiveOn.set(!!(a && typeof a === "object"));
+    for (const [k, f] of Object.entries(ADAPTIVE_FIELDS)) f.set(a && typeof a === "object" ? a[k] : undefined);
+    showAdaptive();
+  }
 
   // ---------------------------------------------------------------------------------------------- geometry, LOD
   jobField("geometry.mode", $("geometry-fields"));
@@ -370,15 +403,209 @@
     tags: { type: "string", title: "Tags", description: "comma-separated tags for the job list filter" },
     time_limit_s: { anyOf: [{ type: "number", exclusiveMinimum: 0 }, { type: "null" }], default: null, title: "Time limit (s)", description: "seconds one attempt may render" },
     max_attempts: { type: "integer", default: 3, minimum: 1, maximum: 100, title: "Max attempts", description: "attempts before the job fails (transient errors are retried)" },
-    time_budget_ms: { anyOf: [{ type: "number", exclusiveMinimum: 0 }, { type: "null" }], default: null, title: "Time budget (ms per frame)",
+    time_budget_ms: { anyOf: [{ type: "number", exclusiveMinimum: 0 }, { type: "null" }], default: null, title: "Time budget per frame",
                       description: "the service picks LOD, geometry and sample settings from its latest measured trade table to fit this time, and answers with what it chose" },
   };
   const OPT = {};
   for (const [k, node] of Object.entries(OPTIONS)) {
     const f = SchemaForm.makeField("query." + k, node, (n) => n, { aliases: [k] });
-    OPT[k] = register(f, $("submit-fields"), false);
+    OPT[k] = register(f, k === "time_budget_ms" ? $("quality-budget-fields") : $("submit-fields"), false);
   }
   OPT.time_budget_ms.el.id = "time-budget-field";
+
+  // ---------------------------------------------------------------------------------------------- quality
+  const TARGET_SPP_CAP = 1024;   // the API's cap for ?target_error= when the job gives no render.spp
+  const budgetUnit = el("select", { id: "time-budget-unit", "aria-label": "Time budget unit" },
+    el("option", { value: "ms", text: "ms" }), el("option", { value: "s", text: "s" }));
+  OPT.time_budget_ms.el.querySelector(".control").append(budgetUnit);
+  OPT.time_budget_ms.el.querySelector("label .range").textContent = " > 0";
+  const targetInput = $("target-error"), targetPreset = $("target-preset"), capInput = $("target-spp-cap");
+  const fieldBox = (wrap, input, path) => {
+    const err = wrap.querySelector(".error-text");
+    return {
+      path, el: wrap, aliases: [],
+      showError(t) { wrap.classList.add("has-error"); err.textContent = err.textContent ? err.textContent + "\n" + t : t; },
+      clearError() { wrap.classList.remove("has-error"); err.textContent = ""; },
+      focus() { input.focus(); },
+    };
+  };
+  const targetField = fieldBox($("target-error-field"), targetInput, "query.target_error");
+  const capField = fieldBox($("target-cap-field"), capInput, "target.spp_cap");
+  FIELDS.set("query.target_error", targetField);
+  FIELDS.set("target_error", targetField);
+  FIELDS.set("render.target_error", targetField);
+  FIELDS.set("target.spp_cap", capField);
+
+  const syncPreset = () => {
+    const v = Number(targetInput.value.trim());
+    const hit = [...targetPreset.options].find((o) => o.value && Number(o.value) === v);
+    targetPreset.value = hit ? hit.value : "";
+  };
+  targetInput.addEventListener("input", syncPreset);
+  targetPreset.addEventListener("change", () => {
+    if (targetPreset.value) targetInput.value = targetPreset.value; else { targetInput.select(); targetInput.focus(); }
+  });
+
+  const HELP = {
+    settings: "The job renders exactly the samples per pixel, bounces and adaptive sampling set below.",
+    budget: "Give the time one frame may take: the service picks samples, bounces, LOD and geometry from its " +
+            "measured trade table to fit it, and shows what it chose. The sample settings are not sent.",
+    target: "Give the noise you accept: the render stops once its estimated rel-MSE against the converged image " +
+            "is at most this (checked after each batch), or at the sample cap. The sample settings are not sent.",
+  };
+  const modeInputs = [...form.querySelectorAll("input[name=quality-mode]")];
+  const qualityMode = () => (modeInputs.find((r) => r.checked) || modeInputs[0]).value;
+  let modeBeforeBatch = null;   // a time budget is for single jobs: the mode to go back to after a wedge
+  function showQualityMode() {
+    const m = qualityMode();
+    $("quality").dataset.mode = m;
+    document.querySelectorAll(".quality-pane").forEach((p) => { p.hidden = p.dataset.mode !== m; });
+    $("quality-help").textContent = HELP[m];
+    hideQualityAnswer();
+  }
+  function setQualityMode(m) {
+    const r = modeInputs.find((x) => x.value === m && !x.disabled) || modeInputs[0];
+    r.checked = true;
+    showQualityMode();
+  }
+  modeInputs.forEach((r) => r.addEventListener("change", () => { modeBeforeBatch = null; showQualityMode(); }));
+
+  function hideQualityAnswer() { const b = $("quality-answer"); b.hidden = true; b.replaceChildren(); b.className = "quality-answer"; }
+  function showQualityAnswer(kind, ...children) {
+    const b = $("quality-answer");
+    b.className = "quality-answer " + kind;
+    HL.fill(b, ...children);
+    b.hidden = false;
+  }
+
+  /* the time budget in ms, the target, the cap: what the artist typed, checked as the API will */
+  function budgetMs() {
+    const v = OPT.time_budget_ms.get();
+    if (v === undefined || v === null) {
+      throw new SchemaForm.ClientError("query.time_budget_ms: enter the time one frame may take (ms or s), or pick another way to set the quality");
+    }
+    if (!(v > 0)) throw new SchemaForm.ClientError(`query.time_budget_ms: ${v} is not allowed; a time > 0`);
+    return budgetUnit.value === "s" ? +(v * 1000).toPrecision(12) : v;   // 1.1 s is 1100 ms, not 1100.0000000000002
+  }
+  function targetError() {
+    const t = targetInput.value.trim();
+    const v = Number(t);
+    if (t === "") throw new SchemaForm.ClientError("query.target_error: enter a rel-MSE target (preview 0.05, lookdev 0.01, final 0.002)");
+    if (!Number.isFinite(v)) throw new SchemaForm.ClientError(`query.target_error: ${JSON.stringify(t)} is not a number`);
+    if (!(v > 0 && v <= 1)) throw new SchemaForm.ClientError(`query.target_error: ${v} is not allowed; a rel-MSE > 0 and at most 1`);
+    return v;
+  }
+  function sppCap() {
+    const t = capInput.value.trim();
+    if (t === "") return undefined;
+    const v = Number(t);
+    if (!Number.isInteger(v) || v < 1 || v > 1048576) {
+      throw new SchemaForm.ClientError(`target.spp_cap: ${JSON.stringify(t)} is not allowed; a whole number of samples from 1 to 1048576`);
+    }
+    return v;
+  }
+
+  /* the query parameters of the chosen way (single jobs; a wedge or turntable carries render.target_error) */
+  function qualityParams() {
+    if (kind() !== "job") return {};
+    const m = qualityMode();
+    if (m === "budget") return { time_budget_ms: budgetMs() };
+    if (m === "target") return { target_error: targetError() };
+    return {};
+  }
+
+  /* the quality part of the job document: the settings (settings), the cap (target) */
+  function qualityDocument(doc) {
+    const m = qualityMode();
+    if (m === "settings") {
+      const a = adaptiveDocument();
+      if (a) setPath(doc, "render.adaptive", a);
+    } else if (m === "target") {
+      const cap = sppCap();
+      if (cap !== undefined) setPath(doc, "render.spp", cap);
+      if (kind() !== "job") {   // the batch endpoints take the job as it is: the target in the document
+        setPath(doc, "render.target_error", targetError());
+        if (cap === undefined) setPath(doc, "render.spp", TARGET_SPP_CAP);
+      }
+    }
+    return doc;
+  }
+
+  function qualityState() {
+    return { mode: qualityMode(), budget: OPT.time_budget_ms.get(), unit: budgetUnit.value,
+             target: targetInput.value, cap: capInput.value };
+  }
+  function setQualityState(q) {
+    if (!q || typeof q !== "object") return;
+    if (q.budget !== undefined) OPT.time_budget_ms.set(q.budget);
+    if (q.unit === "ms" || q.unit === "s") budgetUnit.value = q.unit;
+    if (typeof q.target === "string") { targetInput.value = q.target; syncPreset(); }
+    if (typeof q.cap === "string") capInput.value = q.cap;
+    if (q.mode) setQualityMode(q.mode);
+  }
+  function resetQuality() {
+    OPT.time_budget_ms.reset();
+    budgetUnit.value = "ms";
+    targetInput.value = "0.01";
+    syncPreset();
+    capInput.value = "";
+    setAdaptive(null);
+    modeBeforeBatch = null;
+    setQualityMode("settings");
+  }
+
+  /* The service's 422 for the chosen way, in plain words next to the control. */
+  const num = (v) => { const x = Number(v); return Number.isFinite(x) ? String(+x.toPrecision(4)) : String(v); };
+  function explainBudget(line) {
+    const text = line.replace(/^(query\.)?time_budget_ms:\s*/, "");
+    let m = /no setting fits a time budget of ([\d.e+-]+) ms: the fastest (?:Pareto )?setting, '([^']*)', (?:is predicted at ([\d.e+-]+) ms for this job|was measured at ([\d.e+-]+) ms)/.exec(text);
+    if (m) {
+      const t = Number(m[3] || m[4]);
+      const need = Math.ceil(t * (1 + 5e-4));   // the answer has 4 significant digits: the true time is at most this
+      const use = el("button", { type: "button", id: "budget-use-closest", text: `Use ${need} ms`,
+        onclick: () => { budgetUnit.value = "ms"; OPT.time_budget_ms.set(need); OPT.time_budget_ms.clearError(); hideQualityAnswer(); } });
+      return [el("p", { text: `Nothing fits ${num(m[1])} ms. The fastest setting the service knows (${m[2]}) is ` +
+        (m[3] ? `predicted to take ${num(t)} ms for this job` : `measured at ${num(t)} ms`) +
+        `. Allow at least ${need} ms, or set the quality another way.` }), use];
+    }
+    m = /no trade table has been posted for device class '([^']+)'/.exec(text);
+    if (m) {
+      return [el("p", { text: `The service cannot turn a time into settings yet: no trade table has been measured ` +
+        `for the '${m[1]}' devices (run \`hairlook trade\` on one and \`hairlook bench post out/trade/trade.json\`). ` +
+        "Use a quality target or the settings meanwhile." })];
+    }
+    m = /which device class\? (.*?);/.exec(text);
+    if (m) {
+      return [el("p", { text: `The service cannot predict render times: it does not know which device will render ` +
+        `the job (${m[1]}).` })];
+    }
+    return [el("p", { text: "The time budget was refused: " + text })];
+  }
+  function explainQualityRefusal(lines, status) {
+    const m = qualityMode();
+    const key = m === "budget" ? /^(query\.)?time_budget_ms:/ : m === "target" ? /^(query\.|render\.)?target_error:|^target\.spp_cap:/ : null;
+    if (!key) return;
+    const mine = lines.filter((l) => key.test(l.trim()));
+    if (!mine.length) return;
+    const bare = (l) => l.trim().replace(/^[\w.]+:\s*/, "");
+    if (status === "not sent") { showQualityAnswer("refused", ...mine.map((l) => el("p", { text: "Not sent: " + bare(l) }))); return; }
+    const parts = m === "budget" ? mine.flatMap(explainBudget)
+      : mine.map((l) => el("p", { text: "The quality target was refused: " + bare(l) }));
+    showQualityAnswer("refused", ...parts);   // the service's own line is at the field
+  }
+
+  /* what the service chose for a budget, or the target the job renders to, next to the control */
+  function explainAccepted(job, params) {
+    if (params.time_budget_ms !== undefined && job.budget) {
+      const b = job.budget;
+      showQualityAnswer("ok", el("p", { text: `The service chose ${b.chosen || "a setting"} for ${num(b.budget_ms)} ms: ` +
+        `predicted ${num(b.predicted_ms)} ms` + (b.predicted_error !== undefined && b.predicted_error !== null
+          ? `, rel-MSE about ${num(b.predicted_error)}` : "") + "." }));
+    } else if (params.target_error !== undefined) {
+      showQualityAnswer("ok", el("p", { text: `Renders until the estimated rel-MSE is at most ${num(params.target_error)}, ` +
+        `or ${num(sppCap() || TARGET_SPP_CAP)} samples per pixel.` }));
+    }
+  }
 
   // ---------------------------------------------------------------------------------------------- wedge
   const WEDGE_CHOICES = [];
@@ -469,7 +696,13 @@
   function showKind() {
     const k = kind();
     document.querySelectorAll("fieldset[data-kind]").forEach((fs) => { fs.hidden = fs.dataset.kind !== k; });
-    for (const name of ["tags", "time_limit_s", "max_attempts", "time_budget_ms"]) OPT[name].el.hidden = k !== "job";
+    for (const name of ["tags", "time_limit_s", "max_attempts"]) OPT[name].el.hidden = k !== "job";
+    const budgetRadio = $("quality-mode-budget");
+    budgetRadio.disabled = k !== "job";
+    budgetRadio.closest("label").title = k === "job" ? "the time one frame may take; the service picks the settings"
+      : "a time budget is for single jobs; a wedge or turntable takes settings or a quality target";
+    if (k !== "job" && qualityMode() === "budget") { modeBeforeBatch = "budget"; setQualityMode("settings"); }
+    else if (k === "job" && modeBeforeBatch) { setQualityMode(modeBeforeBatch); modeBeforeBatch = null; }
     $("submit-button").textContent = k === "job" ? "Render" : k === "wedge" ? "Render wedge" : "Render turntable";
   }
   form.querySelectorAll("input[name=submit-kind]").forEach((r) => r.addEventListener("change", showKind));
@@ -499,12 +732,14 @@
     const doc = { scene: { grooms: [{ source: groomSource() }] } };
     const mesh = meshSource();
     if (mesh) doc.scene.meshes = [{ source: mesh }];
+    const settings = qualityMode() === "settings";
     for (const f of JOB_FIELDS) {
       if (!mesh && f.path.startsWith(M + ".")) continue;
+      if (!settings && QUALITY_PATHS.has(f.path)) continue;   // a budget or a target sets these
       const v = f.value();
       if (v !== undefined) setPath(doc, f.path, v);
     }
-    return lightingDocument(doc);
+    return lightingDocument(qualityDocument(doc));
   }
 
   /* a document with a rig gets the lights the rig expands into (from the service), after its own, so that it
@@ -517,8 +752,25 @@
     return null;
   }
 
-  function loadDocument(doc) {
+  /* the form showing `doc`; `budget`: the job's time-budget answer (GET /v1/jobs/{id}), when it had one */
+  function loadDocument(doc, budget) {
     JOB_FIELDS.forEach((f) => f.set(getPath(doc, f.path)));
+    setAdaptive(getPath(doc, "render.adaptive"));
+    const target = getPath(doc, "render.target_error");
+    if (typeof target === "number") {   // a quality target: its cap in the target's pane, the settings left alone
+      const spp = getPath(doc, "render.spp");
+      targetInput.value = String(target);
+      syncPreset();
+      capInput.value = spp !== undefined && spp !== TARGET_SPP_CAP ? String(spp) : "";
+      FIELDS.get("render.spp").reset();
+      setQualityMode("target");
+    } else if (budget && typeof budget.budget_ms === "number") {   // the settings show what the budget chose
+      budgetUnit.value = "ms";
+      OPT.time_budget_ms.set(budget.budget_ms);
+      setQualityMode("budget");
+    } else {
+      setQualityMode("settings");
+    }
     const lights = getPath(doc, "scene.lights");
     const rig = getPath(doc, "scene.rig");
     setRig(rig);
@@ -541,6 +793,7 @@
     setRig(null);
     setLights(DEFAULT_LIGHTS);
     Object.values(OPT).forEach((f) => f.reset());
+    resetQuality();
     setGroomSource(null);
     meshKind.value = "builtin:sphere";
     showMeshKind();
@@ -584,7 +837,7 @@
     let first = null;
     for (const line of lines) {
       const path = errorPath(line);
-      let f = fieldFor(path);
+      let f = qualityMode() === "target" && path === "render.spp" ? FIELDS.get("target.spp_cap") : fieldFor(path);
       if (f && path === G + ".source") {   // a builtin parameter out of range: mark that parameter too
         const pm = /parameter (\w+)/.exec(line);
         if (pm && BUILTIN_PARAMS[pm[1]]) BUILTIN_PARAMS[pm[1]].showError(line);
@@ -598,6 +851,21 @@
     box.append(el("b", { text: `${status ? status + ": " : ""}${lines.length} error(s)` + (placed ? `, ${placed} shown at their fields` : "") }));
     if (unplaced.length) box.append(el("ul", {}, unplaced.map((l) => el("li", { text: l }))));
     if (first) { first.el.closest("details") && (first.el.closest("details").open = true); first.el.scrollIntoView({ block: "center" }); first.focus(); }
+    explainQualityRefusal(lines, status);
+  }
+
+  /* the error lines of an API refusal: the job's own lines, the detail, or FastAPI's list of query errors
+     ({"detail": [{"loc": ["query", "target_error"], "msg": ...}]}) as "target_error: msg" */
+  function refusalLines(e) {
+    if (e.errors.length) return e.errors;
+    const d = e.body && e.body.detail;
+    if (Array.isArray(d)) {
+      return d.map((x) => {
+        const loc = Array.isArray(x.loc) ? x.loc.filter((p, i) => !(i === 0 && (p === "query" || p === "body"))).join(".") : "";
+        return (loc ? loc + ": " : "") + (x.msg || JSON.stringify(x)) + (x.input !== undefined ? ` (got ${JSON.stringify(x.input)})` : "");
+      });
+    }
+    return [e.message];
   }
 
   // ---------------------------------------------------------------------------------------------- submit
@@ -614,10 +882,12 @@
   async function submit(ev) {
     ev.preventDefault();
     clearErrors();
+    hideQualityAnswer();
     $("budget-result").hidden = true;
-    let doc;
+    let doc, quality;
     try {
       doc = buildDocument();
+      quality = qualityParams();
     } catch (e) {
       if (e instanceof SchemaForm.ClientError) { showErrors([e.message], "not sent"); return; }
       throw e;
@@ -630,8 +900,8 @@
       const rigErrors = await withRigLights(doc);
       if (rigErrors) { $("submit-state").textContent = "not sent"; showErrors(rigErrors, 422); return; }
       if (k === "job") {
-        const params = {};
-        for (const name of ["priority", "time_limit_s", "max_attempts", "time_budget_ms"]) {
+        const params = { ...quality };
+        for (const name of ["priority", "time_limit_s", "max_attempts"]) {
           const v = OPT[name].get();
           if (v !== undefined && v !== null && !(name === "priority" && v === 0) && !(name === "max_attempts" && v === 3)) params[name] = v;
         }
@@ -646,6 +916,7 @@
           b.hidden = false;
           b.replaceChildren(el("p", { class: "muted", text: "The service did not report a time-budget choice for this job (its answer has no 'budget' field)." }));
         }
+        explainAccepted(job, params);
         saveLast(doc);
         pollJobs(true);
       } else {
@@ -670,7 +941,7 @@
       if (!(e instanceof HL.ApiError)) throw e;
       $("submit-state").textContent = `refused (${e.status || "no answer"})`;
       if (e.status === 401) { $("submit-state").textContent = "401: the service needs a valid API token"; }
-      else showErrors(e.errors.length ? e.errors : [e.message], e.status);
+      else showErrors(refusalLines(e), e.status);
     } finally {
       btn.disabled = false;
     }
@@ -680,12 +951,22 @@
   $("json-button").addEventListener("click", () => {
     const pre = $("job-json");
     if (!pre.hidden) { pre.hidden = true; return; }
-    try { pre.textContent = JSON.stringify(buildDocument(), null, 2); } catch (e) { pre.textContent = e.message; }
+    try {
+      const doc = buildDocument();
+      const q = query(qualityParams());
+      pre.textContent = (q ? `POST ${kind() === "job" ? "/v1/jobs" : "/v1/batches"}${q}\n` : "") + JSON.stringify(doc, null, 2);
+    } catch (e) { pre.textContent = e.message; }
     pre.hidden = false;
   });
 
   const LAST_KEY = "hairlook.lastJob";
-  function saveLast(doc) { try { localStorage.setItem(LAST_KEY, JSON.stringify(doc)); } catch (e) { /* ignore */ } }
+  const QUALITY_KEY = "hairlook.lastQuality";
+  function saveLast(doc) {
+    try {
+      localStorage.setItem(LAST_KEY, JSON.stringify(doc));
+      localStorage.setItem(QUALITY_KEY, JSON.stringify(qualityState()));
+    } catch (e) { /* ignore */ }
+  }
 
   // ---------------------------------------------------------------------------------------------- assets
   function ensureAssetOption(sel, id, label) {
@@ -802,7 +1083,7 @@
   async function editJob(id) {
     try {
       const j = await api("GET", "/v1/jobs/" + id);
-      loadDocument(j.document || {});
+      loadDocument(j.document || {}, j.budget);
       toast(`Loaded job ${id.slice(0, 8)} into the form`);
       form.scrollIntoView({ block: "start" });
     } catch (e) { if (e instanceof HL.ApiError) toast(e.message, "error"); else throw e; }
@@ -943,7 +1224,12 @@
   const from = new URLSearchParams(location.search).get("from");
   if (from) editJob(from);
   else {
-    try { const last = localStorage.getItem(LAST_KEY); if (last) loadDocument(JSON.parse(last)); } catch (e) { /* ignore */ }
+    try {
+      const last = localStorage.getItem(LAST_KEY);
+      if (last) loadDocument(JSON.parse(last));
+      const q = localStorage.getItem(QUALITY_KEY);
+      if (last && q) setQualityState(JSON.parse(q));
+    } catch (e) { /* ignore */ }
   }
   try { const lastBatch = localStorage.getItem(BATCH_KEY); if (lastBatch) followBatch(lastBatch); } catch (e) { /* ignore */ }
   pollJobs(true);
