@@ -355,6 +355,7 @@ def test_time_budget_field_is_sent_as_the_query_parameter(page, shot, svc):
     with_token(page)
     page.goto(svc.url + "/")
     fill_tiny(page)
+    page.check("#quality-mode-budget")  # the budget is one of the three ways to set quality
     page.fill("#f-query-time_budget_ms", "500")
     with page.expect_response(lambda r: r.url.startswith(svc.url + "/v1/jobs")
                               and r.request.method == "POST") as resp:
