@@ -1,7 +1,9 @@
 """Run one hairpt command: JSON events from stdout, stderr kept, a time limit, cancellation, typed failures.
 
-hairpt writes one JSON object per line on stdout (``progress``, ``done``, ``error``; docs/RENDERER.md) and human
-text on stderr. ``run_hairpt`` is the only function in the package that starts the binary.
+hairpt writes one JSON object per line on stdout (``progress``, ``preview``, ``done``, ``error``; docs/RENDERER.md)
+and human text on stderr. ``run_hairpt`` is the only function in the package that starts the binary. The events a
+caller follows (``progress``, ``preview``) are read here, by ``notify``, for the one-shot process and the warm
+session (hairlook.renderer.session) alike.
 """
 
 from __future__ import annotations
@@ -17,6 +19,11 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 from hairlook.renderer.errors import RENDERER_KINDS, RenderFailed, signal_name
 from hairlook.renderer.locate import require_hairpt
@@ -70,6 +77,36 @@ class Progress:
         return min(1.0, self.batch / self.batches) if self.batches > 0 else 0.0
 
 
+@dataclass(frozen=True)
+class Preview:
+    """A progressive preview hairpt wrote after a batch (``--preview PATH``; serve's ``"preview"``): the frame so
+    far, each pixel's mean over the ``samples`` it took. hairpt replaces the file (a rename) after a later batch,
+    so read it in the callback: ``read()``, ``beauty()``."""
+
+    path: Path
+    samples: int
+    batch: int
+    width: int
+    height: int
+
+    def read(self) -> np.ndarray:
+        """float32[H, W, 4]: the RGBA frame (little-endian float32, rows top to bottom). Raises OSError when the
+        file is missing or not width x height x 16 bytes."""
+        import numpy as np
+
+        want = self.width * self.height * 16
+        with open(self.path, "rb") as f:     # one open: a rename meanwhile leaves this frame readable
+            data = f.read(want + 1)
+        if len(data) != want:
+            raise OSError(f"the preview {self.path} is {len(data)} bytes; {self.width} x {self.height} RGBA float32 "
+                          f"is {want}")
+        return np.frombuffer(data, dtype="<f4").reshape(self.height, self.width, 4).astype(np.float32)
+
+    def beauty(self) -> np.ndarray:
+        """float32[H, W, 3]: the frame's RGB, as read_beauty gives a finished render's."""
+        return self.read()[..., :3]
+
+
 @dataclass
 class HairptRun:
     """A successful run: the ``done`` event (None for commands that print none), every event, stderr."""
@@ -85,6 +122,29 @@ def _progress(ev: dict) -> Progress:
     return Progress(batch=int(ev.get("batch", 0)), batches=int(ev.get("batches", 0)),
                     samples=int(ev.get("samples", 0)), spp=int(ev.get("spp", 0)),
                     elapsed_s=float(ev.get("elapsed_s", 0.0)))
+
+
+def _preview(ev: dict) -> Preview | None:
+    """A ``preview`` event as a Preview; None when it names no file or no frame size (nothing to read)."""
+    try:
+        p = Preview(path=Path(str(ev["path"])), samples=int(ev.get("samples", 0)), batch=int(ev.get("batch", 0)),
+                    width=int(ev["width"]), height=int(ev["height"]))
+    except (KeyError, TypeError, ValueError):
+        return None
+    return p if p.width > 0 and p.height > 0 and str(ev["path"]) else None
+
+
+def notify(ev: dict, on_progress: Callable[[Progress], None] | None,
+           on_preview: Callable[[Preview], None] | None) -> None:
+    """Hand a ``progress`` or ``preview`` event to its callback (any other event: nothing). A callback's exception
+    propagates: the caller stops the render with it."""
+    kind = ev.get("event")
+    if kind == "progress" and on_progress is not None:
+        on_progress(_progress(ev))
+    elif kind == "preview" and on_preview is not None:
+        p = _preview(ev)
+        if p is not None:
+            on_preview(p)
 
 
 def parse_event(line: str) -> dict | None:
@@ -130,12 +190,14 @@ def _stop(proc: subprocess.Popen) -> None:
 def run_hairpt(args: Sequence[str], *, exe: str | None = None, device: int | str | None = None,
                on_progress: Callable[[Progress], None] | None = None, timeout_s: float | None = None,
                cancel: threading.Event | None = None, env: dict[str, str] | None = None,
-               capture_stdout: bool = False) -> HairptRun:
+               capture_stdout: bool = False, on_preview: Callable[[Preview], None] | None = None) -> HairptRun:
     """Run ``hairpt ARGS [--device D]`` to the end. Raises RendererNotFound when there is no binary, and
     RenderFailed (kind: hairpt's own, or signal / timeout / cancelled / protocol) when the run fails.
 
     ``timeout_s`` and ``cancel`` stop the run (SIGTERM to its process group, SIGKILL after TERM_GRACE_S).
-    ``capture_stdout``: stdout is one document (``devices --json``), returned whole in ``HairptRun.stdout``."""
+    ``capture_stdout``: stdout is one document (``devices --json``), returned whole in ``HairptRun.stdout``.
+    ``on_progress`` / ``on_preview``: called (in this thread) for every ``progress`` / ``preview`` event (a render
+    with ``--preview PATH`` in ARGS writes previews)."""
     exe = exe or require_hairpt()
     cmd = [exe, *map(str, args)]
     if device is not None:
@@ -187,9 +249,8 @@ def run_hairpt(args: Sequence[str], *, exe: str | None = None, device: int | str
                 continue
             events.append(ev)
             kind = ev.get("event")
-            if kind == "progress" and on_progress is not None:
-                on_progress(_progress(ev))
-            elif kind == "done":
+            notify(ev, on_progress, on_preview)
+            if kind == "done":
                 done = ev
             elif kind == "error":
                 error = ev

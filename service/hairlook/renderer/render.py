@@ -8,6 +8,10 @@ Outputs in ``out``: render.exr (beauty + AOVs, plus denoised.R/G/B when denoised
 Outputs appear only when complete: a run holds an exclusive lock on ``out`` (a second run into the same folder is
 refused, so two jobs never swap scenes), removes the previous run's outputs first, works in ``out/.partial-*``
 and moves each finished file into place with a rename, metrics.json last. What a run did not produce is not there.
+
+Progressive previews (``on_preview``): the renderer writes the frame so far to ``.partial-*/.preview.rgba`` after
+its batches and ``on_preview`` gets each (hairlook.renderer.process.Preview: read it in the callback). The file is
+removed before the outputs are published: a preview is never one of them.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from hairlook.images.io import read_beauty, tonemap_preview, write_png
 from hairlook.prepare.cache import PrepareCache
 from hairlook.prepare.pipeline import prepare_job
 from hairlook.renderer.errors import RenderFailed
-from hairlook.renderer.process import Progress, run_hairpt
+from hairlook.renderer.process import Preview, Progress, run_hairpt
 from hairlook.renderer.session import RendererSession
 from hairlook.schema.job import Job, load_job, validate_job
 
@@ -68,6 +72,7 @@ OUTPUT_NAMES = ("render.exr", "render.exr.f32", "render.exr.json", "metrics.json
                 "render_denoised.png", "prepared")
 LOCK_NAME = ".hairlook.lock"
 PARTIAL_PREFIX = ".partial-"
+PREVIEW_NAME = ".preview.rgba"        # the renderer's progressive preview, in the run's stage, never published
 
 
 class OutputInUse(OSError):
@@ -118,7 +123,8 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
                timeout_s: float | None = None, cancel: threading.Event | None = None,
                exe: str | None = None, policy: AccessPolicy | None = None,
                pipeline_cache: str | Path | None = None, prepare_cache: PrepareCache | None = None,
-               session: RendererSession | None = None) -> RenderResult:
+               session: RendererSession | None = None,
+               on_preview: Callable[[Preview], None] | None = None) -> RenderResult:
     """Render ``job`` (a Job, a job dict or a job file) into ``out``.
 
     ``job_path``: where a Job or dict came from (relative ``file:`` sources resolve against its folder).
@@ -129,7 +135,9 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
     ``prepare_cache``: a hairlook.prepare.cache.PrepareCache (PrepareCache.from_settings()) the geometry arrays are
     taken from and stored in; metrics.json then reports ``cache.prepare`` {hit, key, bytes, ms}.
     ``session``: a warm renderer (hairlook.renderer.session) to render with instead of a ``hairpt render``
-    process; ``device``, ``exe`` and ``pipeline_cache`` are then the session's own. Raises
+    process; ``device``, ``exe`` and ``pipeline_cache`` are then the session's own. ``on_preview``: called with
+    the frame so far after path-tracing batches (at most every 250 ms, never after the last: the result follows),
+    in the thread that follows the renderer; an exception in it stops the render. Raises
     JobError / AssetError for bad input, RendererNotFound, RenderFailed (typed, see hairlook.renderer.errors),
     DenoiseError when the job asked for denoising and it failed."""
     t_start = time.perf_counter()
@@ -143,7 +151,7 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
             result = _render_into(job, base_path, stage, prepared, device=device, exposure=exposure,
                                   previews=previews, on_progress=on_progress, timeout_s=timeout_s, cancel=cancel,
                                   exe=exe, policy=policy, pipeline_cache=pipeline_cache,
-                                  prepare_cache=prepare_cache, session=session)
+                                  prepare_cache=prepare_cache, session=session, on_preview=on_preview)
             _publish(stage, out)
         finally:
             shutil.rmtree(stage, ignore_errors=True)
@@ -158,7 +166,7 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
 
 def _render_into(job: Job, base_path: Path, stage: Path, prepared: str | Path | None, *, device, exposure,
                  previews, on_progress, timeout_s, cancel, exe, policy, pipeline_cache,
-                 prepare_cache=None, session=None) -> RenderResult:
+                 prepare_cache=None, session=None, on_preview=None) -> RenderResult:
     seconds: dict[str, float] = {}
     t = time.perf_counter()
     prepare_report: dict[str, Any] = {}
@@ -167,15 +175,24 @@ def _render_into(job: Job, base_path: Path, stage: Path, prepared: str | Path | 
                                                                     cache_report=prepare_report)
     seconds["prepare"] = time.perf_counter() - t
 
-    if session is not None:
-        run = session.render(scene, stage, on_progress=on_progress, timeout_s=timeout_s, cancel=cancel)
-    else:
-        args = ["render", str(scene), "--out", str(stage)]
-        if pipeline_cache is not None:   # a folder: hairpt keeps one cache file per device in it
-            Path(pipeline_cache).mkdir(parents=True, exist_ok=True)
-            args += ["--pipeline-cache", str(pipeline_cache)]
-        run = run_hairpt(args, exe=exe, device=device, on_progress=on_progress, timeout_s=timeout_s,
-                         cancel=cancel)
+    preview = stage / PREVIEW_NAME if on_preview is not None else None
+    try:
+        if session is not None:
+            run = session.render(scene, stage, on_progress=on_progress, timeout_s=timeout_s, cancel=cancel,
+                                 preview=preview, on_preview=on_preview)
+        else:
+            args = ["render", str(scene), "--out", str(stage)]
+            if pipeline_cache is not None:   # a folder: hairpt keeps one cache file per device in it
+                Path(pipeline_cache).mkdir(parents=True, exist_ok=True)
+                args += ["--pipeline-cache", str(pipeline_cache)]
+            if preview is not None:
+                args += ["--preview", str(preview)]
+            run = run_hairpt(args, exe=exe, device=device, on_progress=on_progress, timeout_s=timeout_s,
+                             cancel=cancel, on_preview=on_preview)
+    finally:
+        if preview is not None:   # the frame so far is not an output (nor is a write cut short)
+            for p in (preview, preview.with_name(preview.name + ".tmp")):
+                p.unlink(missing_ok=True)
     seconds["render"] = run.seconds
     if run.done is None:
         raise RenderFailed("protocol", "the renderer exited 0 without a done event", exit_code=0,

@@ -4,7 +4,8 @@ The process creates its Vulkan instance, device and pipelines once and keeps the
 device (by the prepared scene's ``geometry_key``), so a job pays for its render, not for start-up, pipeline
 creation, uploads and BLAS builds it already did. The protocol (JSON lines on stdin and stdout, docs/RENDERER.md
 "The warm renderer") is known here and nowhere else: callers see ``RendererSession.render``, which behaves like
-``run_hairpt(["render", ...])``: the same progress, the same ``HairptRun``, the same typed ``RenderFailed``.
+``run_hairpt(["render", ...])``: the same progress and previews, the same ``HairptRun``, the same typed
+``RenderFailed``.
 
 Faults cost one attempt, never the session:
 
@@ -36,10 +37,11 @@ from hairlook.renderer.locate import require_hairpt
 from hairlook.renderer.process import (
     STDERR_KEEP,
     HairptRun,
+    Preview,
     Progress,
     _die_with_parent,
-    _progress,
     exit_failure,
+    notify,
     parse_event,
 )
 
@@ -301,9 +303,13 @@ class RendererSession:
                 self._call("clear_cache")
 
     def render(self, scene: str | Path, out: str | Path, *, on_progress: Callable[[Progress], None] | None = None,
-               timeout_s: float | None = None, cancel: threading.Event | None = None) -> HairptRun:
+               timeout_s: float | None = None, cancel: threading.Event | None = None,
+               preview: str | Path | None = None,
+               on_preview: Callable[[Preview], None] | None = None) -> HairptRun:
         """Render the prepared ``scene`` into ``out`` (render.exr, metrics.json), as ``hairpt render`` does.
-        Raises RenderFailed (hairpt's kinds, or signal / timeout / cancelled / protocol)."""
+        ``preview``: a file the renderer writes the frame so far to after its batches (``hairpt render --preview``),
+        each announced to ``on_preview``. Raises RenderFailed (hairpt's kinds, or signal / timeout / cancelled /
+        protocol)."""
         with self._lock:
             t0 = time.monotonic()
             if cancel is not None and cancel.is_set():
@@ -312,12 +318,15 @@ class RendererSession:
                 self._spawn()
             rid = f"render-{next(self._ids)}"
             err_mark = self._stderr_count
+            request = {"op": "render", "id": rid, "scene": str(scene), "out": str(out)}
+            if preview is not None:
+                request["preview"] = str(preview)
             try:
-                self._send({"op": "render", "id": rid, "scene": str(scene), "out": str(out)})
+                self._send(request)
             except OSError:
                 raise self._dead("a render", t0) from None
             try:
-                return self._await_render(rid, t0, err_mark, on_progress, timeout_s, cancel)
+                return self._await_render(rid, t0, err_mark, on_progress, timeout_s, cancel, on_preview)
             except RenderFailed:
                 raise
             except BaseException:   # the caller's callback raised, or an interrupt: stop the render with it
@@ -325,7 +334,8 @@ class RendererSession:
                 raise
 
     def _await_render(self, rid: str, t0: float, err_mark: int, on_progress: Callable[[Progress], None] | None,
-                      timeout_s: float | None, cancel: threading.Event | None) -> HairptRun:
+                      timeout_s: float | None, cancel: threading.Event | None,
+                      on_preview: Callable[[Preview], None] | None = None) -> HairptRun:
         """The events of render ``rid`` until it ends (the rules of ``render``)."""
         events: list[dict] = []
         stopped: str | None = None
@@ -360,9 +370,9 @@ class RendererSession:
                 continue
             events.append(ev)
             kind = ev.get("event")
-            if kind == "progress":
-                if on_progress is not None and stopped is None:
-                    on_progress(_progress(ev))
+            if kind in ("progress", "preview"):
+                if stopped is None:
+                    notify(ev, on_progress, on_preview)
             elif kind == "done":
                 if stopped is not None:
                     raise self._stopped(stopped, timeout_s, t0, self._stderr_since(err_mark))
