@@ -98,6 +98,10 @@ class Settings(BaseSettings):
     warm_renderer: bool = Field(
         True, description="render workers keep one long-lived renderer per device (hairpt serve: pipelines and "
                           "recent scene geometry stay on the device between jobs); false: a hairpt process per job")
+    progress_previews: bool = Field(
+        True, description="render workers publish the beauty so far after the renderer's batches (at most every "
+                          "250 ms) while a job runs: GET /v1/jobs/{id}/progress.png and the job's `preview` "
+                          "events; false: none")
     scene_cache_bytes: int | None = Field(
         None, ge=0, description="bytes of scene geometry (device buffers, BLAS, TLAS) a warm renderer keeps "
                                 "between jobs, least recently used evicted first. Default: a quarter of the "

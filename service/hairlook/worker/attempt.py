@@ -7,6 +7,9 @@ stays private to the API. Either way the rules are the same: bad input (JobError
 good, a RenderFailed fails it with the renderer's kind (transient kinds go back to the queue while attempts are
 left), a lost lease or a client's cancel stops hairpt, and only the lease holder publishes, once.
 
+While it renders, the attempt publishes progressive previews through the port (``JobPort.preview``; the
+publisher is hairlook.worker.previews), closed before the outcome is reported, so no preview follows a result.
+
 ``publish_outputs`` is the one place a finished attempt's folder becomes the job's result: moved (``os.replace``)
 to ``<outputs>/<job_id>/<attempt>/`` and recorded by ``store.succeed``; a worker that lost its lease meanwhile
 gets None and the folder is removed, and the folder of an attempt whose process died between its rename and
@@ -31,6 +34,7 @@ from hairlook.images.denoise import DenoiseError
 from hairlook.renderer import Progress, RendererNotFound, RenderFailed, render_job
 from hairlook.schema.job import JobError, validate_job
 from hairlook.store import Heartbeat, JobRecord, JobStatus, Store
+from hairlook.worker.previews import PROGRESS_DIR, PreviewPublisher, clear_progress, write_progress
 from hairlook.worker.renderers import WorkerRenderer
 from hairlook.worker.reuse import Reused, publish_reused, stored_key, try_reuse
 
@@ -79,6 +83,9 @@ class JobPort(Protocol):
     def publish(self, job: JobRecord, worker_id: str, work: Path, timings: dict[str, Any],
                 device: str | None) -> JobStatus | None: ...
 
+    # optional: ``preview(job, worker_id, png, info)`` makes ``png`` the running job's progress preview (a port
+    # without it gets none)
+
 
 def strip_non_outputs(work: Path) -> None:
     for name in NOT_OUTPUTS:
@@ -97,24 +104,25 @@ def publish_outputs(store: Store, outputs: Path, job_id: str, attempt: int, work
     final = outputs / job_id / str(attempt)
     final.parent.mkdir(parents=True, exist_ok=True)
     # an earlier attempt's folder is garbage: that attempt's process died between its rename and its succeed
-    # (this worker holds the lease now, so no earlier attempt can still publish)
-    _remove_other_attempts(final)
+    # (this worker holds the lease now, so no earlier attempt can still publish); the progress preview stays
+    # until the result is recorded (the job is running until then), then goes with the other siblings
+    _remove_other_attempts(final, keep=(PROGRESS_DIR,))
     if final.exists():
         shutil.rmtree(final)
     strip_non_outputs(work)
     os.replace(work, final)
     if store.succeed(job_id, worker_id, str(final), timings=timings, device=device,
                      reuse_key=stored_key(timings), reused_from=reused_from):
-        _remove_other_attempts(final)   # one that a stale worker renamed in meanwhile
+        _remove_other_attempts(final)   # one that a stale worker renamed in meanwhile, and the progress preview
         return JobStatus.succeeded
     log.warning("job %s: lease lost before publishing; discarding %s", job_id, final)
     shutil.rmtree(final, ignore_errors=True)
     return None
 
 
-def _remove_other_attempts(final: Path) -> None:
+def _remove_other_attempts(final: Path, keep: tuple[str, ...] = ()) -> None:
     for sibling in final.parent.iterdir():
-        if sibling.name != final.name:
+        if sibling.name != final.name and sibling.name not in keep:
             shutil.rmtree(sibling, ignore_errors=True)
 
 
@@ -131,13 +139,23 @@ class StorePort:
         return self.store.worker_heartbeat(worker_id, current_job)
 
     def fail(self, job_id, worker_id, error, kind, transient):
-        return self.store.fail(job_id, worker_id, error, kind=kind, transient=transient)
+        status = self.store.fail(job_id, worker_id, error, kind=kind, transient=transient)
+        if status is not None:
+            clear_progress(self.outputs, job_id)
+        return status
 
     def canceled(self, job_id, worker_id):
-        return self.store.canceled(job_id, worker_id)
+        done = self.store.canceled(job_id, worker_id)
+        if done:
+            clear_progress(self.outputs, job_id)
+        return done
 
     def publish(self, job, worker_id, work, timings, device):
         return publish_outputs(self.store, self.outputs, job.id, job.attempts, worker_id, work, timings, device)
+
+    def preview(self, job, worker_id, png, info):
+        write_progress(self.outputs, job.id, png, info)
+        return True
 
     def reuse(self, job, worker_id, key, work) -> Reused | None:
         return publish_reused(self.store, self.outputs, work, job.id, job.attempts, worker_id, key)
@@ -226,14 +244,22 @@ def run_attempt(job: JobRecord, port: JobPort, worker_id: str, *, device: str | 
         reuse = try_reuse(job, port, worker_id, device=device, policy=policy, job_path=job_path, work=work)
         if reuse.answered:   # an earlier job's result with this job's reuse key (hairlook.worker.reuse)
             return reuse.status
+        publisher: PreviewPublisher | None = None
         try:
-            result = render_job(validate_job(job.document), work, job_path=job_path, device=device,
-                                on_progress=lease.on_progress, timeout_s=job.time_limit_s, cancel=cancel,
-                                policy=policy,
-                                pipeline_cache=(renderer.pipeline_cache if renderer is not None
-                                                else settings().pipeline_cache_folder()),
-                                prepare_cache=renderer.prepare_cache if renderer is not None else None,
-                                session=renderer.session if renderer is not None else None)
+            document = validate_job(job.document)
+            publisher = _publisher(job, port, worker_id, document.render.spp, renderer)
+            try:
+                result = render_job(document, work, job_path=job_path, device=device,
+                                    on_progress=lease.on_progress, timeout_s=job.time_limit_s, cancel=cancel,
+                                    policy=policy,
+                                    pipeline_cache=(renderer.pipeline_cache if renderer is not None
+                                                    else settings().pipeline_cache_folder()),
+                                    prepare_cache=renderer.prepare_cache if renderer is not None else None,
+                                    session=renderer.session if renderer is not None else None,
+                                    on_preview=publisher.on_preview if publisher is not None else None)
+            finally:
+                if publisher is not None:   # before any outcome: no preview follows the result
+                    publisher.close()
         except (JobError, AssetError) as e:
             status = port.fail(job.id, worker_id, str(e), kind="bad_input", transient=False)
         except RenderFailed as e:
@@ -258,6 +284,17 @@ def run_attempt(job: JobRecord, port: JobPort, worker_id: str, *, device: str | 
     finally:
         lease.stop()
     return status
+
+
+def _publisher(job: JobRecord, port: JobPort, worker_id: str, spp: int,
+               renderer: WorkerRenderer | None) -> PreviewPublisher | None:
+    """The attempt's progressive previews, when the port takes them and the worker publishes them."""
+    send = getattr(port, "preview", None)
+    enabled = renderer.previews if renderer is not None else settings().progress_previews
+    if send is None or not enabled:
+        return None
+    return PreviewPublisher(lambda png, info: send(job, worker_id, png, info), attempt=job.attempts,
+                            worker_id=worker_id, spp=spp)
 
 
 def _stopped(job: JobRecord, port: JobPort, worker_id: str, lease: Lease, e: RenderFailed) -> JobStatus | None:

@@ -26,6 +26,7 @@ from hairlook.worker.reuse import Reused
 log = logging.getLogger("hairlook.worker.remote")
 
 REPORT_RETRY_S = 120.0        # how long an outcome report keeps trying to reach the API
+PREVIEW_TIMEOUT_S = 10.0      # a progress preview is sent once, never retried: the next one follows
 ASSET_PREFIX = "asset:"
 
 
@@ -157,6 +158,21 @@ class ApiClient:
                     h.close()
             return self._status(r, f"result of job {job_id}")
 
+    def upload_preview(self, job_id: str, attempt: int, worker_id: str, png: bytes, info: dict[str, Any]) -> bool:
+        """Send a progress preview of the running attempt (PNG bytes; info: samples, spp, batch, width, height,
+        seq). False when the API refused it (the lease is gone, the job ended); an unreachable API raises."""
+        params = {"worker_id": worker_id, "attempt": attempt,
+                  **{k: int(info[k]) for k in ("samples", "spp", "batch", "width", "height", "seq") if k in info}}
+        try:
+            r = self.http.post(f"/v1/internal/jobs/{job_id}/preview", params=params, content=png,
+                               headers={"Content-Type": "image/png"}, timeout=PREVIEW_TIMEOUT_S)
+        except httpx.TransportError as e:
+            raise ApiUnavailable(f"preview of job {job_id}: {type(e).__name__}: {e}") from e
+        if r.status_code != 200:
+            log.info("preview of job %s not taken: %s %s", job_id, r.status_code, self._detail(r))
+            return False
+        return True
+
     def reuse(self, job_id: str, attempt: int, worker_id: str, key: str, seconds: float) -> Reused | None:
         """Ask the API to answer the job from an earlier result with reuse key ``key`` (hairlook.worker.reuse).
         None: there is none (render it); else the job's new status and the job whose result it got."""
@@ -239,3 +255,6 @@ class ApiPort:
     def publish(self, job, worker_id, work, timings, device):
         strip_non_outputs(work)
         return self.client.upload_result(job.id, job.attempts, worker_id, work, timings, device, self._seconds())
+
+    def preview(self, job, worker_id, png, info):
+        return self.client.upload_preview(job.id, job.attempts, worker_id, png, info)

@@ -25,6 +25,7 @@ class WorkerRenderer:
     session: RendererSession | None = None
     prepare_cache: PrepareCache | None = None
     pipeline_cache: Path | None = None
+    previews: bool = True              # publish progressive previews while rendering (Settings.progress_previews)
 
     @classmethod
     def for_device(cls, settings: Settings, device: str | None) -> WorkerRenderer:
@@ -34,7 +35,7 @@ class WorkerRenderer:
             session = RendererSession(device=device, pipeline_cache=pipeline_cache,
                                       scene_cache_bytes=settings.scene_cache_bytes)
         return cls(session=session, prepare_cache=PrepareCache.from_settings(settings),
-                   pipeline_cache=pipeline_cache)
+                   pipeline_cache=pipeline_cache, previews=settings.progress_previews)
 
     def start(self) -> dict[str, Any] | None:
         """Start and warm up the renderer before the worker takes its first job (no job pays the compile).
