@@ -1,6 +1,6 @@
 """Benchmarks of the render service (numbers, not pass/fail): `hairlook bench service`.
 
-Two measurements, each against a real `hairlook serve` that this tool starts as a subprocess on a free port with
+Three measurements, each against a real `hairlook serve` that this tool starts as a subprocess on a free port with
 its own temporary data folder (SQLite store), talking to it over HTTP only:
 
 * queue overhead: one small job rendered ``runs`` times directly (``render_job``, what `hairlook render` does) and
@@ -13,6 +13,14 @@ its own temporary data folder (SQLite store), talking to it over HTTP only:
   concurrent clients (submit latency), then every client issues ``requests`` requests to each of GET /v1/jobs/{id}
   (a random queued job), GET /v1/jobs?limit=50 and GET /healthz, in random order. Latency per request is from
   sending it to having read the whole response, in the client (httpx AsyncClient, one connection per client).
+* first preview (``--only preview``, not part of the default run): one job (default examples/demo_job.json, always
+  rendered) submitted ``runs`` times to two `hairlook serve --workers 1` side by side, one publishing progressive
+  previews and one not (HAIRLOOK_PROGRESS_PREVIEWS=0), runs alternated, both workers warm (their renderer warmed
+  up, one job each first that is not kept). Each run follows the job's events stream from right after the POST;
+  the clock starts at the claim (the job's ``started_at``): to the first ``preview`` event the client receives (and
+  to its ``published_at``, when the worker wrote it), and to the final image (``finished_at``; the client's
+  ``succeeded`` event); ``first_batch_ms`` is the renderer's own time for its first batch (metrics.json), which no
+  preview can come before. Without previews the first image a client gets is the final one: that is "before".
 
 Results are Bencher Metric Format (BMF) JSON, as in bench.py:
     {"<benchmark>": {"<measure>": {"value": x, "lower_value": lo, "upper_value": hi}}}
@@ -48,9 +56,11 @@ READ_P99_GOAL_MS = 50.0
 READ_ROUTES = ("get_job", "list_jobs", "healthz")
 START_TIMEOUT_S = 60.0
 JOB_TIMEOUT_S = 120.0
+FIRST_PREVIEW_GOAL_MS = 1000.0
 # The service's environment that would point it somewhere other than its own temporary data folder.
 _SERVICE_ENV = ("HAIRLOOK_DATABASE_URL", "HAIRLOOK_API_TOKEN", "HAIRLOOK_WORKERS", "HAIRLOOK_ASSET_ROOTS",
-                "HAIRLOOK_BROKER_URL")
+                "HAIRLOOK_BROKER_URL", "HAIRLOOK_PROGRESS_PREVIEWS", "HAIRLOOK_QUEUE")
+DEMO_JOB = Path(__file__).resolve().parents[3] / "examples" / "demo_job.json"
 
 
 def small_job(width: int = 32, height: int = 32, spp: int = 2) -> dict[str, Any]:
@@ -78,8 +88,9 @@ def _free_port() -> int:
 class Service:
     """`hairlook serve` in a subprocess: its data in ``data_dir``, its log in ``data_dir/../serve.log``."""
 
-    def __init__(self, data_dir: Path, workers: int):
+    def __init__(self, data_dir: Path, workers: int, env: dict[str, str] | None = None):
         self.data_dir, self.workers = data_dir, workers
+        self.extra_env = dict(env or {})
         self.log_path = data_dir.parent / f"{data_dir.name}-serve.log"
         self.proc: subprocess.Popen | None = None
         self.port = 0
@@ -94,6 +105,7 @@ class Service:
     def __enter__(self) -> Service:
         env = {k: v for k, v in os.environ.items() if k not in _SERVICE_ENV}
         env["HAIRLOOK_DATA_DIR"] = str(self.data_dir)
+        env.update(self.extra_env)
         self.port = _free_port()
         cmd = [sys.executable, "-m", "hairlook", "serve", "--host", "127.0.0.1", "--port", str(self.port),
                "--workers", str(self.workers)]
@@ -292,10 +304,97 @@ def run_latency(queued: int, clients: int, requests: int, work: Path, job: dict 
             "goal_ms": READ_P99_GOAL_MS, "goal_met": all(v <= READ_P99_GOAL_MS for v in p99.values())}
 
 
+# ------------------------------------------------------------------------------------------------ (c) first preview
+def _wait_workers(c: httpx.Client, n: int, svc: Service) -> None:
+    """Until ``n`` embedded workers have registered (each warms its renderer up first)."""
+    deadline = time.monotonic() + START_TIMEOUT_S * 5
+    while sum(1 for w in c.get("/v1/workers").json()["workers"] if w.get("embedded")) < n:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the service's worker did not register:\n{svc.log_tail()}")
+        time.sleep(0.1)
+
+
+def _preview_run(c: httpx.Client, job: dict) -> dict[str, float]:
+    """One job through the service, its events stream followed from right after the POST."""
+    r = c.post("/v1/jobs", json=job)
+    if r.status_code != 201:
+        raise RuntimeError(f"POST /v1/jobs: {r.status_code} {r.text[:500]}")
+    job_id = r.json()["id"]
+    first: dict[str, Any] | None = None
+    t_first = t_done = None
+    previews = 0
+    name = None
+    with c.stream("GET", f"/v1/jobs/{job_id}/events", timeout=JOB_TIMEOUT_S) as ev:
+        for line in ev.iter_lines():
+            if line.startswith("event:"):
+                name = line[6:].strip()
+            elif line.startswith("data:"):
+                data = json.loads(line[5:])
+                if name == "preview":
+                    previews += 1
+                    if first is None:
+                        first, t_first = data, time.time()
+                elif name == "status" and data.get("status") in ("succeeded", "failed", "canceled"):
+                    t_done = time.time()
+                    if data["status"] != "succeeded":
+                        raise RuntimeError(f"job {job_id} {data['status']}: {data.get('error')}")
+    j = c.get(f"/v1/jobs/{job_id}").json()
+    started, finished = _iso(j.get("started_at")), _iso(j.get("finished_at"))
+    if started is None or finished is None or t_done is None:
+        raise RuntimeError(f"job {job_id}: no claim or finish time: {j}")
+    out = {"claim_to_final_ms": (finished - started) * 1e3, "claim_to_client_final_ms": (t_done - started) * 1e3,
+           "previews": float(previews)}
+    batches = (c.get(f"/v1/jobs/{job_id}/outputs/metrics.json").json().get("timings_ms") or {}).get(
+        "path_tracing_batches") or []
+    if batches:   # the renderer's own time for the first batch: the least a first preview can wait
+        out["first_batch_ms"] = float(batches[0])
+    if first is not None and t_first is not None:
+        out["claim_to_first_preview_ms"] = (t_first - started) * 1e3
+        out["first_preview_spp"] = float(first["spp"])
+        if first.get("published_at") is not None:
+            out["claim_to_first_published_ms"] = (float(first["published_at"]) - started) * 1e3
+    return out
+
+
+def run_first_preview(runs: int, work: Path, job: dict | None = None) -> dict[str, Any]:
+    """Time from the claim to the first preview (previews on) and to the final image (on and off), medians."""
+    import httpx
+
+    if job is None:
+        if not DEMO_JOB.is_file():
+            raise RuntimeError(f"{DEMO_JOB} is not there: give the job (--job PATH)")
+        job = json.loads(DEMO_JOB.read_text())
+    job = {**job, "render": {**job.get("render", {}), "reuse": False}}   # every run renders
+    kept: dict[str, list[dict[str, float]]] = {"on": [], "off": []}
+    with (Service(work / "svc-previews-on", workers=1, env={"HAIRLOOK_PROGRESS_PREVIEWS": "1"}) as on,
+          Service(work / "svc-previews-off", workers=1, env={"HAIRLOOK_PROGRESS_PREVIEWS": "0"}) as off,
+          httpx.Client(base_url=on.url, timeout=30.0) as c_on, httpx.Client(base_url=off.url, timeout=30.0) as c_off):
+        _wait_workers(c_on, 1, on)
+        _wait_workers(c_off, 1, off)
+        for i in range(runs + 1):   # run 0 warms both up (prepare cache, scene cache) and is not kept
+            for key, c in (("on", c_on), ("off", c_off)) if i % 2 == 0 else (("off", c_off), ("on", c_on)):
+                res = _preview_run(c, job)
+                if i:
+                    kept[key].append(res)
+    if not all("claim_to_first_preview_ms" in r for r in kept["on"]):
+        raise RuntimeError("a run with previews on got no preview (is the job's first batch its last?): "
+                           f"{kept['on']}")
+    bmf: dict[str, dict[str, dict[str, float]]] = {}
+    for key, results in kept.items():
+        bmf[f"previews_{key}"] = {m: _stats([r[m] for r in results]) for m in results[0]
+                                  if all(m in r for r in results)}
+    first = bmf["previews_on"]["claim_to_first_preview_ms"]["value"]
+    before = bmf["previews_off"]["claim_to_final_ms"]["value"]
+    return {"runs": runs, "job": job, "bmf": bmf, "goal_ms": FIRST_PREVIEW_GOAL_MS,
+            "goal_met": first <= FIRST_PREVIEW_GOAL_MS, "first_image_before_ms": before,
+            "first_image_after_ms": first}
+
+
 # ------------------------------------------------------------------------------------------------ both
 def run_service_bench(runs: int = 10, queued: int = 200, clients: int = 50, requests: int = 20,
                       poll_ms: float = 10.0, overhead: bool = True, latency: bool = True,
-                      work: Path | None = None) -> dict[str, Any]:
+                      work: Path | None = None, preview: bool = False,
+                      preview_job: dict | None = None) -> dict[str, Any]:
     tmp = tempfile.TemporaryDirectory(prefix="hairlook-service-bench-") if work is None else None
     work = Path(tmp.name) if tmp else Path(work)
     work.mkdir(parents=True, exist_ok=True)
@@ -311,6 +410,10 @@ def run_service_bench(runs: int = 10, queued: int = 200, clients: int = 50, requ
             res["bmf"]["service/latency/reads"] = {"throughput_rps": {
                 "value": res["latency"]["read_throughput_rps"], "lower_value": res["latency"]["read_throughput_rps"],
                 "upper_value": res["latency"]["read_throughput_rps"]}}
+        if preview:
+            res["preview"] = run_first_preview(runs, work, preview_job)
+            for key, m in res["preview"]["bmf"].items():
+                res["bmf"][f"service/first_preview/{key}"] = m
         return res
     finally:
         if tmp:
@@ -336,6 +439,18 @@ def format_service_table(res: dict[str, Any]) -> str:
                          f"{m['p99_ms']['value']:8.1f} {m['p99_ms']['upper_value']:8.1f}")
         lines.append(f"  reads: {lat['read_throughput_rps']:.0f} requests/s; goal read p99 <= {lat['goal_ms']:g} ms: "
                      f"{'met' if lat['goal_met'] else 'NOT met'}")
+    if "preview" in res:
+        pv = res["preview"]
+        r = pv["job"].get("render", {})
+        lines.append(f"first preview: {pv['runs']} runs of one job ({r.get('width', 256)}x{r.get('height', 256)}, "
+                     f"{r.get('spp', 16)} spp) on a warm worker, previews on and off alternated; from the claim, "
+                     "median [min, max], ms")
+        for key, ms in pv["bmf"].items():
+            for m, v in ms.items():
+                lines.append(f"  {key:12s} {m:28s} {v['value']:9.1f}  [{v['lower_value']:.1f}, {v['upper_value']:.1f}]")
+        lines.append(f"  first image: {pv['first_image_before_ms']:.0f} ms before (the final one, previews off), "
+                     f"{pv['first_image_after_ms']:.0f} ms after (the first preview); goal <= {pv['goal_ms']:g} ms: "
+                     f"{'met' if pv['goal_met'] else 'NOT met'}")
     return "\n".join(lines)
 
 
@@ -352,7 +467,11 @@ def add_service_bench_parser(bench_parser) -> None:
     s.add_argument("--requests", type=int, default=20,
                    help="requests per read route per client (default 20)")
     s.add_argument("--poll-ms", type=float, default=10.0, help="the client's polling interval (default 10)")
-    s.add_argument("--only", choices=("overhead", "latency"), default=None, help="run one of the two")
+    s.add_argument("--only", choices=("overhead", "latency", "preview"), default=None,
+                   help="run one of them (preview, the time from the claim to the first progressive preview, runs "
+                        "only when asked)")
+    s.add_argument("--job", type=Path, default=None, metavar="PATH",
+                   help="the job of --only preview (default examples/demo_job.json)")
     s.add_argument("--json", type=Path, default=None, metavar="PATH", help="write BMF JSON here")
     s.add_argument("--out", type=Path, default=None, help="also write the full result JSON here")
     s.set_defaults(func=_cmd_service)
@@ -363,7 +482,9 @@ def _cmd_service(args) -> int:
         if getattr(args, name) < 1:
             raise SystemExit(f"--{name}: must be at least 1, got {getattr(args, name)}")
     res = run_service_bench(args.runs, args.queued, args.clients, args.requests, args.poll_ms,
-                            overhead=args.only in (None, "overhead"), latency=args.only in (None, "latency"))
+                            overhead=args.only in (None, "overhead"), latency=args.only in (None, "latency"),
+                            preview=args.only == "preview",
+                            preview_job=json.loads(args.job.read_text()) if args.job else None)
     for path, doc in ((args.json, res["bmf"]), (args.out, res)):
         if path:
             path.parent.mkdir(parents=True, exist_ok=True)

@@ -3,7 +3,8 @@
 A worker registers (its devices as ``hairpt devices --json`` describes them, its queues), heartbeats, claims the
 job a Celery message names, renews the lease with progress, and reports the outcome: a failure, an
 acknowledged cancel, or its outputs (multipart), which the API stages under ``<data_dir>/tmp`` and publishes
-exactly as an embedded worker's (hairlook.worker.attempt.publish_outputs). Every state change is the store's
+exactly as an embedded worker's (hairlook.worker.attempt.publish_outputs). While it renders, the lease holder
+sends progressive previews (one PNG each), kept as an embedded worker's are (hairlook.worker.previews). Every state change is the store's
 guarded transition, so a stale worker (lease lost, job requeued) is told so and changes nothing. These routes
 need the worker token (HAIRLOOK_WORKER_TOKEN, else an API token) when the service has one.
 """
@@ -19,7 +20,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import anyio
-from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi import Path as PathParam
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.datastructures import UploadFile
@@ -29,6 +30,7 @@ from hairlook.api.routes.assets import ASSET_PREFIX
 from hairlook.store import JobRecord, JobStatus
 from hairlook.worker import data_dirs
 from hairlook.worker.attempt import publish_outputs
+from hairlook.worker.previews import PNG_SIGNATURE, clear_progress, write_progress
 from hairlook.worker.reuse import publish_reused
 
 router = APIRouter(prefix="/v1/internal", tags=["internal"], dependencies=[Depends(require_worker)],
@@ -173,6 +175,7 @@ async def fail_job(request: Request, job_id: JobId, body: Failure) -> dict[str, 
     status = await anyio.to_thread.run_sync(
         lambda: store.fail(job_id, body.worker_id, body.error, kind=body.kind, transient=body.transient))
     if status is not None:
+        await anyio.to_thread.run_sync(clear_progress, data_dirs(state(request).settings)["outputs"], job_id)
         await anyio.to_thread.run_sync(_report, request, before, status, body.seconds)
     return {"status": None if status is None else status.value}
 
@@ -183,6 +186,7 @@ async def job_canceled(request: Request, job_id: JobId, body: Ack) -> dict[str, 
     before = await anyio.to_thread.run_sync(store.get, job_id)
     done = await anyio.to_thread.run_sync(store.canceled, job_id, body.worker_id)
     if done:
+        await anyio.to_thread.run_sync(clear_progress, data_dirs(state(request).settings)["outputs"], job_id)
         await anyio.to_thread.run_sync(_report, request, before, JobStatus.canceled, body.seconds)
     return {"status": JobStatus.canceled.value if done else None}
 
@@ -277,6 +281,47 @@ async def upload_result(request: Request, job_id: JobId) -> dict[str, Any]:
         await anyio.to_thread.run_sync(_report, request, job, status, seconds)
     return {"status": None if status is None else status.value}
 
+
+
+_Count = Annotated[int, Query(ge=0, le=1 << 30)]
+
+
+@router.post("/jobs/{job_id}/preview",
+             openapi_extra={"requestBody": {"required": True, "content": {"image/png": {"schema": {
+                 "type": "string", "format": "binary"}}}}},
+             responses={**_NO_JOB, 409: {"description": "the worker does not hold this attempt's lease"},
+                        413: {"description": "the PNG is larger than max_upload_bytes"},
+                        415: {"description": "not image/png"}, 422: {"description": "the body is not a PNG"}})
+async def upload_preview(request: Request, job_id: JobId,
+                         worker_id: Annotated[str, Query(pattern=_WORKER_RE)],
+                         attempt: Annotated[int, Query(ge=1)], samples: _Count, spp: _Count = 0, batch: _Count = 0,
+                         width: _Count = 0, height: _Count = 0, seq: _Count = 0) -> dict[str, Any]:
+    """A progressive preview of the running attempt (the beauty so far, tone-mapped as render.png): shown at
+    GET /v1/jobs/{id}/progress.png and announced by the job's ``preview`` event while the attempt runs. Never a
+    result: it is removed when the attempt ends."""
+    st = state(request)
+    store = get_store(request)
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype != "image/png":
+        raise HTTPException(415, f"a preview is sent as image/png, not {ctype or 'no content type'!r}")
+    limit = st.settings.max_upload_bytes
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise HTTPException(413, f"the preview exceeds {limit} bytes (max_upload_bytes)")
+        chunks.append(chunk)
+    png = b"".join(chunks)
+    if not png.startswith(PNG_SIGNATURE):
+        raise HTTPException(422, "the body is not a PNG")
+    job = await anyio.to_thread.run_sync(store.get, job_id)
+    if job.status is not JobStatus.running or job.lease_owner != worker_id or job.attempts != attempt:
+        raise HTTPException(409, f"job {job_id}: worker {worker_id} does not hold the lease of attempt "
+                                 f"{attempt} (the job is {job.status.value}, attempt {job.attempts})")
+    info = {"attempt": attempt, "worker_id": worker_id, "samples": samples, "spp": spp, "batch": batch,
+            "width": width, "height": height, "seq": seq}
+    await anyio.to_thread.run_sync(write_progress, data_dirs(st.settings)["outputs"], job_id, png, info)
+    return {"samples": samples}
 
 
 @router.post("/jobs/{job_id}/reuse",

@@ -1,4 +1,10 @@
-"""/v1/jobs: submit, list, read, cancel, retry, outputs, server-sent events."""
+"""/v1/jobs: submit, list, read, cancel, retry, outputs, server-sent events, the progressive preview.
+
+While a job renders, its worker publishes the beauty so far after the renderer's batches (hairlook.worker.previews):
+``GET /v1/jobs/{id}/progress.png`` serves it while the job runs that attempt, and the events stream announces each
+one as a ``preview`` event (its URL, samples so far). A preview is never a result: it is not among the outputs, and
+once the job has succeeded the URL leads to the result (303 to outputs/render.png); a job that is not running has
+none (404)."""
 
 from __future__ import annotations
 
@@ -17,6 +23,8 @@ from hairlook.api.routes.assets import file_source_errors, rewrite_asset_sources
 from hairlook.api.routes.benchmarks import budget_view, choose_budget, record_budget
 from hairlook.schema.job import JobError, validate_job
 from hairlook.store import FINAL_STATES, InvalidCursor, JobRecord, JobStatus, NotFound, Store
+from hairlook.worker import data_dirs
+from hairlook.worker.previews import current_for, progress_png, progress_stamp, read_progress
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -31,6 +39,7 @@ OUTPUTS: dict[str, str] = {
 }
 _FILE_OF = {"preview.png": "render.png", "preview_denoised.png": "render_denoised.png"}
 SSE_POLL_S = 0.25
+SSE_PREVIEW_POLL_S = 0.05     # how often a running job's stream looks for a new progress preview (one stat)
 SSE_KEEPALIVE_S = 15.0
 
 _HIDDEN = {"document", "result_dir", "idempotency_key", "lease_owner", "dispatched_at"}
@@ -231,6 +240,53 @@ async def get_output(request: Request, job_id: str, name: str) -> FileResponse:
     return FileResponse(path, media_type=OUTPUTS[name], filename=name)
 
 
+def _progress_of(outputs: Path, rec: JobRecord) -> dict[str, Any] | None:
+    """The running attempt's progress preview state (None: it has none)."""
+    state = read_progress(outputs, rec.id)
+    return state if current_for(state, rec.status.value, rec.attempts, rec.lease_owner) else None
+
+
+def _preview_data(rec: JobRecord, state: dict[str, Any]) -> dict[str, Any]:
+    samples = int(state.get("samples", 0))
+    return {"id": rec.id, "url": f"/v1/jobs/{rec.id}/progress.png?attempt={rec.attempts}&spp={samples}",
+            "spp": samples, "spp_total": int(state.get("spp", 0)), "batch": int(state.get("batch", 0)),
+            "attempt": rec.attempts, "width": int(state.get("width", 0)), "height": int(state.get("height", 0)),
+            "published_at": state.get("published_at")}
+
+
+@router.get("/{job_id}/progress.png", response_class=Response,
+            responses={200: {"content": {"image/png": {}},
+                             "description": "the beauty so far (sRGB, exposure 0, as render.png); headers "
+                                            "X-Hairlook-Samples and X-Hairlook-Spp"},
+                       303: {"description": "the job has succeeded: its result, outputs/render.png"},
+                       404: {"description": "no such job, or it is not running or has no preview yet"}})
+async def get_progress_preview(request: Request, job_id: str) -> Response:
+    """The running job's progressive preview: the beauty after the renderer's latest published batch. Any query
+    (``?spp=N``, as the ``preview`` events' URLs carry) only tells caches apart. Once the job has succeeded the
+    result supersedes it: 303 to outputs/render.png."""
+    store = get_store(request)
+    rec = await anyio.to_thread.run_sync(store.get, job_id)
+    if rec.status is JobStatus.succeeded and rec.result_dir:
+        return Response(status_code=303, headers={"Location": f"/v1/jobs/{job_id}/outputs/render.png",
+                                                  "Cache-Control": "no-store"})
+    outputs = data_dirs(state(request).settings)["outputs"]
+
+    def read() -> tuple[dict[str, Any], bytes] | None:
+        st = _progress_of(outputs, rec)
+        try:   # one read: the worker replaces the file (a rename) while this runs
+            return (st, progress_png(outputs, job_id).read_bytes()) if st is not None else None
+        except OSError:
+            return None
+
+    found = await anyio.to_thread.run_sync(read)
+    if found is None:
+        raise HTTPException(404, f"job {job_id} is {rec.status.value} and has no progress preview")
+    st, png = found
+    return Response(png, media_type="image/png",
+                    headers={"Cache-Control": "no-store", "X-Hairlook-Samples": str(st.get("samples", 0)),
+                             "X-Hairlook-Spp": str(st.get("spp", 0))})
+
+
 def _sse(event: str, data: dict[str, Any]) -> bytes:
     return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n".encode()
 
@@ -243,18 +299,26 @@ def _event_data(rec: JobRecord) -> dict[str, Any]:
 @router.get("/{job_id}/events", response_class=StreamingResponse,
             responses={200: {"content": {"text/event-stream": {}},
                              "description": "`status` events on every status change, `progress` events while "
-                                            "running; the stream ends after the job's final status"},
+                                            "running, `preview` events (url, spp, spp_total, batch, attempt, "
+                                            "width, height, published_at) for each progressive preview of the running "
+                                            "attempt; the stream ends after the job's final status"},
                        404: {"description": "no such job"}})
 async def job_events(request: Request, job_id: str) -> StreamingResponse:
     store: Store = get_store(request)
     first = await anyio.to_thread.run_sync(store.get, job_id)   # 404 before the stream starts
 
+    outputs = data_dirs(state(request).settings)["outputs"]
+
     async def stream():
+        loop = asyncio.get_running_loop()
         rec = first
         last_status = last_progress = None
-        last_sent = asyncio.get_running_loop().time()
+        last_sent = loop.time()
+        stamp = None                      # the progress preview last looked at
+        looked_again = None               # the stamp the job's record was last read again for
+        sent_preview: tuple[int, int] | None = None   # (attempt, samples) of the last preview event
         while True:
-            now = asyncio.get_running_loop().time()
+            now = loop.time()
             if rec.status != last_status:
                 yield _sse("status", _event_data(rec))
                 last_status, last_sent = rec.status, now
@@ -266,7 +330,22 @@ async def job_events(request: Request, job_id: str) -> StreamingResponse:
             if now - last_sent > SSE_KEEPALIVE_S:
                 yield b": keep-alive\n\n"
                 last_sent = now
-            await asyncio.sleep(SSE_POLL_S)
+            next_poll = loop.time() + SSE_POLL_S
+            while True:   # until the next look at the job: a new progress preview is sent as soon as it is seen
+                if (s := progress_stamp(outputs, job_id)) != stamp:
+                    st = None if s is None else _progress_of(outputs, rec)
+                    if st is None and s is not None and looked_again != s:
+                        looked_again = s   # the record may be older than the preview (a claim just now)
+                        break
+                    stamp = s
+                    if st is not None and (rec.attempts, int(st.get("samples", 0))) != sent_preview:
+                        sent_preview = (rec.attempts, int(st.get("samples", 0)))
+                        yield _sse("preview", _preview_data(rec, st))
+                        last_sent = loop.time()
+                left = next_poll - loop.time()
+                if left <= 0:
+                    break
+                await asyncio.sleep(min(left, SSE_PREVIEW_POLL_S))
             if await request.is_disconnected():
                 return
             try:
