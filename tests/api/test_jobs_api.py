@@ -224,3 +224,23 @@ def test_unknown_routes_and_methods_are_4xx(server):
     c = server.client
     assert c.get("/v1/nothing").status_code == 404
     assert c.delete("/v1/jobs").status_code == 405
+
+
+def test_target_error_query_renders_to_the_estimate(server, kit):
+    """?target_error= asks for a quality instead of a sample count: the stored job carries render.target_error and
+    the raised cap, the render stops when its estimate is reached and reports the estimate; with a time budget too
+    it is a 422 naming both."""
+    c = server.client
+    job = {**kit.tiny_job(), "render": {"width": 32, "height": 32, "spp_per_batch": 4, "max_bounces": 2}}
+    r = c.post("/v1/jobs", json=job, params={"target_error": 0.01})
+    assert r.status_code == 201, r.text
+    stored = c.get(f"/v1/jobs/{r.json()['id']}").json()
+    assert stored["document"]["render"]["target_error"] == 0.01 and stored["document"]["render"]["spp"] == 1024
+    done = server.wait(r.json()["id"])
+    assert done["status"] == "succeeded", done
+    m = c.get(f"/v1/jobs/{done['id']}/outputs/metrics.json").json()
+    assert m["counts"]["target_error_reached"] == 1 and m["counts"]["error_estimate"] <= 0.01
+    assert m["counts"]["error_estimate_spp"] < 1024
+    both = c.post("/v1/jobs", json=job, params={"target_error": 0.01, "time_budget_ms": 1000})
+    assert both.status_code == 422 and "target_error" in both.text and "time_budget_ms" in both.text
+    assert c.post("/v1/jobs", json=job, params={"target_error": 0}).status_code == 422

@@ -21,7 +21,7 @@ from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from hairlook.api.deps import client_namespace, get_store, require_writer, state
 from hairlook.api.routes.assets import file_source_errors, rewrite_asset_sources
 from hairlook.api.routes.benchmarks import budget_view, choose_budget, record_budget
-from hairlook.schema.job import JobError, validate_job
+from hairlook.schema.job import TARGET_ERROR_SPP_CAP, JobError, validate_job, with_target_error
 from hairlook.store import FINAL_STATES, InvalidCursor, JobRecord, JobStatus, NotFound, Store
 from hairlook.worker import data_dirs
 from hairlook.worker.previews import current_for, progress_png, progress_stamp, read_progress
@@ -123,6 +123,10 @@ async def submit_job(
     max_attempts: Annotated[int, Query(ge=1, le=100)] = 3,
     time_budget_ms: Annotated[float | None, Query(gt=0, description="pick the quality knobs: the most accurate "
                                                   "Pareto setting of the latest trade table that fits")] = None,
+    target_error: Annotated[float | None, Query(gt=0, le=1, description="a quality target instead of a time: "
+                                                "render until the frame's estimated rel-MSE is at most this "
+                                                "(render.target_error; render.spp, the cap, becomes "
+                                                f"{TARGET_ERROR_SPP_CAP} unless the job gives it)")] = None,
     device_class: Annotated[str | None, Query(max_length=64, description="the trade table's device class "
                                               "(hairpt backend); default: the workers' one")] = None,
     idempotency_key: Annotated[str | None, Header(min_length=1, max_length=200,
@@ -136,6 +140,11 @@ async def submit_job(
         raise HTTPException(415, f"the job must be sent as application/json, not {ctype or 'no content type'!r}")
     body = await _read_body(request, st.settings.max_job_bytes)
     document = _parse_json(body)
+    if target_error is not None:
+        if time_budget_ms is not None:
+            raise HTTPException(422, "target_error and time_budget_ms: give one of the two (a quality target or a "
+                                     "time budget), or neither and the job's own settings")
+        document = with_target_error(document, target_error)
     if time_limit_s is not None and not (math.isfinite(time_limit_s)
                                          and time_limit_s <= st.settings.max_time_limit_s):
         raise HTTPException(422, f"time_limit_s: {time_limit_s!r} is not allowed; a finite number of seconds "
