@@ -1,5 +1,6 @@
-/* The job page: live status (server-sent events), the preview of any AOV at an exposure, metrics, downloads and
-   the A/B compare (slider, difference, heat map) with any other succeeded job. */
+/* The job page: live status (server-sent events), the progressive preview while the job renders (each `preview`
+   event's image replaces the last in place), the preview of any AOV at an exposure, metrics, downloads and the A/B
+   compare (slider, difference, heat map) with any other succeeded job. */
 "use strict";
 
 (() => {
@@ -45,7 +46,7 @@
     showJob(j);
     if (j.status === "succeeded") { await loadViewer(); loadMetrics(j); }
     else if (!FINAL.has(j.status)) follow();
-    else $("viewer-note").textContent = `The job ${j.status}; there is nothing to show.`;
+    else { dropProgress(); $("viewer-note").textContent = `The job ${j.status}; there is nothing to show.`; }
   }
 
   function follow() {
@@ -58,6 +59,7 @@
     };
     events.addEventListener("status", onEvent);
     events.addEventListener("progress", onEvent);
+    events.addEventListener("preview", (ev) => showProgress(JSON.parse(ev.data)));
     events.onerror = () => {   // the stream dropped: fall back to polling until the job ends
       if (events) { events.close(); events = null; }
       setTimeout(() => { if (!job || !FINAL.has(job.status)) refresh(); }, 1500);
@@ -88,8 +90,38 @@
                        normal: "Normal", depth: "Depth", roughness: "Roughness", ids: "Strand ids", model_ids: "Groom ids", alpha: "Alpha" };
   const previewUrl = (id, aov, exposure) => `/v1/jobs/${id}/preview?aov=${encodeURIComponent(aov)}&exposure=${exposure}`;
 
+  // the progressive preview: the beauty so far (sRGB at exposure 0, as render.png), until the result replaces it
+  let live = 0, liveAttempt = 0;      // samples and attempt of the progressive preview shown (0: none)
+  function showProgress(d) {
+    if (aovs || (job && FINAL.has(job.status))) return;                      // the result is shown
+    if (d.attempt === liveAttempt && d.spp <= live) return;                  // a newer one is
+    live = d.spp; liveAttempt = d.attempt;
+    const img = $("preview");
+    img.classList.toggle("pixelated", d.width < 256);
+    $("stage").classList.add("fit");
+    $("exposure").disabled = $("exposure-value").disabled = true;   // the preview is at exposure 0
+    setImage(img, d.url, () => {
+      img.dataset.spp = String(d.spp);
+      img.dataset.progress = "true";
+      $("viewer-note").hidden = false;
+      $("viewer-note").textContent = `Rendering: ${d.spp} of ${d.spp_total} samples per pixel so far (a progressive ` +
+        "preview at exposure 0; the result replaces it)";
+    });
+  }
+
+  function dropProgress() {
+    const img = $("preview");
+    if (!live && img.dataset.progress !== "true") return;
+    live = 0; liveAttempt = 0;
+    delete img.dataset.want;
+    delete img.dataset.spp;
+    delete img.dataset.progress;
+    img.removeAttribute("src");
+  }
+
   function resetViewer() {
     aovs = null;
+    dropProgress();
     $("preview").removeAttribute("src");
     $("aov-tabs").replaceChildren();
     $("viewer-note").hidden = false;
@@ -105,17 +137,22 @@
       title: a.channels.join(", ") + (a.exposure ? " (exposure applies)" : ""), text: AOV_LABELS[a.name] || a.name,
       onclick: () => { view.aov = a.name; [...$("aov-tabs").children].forEach((t) => t.classList.toggle("active", t.dataset.aov === a.name)); update(); },
     })));
+    live = 0; liveAttempt = 0;
     $("viewer-note").hidden = true;
     await loadCompareChoices();
     update();
   }
 
-  function setImage(img, src) {
+  function setImage(img, src, onShown) {
     if (img.dataset.want === src) return;
     img.dataset.want = src;
     img.classList.add("loading");
     const probe = new Image();
-    probe.onload = () => { if (img.dataset.want !== src) return; img.src = src; img.dataset.loaded = src; img.classList.remove("loading"); };
+    probe.onload = () => {
+      if (img.dataset.want !== src) return;
+      img.src = src; img.dataset.loaded = src; img.classList.remove("loading");
+      if (onShown) onShown(); else { delete img.dataset.progress; delete img.dataset.spp; }
+    };
     probe.onerror = () => { if (img.dataset.want === src) img.classList.remove("loading"); };
     probe.src = src;
   }
