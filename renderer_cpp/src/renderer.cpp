@@ -829,7 +829,17 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   res.frame_rows_per_tile = plan.rows_per_tile;
   res.frame_tiles_limited_by = plan.limited_by;
 
-  const uint32_t batches = (scene.spp + scene.spp_per_batch - 1) / scene.spp_per_batch;
+  // The path-tracing batches (first sample, samples): spp_per_batch each; with previews asked for, a first batch of
+  // one sample, so that the first preview comes after one sample's time (each sample's random numbers depend on
+  // its index only, so the batching changes no sample, only the order in which batch sums are added).
+  std::vector<std::pair<uint32_t, uint32_t>> batch_plan;
+  {
+    uint32_t at = 0;
+    if (preview && !preview->path.empty() && scene.spp_per_batch > 1 && scene.spp > 1) batch_plan.push_back({0, 1}), at = 1;
+    for (; at < scene.spp; at += std::min(scene.spp_per_batch, scene.spp - at))
+      batch_plan.push_back({at, std::min(scene.spp_per_batch, scene.spp - at)});
+  }
+  const uint32_t batches = static_cast<uint32_t>(batch_plan.size());
   Timer timer(ctx, static_cast<uint32_t>(16 + 2 * batches + 4 * ntiles));
 
   // ---- the scene's bounds and the lights' selection probabilities -------------------------------------------
@@ -1235,8 +1245,7 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
   double preview_ms = 0;
   auto t_last_preview = t_pt;
   for (uint32_t b = 0; b < batches; ++b) {
-    const uint32_t first = b * scene.spp_per_batch;
-    const uint32_t count = std::min(scene.spp_per_batch, scene.spp - first);
+    const auto [first, count] = batch_plan[b];
     cmd = ctx.begin_commands();
     uint32_t q = 0;
     for (size_t t = 0; t < ntiles; ++t) {  // every tile in one submit: a batch is still one progress step
