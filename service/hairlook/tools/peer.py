@@ -1,7 +1,7 @@
 """`hairlook bench peer`: the same scene rendered by the renderer a user would pick instead, Blender Cycles.
 
 The prepared scene (the groom exactly as hairpt gets it: strands as polylines with a radius per point, the head
-mesh, camera, directional lights, uniform environment, melanin material) is exported to a Blender Python script
+mesh, camera, lights, environment, melanin material) is exported to a Blender Python script
 that runs with the peer venv's python (`import bpy`, the PyPI wheel ``bpy==5.0.1``, its own venv with numpy < 2,
 created on demand; default ``<repo>/.venv-peer``, gitignored). Cycles renders it on the CPU with:
 
@@ -10,8 +10,17 @@ created on demand; default ``<repo>/.venv-peer``, gitignored). Cycles renders it
   normalised concentration as ours), Roughness = beta_m, Radial Roughness = beta_n, Offset = cuticle tilt, IOR;
 * head: Diffuse BSDF (Lambert) with the mesh albedo;
 * camera: same position / look-at / up, focal length and sensor width (horizontal fit);
-* light: a Sun whose strength in W/m^2 is our irradiance, same direction and angular diameter;
-* world: a Background of our uniform radiance (strength 1);
+* lights (:func:`blender_lights`, the job's power in W being Blender's Power): directional = a Sun whose Strength
+  in W/m^2 is our irradiance, angle = 2 x our angular radius; sphere = a Point light of that power, radius = ours,
+  soft falloff off (Blender's default soft falloff darkens receivers near the light, not the physical sphere we
+  render); rect = an Area light, shape RECTANGLE, size = [w, h], spread 180 deg (Lambertian), one-sided, its -Z
+  along our facing normal; two_sided = two such lights back to back, the power per face;
+* world (:func:`blender_world`): uniform = a Background of our radiance (strength 1); latlong = an Environment
+  Texture (equirectangular, Linear interpolation, the map as scene-linear Rec.709) times our radiance multiplier
+  (Background Strength), fed the ray direction through a Mapping node: Blender's equirectangular has u = 0.5 at
+  +x with u growing clockwise seen from +z (u = 0.5 - atan2(y, x) / 2 pi), ours u = 0 at +x growing towards +y
+  (u = (atan2(y, x) - rotation) / 2 pi), v = 0 at +z in both (the file's top row): the direction is mirrored
+  (y -> -y) and turned by pi + rotation about +z (measured with bpy 5.0.1: tests/tools/test_peer_lights.py);
 * the same spp (no adaptive sampling, no denoising), every bounce limit = our bounce count, blur_glossy 0,
   no clamping, box pixel filter of width 1 (ours jitters uniformly inside the pixel), the same resolution.
 
@@ -45,6 +54,12 @@ Outputs: ``peer.json`` (the equal-samples result plus ``quality``), BMF (``--jso
 ``peer_quality/<variant>`` with ``time_to_target_s``, ``wall_s_spp<N>``, ``rel_mse_spp<N>``, ``flip_spp<N>``,
 ``peer_quality/ratio``, ``peer_quality/reference``) and ``peer_quality.png`` (rel-MSE vs wall time, log-log).
 ``--quick``: a tiny scene (400 strands x 8 segments, 48 x 48, 4 bounces), 1,2,4,8 spp, one run.
+
+Scenes (``--scene``, :func:`peer_job`): ``standard`` (one sun and a uniform sky, the default), ``hdri`` (lit only
+by a sun-and-sky lat-long map that :func:`write_sky_map` writes into OUT, turned by ``rotation_deg``) and ``area``
+(a studio: a sphere key, a rect fill, a two-sided rect rim and a dim uniform environment). The quality sweep also
+compares the two converged references directly: ``references_compared`` (delta of mean luminance, over the
+whole frame and over the groom and head, FLIP).
 """
 
 from __future__ import annotations
@@ -85,9 +100,43 @@ def default_peer_venv() -> Path:
     return root / ".venv-peer" if root is not None else Path.home() / ".cache" / "hairlook" / "venv-peer"
 
 
+PEER_SCENES = ("standard", "hdri", "area")
+SKY_MAP_NAME = "peer_sky.exr"
+# The hdri scene's map: the sun's centre in the map's own frame (theta from +z, phi from +x towards +y), its
+# angular radius, its irradiance at normal incidence (W/m^2) and colour; the sky gradient and the ground.
+SKY_SUN = {"theta_deg": 40.0, "phi_deg": 30.0, "radius_deg": 1.5, "irradiance": 8.0, "color": (1.0, 0.93, 0.82)}
+SKY_ZENITH, SKY_HORIZON, SKY_GROUND = (0.10, 0.16, 0.32), (0.32, 0.36, 0.42), (0.06, 0.05, 0.04)
+HDRI_ROTATION_DEG = -100.0   # turns the map's sun (phi 30) to phi -70: the camera (at phi -90) sees it front-right
+LUMA = np.array([0.2126, 0.7152, 0.0722])   # Rec. 709 luminance
+
+
 def peer_job(strands: int, segments: int, width: int, height: int, spp: int, bounces: int,
-             radius: float = 0.002) -> dict[str, Any]:
-    """The peer scene: the bench groom (straight strands on a sphere head), Chiang hair, one sun, uniform sky."""
+             radius: float = 0.002, scene: str = "standard", env_map: str | Path | None = None) -> dict[str, Any]:
+    """The peer scene: the bench groom (straight strands on a sphere head), Chiang hair, and the lighting of
+    ``scene``: ``standard`` one sun and a uniform sky; ``hdri`` only the lat-long map ``env_map`` (a
+    :func:`write_sky_map` map), turned by HDRI_ROTATION_DEG; ``area`` a studio of a sphere key, a rect fill, a
+    two-sided rect rim (all outside the frame) and a dim uniform environment."""
+    if scene not in PEER_SCENES:
+        raise SystemExit(f"hairlook bench peer: unknown scene {scene!r}; allowed: {', '.join(PEER_SCENES)}")
+    if scene == "standard":
+        lights: list[dict[str, Any]] = [{"type": "directional", "direction_to_light": [1, -1, 2], "irradiance": 3.0}]
+        environment: dict[str, Any] = {"type": "uniform", "radiance": [0.5, 0.5, 0.5]}
+    elif scene == "hdri":
+        if env_map is None:
+            raise SystemExit("hairlook bench peer: the hdri scene needs its map (write_sky_map)")
+        lights = []
+        environment = {"type": "latlong", "file": str(env_map), "radiance": [1.0, 1.0, 1.0],
+                       "rotation_deg": HDRI_ROTATION_DEG}
+    else:
+        # irradiance at the subject (origin): key ~3 W/m^2 (P / (4 pi d^2)), fill ~0.75, rim ~4.5 (P / (pi d^2))
+        lights = [
+            {"type": "sphere", "name": "key", "position": [2.5, -3.0, 2.5], "radius": 0.25, "power": 800.0},
+            {"type": "rect", "name": "fill", "position": [-3.5, -2.5, 0.8], "look_at": [0.0, 0.0, 0.2],
+             "size": [1.5, 1.5], "power": [45.0, 47.0, 52.0]},
+            {"type": "rect", "name": "rim", "position": [0.0, 2.0, 4.0], "look_at": [0.0, 0.0, 0.5],
+             "size": [1.5, 0.3], "two_sided": True, "power": 280.0},
+        ]
+        environment = {"type": "uniform", "radiance": [0.05, 0.05, 0.05]}
     return {
         "scene": {
             "grooms": [{"source": f"builtin:straight?strands={strands}&segments={segments}&seed=3&radius={radius}",
@@ -97,13 +146,82 @@ def peer_job(strands: int, segments: int, width: int, height: int, spp: int, bou
             "meshes": [{"source": "builtin:sphere", "radius": 1.0, "albedo": [0.18, 0.18, 0.18]}],
             "camera": {"position": [0, -4.5, 0.6], "look_at": [0, 0, 0.2], "up": [0, 0, 1],
                        "focal_length_mm": 40, "sensor_width_mm": 36},
-            "lights": [{"type": "directional", "direction_to_light": [1, -1, 2], "irradiance": 3.0}],
-            "environment": {"type": "uniform", "radiance": [0.5, 0.5, 0.5]},
+            "lights": lights,
+            "environment": environment,
         },
         "render": {"width": width, "height": height, "spp": spp, "max_bounces": bounces,
                    "max_opaque_bounces": bounces, "seed": 1, "aovs": [], "reuse": False,   # a timing
                    "roulette_start": 1},  # Cycles: RR after min_light_bounces = 0, i.e. from bounce 1
     }
+
+
+def sky_map(width: int = 1024, height: int = 512, sun: dict | None = None) -> np.ndarray:
+    """A sun-and-sky lat-long map (height x width x 3, float32) in our convention (+z up, u = 0 at +x turning
+    towards +y, v = 0 at +z, texel centres at (i + 0.5) / size): a sky from SKY_HORIZON to SKY_ZENITH (by the
+    square root of the elevation's sine), SKY_GROUND below the horizon, and a sun disc (4 x 4 supersampled) of
+    uniform radiance E / (pi sin^2 r), E its irradiance at normal incidence, r its angular radius: the sun carries
+    most of the map's power (:func:`map_power_split`)."""
+    sun = {**SKY_SUN, **(sun or {})}
+    ss = 4
+    u = (np.arange(width * ss) + 0.5) / (width * ss)
+    v = (np.arange(height * ss) + 0.5) / (height * ss)
+    phi, theta = np.meshgrid(2 * np.pi * u, np.pi * v)
+    d = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=-1)
+    z = d[..., 2:3]
+    t = np.sqrt(np.clip(z, 0.0, 1.0))
+    sky = np.where(z > 0, (1 - t) * np.asarray(SKY_HORIZON) + t * np.asarray(SKY_ZENITH), np.asarray(SKY_GROUND))
+    st, sp = math.radians(sun["theta_deg"]), math.radians(sun["phi_deg"])
+    sd = np.array([math.sin(st) * math.cos(sp), math.sin(st) * math.sin(sp), math.cos(st)])
+    r = math.radians(sun["radius_deg"])
+    disc = (d @ sd) >= math.cos(r)
+    radiance = sun["irradiance"] / (math.pi * math.sin(r) ** 2)
+    img = np.where(disc[..., None], radiance * np.asarray(sun["color"]), sky)
+    return img.reshape(height, ss, width, ss, 3).mean(axis=(1, 3)).astype(np.float32)
+
+
+def map_power_split(img: np.ndarray, sun: dict | None = None) -> dict[str, float]:
+    """The map's luminance integrated over the sphere (W m^-2: its irradiance on a small sphere, x 4), the part of
+    it inside the sun disc (and its edge texels) and that part's share."""
+    sun = {**SKY_SUN, **(sun or {})}
+    h, w = img.shape[:2]
+    theta = (np.arange(h) + 0.5) / h * np.pi
+    domega = (2 * np.pi / w) * (np.pi / h) * np.sin(theta)[:, None]
+    lum = img @ LUMA
+    st, sp = math.radians(sun["theta_deg"]), math.radians(sun["phi_deg"])
+    phi = (np.arange(w) + 0.5) / w * 2 * np.pi
+    th, ph = np.meshgrid(theta, phi, indexing="ij")
+    cosd = (np.sin(th) * np.cos(ph) * math.sin(st) * math.cos(sp) + np.sin(th) * np.sin(ph) * math.sin(st)
+            * math.sin(sp) + np.cos(th) * math.cos(st))
+    near = cosd >= math.cos(math.radians(sun["radius_deg"]) + 2 * math.pi / w)   # the disc and its edge texels
+    total = float((lum * domega).sum())
+    return {"total": total, "sun": float((lum * domega)[near].sum()),
+            "sun_share": float((lum * domega)[near].sum() / total)}
+
+
+def write_sky_map(path: Path, width: int = 1024, height: int = 512) -> Path:
+    """Writes :func:`sky_map` as a float EXR (OpenImageIO, the file's top row = v 0 = +z); returns the path."""
+    import OpenImageIO as oiio
+
+    img = sky_map(width, height)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = oiio.ImageOutput.create(str(path))
+    if out is None:
+        raise RuntimeError(f"cannot write {path}: {oiio.geterror()}")
+    spec = oiio.ImageSpec(width, height, 3, "float")
+    spec.attribute("compression", "zip")
+    try:
+        if not out.open(str(path), spec) or not out.write_image(np.ascontiguousarray(img)):
+            raise RuntimeError(f"cannot write {path}: {out.geterror()}")
+    finally:
+        out.close()
+    return path
+
+
+def scene_job(scene: str, out_dir: Path, strands: int, segments: int, width: int, height: int, spp: int,
+              bounces: int) -> dict[str, Any]:
+    """:func:`peer_job` of ``scene``; the hdri scene's map is written into ``out_dir`` first."""
+    env_map = write_sky_map(Path(out_dir).resolve() / SKY_MAP_NAME) if scene == "hdri" else None
+    return peer_job(strands, segments, width, height, spp, bounces, scene=scene, env_map=env_map)
 
 
 # ------------------------------------------------------------------------------------------------ peer venv
@@ -137,8 +255,6 @@ def export_prepared(scene_json: Path, out_dir: Path, image: Path) -> Path:
     scene = json.loads(scene_json.read_text())
     base = scene_json.parent
     job = scene["job"]
-    if scene["environment"]["type"] != "uniform":
-        raise SystemExit("hairlook bench peer: only uniform environments are exported")
     out_dir.mkdir(parents=True, exist_ok=True)
     grooms = []
     for gi, g in enumerate(scene["grooms"]):
@@ -170,15 +286,98 @@ def export_prepared(scene_json: Path, out_dir: Path, image: Path) -> Path:
         cam[k] = (np.asarray(cam[k], np.float64) - origin).tolist()
     r = scene["render"]
     cfg = {"grooms": grooms, "meshes": meshes, "camera": cam,
-           "lights": [{"direction": lt["direction"], "irradiance": lt["irradiance"],
-                       "angle": 2.0 * math.acos(min(1.0, lt["cos_angle"]))} for lt in scene["lights"]],
-           "environment": scene["environment"]["radiance"],
+           "lights": blender_lights(scene["lights"], job["scene"]["lights"]),
+           "world": blender_world(scene["environment"]),
            "render": {"width": r["width"], "height": r["height"], "spp": r["spp"],
                       "bounces": max(r["max_bounces"], r["max_opaque_bounces"]), "seed": r["seed"]},
            "output": str(image)}
     path = out_dir / "peer_scene.json"
     path.write_text(json.dumps(cfg, indent=1))
     return path
+
+
+def _rgb_energy(rgb: list[float] | float) -> tuple[float, list[float]]:
+    """Blender's (scalar energy, colour) of an RGB quantity: the peak channel and the colour relative to it."""
+    v = [float(rgb)] * 3 if isinstance(rgb, int | float) else [float(x) for x in rgb]
+    peak = max(v)
+    return peak, ([x / peak for x in v] if peak > 0 else [1.0, 1.0, 1.0])
+
+
+def _matrix(x: np.ndarray, y: np.ndarray, z: np.ndarray, t: np.ndarray) -> list[list[float]]:
+    """A 4 x 4 object matrix (rows) whose local axes are the columns x, y, z and whose origin is t."""
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, t
+    return m.tolist()
+
+
+def _unit(v: Any) -> np.ndarray:
+    a = np.asarray(v, np.float64)
+    return a / np.linalg.norm(a)
+
+
+def blender_lights(records: list[dict], job_lights: list[dict]) -> list[dict[str, Any]]:
+    """The Blender light objects of the prepared lights (scene.json records, render space) beside the job's own
+    lights (same order): per object its Blender type, ``matrix_world`` (rows) and the light data's properties.
+
+    Power in W is the job's ``power`` as given (a user types the same number into Blender); a light given by
+    radiance gets Blender's power for it (sphere 4 pi^2 r^2 L, rect pi w h L). Blender's sun shines along its
+    local -Z, a point light ignores its rotation, an area light emits from its front along local -Z over
+    ``size`` x ``size_y`` (local x, y)."""
+    out: list[dict[str, Any]] = []
+    for i, (rec, jl) in enumerate(zip(records, job_lights, strict=True)):
+        kind = rec["type"]
+        name = jl.get("name") or f"{kind}{i}"
+        if kind == "directional":
+            z = _unit(rec["direction"])
+            helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+            x = _unit(np.cross(helper, z))
+            energy, color = _rgb_energy(rec["irradiance"])
+            out.append({"name": name, "type": "SUN", "matrix_world": _matrix(x, np.cross(z, x), z, np.zeros(3)),
+                        "data": {"energy": energy, "color": color,
+                                 "angle": 2.0 * math.acos(min(1.0, rec["cos_angle"]))}})
+            continue
+        pos = np.asarray(rec["position"], np.float64)
+        if kind == "sphere":
+            r = float(rec["radius"])
+            power = jl.get("power")
+            if power is None:
+                power = [4.0 * math.pi ** 2 * r * r * x for x in rec["radiance"]]
+            energy, color = _rgb_energy(power)
+            out.append({"name": name, "type": "POINT", "matrix_world": _matrix(np.eye(3)[0], np.eye(3)[1],
+                                                                              np.eye(3)[2], pos),
+                        "data": {"energy": energy, "color": color, "shadow_soft_size": r,
+                                 "use_soft_falloff": False}})
+            continue
+        au, av = np.asarray(rec["axis_u"], np.float64), np.asarray(rec["axis_v"], np.float64)
+        w, h = 2.0 * float(np.linalg.norm(au)), 2.0 * float(np.linalg.norm(av))
+        n = _unit(rec["direction"])
+        power = jl.get("power")
+        if power is None:
+            power = [math.pi * w * h * x for x in rec["radiance"]]
+        energy, color = _rgb_energy(power)
+        data = {"energy": energy, "color": color, "shape": "RECTANGLE", "size": w, "size_y": h,
+                "spread": math.pi}
+        v = _unit(av)
+        faces = [n, -n] if rec["two_sided"] else [n]
+        for k, f in enumerate(faces):      # local -Z along the face's normal, y along our v ("up"), x = y x z
+            z = -f
+            out.append({"name": name if k == 0 else f"{name}_back", "type": "AREA",
+                        "matrix_world": _matrix(np.cross(v, z), v, z, pos), "data": dict(data)})
+    return out
+
+
+def blender_world(env: dict) -> dict[str, Any]:
+    """Blender's world of the prepared environment: a uniform Background colour, or the lat-long map as an
+    Environment Texture whose ray direction goes through a Mapping node (vector type: rotation after scale) of
+    scale (1, -1, 1) and Z rotation pi + ours, so that Blender's u = 0.5 - atan2(y', x') / 2 pi equals our
+    u = (atan2(y, x) - rotation) / 2 pi; Background Strength = the multiplier's peak, times its colour."""
+    if env["type"] == "uniform":
+        return {"type": "uniform", "color": [float(x) for x in env["radiance"]], "strength": 1.0}
+    strength, tint = _rgb_energy(env["radiance"])
+    return {"type": "latlong", "file": str(env["file"]), "strength": strength, "tint": tint,
+            "mapping": {"vector_type": "VECTOR", "scale": [1.0, -1.0, 1.0],
+                        "rotation": [0.0, 0.0, math.pi + float(env.get("rotation_rad", 0.0))]},
+            "interpolation": "Linear", "projection": "EQUIRECTANGULAR", "colorspace": "Linear Rec.709"}
 
 
 # The Blender side: runs in the peer venv (`python cycles_peer.py peer_scene.json`).
@@ -249,23 +448,44 @@ co.matrix_world = Matrix(((right.x, upv.x, -fwd.x, pos.x), (right.y, upv.y, -fwd
 scene.collection.objects.link(co)
 scene.camera = co
 
-for i, lt in enumerate(cfg["lights"]):
-    ld = bpy.data.lights.new(f"sun{i}", "SUN")
-    irr = lt["irradiance"]
-    peak = max(irr)
-    ld.energy = peak                       # W/m^2 = our irradiance at normal incidence
-    ld.color = [x / peak for x in irr] if peak > 0 else (1, 1, 1)
-    ld.angle = lt["angle"]
-    lo = bpy.data.objects.new(f"sun{i}", ld)
-    lo.rotation_mode = "QUATERNION"
-    lo.rotation_quaternion = Vector(lt["direction"]).to_track_quat("Z", "Y")   # local +Z towards the light
+for lt in cfg["lights"]:
+    ld = bpy.data.lights.new(lt["name"], lt["type"])
+    for k, v in lt["data"].items():
+        setattr(ld, k, v)
+    lo = bpy.data.objects.new(lt["name"], ld)
+    lo.matrix_world = Matrix(lt["matrix_world"])
     scene.collection.objects.link(lo)
 
 world = bpy.data.worlds.new("world")
 world.use_nodes = True
-bg = world.node_tree.nodes["Background"]
-bg.inputs["Color"].default_value = (*cfg["environment"], 1.0)
-bg.inputs["Strength"].default_value = 1.0
+wn = world.node_tree.nodes
+bg = wn["Background"]
+w = cfg["world"]
+if w["type"] == "uniform":
+    bg.inputs["Color"].default_value = (*w["color"], 1.0)
+else:
+    img = bpy.data.images.load(w["file"])
+    img.colorspace_settings.name = w["colorspace"]
+    tex = wn.new("ShaderNodeTexEnvironment")
+    tex.image = img
+    tex.interpolation = w["interpolation"]
+    tex.projection = w["projection"]
+    tc = wn.new("ShaderNodeTexCoord")
+    mp = wn.new("ShaderNodeMapping")
+    mp.vector_type = w["mapping"]["vector_type"]
+    mp.inputs["Scale"].default_value = w["mapping"]["scale"]
+    mp.inputs["Rotation"].default_value = w["mapping"]["rotation"]
+    world.node_tree.links.new(tc.outputs["Generated"], mp.inputs["Vector"])
+    world.node_tree.links.new(mp.outputs["Vector"], tex.inputs["Vector"])
+    color = tex.outputs["Color"]
+    if any(abs(t - 1.0) > 0 for t in w["tint"]):
+        mul = wn.new("ShaderNodeVectorMath")
+        mul.operation = "MULTIPLY"
+        mul.inputs[1].default_value = w["tint"]
+        world.node_tree.links.new(color, mul.inputs[0])
+        color = mul.outputs["Vector"]
+    world.node_tree.links.new(color, bg.inputs["Color"])
+bg.inputs["Strength"].default_value = w["strength"]
 scene.world = world
 
 for i, m in enumerate(cfg["meshes"]):
@@ -366,14 +586,14 @@ def _blocks(x: np.ndarray, k: int = 8) -> np.ndarray:
 
 
 def run_peer(strands: int, segments: int, width: int, height: int, spp: int, bounces: int, runs: int,
-             out_dir: Path, device: int | None = None) -> dict[str, Any]:
+             out_dir: Path, device: int | None = None, scene: str = "standard") -> dict[str, Any]:
     py = peer_python()
     hairpt = require_hairpt()
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="hairlook-peer-") as tmp:
         work = Path(tmp)
         job = work / "peer_job.json"
-        job.write_text(json.dumps(peer_job(strands, segments, width, height, spp, bounces)))
+        job.write_text(json.dumps(scene_job(scene, out_dir, strands, segments, width, height, spp, bounces)))
         scene_json = prepare(job, work / "prepared")
         cycles_exr = work / "cycles.exr"
         cfg = export_prepared(scene_json, work / "peer", cycles_exr)
@@ -399,8 +619,8 @@ def run_peer(strands: int, segments: int, width: int, height: int, spp: int, bou
         images = side_by_side(out_dir / "peer_ours.exr", out_dir / "peer_cycles.exr", png)
     segs = int(metrics["counts"]["segments"])
     return {
-        "scene": {"strands": strands, "segments": segs, "width": width, "height": height, "spp": spp,
-                  "bounces": bounces},
+        "scene": {"name": scene, "strands": strands, "segments": segs, "width": width, "height": height,
+                  "spp": spp, "bounces": bounces},
         "ours": {"device": metrics["device"], "geometry_mode": metrics.get("geometry_mode"),
                  "wall_s": _stats(ours_s), "path_tracing_ms": metrics["timings_ms"]["path_tracing"]},
         "cycles": {"bpy": BPY_VERSION, "wall_s": _stats(cycles_s)},
@@ -432,6 +652,9 @@ def add_peer_parser(bsub) -> None:
                         "middle sweep point when --spp is not in the sweep)")
     p.add_argument("--no-quality", action="store_true", help="only the equal-samples timing")
     p.add_argument("--no-equal-samples", action="store_true", help="only the time-to-equal-quality sweep")
+    p.add_argument("--scene", choices=PEER_SCENES, default="standard",
+                   help="lighting: standard (one sun, uniform sky), hdri (a sun-and-sky lat-long map only, written "
+                        "into --out), area (sphere key, rect fill and rim, dim uniform sky); default standard")
     p.add_argument("--quick", action="store_true", help="a tiny scene and a short sweep (tests, smoke runs)")
     p.add_argument("--cache", type=Path, default=None,
                    help="folder of the cached references (default OUT/cache/peer_reference)")
@@ -462,14 +685,15 @@ def _cmd_peer(args) -> int:
     res: dict[str, Any] = {}
     if not args.no_equal_samples:
         res = run_peer(scene["strands"], scene["segments"], scene["width"], scene["height"], args.spp,
-                       scene["bounces"], runs, args.out, args.device)
+                       scene["bounces"], runs, args.out, args.device, scene=args.scene)
     else:
         res = {"bmf": {}}
     if not args.no_quality:
         q = run_quality(scene["strands"], scene["segments"], scene["width"], scene["height"], scene["bounces"],
                         args.out, quality_spp=qspp, reference_spp=args.reference_spp, runs=runs,
                         target_rel_mse=args.target_rel_mse, target_spp=args.spp, device=args.device,
-                        cache_dir=args.cache, refresh_reference=args.refresh_reference, progress=not args.json)
+                        cache_dir=args.cache, refresh_reference=args.refresh_reference, progress=not args.json,
+                        scene=args.scene)
         res["bmf"] = {**res["bmf"], **q["bmf"]}
         res["quality"] = q
     args.out.mkdir(parents=True, exist_ok=True)
@@ -489,7 +713,7 @@ def format_equal_samples(res: dict) -> str:
     o, c, r = res["ours"]["wall_s"], res["cycles"]["wall_s"], res["ratio_ours_over_cycles"]
     im = res["images"]
     return "\n".join([
-        f"equal samples: {s['strands']} strands, {s['segments']} segments, {s['width']}x{s['height']}, "
+        f"equal samples ({s.get('name', 'standard')}): {s['strands']} strands, {s['segments']} segments, {s['width']}x{s['height']}, "
         f"{s['spp']} spp, {s['bounces']} bounces; median of {res['runs']} interleaved runs (whole processes)",
         f"ours   ({res['ours']['device']['name']}, {res['ours']['geometry_mode']}): {o['value']:8.2f} s "
         f"[{o['lower_value']:.2f}, {o['upper_value']:.2f}]",
@@ -572,6 +796,34 @@ def time_to_target(times: list[float], errors: list[float], target: float) -> di
     return {"time_s": None, "status": "not_reached", "between_spp_index": None}
 
 
+def compare_references(ours: np.ndarray, cycles: np.ndarray, subject: np.ndarray | None = None) -> dict[str, Any]:
+    """The two converged images side by side: the relative difference of their mean luminance (ours / Cycles - 1),
+    the same over the ``subject`` pixels (a mask: where our camera rays hit the groom or the head; the rest is the
+    environment seen directly), FLIP and rel-MSE."""
+    lo, lc = np.asarray(ours, np.float64) @ LUMA, np.asarray(cycles, np.float64) @ LUMA
+    out: dict[str, Any] = {"delta_lum": float(lo.mean() / max(lc.mean(), 1e-12) - 1.0), "delta_lum_subject": None,
+                           "subject_fraction": None}
+    if subject is not None and subject.any():
+        out["delta_lum_subject"] = float(lo[subject].mean() / max(lc[subject].mean(), 1e-12) - 1.0)
+        out["subject_fraction"] = float(subject.mean())
+    out["flip"] = flip_error(np.asarray(ours, np.float64), np.asarray(cycles, np.float64))
+    out["rel_mse"] = rel_mse(np.asarray(ours, np.float64), np.asarray(cycles, np.float64))
+    return out
+
+
+def subject_mask(exr: Path) -> np.ndarray | None:
+    """Where an image of ours covers geometry: its alpha (the fraction of a pixel's camera rays that hit the
+    groom or a mesh) above one half; None without an alpha channel."""
+    import OpenImageIO as oiio
+
+    buf = oiio.ImageBuf(str(exr))
+    names = list(buf.spec().channelnames)
+    if "A" not in names:
+        return None
+    px = np.asarray(buf.get_pixels(oiio.FLOAT))
+    return px[..., names.index("A")] > 0.5
+
+
 def _reference_noise(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
     """(mean, noise) of two independent half references: rel_mse(a, mean) estimates the mean's own rel-MSE
     against the converged image (E (a - m)^2 = var(a) / 2 = var(m))."""
@@ -582,7 +834,7 @@ def _reference_noise(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
 def reference_key(renderer: str, base_job: dict, ref_spp: int, hairpt: str | None = None) -> str:
     """Cache key of a reference: the scene (the peer job, spp and seed left out), the reference spp and the
     renderer version (hairpt: its binary and shaders, trade's fingerprint; Cycles: the bpy version and the
-    Blender script), plus the hairlook version (prepare and the export)."""
+    Blender script), plus the hairlook version (prepare and the export) and the content of a lat-long map."""
     j = copy.deepcopy(base_job)
     for k in ("spp", "seed", "roulette_start", "denoise", "aovs"):
         j["render"].pop(k, None)
@@ -590,8 +842,12 @@ def reference_key(renderer: str, base_job: dict, ref_spp: int, hairpt: str | Non
         version = _renderer_fingerprint(hairpt or require_hairpt())
     else:
         version = BPY_VERSION + hashlib.sha256(BLENDER_SCRIPT.encode()).hexdigest()
+    env = j["scene"].get("environment", {})
+    env_digest = (hashlib.sha256(Path(env["file"]).read_bytes()).hexdigest()
+                  if env.get("type") == "latlong" and env.get("file") else None)
     text = json.dumps({"renderer": renderer, "job": j, "spp": int(ref_spp), "version": version,
-                       "hairlook": hairlook.__version__, "seeds": REFERENCE_SEEDS}, sort_keys=True)
+                       "hairlook": hairlook.__version__, "seeds": REFERENCE_SEEDS, "map": env_digest},
+                      sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -629,7 +885,7 @@ def run_quality(strands: int, segments: int, width: int, height: int, bounces: i
                 quality_spp: list[int] | tuple[int, ...] = QUALITY_SPP, reference_spp: int | None = None,
                 runs: int = 3, target_rel_mse: float | None = None, target_spp: int = 16,
                 device: int | None = None, cache_dir: Path | None = None, refresh_reference: bool = False,
-                progress: bool = True) -> dict[str, Any]:
+                progress: bool = True, scene: str = "standard") -> dict[str, Any]:
     """Time to equal quality: both renderers swept over ``quality_spp`` (each denoised and not), rel-MSE of each
     render against the renderer's own cached reference, whole-process wall time (median of ``runs``, ours and
     Cycles interleaved), and the time each needs to reach ``target_rel_mse`` (default: the rel-MSE that ours
@@ -646,7 +902,7 @@ def run_quality(strands: int, segments: int, width: int, height: int, bounces: i
     caps = cycles_capabilities(py)
     out_dir.mkdir(parents=True, exist_ok=True)
     cache_root = Path(cache_dir) if cache_dir is not None else out_dir / "cache" / "peer_reference"
-    base = peer_job(strands, segments, width, height, 1, bounces)
+    base = scene_job(scene, out_dir, strands, segments, width, height, 1, bounces)
     env = dict(os.environ, HAIRLOOK_HAIRPT=hairpt)
     with tempfile.TemporaryDirectory(prefix="hairlook-peerq-") as tmp:
         work = Path(tmp)
@@ -718,8 +974,8 @@ def run_quality(strands: int, segments: int, width: int, height: int, bounces: i
     ref_noise = {k: refs[k]["noise_rel_mse"] for k in refs}
     bias = rel_mse(refs["ours"]["rgb"], refs["cycles"]["rgb"])
     res: dict[str, Any] = {
-        "scene": {"strands": strands, "segments_per_strand": segments, "width": width, "height": height,
-                  "bounces": bounces},
+        "scene": {"name": scene, "strands": strands, "segments_per_strand": segments, "width": width,
+                  "height": height, "bounces": bounces},
         "quality_spp": spps, "runs": runs, "cycles": caps,
         "settings": {"ours": "schema defaults (roulette_start 3), no AOVs; denoised: OIDN (pyoidn) on the beauty, "
                              "no guides",
@@ -729,10 +985,16 @@ def run_quality(strands: int, segments: int, width: int, height: int, bounces: i
                                                        "seconds_this_run")} for k in refs},
         "reference_bias_rel_mse": bias,
         "reference_bias_minus_noise": max(0.0, bias - ref_noise["ours"] - ref_noise["cycles"]),
+        "references_compared": compare_references(refs["ours"]["rgb"], refs["cycles"]["rgb"],
+                                                  subject_mask(Path(refs["ours"]["dir"]) / "half0.exr")),
         "variants": {v: {"label": VARIANT_LABELS[v], "spp": spps, "wall_s": [_stats(walls[v][s]) for s in spps],
                          "rel_mse": [errs[v][s] for s in spps], "flip": [flips[v][s] for s in spps]}
                      for v in VARIANTS},
     }
+    if scene == "hdri":
+        env_file = Path(base["scene"]["environment"]["file"])
+        res["scene"]["map"] = {"file": str(env_file), "sun": dict(SKY_SUN),
+                               **map_power_split(np.asarray(read_beauty(env_file), np.float64))}
     apply_target(res, target, target_from)
     png = out_dir / "peer_quality.png"
     plot_quality(res, png)
@@ -800,6 +1062,13 @@ def quality_bmf(res: dict) -> dict:
         "bias_rel_mse_ours_vs_cycles": {"value": res["reference_bias_rel_mse"]},
         "ours_noise_rel_mse": {"value": res["references"]["ours"]["noise_rel_mse"]},
         "cycles_noise_rel_mse": {"value": res["references"]["cycles"]["noise_rel_mse"]}}
+    rc = res.get("references_compared")
+    if rc:
+        out["peer_quality/reference"]["delta_lum_ours_vs_cycles"] = {"value": rc["delta_lum"]}
+        if rc.get("delta_lum_subject") is not None:
+            out["peer_quality/reference"]["delta_lum_subject_ours_vs_cycles"] = {"value": rc["delta_lum_subject"]}
+        if math.isfinite(rc["flip"]):
+            out["peer_quality/reference"]["flip_ours_vs_cycles"] = {"value": rc["flip"]}
     return out
 
 
@@ -831,7 +1100,7 @@ def plot_quality(res: dict, path: Path) -> None:
     ax.set_xlabel("wall time per frame [s] (whole process, median)")
     ax.set_ylabel("relative MSE vs the renderer's own reference")
     s = res["scene"]
-    ax.set_title(f"hairlook bench peer: time to equal quality ({s['strands']} strands x {s['segments_per_strand']}, "
+    ax.set_title(f"hairlook bench peer {s.get('name', 'standard')}: time to equal quality ({s['strands']} strands x {s['segments_per_strand']}, "
                  f"{s['width']}x{s['height']}, {s['bounces']} bounces; labels = spp)", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
@@ -853,6 +1122,13 @@ def format_quality(res: dict) -> str:
         lines.append(f"  reference {name:6s}: {r['spp']} spp, own noise rel-MSE {r['noise_rel_mse']:.3g} ({how})")
     lines.append(f"  references ours vs Cycles: rel-MSE {res['reference_bias_rel_mse']:.4g} "
                  f"(minus both references' noise: {res['reference_bias_minus_noise']:.4g})")
+    rc = res.get("references_compared")
+    if rc:
+        subj = ("" if rc.get("delta_lum_subject") is None else
+                f" (groom and head, {100 * rc['subject_fraction']:.0f} % of the frame: "
+                f"{100 * rc['delta_lum_subject']:+.2f} %)")
+        lines.append(f"  references ours vs Cycles: delta mean luminance {100 * rc['delta_lum']:+.2f} %{subj}, "
+                     f"FLIP {rc['flip']:.4f}")
     head = f"{'spp':>5s} | " + " | ".join(f"{v[n]['label']:>26s}" for n in VARIANTS)
     sub = f"{'':>5s} | " + " | ".join(f"{'wall s':>8s} {'rel-MSE':>9s} {'FLIP':>7s}" for _ in VARIANTS)
     lines += [head, sub, "-" * len(head)]
