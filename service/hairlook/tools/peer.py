@@ -37,10 +37,13 @@ each renderer at its own best settings and judged against its own converged imag
   Cached under ``OUT/cache/peer_reference/<renderer>-<key>/`` (``--cache``), the key covering the scene, the spp and
   the renderer version (hairpt binary + shaders as in ``hairlook trade``; bpy version + the Blender script) and the
   hairlook version. The rel-MSE between the two references is the bias between the renderers;
-* sweep: ``--quality-spp`` (default 1,2,4,8,16,32), four variants: ours with its defaults (Russian roulette from
-  bounce 3, the schema default) and with ``render.denoise`` (OIDN through pyoidn on the beauty alone: our N AOV
-  as a guide makes OIDN worse on hair, :func:`ours_quality_job`);
-  Cycles with adaptive sampling (Blender's threshold 0.01, the spp as its maximum) and with its OpenImageDenoise
+* sweep: ``--quality-spp`` (default 1,2,4,8,16,32), eight variants (:data:`VARIANTS`), each un-denoised and
+  denoised: ours with its defaults (Russian roulette from bounce 3, the schema default) and with
+  ``render.denoise`` (OIDN through pyoidn on the beauty alone: our N AOV as a guide makes OIDN worse on hair,
+  :func:`ours_quality_job`); ours with adaptive sampling (``render.adaptive`` = OURS_ADAPTIVE: threshold 0.01 like
+  Blender's default, min_spp 16 clamped to the spp, the spp as the cap; none at 1 spp, where min_spp 2 cannot
+  fit); Cycles uniform (adaptive sampling off) and Cycles with adaptive sampling (Blender's threshold 0.01 and its
+  automatic minimum, the spp as its maximum), both also with its OpenImageDenoise
   denoiser (albedo + normal guides; the bpy 5.0.1 wheel has OIDN: ``_cycles.with_openimagedenoise``). Whole
   processes as above, median of ``--runs``, ours and Cycles interleaved; rel-MSE (``trade.rel_mse``) and FLIP
   (``trade.flip_error``) of each image against its renderer's reference;
@@ -48,7 +51,9 @@ each renderer at its own best settings and judged against its own converged imag
   image: "how long does each renderer need for the quality of our 16-spp image"). The time to reach it is
   interpolated log-log between the two sweep points (in spp order) that bracket it; never extrapolated ("not
   reached within the sweep"; a target met by the first point reports that point's time, an upper bound). Ratios
-  ours / Cycles: un-denoised, denoised and best variant of each.
+  ours / Cycles: un-denoised, denoised and best variant of each (ours uniform against Cycles adaptive, the
+  original pairing), ours uniform / Cycles uniform and ours adaptive / Cycles adaptive (``uniform_*``,
+  ``adaptive_*``).
 
 Outputs: ``peer.json`` (the equal-samples result plus ``quality``), BMF (``--json``; ``peer/*`` and
 ``peer_quality/<variant>`` with ``time_to_target_s``, ``wall_s_spp<N>``, ``rel_mse_spp<N>``, ``flip_spp<N>``,
@@ -566,6 +571,17 @@ def _stats(values: list[float]) -> dict[str, float]:
     return {"value": statistics.median(values), "lower_value": min(values), "upper_value": max(values)}
 
 
+def _mean_spp(metrics_json: Path, spp: int) -> float | None:
+    """The mean samples a pixel took in one of our renders (metrics.json ``counts.adaptive_mean_spp``, else the
+    spp of a uniform render); None without metrics."""
+    try:
+        c = json.loads(Path(metrics_json).read_text()).get("counts", {})
+    except (OSError, ValueError):
+        return None
+    v = c.get("adaptive_mean_spp")
+    return float(v) if v is not None else float(spp)
+
+
 def side_by_side(ours_exr: Path, peer_exr: Path, png: Path) -> dict[str, float]:
     """Writes both beauty images (same sRGB preview transform) side by side; returns simple image statistics."""
     from hairlook.images.io import read_beauty, tonemap_preview, write_png
@@ -729,9 +745,21 @@ def format_equal_samples(res: dict) -> str:
 # Quality = rel-MSE (hairlook.tools.trade.rel_mse, the same function as `hairlook trade`) of a render against the
 # renderer's own high-spp reference of the same scene; FLIP (trade.flip_error) is reported beside it.
 QUALITY_SPP = (1, 2, 4, 8, 16, 32)
-VARIANTS = ("ours", "ours_denoised", "cycles", "cycles_denoised")
-VARIANT_LABELS = {"ours": "ours", "ours_denoised": "ours + OIDN", "cycles": "Cycles (adaptive)",
+# "cycles" is Cycles with adaptive sampling (the name kept from the four-variant sweep, for old peer.json / BMF)
+VARIANTS = ("ours", "ours_denoised", "ours_adaptive", "ours_adaptive_denoised",
+            "cycles_uniform", "cycles_uniform_denoised", "cycles", "cycles_denoised")
+VARIANT_LABELS = {"ours": "ours", "ours_denoised": "ours + OIDN", "ours_adaptive": "ours (adaptive)",
+                  "ours_adaptive_denoised": "ours (adaptive) + OIDN", "cycles_uniform": "Cycles (uniform)",
+                  "cycles_uniform_denoised": "Cycles (uniform) + OIDN", "cycles": "Cycles (adaptive)",
                   "cycles_denoised": "Cycles (adaptive) + OIDN"}
+# ours adaptive: Cycles' default threshold; min_spp 16 (clamped to the spp cap; render.adaptive needs 2 ... spp)
+OURS_ADAPTIVE = {"noise_threshold": 0.01, "min_spp": 16}
+# (ours variant, Cycles variant) pairs of the ratios: key -> names
+RATIO_PAIRS = {"raw": ("ours", "cycles"), "denoised": ("ours_denoised", "cycles_denoised"),
+               "uniform_raw": ("ours", "cycles_uniform"), "uniform_denoised": ("ours_denoised",
+                                                                               "cycles_uniform_denoised"),
+               "adaptive_raw": ("ours_adaptive", "cycles"),
+               "adaptive_denoised": ("ours_adaptive_denoised", "cycles_denoised")}
 REFERENCE_SPP_FACTOR = 16          # default reference: 16 x the largest sweep spp (its noise ~1/16 of that point's)
 QUICK_SCENE = {"strands": 400, "segments": 8, "width": 48, "height": 48, "bounces": 4}
 QUICK_QUALITY_SPP = (1, 2, 4, 8)
@@ -739,7 +767,16 @@ SWEEP_SEED = 1
 REFERENCE_SEEDS = (7_000_001, 7_000_002)   # the two halves of a reference; never a sweep seed
 
 
-def ours_quality_job(base: dict, spp: int, denoise: bool, seed: int = SWEEP_SEED) -> dict:
+def ours_adaptive(spp: int) -> dict | None:
+    """``render.adaptive`` of the adaptive variant at a cap of ``spp``: OURS_ADAPTIVE with min_spp clamped to
+    the cap; None at 1 spp (min_spp is at least 2), where the variant renders uniformly."""
+    if int(spp) < 2:
+        return None
+    return {"noise_threshold": OURS_ADAPTIVE["noise_threshold"],
+            "min_spp": max(2, min(int(OURS_ADAPTIVE["min_spp"]), int(spp)))}
+
+
+def ours_quality_job(base: dict, spp: int, denoise: bool, seed: int = SWEEP_SEED, adaptive: bool = False) -> dict:
     """Ours at its own best settings: the schema defaults (Russian roulette from bounce 3: the peer job's
     ``roulette_start`` 1, there to match Cycles' rule, is removed), no AOVs, and when denoised OIDN on the beauty
     alone. No guides: on hair our N AOV makes OIDN worse as the samples grow (default peer scene, rel-MSE at 1 / 4 /
@@ -750,6 +787,11 @@ def ours_quality_job(base: dict, spp: int, denoise: bool, seed: int = SWEEP_SEED
     r.pop("roulette_start", None)
     r.update({"spp": int(spp), "seed": int(seed), "denoise": bool(denoise),
               "aovs": []})
+    a = ours_adaptive(spp) if adaptive else None
+    if a is not None:
+        r["adaptive"] = a          # render.spp is the cap
+    else:
+        r.pop("adaptive", None)
     return j
 
 
@@ -942,28 +984,35 @@ def run_quality(strands: int, segments: int, width: int, height: int, bounces: i
         walls: dict[str, dict[int, list[float]]] = {v: {s: [] for s in spps} for v in VARIANTS}
         errs: dict[str, dict[int, float]] = {v: {} for v in VARIANTS}
         flips: dict[str, dict[int, float]] = {v: {} for v in VARIANTS}
+        mean_spp: dict[str, dict[int, float | None]] = {v: {} for v in ("ours_adaptive", "ours_adaptive_denoised")}
         for run in range(runs):                # interleaved: ours, Cycles, ours, Cycles ... over the whole sweep
             for spp in spps:
                 for dn in (False, True):
-                    name = "ours_denoised" if dn else "ours"
-                    cmd, exr = ours_cmd(ours_quality_job(base, spp, dn), f"{name}_{spp}")
-                    walls[name][spp].append(_timed(cmd, env))
-                    if run == 0:
-                        img = np.asarray(read_denoised(exr) if dn else read_beauty(exr), np.float64)
-                        errs[name][spp] = rel_mse(img, refs["ours"]["rgb"])
-                        flips[name][spp] = flip_error(img, refs["ours"]["rgb"])
-                    cname = "cycles_denoised" if dn else "cycles"
-                    cexr = work / f"{cname}_{spp}.exr"
-                    walls[cname][spp].append(_timed(cycles_cmd(f"{cname}_{spp}", spp, dn, True, SWEEP_SEED, cexr)))
-                    if run == 0:
-                        img = np.asarray(read_beauty(cexr), np.float64)
-                        errs[cname][spp] = rel_mse(img, refs["cycles"]["rgb"])
-                        flips[cname][spp] = flip_error(img, refs["cycles"]["rgb"])
-                    if progress:
-                        print(f"peer quality: run {run + 1}/{runs} {spp:4d} spp {'denoised' if dn else 'raw':8s} "
-                              f"ours {walls[name][spp][-1]:6.2f} s rel-MSE {errs[name][spp]:.3g} | cycles "
-                              f"{walls[cname][spp][-1]:6.2f} s rel-MSE {errs[cname][spp]:.3g}",
-                              file=sys.stderr, flush=True)
+                    sfx = "_denoised" if dn else ""
+                    for adaptive in (False, True):      # ours uniform, Cycles uniform, ours / Cycles adaptive
+                        name = ("ours_adaptive" if adaptive else "ours") + sfx
+                        job = ours_quality_job(base, spp, dn, adaptive=adaptive)
+                        cmd, exr = ours_cmd(job, f"{name}_{spp}")
+                        walls[name][spp].append(_timed(cmd, env))
+                        if run == 0:
+                            img = np.asarray(read_denoised(exr) if dn else read_beauty(exr), np.float64)
+                            errs[name][spp] = rel_mse(img, refs["ours"]["rgb"])
+                            flips[name][spp] = flip_error(img, refs["ours"]["rgb"])
+                            if adaptive:
+                                mean_spp[name][spp] = _mean_spp(exr.parent / "metrics.json", spp)
+                        cname = ("cycles" if adaptive else "cycles_uniform") + sfx
+                        cexr = work / f"{cname}_{spp}.exr"
+                        walls[cname][spp].append(_timed(cycles_cmd(f"{cname}_{spp}", spp, dn, adaptive, SWEEP_SEED,
+                                                                   cexr)))
+                        if run == 0:
+                            img = np.asarray(read_beauty(cexr), np.float64)
+                            errs[cname][spp] = rel_mse(img, refs["cycles"]["rgb"])
+                            flips[cname][spp] = flip_error(img, refs["cycles"]["rgb"])
+                        if progress:
+                            print(f"peer quality: run {run + 1}/{runs} {spp:4d} spp {'denoised' if dn else 'raw':8s} "
+                                  f"{'adaptive' if adaptive else 'uniform':8s} ours {walls[name][spp][-1]:6.2f} s "
+                                  f"rel-MSE {errs[name][spp]:.3g} | cycles {walls[cname][spp][-1]:6.2f} s "
+                                  f"rel-MSE {errs[cname][spp]:.3g}", file=sys.stderr, flush=True)
         shutil.copy(script, out_dir / "cycles_peer.py")
 
     if target_rel_mse is not None:
@@ -977,8 +1026,11 @@ def run_quality(strands: int, segments: int, width: int, height: int, bounces: i
         "scene": {"name": scene, "strands": strands, "segments_per_strand": segments, "width": width,
                   "height": height, "bounces": bounces},
         "quality_spp": spps, "runs": runs, "cycles": caps,
-        "settings": {"ours": "schema defaults (roulette_start 3), no AOVs; denoised: OIDN (pyoidn) on the beauty, "
-                             "no guides",
+        "settings": {"ours": "schema defaults (roulette_start 3), no AOVs; denoised: render.denoise (OIDN)",
+                     "ours_adaptive": f"as ours plus render.adaptive {OURS_ADAPTIVE} (min_spp clamped to the "
+                                      "spp, the spp as the cap; none at 1 spp)",
+                     "cycles_uniform": "adaptive sampling off, samples = spp; denoised: OpenImageDenoise, albedo + "
+                                       "normal guides",
                      "cycles": "adaptive sampling (threshold 0.01, automatic minimum), samples = spp as the "
                                "maximum; denoised: OpenImageDenoise, albedo + normal guides"},
         "references": {k: {kk: refs[k][kk] for kk in ("spp", "noise_rel_mse", "dir", "cached", "render_s",
@@ -988,7 +1040,8 @@ def run_quality(strands: int, segments: int, width: int, height: int, bounces: i
         "references_compared": compare_references(refs["ours"]["rgb"], refs["cycles"]["rgb"],
                                                   subject_mask(Path(refs["ours"]["dir"]) / "half0.exr")),
         "variants": {v: {"label": VARIANT_LABELS[v], "spp": spps, "wall_s": [_stats(walls[v][s]) for s in spps],
-                         "rel_mse": [errs[v][s] for s in spps], "flip": [flips[v][s] for s in spps]}
+                         "rel_mse": [errs[v][s] for s in spps], "flip": [flips[v][s] for s in spps],
+                         **({"mean_spp": [mean_spp[v][s] for s in spps]} if v in mean_spp else {})}
                      for v in VARIANTS},
     }
     if scene == "hdri":
@@ -1019,16 +1072,15 @@ def apply_target(res: dict, target: float, target_from: str = "--target-rel-mse"
         got = [(variants[n]["time_to_target_s"], n) for n in names if variants[n]["time_to_target_s"] is not None]
         return (min(got)[1], min(got)[0]) if got else (None, None)
 
-    best_ours, best_ours_t = best(("ours", "ours_denoised"))
-    best_cyc, best_cyc_t = best(("cycles", "cycles_denoised"))
+    best_ours, best_ours_t = best(tuple(n for n in variants if n.startswith("ours")))
+    best_cyc, best_cyc_t = best(tuple(n for n in variants if n.startswith("cycles")))
+    pairs = {k: p for k, p in RATIO_PAIRS.items() if p[0] in variants and p[1] in variants}   # old sweeps: 4
     res["ratio_time_to_target_ours_over_cycles"] = {
-        "raw": ratio(variants["ours"]["time_to_target_s"], variants["cycles"]["time_to_target_s"]),
-        "denoised": ratio(variants["ours_denoised"]["time_to_target_s"],
-                          variants["cycles_denoised"]["time_to_target_s"]),
+        **{k: ratio(variants[a]["time_to_target_s"], variants[b]["time_to_target_s"]) for k, (a, b) in pairs.items()},
         "best": ratio(best_ours_t, best_cyc_t), "best_ours": best_ours, "best_cycles": best_cyc}
     bounded = {k: [n for n in pair if variants[n]["time_to_target_status"] == "first_point"]
-               for k, pair in (("raw", ("ours", "cycles")), ("denoised", ("ours_denoised", "cycles_denoised")),
-                               ("best", (best_ours, best_cyc)) if best_ours and best_cyc else ("best", ()))}
+               for k, pair in [*pairs.items(),
+                               ("best", (best_ours, best_cyc)) if best_ours and best_cyc else ("best", ())]}
     # a time met at the first sweep point is an upper bound: a ratio of such times is only indicative
     res["ratio_time_to_target_ours_over_cycles"]["upper_bound_terms"] = bounded
     noise = max(r["noise_rel_mse"] for r in res["references"].values())
@@ -1056,7 +1108,7 @@ def quality_bmf(res: dict) -> dict:
         out[f"peer_quality/{v}"] = m
     r = res["ratio_time_to_target_ours_over_cycles"]
     out["peer_quality/ratio"] = {f"time_to_target_ours_over_cycles_{k}": {"value": r[k]}
-                                 for k in ("raw", "denoised", "best") if r[k] is not None}
+                                 for k in (*RATIO_PAIRS, "best") if r.get(k) is not None}
     out["peer_quality/reference"] = {
         "target_rel_mse": {"value": res["target_rel_mse"]},
         "bias_rel_mse_ours_vs_cycles": {"value": res["reference_bias_rel_mse"]},
@@ -1080,6 +1132,8 @@ def plot_quality(res: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     style = {"ours": ("#1f77b4", "-", "o"), "ours_denoised": ("#1f77b4", "--", "s"),
+             "ours_adaptive": ("#2ca02c", "-", "^"), "ours_adaptive_denoised": ("#2ca02c", "--", "v"),
+             "cycles_uniform": ("#ff7f0e", "-", "^"), "cycles_uniform_denoised": ("#ff7f0e", "--", "v"),
              "cycles": ("#d62728", "-", "o"), "cycles_denoised": ("#d62728", "--", "s")}
     fig, ax = plt.subplots(figsize=(8, 5.5), dpi=110)
     for v, d in res["variants"].items():
@@ -1129,17 +1183,24 @@ def format_quality(res: dict) -> str:
                 f"{100 * rc['delta_lum_subject']:+.2f} %)")
         lines.append(f"  references ours vs Cycles: delta mean luminance {100 * rc['delta_lum']:+.2f} %{subj}, "
                      f"FLIP {rc['flip']:.4f}")
-    head = f"{'spp':>5s} | " + " | ".join(f"{v[n]['label']:>26s}" for n in VARIANTS)
-    sub = f"{'':>5s} | " + " | ".join(f"{'wall s':>8s} {'rel-MSE':>9s} {'FLIP':>7s}" for _ in VARIANTS)
-    lines += [head, sub, "-" * len(head)]
-    for i, s in enumerate(res["quality_spp"]):
-        cells = []
-        for n in VARIANTS:
-            d = v[n]
-            cells.append(f"{d['wall_s'][i]['value']:8.2f} {d['rel_mse'][i]:9.3g} {d['flip'][i]:7.4f}")
-        lines.append(f"{s:5d} | " + " | ".join(cells))
+    names = [n for n in VARIANTS if n in v]
+    for group in (names[i:i + 4] for i in range(0, len(names), 4)):     # tables of four variants
+        head = f"{'spp':>5s} | " + " | ".join(f"{v[n]['label']:>26s}" for n in group)
+        sub = f"{'':>5s} | " + " | ".join(f"{'wall s':>8s} {'rel-MSE':>9s} {'FLIP':>7s}" for _ in group)
+        lines += [head, sub, "-" * len(head)]
+        for i, s in enumerate(res["quality_spp"]):
+            cells = []
+            for n in group:
+                d = v[n]
+                cells.append(f"{d['wall_s'][i]['value']:8.2f} {d['rel_mse'][i]:9.3g} {d['flip'][i]:7.4f}")
+            lines.append(f"{s:5d} | " + " | ".join(cells))
+    for n in names:
+        if v[n].get("mean_spp") and any(x is not None for x in v[n]["mean_spp"]):
+            lines.append(f"{v[n]['label']}: mean spp per pixel " + ", ".join(
+                f"{s}: {m:.1f}" if m is not None else f"{s}: n/a" for s, m in zip(res["quality_spp"], v[n]["mean_spp"],
+                                                                            strict=True)))
     ttt = []
-    for n in VARIANTS:
+    for n in names:
         d = v[n]
         if d["time_to_target_s"] is None:
             ttt.append(f"{d['label']}: not reached within the sweep")
@@ -1160,6 +1221,11 @@ def format_quality(res: dict) -> str:
     lines.append(f"ours / Cycles (time to target): raw {fmt(r['raw'])}{mark('raw')}, denoised "
                  f"{fmt(r['denoised'])}{mark('denoised')}, best of each {fmt(r['best'])}{mark('best')} "
                  f"({r['best_ours']} vs {r['best_cycles']})")
+    if "adaptive_raw" in r:
+        lines.append(f"ours adaptive / Cycles adaptive: raw {fmt(r['adaptive_raw'])}{mark('adaptive_raw')}, denoised "
+                     f"{fmt(r['adaptive_denoised'])}{mark('adaptive_denoised')}; ours uniform / Cycles uniform: raw "
+                     f"{fmt(r['uniform_raw'])}{mark('uniform_raw')}, denoised {fmt(r['uniform_denoised'])}"
+                     f"{mark('uniform_denoised')}")
     if any(ub.values()):
         lines.append("  * a term met at the first sweep point (an upper bound): lower the target or the first spp")
     if "warning" in res:
