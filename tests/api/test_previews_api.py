@@ -80,7 +80,10 @@ def check_result_is_not_a_preview(s: Server, job_id: str, outputs_root: Path) ->
     assert s.client.get(f"/v1/jobs/{job_id}/progress.png", follow_redirects=True).content == \
         s.client.get(f"/v1/jobs/{job_id}/outputs/render.png").content
     folder = outputs_root / job_id
-    assert sorted(p.name for p in folder.iterdir()) == ["1"]
+    deadline = time.monotonic() + 5   # the progress preview is removed right after the result is recorded
+    while sorted(p.name for p in folder.iterdir()) != ["1"]:
+        assert time.monotonic() < deadline, sorted(p.name for p in folder.iterdir())
+        time.sleep(0.01)
     assert sorted(p.name for p in (folder / "1").iterdir()) == ["metrics.json", "render.exr", "render.png"]
 
 

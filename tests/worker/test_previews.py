@@ -98,6 +98,13 @@ def pool_of(tmp_path, monkeypatch):
         store.close()
 
 
+def soon(check, timeout: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not check():
+        assert time.monotonic() < deadline, "not within 5 s"
+        time.sleep(0.01)
+
+
 def wait(store, job_id, until=lambda j: j.status in (JobStatus.succeeded, JobStatus.failed, JobStatus.canceled),
          timeout=120.0):
     deadline = time.monotonic() + timeout
@@ -133,7 +140,8 @@ def test_the_embedded_worker_publishes_growing_previews_and_the_result_is_none(p
     # the result: no preview in it, and the progress preview is gone
     result = Path(done.result_dir)
     assert sorted(p.name for p in result.iterdir()) == ["metrics.json", "render.exr", "render.png"]
-    assert sorted(p.name for p in result.parent.iterdir()) == ["1"]
+    # (removed right after the result is recorded; until then the service answers with the result, not it)
+    soon(lambda: sorted(p.name for p in result.parent.iterdir()) == ["1"])
     assert read_progress(outputs, job.id) is None
     assert not any((settings.data_dir / "tmp").iterdir())
 

@@ -138,17 +138,21 @@ class StorePort:
     def worker_heartbeat(self, worker_id, current_job):
         return self.store.worker_heartbeat(worker_id, current_job)
 
+    def _attempt_over(self, job_id, worker_id):
+        """The holder's attempt ends without a result: its progress preview goes first, so none outlives it."""
+        try:
+            if self.store.get(job_id).lease_owner == worker_id:
+                clear_progress(self.outputs, job_id)
+        except Exception:   # the outcome is what matters; a stale preview is never served (current_for)
+            log.exception("job %s: progress preview not removed", job_id)
+
     def fail(self, job_id, worker_id, error, kind, transient):
-        status = self.store.fail(job_id, worker_id, error, kind=kind, transient=transient)
-        if status is not None:
-            clear_progress(self.outputs, job_id)
-        return status
+        self._attempt_over(job_id, worker_id)
+        return self.store.fail(job_id, worker_id, error, kind=kind, transient=transient)
 
     def canceled(self, job_id, worker_id):
-        done = self.store.canceled(job_id, worker_id)
-        if done:
-            clear_progress(self.outputs, job_id)
-        return done
+        self._attempt_over(job_id, worker_id)
+        return self.store.canceled(job_id, worker_id)
 
     def publish(self, job, worker_id, work, timings, device):
         return publish_outputs(self.store, self.outputs, job.id, job.attempts, worker_id, work, timings, device)

@@ -110,7 +110,7 @@ class PreviewPublisher:
         self._waiting: tuple[Any, Preview] | None = None
         self._closed = False
         self._cond = threading.Condition()
-        self._tmp = Path(tempfile.mkdtemp(prefix="hairlook-progress-"))
+        self._tmp: Path | None = None      # where the PNG is encoded; made with the first preview
         self._thread = threading.Thread(target=self._run, name="preview-publisher", daemon=True)
         self._thread.start()
 
@@ -142,6 +142,8 @@ class PreviewPublisher:
             info = {**self.base, "samples": p.samples, "batch": p.batch, "width": p.width, "height": p.height,
                     "seq": seq}
             try:
+                if self._tmp is None:
+                    self._tmp = Path(tempfile.mkdtemp(prefix="hairlook-progress-"))
                 path = self._tmp / PNG_NAME
                 write_png(path, tonemap_preview(rgb, self.exposure))
                 self._send(path.read_bytes(), info)
@@ -157,7 +159,8 @@ class PreviewPublisher:
             self._cond.notify_all()
         if self._thread is not threading.current_thread():
             self._thread.join(CLOSE_WAIT_S)
-        shutil.rmtree(self._tmp, ignore_errors=True)
+        if self._tmp is not None:
+            shutil.rmtree(self._tmp, ignore_errors=True)
 
 
 __all__ = ["PreviewPublisher", "clear_progress", "current_for", "progress_png", "progress_stamp", "read_progress",

@@ -98,6 +98,13 @@ def _report(request: Request, job: JobRecord, status: JobStatus | None, seconds:
         pool.report(job, status, seconds)
 
 
+async def _attempt_over(request: Request, job: JobRecord, worker_id: str) -> None:
+    """The lease holder's attempt ends without a result: its progress preview goes before the outcome is recorded,
+    so none outlives the attempt (a stale worker's report leaves the current attempt's alone)."""
+    if job.lease_owner == worker_id:
+        await anyio.to_thread.run_sync(clear_progress, data_dirs(state(request).settings)["outputs"], job.id)
+
+
 @router.post("/workers/{worker_id}")
 async def register_worker(request: Request, worker_id: WorkerId, body: Registration) -> dict[str, Any]:
     store = get_store(request)
@@ -172,10 +179,10 @@ async def job_heartbeat(request: Request, job_id: JobId, body: JobBeat) -> dict[
 async def fail_job(request: Request, job_id: JobId, body: Failure) -> dict[str, Any]:
     store = get_store(request)
     before = await anyio.to_thread.run_sync(store.get, job_id)
+    await _attempt_over(request, before, body.worker_id)
     status = await anyio.to_thread.run_sync(
         lambda: store.fail(job_id, body.worker_id, body.error, kind=body.kind, transient=body.transient))
     if status is not None:
-        await anyio.to_thread.run_sync(clear_progress, data_dirs(state(request).settings)["outputs"], job_id)
         await anyio.to_thread.run_sync(_report, request, before, status, body.seconds)
     return {"status": None if status is None else status.value}
 
@@ -184,9 +191,9 @@ async def fail_job(request: Request, job_id: JobId, body: Failure) -> dict[str, 
 async def job_canceled(request: Request, job_id: JobId, body: Ack) -> dict[str, Any]:
     store = get_store(request)
     before = await anyio.to_thread.run_sync(store.get, job_id)
+    await _attempt_over(request, before, body.worker_id)
     done = await anyio.to_thread.run_sync(store.canceled, job_id, body.worker_id)
     if done:
-        await anyio.to_thread.run_sync(clear_progress, data_dirs(state(request).settings)["outputs"], job_id)
         await anyio.to_thread.run_sync(_report, request, before, JobStatus.canceled, body.seconds)
     return {"status": JobStatus.canceled.value if done else None}
 
