@@ -103,8 +103,9 @@ def test_the_model_is_refitted_from_finished_jobs_and_predictions_follow(tmp_pat
             finish(store, tmp_path, d, 4.0 * cost_us(d), f"b{i}")
         later = models.model(store, "lavapipe", run)
         assert later.jobs == 4 * len(JOBS)
-        assert later.explain()["sample_us_hair"] > 2.0 * first.explain()["sample_us_hair"]
-        assert later.predict(probe).total_ms > 2.5 * first.predict(probe).total_ms
+        moved = {k: later.params[k] - first.params[k] for k in first.params}
+        assert max(abs(v) for v in moved.values()) > 0.5                 # the coefficients moved ...
+        assert later.predict(probe).total_ms > 2.5 * first.predict(probe).total_ms   # ... and the predictions
 
         # another device class's jobs leave this one alone; a reused result is no sample
         finish(store, tmp_path, JOBS[0], 1e6, "nv", backend="nvidia")

@@ -163,7 +163,8 @@ def test_a_process_start_counts_only_where_the_workers_are_one_shot():
     cold = cost_model.fit([synthetic_sample(d, true_theta(), cold=True) for d in docs], "lavapipe")
     assert not warm.cold and cold.cold
     assert warm.predict(demo_job()).parts["cold"] == 0.0 < cold.predict(demo_job()).parts["cold"]
-    assert cost_model.fit([], "lavapipe").cold          # a trade table alone: its renders were one-shot
+    assert not cost_model.fit([], "lavapipe").cold      # no job yet: the service's default, a warm renderer
+    assert cost_model.fit([], "lavapipe", cold_default=True).cold
 
 
 def test_samples_of_unusable_jobs_are_skipped():
@@ -243,3 +244,32 @@ def test_the_table_rule_without_a_model_is_unchanged():
     assert budget.choose(rows, 1000).setting == "interactive"   # measured times, Pareto rows
     doc = copy.deepcopy(demo_job())
     assert budget.apply_choice(doc, budget.choose(rows, 1000))["render"]["spp"] == 8
+
+
+def test_the_budget_bench_job_set_spans_sizes_samples_and_segments():
+    """`hairlook bench budget`'s jobs (nothing rendered here): at least 40, unlike the trade scene, each with
+    one trade setting's knobs, over 64^2..1024^2 pixels, 1..256 spp and up to 2.4 M segments, deterministic."""
+    from hairlook.tools import budget_bench
+
+    jobs = budget_bench.budget_jobs(48, seed=19)
+    assert len(jobs) == 48 and jobs == budget_bench.budget_jobs(48, seed=19)
+    names = {n for n, _ in budget_bench.trade_settings()}
+    assert {j["setting"] for j in jobs} <= names and len({j["setting"] for j in jobs}) >= 20
+    px = [j["document"]["render"]["width"] * j["document"]["render"]["height"] for j in jobs]
+    spp = [j["document"]["render"]["spp"] for j in jobs]
+    seg = [cost_model.estimate_segments(j["document"]).segments for j in jobs]
+    assert min(px) == 64 * 64 and max(px) == 1024 * 1024
+    assert min(spp) == 1 and max(spp) == 256
+    assert max(seg) == 2_400_000 and sum(s >= 32000 for s in seg) >= 40
+    assert all(cost_model.validate_job(j["document"]) for j in jobs)
+
+
+def test_a_quality_target_counts_the_samples_it_took():
+    doc = demo_job(spp=1024)
+    doc["render"]["target_error"] = 0.01
+    s = cost_model.Sample.from_job(doc, {"counts": {"segments": 32000, "samples_traced": 65536 * 24}},
+                                   {"timings_ms": {"total": 900.0}})
+    assert s.features["spp"] == 24 and s.submit_features["spp"] == 24 and not s.features["adaptive"]
+    plain = cost_model.Sample.from_job(demo_job(spp=1024), {"counts": {"segments": 32000}},
+                                       {"timings_ms": {"total": 900.0}})
+    assert plain.features["spp"] == 1024

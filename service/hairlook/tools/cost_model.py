@@ -4,24 +4,27 @@ runs and the finished jobs of that device class. Pure (no store, no renderer): t
 
 The form (times in ms; each coefficient is ``exp`` of a fitted parameter, so it stays positive)::
 
-    total = fixed                                    per job: scene set-up, read-back set-up
-          + cold                                     a hairpt process of its own (start, device, pipelines);
-                                                     0 on a warm renderer (``hairpt serve``)
-          + seg * N * (1 - cached) * dots_build^dots upload and BLAS build per live segment N (after LOD);
-                                                     nothing when the warm renderer had the geometry cached
-          + P * (px + aovs * (aov + aov_hair * h * n^b_seg))   per pixel: read-back; the AOV primary passes
-          + dn * P * denoise                         OIDN per pixel
-          + P * S_eff * L * ( smp_bg   * (1 - h - m)          per pixel-sample: what the camera ray meets,
-                            + smp_mesh * m * o^b_opaque       the environment, a mesh or hair
-                            + smp_hair * h * b^b_bounce * n^b_seg * F )
+    total = speed * ( fixed                                   per job: scene set-up, read-back set-up
+                    + cold                                    a hairpt process of its own (start, device,
+                                                              pipelines); 0 on a warm renderer (hairpt serve)
+                    + seg * N * (1 - cached) * dots_build^dots  upload and BLAS build per live segment N;
+                                                              nothing when the warm renderer had it cached
+                    + P * (px + aovs * (aov + aov_hair * h * n^b_seg))   per pixel: read-back, AOV passes
+                    + dn * P * denoise                        OIDN per pixel
+                    + P * S_eff * L * ( smp_bg   * (1 - h - m)       per pixel-sample, by what the camera
+                                      + smp_mesh * m * o^b_opaque    ray meets: the environment, a mesh,
+                                      + smp_hair * h * b^b_bounce * n^b_seg * k^b_lod * F ) )   or hair
 
     h, m   the frame's hair and mesh coverage (:func:`frame_coverage`, estimated from the document)
-    n      = N / 32 000;  o = (1 + opaque bounces) / 3;  b = (1 + B_eff) / 7 with
+    n      = N / 32 000; k = N / the grooms' segments before LOD (at least 1/8): fewer, thicker strands
+           (LOD with thickness compensation) cover the same pixels and trace faster
+    o      = (1 + opaque bounces) / 3;  b = (1 + B_eff) / 7 with
     B_eff  = min(B, r) + keep * max(0, B - r): hair bounces with Russian roulette from bounce r
     F      = exp(dots * [mode == dots] + far_field * share of far-field grooms)
     L      = exp(lights * (sphere and rect lights) + latlong * [lat-long map])
     S_eff  = spp, or under adaptive sampling min_spp + (spp - min_spp) * sigmoid(adapt + adapt_thr *
              log(threshold / 0.01))
+    speed  one factor for the device (prior 1 on lavapipe): what a trade table alone can set
 
 Fitted by non-linear least squares (``scipy.optimize.least_squares``, soft-L1 loss, so a render slowed by a
 busy machine pulls little) on ``log(predicted / actual)``, each sample weighted by its recency, with a prior
@@ -72,50 +75,56 @@ class Param:
     doc: str
 
 
-# Priors: lavapipe (llvmpipe, 2 cores), the fit of two design runs of `hairlook bench budget` (job set seed 18:
-# 96 jobs and 57 trade rows, docs/PERFORMANCE.md 2026-12-24), rounded; the reported measurement is a third run
-# on another job set. sigma 1.0 on a log coefficient: a factor 2.7 either way.
+# Priors: lavapipe (llvmpipe, 2 cores), the fit of three design runs of `hairlook bench budget` (job sets of seeds
+# 18 and 19: 144 jobs and 88 trade rows, docs/PERFORMANCE.md 2026-12-24), rounded; the reported measurement is
+# a fourth run on a job set of its own (seed 20). sigma 1.0 on a log coefficient: a factor 2.7 either way.
 PRIORS: tuple[Param, ...] = (
-    Param("fixed", math.log(25.0), 1.0, "log_ms", "per job: scene set-up, read-back set-up"),
-    Param("cold", math.log(500.0), 1.0, "log_ms", "a hairpt process of its own: start, device, pipelines"),
-    Param("seg", math.log(8e-4), 1.0, "log_ms_per_segment", "upload and BLAS build per live segment"),
-    Param("dots_build", math.log(2.2), 0.7, "log_factor", "DOTS build cost against emulated LSS (4 triangles)"),
-    Param("px", math.log(2e-4), 1.0, "log_ms_per_pixel", "per pixel: read-back"),
-    Param("aov", math.log(1.2e-4), 1.0, "log_ms_per_pixel", "AOV primary passes (visibility, shading) per pixel"),
-    Param("aov_hair", math.log(5e-4), 1.0, "log_ms_per_pixel", "AOV primary passes per pixel that sees hair "
+    Param("speed", 0.0, 1.0, "log_factor", "the device's speed against the priors: one factor on every time"),
+    Param("fixed", math.log(8.0), 1.0, "log_ms", "per job: scene set-up, read-back set-up"),
+    Param("cold", math.log(430.0), 1.0, "log_ms", "a hairpt process of its own: start, device, pipelines"),
+    Param("seg", math.log(2.2e-4), 1.0, "log_ms_per_segment", "upload and BLAS build per live segment"),
+    Param("dots_build", math.log(6.4), 0.7, "log_factor", "DOTS build cost against emulated LSS (4 triangles)"),
+    Param("px", math.log(8.5e-5), 1.0, "log_ms_per_pixel", "per pixel: read-back"),
+    Param("aov", math.log(6.3e-5), 1.0, "log_ms_per_pixel", "AOV primary passes (visibility, shading) per pixel"),
+    Param("aov_hair", math.log(2.0e-4), 1.0, "log_ms_per_pixel", "AOV primary passes per pixel that sees hair "
           "(32 k segments)"),
-    Param("dn", math.log(1e-3), 1.0, "log_ms_per_pixel", "OIDN denoiser per pixel"),
-    Param("smp_bg", math.log(1.2e-3), 1.0, "log_ms_per_pixel_sample", "a sample that sees the environment"),
-    Param("smp_mesh", math.log(2.5e-3), 1.0, "log_ms_per_pixel_sample", "a sample that sees a mesh (2 opaque "
+    Param("dn", math.log(5.5e-4), 1.0, "log_ms_per_pixel", "OIDN denoiser per pixel"),
+    Param("smp_bg", math.log(5.0e-4), 1.0, "log_ms_per_pixel_sample", "a sample that sees the environment"),
+    Param("smp_mesh", math.log(2.6e-3), 1.0, "log_ms_per_pixel_sample", "a sample that sees a mesh (2 opaque "
           "bounces)"),
-    Param("smp_hair", math.log(3.5e-2), 1.0, "log_ms_per_pixel_sample", "a sample that sees hair, at the "
+    Param("smp_hair", math.log(4.1e-2), 1.0, "log_ms_per_pixel_sample", "a sample that sees hair, at the "
           "reference (6 hair bounces, 32 k segments, emulated LSS, Chiang)"),
-    Param("b_bounce", 0.9, 0.4, "exponent", "of (1 + effective hair bounces) / 7"),
-    Param("keep", -1.3, 1.0, "logit", "share of the bounces after roulette_start a path still makes"),
-    Param("b_opaque", 0.55, 0.4, "exponent", "of (1 + opaque bounces) / 3"),
-    Param("b_seg", 0.15, 0.2, "exponent", "of live segments / 32 000 (traversal depth)"),
-    Param("dots", -0.25, 0.4, "log_factor", "DOTS trace cost against emulated LSS"),
-    Param("far_field", 0.15, 0.4, "log_factor", "far-field BSDF against Chiang (share of grooms)"),
-    Param("lights", 0.07, 0.3, "log_factor", "per sphere or rect light (hit tests, MIS)"),
+    Param("b_bounce", 0.73, 0.4, "exponent", "of (1 + effective hair bounces) / 7"),
+    Param("keep", -1.6, 1.0, "logit", "share of the bounces after roulette_start a path still makes"),
+    Param("b_opaque", 0.49, 0.4, "exponent", "of (1 + opaque bounces) / 3"),
+    Param("b_seg", 0.06, 0.2, "exponent", "of live segments / 32 000 (traversal depth)"),
+    Param("b_lod", 0.43, 0.4, "exponent", "of the share of segments LOD kept (fewer, thicker strands trace "
+          "faster at the same coverage)"),
+    Param("dots", 0.01, 0.4, "log_factor", "DOTS trace cost against emulated LSS"),
+    Param("far_field", 0.08, 0.4, "log_factor", "far-field BSDF against Chiang (share of grooms)"),
+    Param("lights", 0.03, 0.3, "log_factor", "per sphere or rect light (hit tests, MIS)"),
     Param("latlong", 0.2, 0.5, "log_factor", "a lat-long environment map (importance sampling)"),
-    Param("adapt", 2.9, 1.5, "logit", "adaptive sampling: share of the samples above min_spp a pixel still "
+    Param("adapt", 3.6, 1.5, "logit", "adaptive sampling: share of the samples above min_spp a pixel still "
           "takes at noise threshold 0.01"),
-    Param("adapt_thr", -0.9, 0.5, "exponent", "of the noise threshold / 0.01 in that share's logit"),
+    Param("adapt_thr", -2.0, 0.7, "exponent", "of the noise threshold / 0.01 in that share's logit"),
 )
 NAMES = tuple(p.name for p in PRIORS)
 _IDX = {n: i for i, n in enumerate(NAMES)}
 TIME_PARAMS = frozenset({"fixed", "cold", "seg", "px", "aov", "aov_hair", "dn", "smp_bg", "smp_mesh", "smp_hair"})
 LAVAPIPE_LIKE = frozenset({"lavapipe", "swiftshader", "unknown"})
-WIDE_SIGMA = 4.0              # the time coefficients' prior on a device class unlike lavapipe
+WIDE_SIGMA = 4.0              # the speed's prior on a device class unlike lavapipe (a GPU: 100x per sample)
+SHAPE_SIGMA = 2.0             # and its time coefficients' (how per-job, per-segment, per-sample costs compare)
 
 
 def priors_for(device_class: str | None) -> tuple[np.ndarray, np.ndarray]:
-    """(prior mean, sigma) per parameter; time coefficients get WIDE_SIGMA off CPU rasterisers."""
+    """(prior mean, sigma) per parameter; off CPU rasterisers the speed gets WIDE_SIGMA and the time
+    coefficients SHAPE_SIGMA."""
     mu = np.array([p.prior for p in PRIORS])
     sd = np.array([p.sigma for p in PRIORS])
     if device_class is not None and device_class not in LAVAPIPE_LIKE:
+        sd[_IDX["speed"]] = WIDE_SIGMA
         for n in TIME_PARAMS:
-            sd[_IDX[n]] = WIDE_SIGMA
+            sd[_IDX[n]] = max(sd[_IDX[n]], SHAPE_SIGMA)
     return mu, sd
 
 
@@ -124,6 +133,7 @@ def priors_for(device_class: str | None) -> tuple[np.ndarray, np.ndarray]:
 class SegmentEstimate:
     segments: float
     known: bool               # every groom's count came from its source or an earlier job (not a guess)
+    full: float = 0.0         # the grooms' segments before LOD
 
 
 def _job(document: Mapping[str, Any] | Job) -> Job:
@@ -136,7 +146,7 @@ def estimate_segments(document: Mapping[str, Any] | Job, sources: Mapping[str, f
     before LOD, as finished jobs reported them; else a builtin's strands x segments; else ``default``)
     times its strand fraction, capped by max_strands, the total capped by lod.segment_budget."""
     job = _job(document)
-    total, known = 0.0, True
+    total, full, known = 0.0, 0.0, True
     for g in job.scene.grooms:
         n = (sources or {}).get(g.source)
         strands = None
@@ -156,11 +166,13 @@ def estimate_segments(document: Mapping[str, Any] | Job, sources: Mapping[str, f
         if cap is not None and strands:
             kept = min(kept, float(n) * cap / strands)
         total += max(1.0, math.ceil(kept))
+        full += float(n)
     if job.lod.segment_budget is not None:
         total = min(total, float(job.lod.segment_budget))
-    return SegmentEstimate(total, known)
+    return SegmentEstimate(total, known, max(full, total))
 
 
+MIN_LOD_KEPT = 1.0 / 8.0      # below lod.max_radius_scale's default the coverage falls instead
 COVERAGE_GRID = 64            # cells across the frame for the coverage estimate
 COVERAGE_STRANDS = 1000       # strands of a builtin groom generated for it (a uniform sample: same extent)
 COVERAGE_SEGMENTS = 24        # at most this many segments per strand for it
@@ -311,9 +323,10 @@ def frame_coverage(job: Job, segments: float | None = None) -> tuple[float, floa
 
 
 def features(job: Job, segments: float, mode: str, *, cold: bool = False, cached: bool = False,
-             coverage: tuple[float, float, bool] | None = None) -> dict:
-    """The model's inputs of one job (validated) with its live segment count and resolved geometry mode
-    (``coverage``: :func:`frame_coverage`, computed when not given)."""
+             coverage: tuple[float, float, bool] | None = None, full: float | None = None) -> dict:
+    """The model's inputs of one job (validated) with its live segment count, resolved geometry mode and the
+    grooms' segments before LOD (``full``; default: estimated; ``coverage``: :func:`frame_coverage`,
+    computed when not given)."""
     r = job.render
     grooms = job.scene.grooms
     lights = job.scene.lights
@@ -322,9 +335,12 @@ def features(job: Job, segments: float, mode: str, *, cold: bool = False, cached
     hair_on = bool(grooms) and mode != "off"
     if coverage is None:
         coverage = frame_coverage(job, segments) if hair_on or job.scene.meshes else (0.0, 0.0, True)
-    hair_cov, mesh_cov, _ = coverage
+    hair_cov, mesh_cov = coverage[0], coverage[1]
     if not hair_on:
         hair_cov = 0.0
+    if full is None:
+        full = estimate_segments(job).full
+    kept = min(1.0, max(MIN_LOD_KEPT, float(segments) / full)) if full and full > 0 else 1.0
     return {
         "pixels": float(r.width * r.height), "spp": float(r.spp), "segments": float(max(segments, 0.0)),
         "bounces": float(b), "roulette_start": None if rs is None else float(rs),
@@ -334,7 +350,7 @@ def features(job: Job, segments: float, mode: str, *, cold: bool = False, cached
         "far_field": (sum(g.material.model == "far_field" for g in grooms) / len(grooms)) if grooms else 0.0,
         "lights": float(sum(getattr(li, "type", "") in ("sphere", "rect") for li in lights)),
         "latlong": float(job.scene.environment.type == "latlong"),
-        "hair_coverage": float(hair_cov), "mesh_coverage": float(mesh_cov),
+        "hair_coverage": float(hair_cov), "mesh_coverage": float(mesh_cov), "lod_kept": kept,
         "aovs": float(bool(aovs & (VISIBILITY_AOVS | SHADING_AOVS))),
         "denoise": float(bool(r.denoise)), "cold": float(cold), "cached": float(cached),
         **_adaptive(r),
@@ -410,11 +426,20 @@ class Sample:
             n = _number(g.get("segments_in")) if isinstance(g, dict) else None
             if n is not None and isinstance(g.get("source"), str):
                 sources[g["source"]] = n
-        est = estimate_segments(job).segments
+        estimate = estimate_segments(job)
+        est = estimate.segments
+        full = _number(counts.get("segments_in")) or estimate.full
         cov = frame_coverage(job, est)
         cold = was_cold(metrics)
-        return cls(features(job, seg, str(mode), cold=cold, cached=cached, coverage=cov), t, "job", ident,
-                   sources, job.geometry.mode, features(job, est, str(mode), cold=cold, coverage=cov))
+        f = features(job, seg, str(mode), cold=cold, cached=cached, coverage=cov, full=full)
+        at_submit = features(job, est, str(mode), cold=cold, coverage=cov, full=estimate.full)
+        traced = _number(counts.get("samples_traced"))
+        if getattr(job.render, "target_error", None) is not None and traced and f["pixels"] > 0:
+            # a quality target ends the frame when it is met: the samples it took, not the cap, were the work
+            # (where it stops is not this model's to predict; budgets and targets are never combined)
+            for d in (f, at_submit):
+                d.update(spp=traced / f["pixels"], adaptive=0.0, adaptive_min_spp=traced / f["pixels"])
+        return cls(f, t, "job", ident, sources, job.geometry.mode, at_submit)
 
     @classmethod
     def from_trade_row(cls, document: Mapping[str, Any], time_ms: float, ident: str | None = None) -> Sample:
@@ -427,7 +452,8 @@ class Sample:
 
 # ------------------------------------------------------------------------------------------------ the model
 _COLUMNS = ("pixels", "spp", "segments", "bounces_sure", "bounces_after_roulette", "opaque_bounces", "dots",
-            "far_field", "lights", "latlong", "hair_coverage", "mesh_coverage", "aovs", "denoise", "cold",
+            "far_field", "lights", "latlong", "hair_coverage", "mesh_coverage", "lod_kept", "aovs", "denoise",
+            "cold",
             "cached", "adaptive", "adaptive_min_spp", "adaptive_log_threshold")
 
 
@@ -441,9 +467,11 @@ def _parts(theta: np.ndarray, c: Mapping[str, np.ndarray]) -> dict[str, np.ndarr
     b_eff = c["bounces_sure"] + keep * c["bounces_after_roulette"]
     seg_rel = np.maximum(c["segments"], 1.0) / REF_SEGMENTS
     log_hair = (p["b_bounce"] * np.log((1.0 + b_eff) / (1.0 + REF_BOUNCES)) + p["b_seg"] * np.log(seg_rel)
+                + p["b_lod"] * np.log(c["lod_kept"])
                 + p["dots"] * c["dots"] + p["far_field"] * c["far_field"])
     log_mesh = p["b_opaque"] * np.log((1.0 + c["opaque_bounces"]) / (1.0 + REF_OPAQUE))
     log_all = p["lights"] * c["lights"] + p["latlong"] * c["latlong"]
+    speed = math.exp(float(np.clip(p["speed"], -30, 30)))
     e = np.exp
     hair, mesh = c["hair_coverage"], c["mesh_coverage"]
     share = 1.0 / (1.0 + np.exp(-np.clip(p["adapt"] + p["adapt_thr"] * c["adaptive_log_threshold"], -30, 30)))
@@ -453,7 +481,7 @@ def _parts(theta: np.ndarray, c: Mapping[str, np.ndarray]) -> dict[str, np.ndarr
         e(p["smp_bg"]) * np.maximum(0.0, 1.0 - hair - mesh)
         + e(p["smp_mesh"] + np.clip(log_mesh, -30, 30)) * mesh
         + e(p["smp_hair"] + np.clip(log_hair, -30, 30)) * hair)
-    return {
+    parts = {
         "fixed": np.full_like(c["pixels"], e(p["fixed"])),
         "cold": c["cold"] * e(p["cold"]),
         "build": c["segments"] * (1.0 - c["cached"]) * e(p["seg"] + p["dots_build"] * c["dots"]),
@@ -462,6 +490,7 @@ def _parts(theta: np.ndarray, c: Mapping[str, np.ndarray]) -> dict[str, np.ndarr
         "denoise": c["pixels"] * c["denoise"] * e(p["dn"]),
         "samples": c["pixels"] * spp * per_sample,
     }
+    return {k: v * speed for k, v in parts.items()}
 
 
 def _total(theta: np.ndarray, c: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -486,7 +515,7 @@ class CostModel:
     theta: np.ndarray
     jobs: int = 0                             # job samples fitted
     trade_rows: int = 0                       # trade samples fitted
-    cold: bool = True                         # predictions include a process start (no warm renderer seen)
+    cold: bool = False                        # predictions include a process start (one-shot workers)
     auto_mode: str = "lss_emulated"           # what geometry.mode auto became on this device's jobs
     sources: dict[str, float] = field(default_factory=dict)
     newest: str | None = None                 # the newest job sample's id
@@ -502,7 +531,8 @@ class CostModel:
         job = _job(document)
         est = estimate_segments(job, self.sources) if segments is None else SegmentEstimate(float(segments), True)
         mode = job.geometry.mode if job.geometry.mode != "auto" else self.auto_mode
-        f = features(job, est.segments, mode, cold=self.cold if cold is None else cold)
+        f = features(job, est.segments, mode, cold=self.cold if cold is None else cold,
+                     full=est.full if segments is None else None)
         parts = {k: float(v[0]) for k, v in _parts(self.theta, _columns([f])).items()}
         return Prediction(sum(parts.values()), parts, f, est.known)
 
@@ -514,15 +544,17 @@ class CostModel:
         exponents, factors), for a page or a report."""
         p = self.params
         e = math.exp
+        k = e(p["speed"])
         return {
-            "fixed_ms": e(p["fixed"]), "cold_start_ms": e(p["cold"]),
-            "build_us_per_segment": 1e3 * e(p["seg"]), "dots_build_factor": e(p["dots_build"]),
-            "pixel_us": 1e3 * e(p["px"]), "aov_pixel_us": 1e3 * e(p["aov"]),
-            "aov_hair_pixel_us": 1e3 * e(p["aov_hair"]), "denoise_us_per_pixel": 1e3 * e(p["dn"]),
-            "sample_us_environment": 1e3 * e(p["smp_bg"]), "sample_us_mesh": 1e3 * e(p["smp_mesh"]),
-            "sample_us_hair": 1e3 * e(p["smp_hair"]), "bounce_exponent": p["b_bounce"],
+            "fixed_ms": k * e(p["fixed"]), "cold_start_ms": k * e(p["cold"]),
+            "build_us_per_segment": 1e3 * k * e(p["seg"]), "dots_build_factor": e(p["dots_build"]),
+            "pixel_us": 1e3 * k * e(p["px"]), "aov_pixel_us": 1e3 * k * e(p["aov"]),
+            "aov_hair_pixel_us": 1e3 * k * e(p["aov_hair"]), "denoise_us_per_pixel": 1e3 * k * e(p["dn"]),
+            "sample_us_environment": 1e3 * k * e(p["smp_bg"]), "sample_us_mesh": 1e3 * k * e(p["smp_mesh"]),
+            "sample_us_hair": 1e3 * k * e(p["smp_hair"]), "bounce_exponent": p["b_bounce"],
+            "speed_factor": k,
             "roulette_keep": 1.0 / (1.0 + e(-p["keep"])), "opaque_exponent": p["b_opaque"],
-            "segment_exponent": p["b_seg"], "dots_trace_factor": e(p["dots"]),
+            "segment_exponent": p["b_seg"], "lod_exponent": p["b_lod"], "dots_trace_factor": e(p["dots"]),
             "far_field_factor": e(p["far_field"]), "light_factor": e(p["lights"]),
             "latlong_factor": e(p["latlong"]),
             "adaptive_share_at_0.01": 1.0 / (1.0 + e(-p["adapt"])), "adaptive_threshold_exponent": p["adapt_thr"],
@@ -542,10 +574,12 @@ def quantile(values: Iterable[float], q: float) -> float:
 
 
 def fit(samples: Sequence[Sample], device_class: str | None = None, *, newest_first: bool = False,
-        x0: np.ndarray | None = None) -> CostModel:
+        x0: np.ndarray | None = None, cold_default: bool = False) -> CostModel:
     """The model fitted to ``samples`` (oldest first unless ``newest_first``; at most MAX_SAMPLES of the
     newest jobs are used), with :func:`priors_for` the device class, starting from ``x0`` (default: the
-    priors). Works with no samples at all (the priors)."""
+    priors). Works with no samples at all (the priors). Its predictions include a process start when most of
+    the device's last 10 jobs had one; with no job, when ``cold_default`` (default False: the service's
+    workers keep a warm renderer unless HAIRLOOK_WARM_RENDERER is false)."""
     from scipy.optimize import least_squares
 
     samples = [s for s in samples if s is not None and s.actual_ms > 0]
@@ -555,7 +589,7 @@ def fit(samples: Sequence[Sample], device_class: str | None = None, *, newest_fi
     trade = [s for s in samples if s.kind != "job"]
     use = trade + jobs
     mu, sd = priors_for(device_class)
-    cold = (sum(s.features["cold"] for s in jobs[-10:]) * 2 > len(jobs[-10:])) if jobs else True
+    cold = (sum(s.features["cold"] for s in jobs[-10:]) * 2 > len(jobs[-10:])) if jobs else bool(cold_default)
     modes = [s.features["mode"] for s in jobs if s.requested_mode == "auto"]
     auto_mode = max(set(modes), key=modes.count) if modes else "lss_emulated"
     sources: dict[str, float] = {}

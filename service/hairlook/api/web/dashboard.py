@@ -104,6 +104,7 @@ MODEL_TERMS = (("fixed_ms", "per job", "ms"), ("cold_start_ms", "a process of it
                ("sample_us_hair", "per sample seeing hair (6 bounces, 32 k segments)", "µs"),
                ("bounce_exponent", "exponent of (1 + hair bounces) / 7", ""),
                ("segment_exponent", "exponent of segments / 32 000", ""),
+               ("lod_exponent", "exponent of the share of segments LOD kept", ""),
                ("denoise_us_per_pixel", "denoiser per pixel", "µs"))
 
 
