@@ -168,7 +168,8 @@ def test_restart_with_queued_jobs_finishes_each_once(pg, kit, tmp_path):
     s = kit.Server(tmp_path / "svc", workers=1, HAIRLOOK_DATABASE_URL=url, HAIRLOOK_LEASE_S="3")
     try:
         s.start()
-        first = s.submit(kit.tiny_job(width=32, height=32, spp=400))
+        # long enough (~5 s in batches of 8 spp) that the stop below always finds it rendering
+        first = s.submit(kit.tiny_job(width=32, height=32, spp=4000, spp_per_batch=8))
         s.wait(first["id"], until=kit.rendering, timeout=60)
         rest = [s.submit(kit.tiny_job(seed=20 + k), tag=["pg-restart"])["id"] for k in range(3)]
         assert {s.client.get(f"/v1/jobs/{i}").json()["status"] for i in rest} == {"queued"}
