@@ -78,6 +78,9 @@ def test_post_needs_the_token_and_stores_the_run(svc):
     ({"b": {"m": {"value": 1}}}, {"device_class": "Lava Pipe"}, ["device_class: must be a lower-case"]),
     ({"b": {"m": {"value": 1}}}, {"settings": {"c": {"spp": 4}, "b": {"colour": 1}}},
      ["settings.c: names no benchmark of results", "settings.b: unknown knob(s) colour"]),
+    # settings beside results that are not an object (found by schemathesis: a 500 before)
+    (11885, {"settings": {"b": {"spp": 4}}},
+     ["results: must be a non-empty BMF object", "settings.b: names no benchmark of results"]),
 ])
 def test_bad_results_are_422_naming_the_field(svc, results, fields, expected):
     body = {"commit": "c0ffee", "branch": "main", "device": DEVICE, "results": results, **fields}

@@ -176,8 +176,10 @@ def validate_post(doc: Any) -> tuple[dict, list[str]]:
             errors.append(f"settings: must be an object {{benchmark: {{knob: value}}}} (got {type(settings).__name__})")
         else:
             clean: dict[str, dict] = {}
+            results = doc.get("results")
+            named = results if isinstance(results, dict) else {}   # (a results of another type is reported above)
             for bench, knobs in settings.items():
-                if bench not in (doc.get("results") or {}):
+                if bench not in named:
                     errors.append(f"settings.{bench[:80]}: names no benchmark of results")
                 elif not isinstance(knobs, dict):
                     errors.append(f"settings.{bench}: must be an object of knobs (got {knobs!r:.80})")
