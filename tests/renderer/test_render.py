@@ -372,7 +372,8 @@ def test_no_aovs_skips_visibility_passes(render_cache, renders):
     assert any("visibility passes" in s for s in m["skipped"])
     npix = m["render"]["width"] * m["render"]["height"]
     saved = {s["what"]: s["bytes"] for s in m["savings"]}
-    assert saved == {"visibility buffer": 32 * npix, "first-hit AOV accumulation buffer": 32 * npix}
+    # Visibility 32 B and AovAccum 48 B per pixel (albedo + roughness, specular + count, the averaged normal)
+    assert saved == {"visibility buffer": 32 * npix, "first-hit AOV accumulation buffer": 48 * npix}
     full = renders["lss_emulated"]
     assert np.allclose(r.beauty, full.beauty, atol=1e-3)
 
