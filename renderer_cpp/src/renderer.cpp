@@ -448,6 +448,7 @@ struct Renderer::Impl {
   ~Impl() {
     if (ctx.device) vkDeviceWaitIdle(ctx.device);
     scenes.clear();
+    drop_env();
     kernels.clear();
     if (pipeline) destroy_pipeline(ctx, *pipeline);
   }
@@ -475,8 +476,15 @@ struct Renderer::Impl {
     uint32_t w = 0, h = 0;
     std::vector<vec4> texels;
     EnvDistribution dist;
+    Buffer gpu_texels, gpu_marginal;  // its device copies, uploaded by the first render that uses the entry
   };
   std::unique_ptr<EnvEntry> env_cache;
+  void drop_env() {  // (the device idle: no render uses it)
+    if (!env_cache) return;
+    ctx.destroy(env_cache->gpu_texels);
+    ctx.destroy(env_cache->gpu_marginal);
+    env_cache.reset();
+  }
   void evict_until(uint64_t room);
   nlohmann::json cache_json() const {
     nlohmann::json keys = nlohmann::json::array();
@@ -678,6 +686,7 @@ nlohmann::json Renderer::cache_json() const { return impl_->cache_json(); }
 void Renderer::clear_cache() {
   vkDeviceWaitIdle(impl_->ctx.device);
   impl_->evict_until(impl_->cache_budget + 1);
+  impl_->drop_env();
 }
 
 nlohmann::json Renderer::warm_up() {
@@ -755,10 +764,11 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
       std::vector<vec4> px = load_latlong(scene.env_file, ctx.info(), env_w, env_h);
       EnvDistribution d = build_env_distribution(px, env_w, env_h);
       res.timings_ms["env_cdf_build"] = d.build_ms;
+      vkDeviceWaitIdle(ctx.device);
+      drop_env();
       if (cache_budget > 0 && !key.empty() && px.size() * sizeof(vec4) <= cache_budget) {
-        env_cache = std::make_unique<EnvEntry>(EnvEntry{key, env_w, env_h, std::move(px), std::move(d)});
+        env_cache = std::make_unique<EnvEntry>(EnvEntry{key, env_w, env_h, std::move(px), std::move(d), {}, {}});
       } else {
-        env_cache.reset();
         env_own = std::move(px);
         env_own_dist = std::move(d);
         env_dist = &env_own_dist;
@@ -954,14 +964,29 @@ RenderResult Renderer::Impl::render(const Scene& scene, const ProgressFn& progre
     rect_set = rect_kernel->make_set({{B_CS_HAIR_VERTS, &gpu.hair_verts}, {B_CS_RECT, &rect}});
   }
 
-  Buffer envmap = dq.own(ctx.create_buffer(std::max<size_t>(env_px.size(), 1) * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
-                                    MemUse::GpuOnly, "environment"));
-  ctx.upload(envmap, env_px.data(), env_px.size() * sizeof(vec4));
+  // The map and its marginal CDF on the device: a cached map's copies are uploaded once and kept with it.
   const std::vector<float> no_marginal = {0.f};
   const std::vector<float>& marginal = env_sampling ? env_dist->marginal : no_marginal;
-  Buffer env_marginal = dq.own(ctx.create_buffer(marginal.size() * sizeof(float), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
-                                                 MemUse::GpuOnly, "environment marginal"));
-  ctx.upload(env_marginal, marginal.data(), marginal.size() * sizeof(float));
+  auto upload_env = [&](Buffer& texels_gpu, Buffer& marginal_gpu) {
+    texels_gpu = ctx.create_buffer(std::max<size_t>(env_px.size(), 1) * sizeof(vec4), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                   MemUse::GpuOnly, "environment");
+    ctx.upload(texels_gpu, env_px.data(), env_px.size() * sizeof(vec4));
+    marginal_gpu = ctx.create_buffer(marginal.size() * sizeof(float), VK_BUFFER_USAGE_STORAGE_BUFFER_BIT,
+                                     MemUse::GpuOnly, "environment marginal");
+    ctx.upload(marginal_gpu, marginal.data(), marginal.size() * sizeof(float));
+  };
+  Buffer envmap, env_marginal;
+  const bool env_kept = env_cache && env_texels == &env_cache->texels;
+  if (env_kept && env_cache->gpu_texels.buffer != VK_NULL_HANDLE) {
+    envmap = env_cache->gpu_texels, env_marginal = env_cache->gpu_marginal;
+    res.skipped.push_back("environment map upload (kept on the device by the warm renderer)");
+  } else if (env_kept) {
+    upload_env(env_cache->gpu_texels, env_cache->gpu_marginal);
+    envmap = env_cache->gpu_texels, env_marginal = env_cache->gpu_marginal;
+  } else {
+    upload_env(envmap, env_marginal);
+    envmap = dq.own(envmap), env_marginal = dq.own(env_marginal);
+  }
 
   FrameParams fp{};
   fp.cam_pos = {scene.cam_pos[0], scene.cam_pos[1], scene.cam_pos[2], 0};

@@ -248,6 +248,8 @@ def test11_environment_map_and_its_distribution_are_kept(tmp_path, session):
     assert "env_cdf_build" in ra.metrics["timings_ms"]
     assert "env_cdf_build" not in rb.metrics["timings_ms"]
     assert any("environment map decode and CDF build (kept" in s for s in rb.metrics["skipped"])
+    assert any("environment map upload (kept on the device" in s for s in rb.metrics["skipped"])
+    assert not any("environment map upload" in s for s in ra.metrics["skipped"])
     for name, job, warm in (("a", a, ra), ("b", b, rb)):
         _assert_same(render_job(job, tmp_path / f"o{name}", previews=False).exr, warm.exr, f"map job {name}")
     time.sleep(0.01)
