@@ -23,6 +23,7 @@ from hairlook.store import open_store
 from hairlook.tools import bench_post, budget, cost_model
 from hairlook.tools.trade import apply_knobs
 from servicekit import Server
+from support import demo_scene_job
 
 TOKEN = "budget-secret"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -30,19 +31,7 @@ DEVICE = "llvmpipe (LLVM 15.0.6, 256 bits)"
 
 
 def demo_job(size: int = 256, spp: int = 16, strands: int = 2000, **render) -> dict:
-    return {
-        "scene": {
-            "grooms": [{"source": f"builtin:wavy?strands={strands}&segments=16&seed=7",
-                        "material": {"model": "far_field"}}],
-            "meshes": [{"source": "builtin:sphere", "radius": 1.0}],
-            "camera": {"position": [0, -4.5, 0.6], "look_at": [0, 0, 0.2], "up": [0, 0, 1],
-                       "focal_length_mm": 40, "sensor_width_mm": 36},
-            "lights": [{"type": "directional", "direction_to_light": [1, -1, 2], "irradiance": 3.0}],
-            "environment": {"type": "uniform", "radiance": [0.5, 0.5, 0.5]},
-        },
-        "geometry": {"mode": "auto"},
-        "render": {"width": size, "height": size, "spp": spp, "seed": 1, "reuse": False, **render},
-    }
+    return demo_scene_job(size, size, spp, strands, reuse=False, **render)
 
 
 def post_trade(store) -> object:

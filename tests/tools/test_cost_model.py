@@ -13,24 +13,12 @@ import pytest
 from benchkit import trade_doc
 from hairlook.tools import bench_post, budget, cost_model
 from hairlook.tools.trade import apply_knobs, standard_job
+from support import demo_scene_job
 
 
 def demo_job(width: int = 256, height: int = 256, spp: int = 16, strands: int = 2000, segments: int = 16,
              **render) -> dict:
-    """examples/demo_job.json's scene at a size."""
-    return {
-        "scene": {
-            "grooms": [{"source": f"builtin:wavy?strands={strands}&segments={segments}&seed=7",
-                        "material": {"model": "far_field"}}],
-            "meshes": [{"source": "builtin:sphere", "radius": 1.0}],
-            "camera": {"position": [0, -4.5, 0.6], "look_at": [0, 0, 0.2], "up": [0, 0, 1],
-                       "focal_length_mm": 40, "sensor_width_mm": 36},
-            "lights": [{"type": "directional", "direction_to_light": [1, -1, 2], "irradiance": 3.0}],
-            "environment": {"type": "uniform", "radiance": [0.5, 0.5, 0.5]},
-        },
-        "geometry": {"mode": "auto"},
-        "render": {"width": width, "height": height, "spp": spp, "seed": 1, **render},
-    }
+    return demo_scene_job(width, height, spp, strands, segments, **render)
 
 
 TRUE_US = {"fixed": 20.0, "seg": 0.3, "px": 0.4, "smp_bg": 2.0, "smp_mesh": 5.0, "smp_hair": 30.0}
