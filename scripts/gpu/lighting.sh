@@ -70,13 +70,8 @@ from lighting.maps import sun_and_sky  # noqa: E402
 root = Path.cwd()
 scenes = Path(".gpu/scenes")
 
-def v2(scene):  # scripts/bench_lighting.py _v2: directional lights only, no light_sampling
-    s = json.loads(json.dumps(scene))
-    s["version"] = 2
-    s["lights"] = [{"direction": lt["direction"], "cos_angle": lt["cos_angle"], "irradiance": lt["irradiance"]}
-                   for lt in s["lights"] if lt["type"] == "directional"]
-    s["render"].pop("light_sampling", None)
-    return s
+sys.path.insert(0, "scripts")
+from bench_lighting import _v2 as v2  # noqa: E402  (the same scene as version 2, for the head build)
 
 demo = json.loads(Path("examples/demo_job.json").read_text())
 sky = sun_and_sky(scenes / "sky.exr")  # 512 x 256, the sun at theta 40, phi 30 degrees
