@@ -485,7 +485,8 @@ def test_list_filters(store):
         store.list_jobs(limit=1001)
 
 
-@pytest.mark.parametrize("cursor", ["", "nonsense!", "WyJ4Il0", "WzEsMl0", "x" * 600])
+# the last two: instants that parse but lie outside the UTC range (0001-01-01T00:00:00+23:59, 9999-12-31T23:59:59-23:59)
+@pytest.mark.parametrize("cursor", ["", "nonsense!", "WyJ4Il0", "WzEsMl0", "x" * 600, "WyIwMDAxLTAxLTAxVDAwOjAwOjAwKzIzOjU5IiwgIngiXQ", "WyI5OTk5LTEyLTMxVDIzOjU5OjU5LTIzOjU5IiwgIngiXQ"])
 def test_invalid_cursor(store, cursor):
     with pytest.raises(InvalidCursor, match="^invalid cursor"):
         store.list_jobs(cursor=cursor)

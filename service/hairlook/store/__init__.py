@@ -37,7 +37,14 @@ Imports nothing of hairlook above schema / config / errors (pyproject's import-l
 from hairlook.store.benchmarks import BenchRunRecord, HistoryPoint, JobBudgetRecord
 from hairlook.store.catalog import content_id
 from hairlook.store.db import create_store_engine, open_store
-from hairlook.store.errors import IdempotencyConflict, InvalidCursor, InvalidTransition, NotFound, StoreError
+from hairlook.store.errors import (
+    IdempotencyConflict,
+    InvalidArgument,
+    InvalidCursor,
+    InvalidTransition,
+    NotFound,
+    StoreError,
+)
 from hairlook.store.jobs import LEASE_LOST_ERROR, LEASE_LOST_KIND
 from hairlook.store.models import BATCH_KINDS
 from hairlook.store.records import AssetRecord, BatchRecord, Heartbeat, JobRecord, WorkerRecord
@@ -47,6 +54,6 @@ from hairlook.store.store import Store
 __all__ = [
     "BATCH_KINDS", "FINAL_STATES", "LEASE_LOST_ERROR", "LEASE_LOST_KIND", "RETRYABLE", "TRANSITIONS",
     "AssetRecord", "BatchRecord", "BenchRunRecord", "Heartbeat", "HistoryPoint", "IdempotencyConflict",
-    "InvalidCursor", "InvalidTransition", "JobBudgetRecord", "JobRecord", "JobStatus", "NotFound", "Store",
+    "InvalidArgument", "InvalidCursor", "InvalidTransition", "JobBudgetRecord", "JobRecord", "JobStatus", "NotFound", "Store",
     "StoreError", "WorkerRecord", "check_transition", "content_id", "create_store_engine", "open_store",
 ]

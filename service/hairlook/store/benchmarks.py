@@ -6,7 +6,7 @@ the history of one measure is one indexed query. ``settings`` keeps, for the row
 table, the knobs each setting names (what a time budget applies to a job).
 
 The API validates what clients send (names every bad field); the checks here are the store's own argument
-checks (one ValueError naming the argument), so no call can store a non-finite number or an unbounded string.
+checks (one InvalidArgument naming the argument), so no call can store a non-finite number or an unbounded string.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from sqlalchemy.exc import IntegrityError
 from hairlook.store.checks import json_value, page_size, text_arg
 from hairlook.store.columns import bound_time
 from hairlook.store.cursor import encode_cursor, keyset_after
-from hairlook.store.errors import NotFound
+from hairlook.store.errors import InvalidArgument, NotFound
 from hairlook.store.models import BENCH_RESULTS, BENCH_RUNS, JOB_BUDGETS, JOBS
 from hairlook.store.records import _json_value
 
@@ -104,29 +104,29 @@ def _finite(name: str, v: Any, optional: bool = False) -> float | None:
     except OverflowError:
         ok = False
     if not ok:
-        raise ValueError(f"{name} must be a finite number, got {v!r:.80}")
+        raise InvalidArgument(f"{name} must be a finite number, got {v!r:.80}")
     return float(v)
 
 
 def _result_rows(run_id: str, results: Mapping[str, Any]) -> list[dict]:
     if not isinstance(results, Mapping) or not results:
-        raise ValueError("results must be a non-empty BMF object {benchmark: {measure: {value, ...}}}")
+        raise InvalidArgument("results must be a non-empty BMF object {benchmark: {measure: {value, ...}}}")
     rows = []
     for bench, measures in results.items():
         text_arg("benchmark", bench, limit=MAX_NAME_CHARS)
         if not isinstance(measures, Mapping) or not measures:
-            raise ValueError(f"results[{bench!r}] must be a non-empty object of measures")
+            raise InvalidArgument(f"results[{bench!r}] must be a non-empty object of measures")
         for measure, m in measures.items():
             text_arg("measure", measure, limit=MAX_NAME_CHARS)
             where = f"results[{bench!r}][{measure!r}]"
             if not isinstance(m, Mapping):
-                raise ValueError(f"{where} must be an object with value, lower_value, upper_value")
+                raise InvalidArgument(f"{where} must be an object with value, lower_value, upper_value")
             rows.append({"run_id": run_id, "benchmark": bench, "measure": measure,
                          "value": _finite(f"{where}.value", m.get("value")),
                          "lower_value": _finite(f"{where}.lower_value", m.get("lower_value"), True),
                          "upper_value": _finite(f"{where}.upper_value", m.get("upper_value"), True)})
     if len(rows) > MAX_RESULTS_PER_RUN:
-        raise ValueError(f"results has {len(rows)} measures; at most {MAX_RESULTS_PER_RUN} per run")
+        raise InvalidArgument(f"results has {len(rows)} measures; at most {MAX_RESULTS_PER_RUN} per run")
     return rows
 
 
@@ -159,7 +159,7 @@ class BenchmarkOps:
         rows = _result_rows(run_id, results)
         now = self._now()
         if time is not None and (not isinstance(time, datetime) or time.tzinfo is None):
-            raise ValueError(f"time must be a timezone-aware datetime, got {time!r}")
+            raise InvalidArgument(f"time must be a timezone-aware datetime, got {time!r}")
         run = {"id": run_id, "time": time or now, "received_at": now,
                "commit": text_arg("commit", commit, limit=64), "branch": text_arg("branch", branch),
                "device": text_arg("device", device), "device_class": text_arg("device_class", device_class,

@@ -17,7 +17,7 @@ from sqlalchemy.exc import IntegrityError
 from hairlook.store.checks import int_arg, json_value, page_size, text_arg
 from hairlook.store.columns import bound_time
 from hairlook.store.cursor import encode_cursor, keyset_after
-from hairlook.store.errors import NotFound
+from hairlook.store.errors import InvalidArgument, NotFound
 from hairlook.store.models import ASSETS, BATCH_KINDS, BATCHES, JOBS, WORKERS
 from hairlook.store.records import AssetRecord, BatchRecord, WorkerRecord
 
@@ -57,9 +57,9 @@ class CatalogOps:
     def create_batch(self, kind: str, spec: Mapping[str, Any]) -> BatchRecord:
         """A new batch (``kind`` "wedge" | "turntable"; ``spec`` the request as submitted, strict JSON)."""
         if kind not in BATCH_KINDS:
-            raise ValueError(f"batch kind must be one of {', '.join(BATCH_KINDS)}, got {kind!r}")
+            raise InvalidArgument(f"batch kind must be one of {', '.join(BATCH_KINDS)}, got {kind!r}")
         if not isinstance(spec, Mapping):
-            raise TypeError(f"batch spec must be a JSON object (a mapping), got {type(spec).__name__}")
+            raise InvalidArgument(f"batch spec must be a JSON object (a mapping), got {type(spec).__name__}")
         row = {"id": uuid.uuid4().hex, "kind": kind, "spec": json_value("spec", dict(spec)),
                "created_at": self._now(), "contact_sheet": None}
         with self._engine.begin() as conn:
@@ -97,7 +97,7 @@ class CatalogOps:
         """Record an asset under its content id (``content_id(bytes)``). Returns (record, created); the same
         content added again returns the first record (its filename and kind) with created=False."""
         if not isinstance(asset_id, str) or not _SHA256_HEX.fullmatch(asset_id):
-            raise ValueError(f"asset id must be the 64-character lower-case SHA-256 hex of the content, "
+            raise InvalidArgument(f"asset id must be the 64-character lower-case SHA-256 hex of the content, "
                              f"got {asset_id!r}")
         row = {"id": asset_id, "filename": text_arg("filename", filename, limit=4096),
                "kind": text_arg("kind", kind, limit=32), "size": int_arg("size", size, 0),

@@ -1,5 +1,5 @@
-"""Argument checks of the store's public methods: each failure is one ValueError / TypeError line that names
-the argument and the value."""
+"""Argument checks of the store's public methods: each failure is one InvalidArgument line (a ValueError and a
+TypeError) that names the argument and the value."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from collections.abc import Iterable
 from typing import Any
 
 from hairlook.store.db import json_dumps
+from hairlook.store.errors import InvalidArgument
 from hairlook.store.status import JobStatus
 
 MAX_ID_CHARS = 255
@@ -24,16 +25,16 @@ def json_value(name: str, value: Any) -> Any:
     try:
         return json.loads(json_dumps(value))
     except (TypeError, ValueError) as e:
-        raise ValueError(f"{name}: not strict JSON ({e})") from None
+        raise InvalidArgument(f"{name}: not strict JSON ({e})") from None
 
 
 def int_arg(name: str, value: Any, lo: int | None = None, hi: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"{name} must be an int, got {value!r}")
+        raise InvalidArgument(f"{name} must be an int, got {value!r}")
     if lo is not None and value < lo:
-        raise ValueError(f"{name} must be >= {lo}, got {value}")
+        raise InvalidArgument(f"{name} must be >= {lo}, got {value}")
     if hi is not None and value > hi:
-        raise ValueError(f"{name} must be <= {hi}, got {value}")
+        raise InvalidArgument(f"{name} must be <= {hi}, got {value}")
     return value
 
 
@@ -41,10 +42,10 @@ def seconds_arg(name: str, value: Any, *, optional: bool = False) -> float | Non
     if value is None and optional:
         return None
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise TypeError(f"{name} must be a number of seconds, got {value!r}")
+        raise InvalidArgument(f"{name} must be a number of seconds, got {value!r}")
     value = float(value)
     if not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be a finite number of seconds > 0, got {value}")
+        raise InvalidArgument(f"{name} must be a finite number of seconds > 0, got {value}")
     return value
 
 
@@ -52,9 +53,9 @@ def text_arg(name: str, value: Any, *, limit: int = MAX_ID_CHARS, optional: bool
     if value is None and optional:
         return None
     if not isinstance(value, str) or not value or len(value) > limit:
-        raise ValueError(f"{name} must be a non-empty string of at most {limit} characters, got {value!r}")
+        raise InvalidArgument(f"{name} must be a non-empty string of at most {limit} characters, got {value!r}")
     if any(ord(ch) < 32 for ch in value):
-        raise ValueError(f"{name} must not contain control characters, got {value!r}")
+        raise InvalidArgument(f"{name} must not contain control characters, got {value!r}")
     return value
 
 
@@ -66,13 +67,13 @@ def reuse_key_arg(value: Any) -> str | None:
     if value is None:
         return None
     if not isinstance(value, str) or not _REUSE_KEY.fullmatch(value):
-        raise ValueError(f"reuse_key must be 64 lowercase hex digits (a SHA-256), got {value!r}")
+        raise InvalidArgument(f"reuse_key must be 64 lowercase hex digits (a SHA-256), got {value!r}")
     return value
 
 
 def tags_arg(tags: Iterable[str]) -> list[str]:
     if isinstance(tags, str):
-        raise TypeError(f"tags must be a list of strings, not the string {tags!r}")
+        raise InvalidArgument(f"tags must be a list of strings, not the string {tags!r}")
     out: list[str] = []
     for t in tags:
         text_arg("tag", t, limit=128)
@@ -83,7 +84,7 @@ def tags_arg(tags: Iterable[str]) -> list[str]:
 
 def progress_arg(value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not 0.0 <= float(value) <= 1.0:
-        raise ValueError(f"progress must be a number in [0, 1], got {value!r}")
+        raise InvalidArgument(f"progress must be a number in [0, 1], got {value!r}")
     return float(value)
 
 
@@ -92,11 +93,11 @@ def status_arg(value: JobStatus | str) -> JobStatus:
         return JobStatus(value)
     except ValueError:
         names = ", ".join(s.value for s in JobStatus)
-        raise ValueError(f"unknown job status {value!r}: one of {names}") from None
+        raise InvalidArgument(f"unknown job status {value!r}: one of {names}") from None
 
 
 def page_size(limit: Any) -> int:
     int_arg("limit", limit, 1)
     if limit > MAX_PAGE:
-        raise ValueError(f"limit must be at most {MAX_PAGE}, got {limit}")
+        raise InvalidArgument(f"limit must be at most {MAX_PAGE}, got {limit}")
     return limit

@@ -36,7 +36,10 @@ def decode_cursor(cursor: str) -> tuple[datetime, str]:
         raise InvalidCursor(cursor) from e
     if not isinstance(ident, str) or not ident or created_at.tzinfo is None:
         raise InvalidCursor(cursor)
-    return created_at.astimezone(UTC), ident
+    try:   # 0001-01-01T00:00:00+23:59 parses, but lies before the first representable UTC instant
+        return created_at.astimezone(UTC), ident
+    except (OverflowError, ValueError) as e:
+        raise InvalidCursor(cursor) from e
 
 
 def keyset_after(created_col, id_col, cursor: str | None):

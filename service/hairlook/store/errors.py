@@ -44,6 +44,11 @@ class IdempotencyConflict(StoreError):
         self.fields = fields
 
 
+class InvalidArgument(StoreError, ValueError, TypeError):
+    """An argument of a store method out of its range or of the wrong type (REST: 422). One line naming the
+    argument and the value. A ValueError and a TypeError both, so callers that catch either keep working."""
+
+
 class InvalidCursor(StoreError, ValueError):
     """A pagination cursor this store did not hand out (REST: 400)."""
 

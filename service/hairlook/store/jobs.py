@@ -42,7 +42,7 @@ from hairlook.store.checks import (
 )
 from hairlook.store.columns import bound_time
 from hairlook.store.cursor import encode_cursor, keyset_after
-from hairlook.store.errors import IdempotencyConflict, InvalidTransition, NotFound, StoreError
+from hairlook.store.errors import IdempotencyConflict, InvalidArgument, InvalidTransition, NotFound, StoreError
 from hairlook.store.models import BATCHES, JOBS
 from hairlook.store.records import Heartbeat, JobRecord
 from hairlook.store.status import JobStatus, check_transition, retry_message
@@ -112,7 +112,7 @@ class JobOps:
         first job and created=False; the same key with a different submission (document or any option)
         raises IdempotencyConflict. The document is stored as given (strict JSON; not validated here)."""
         if not isinstance(document, Mapping):
-            raise TypeError(f"document must be a JSON object (a mapping), got {type(document).__name__}")
+            raise InvalidArgument(f"document must be a JSON object (a mapping), got {type(document).__name__}")
         fields = {
             "document": json_value("document", dict(document)),
             "priority": int_arg("priority", priority, -MAX_PRIORITY, MAX_PRIORITY),
@@ -293,7 +293,7 @@ class JobOps:
         transient after a cancel request: canceled; otherwise failed. Returns the new status, or None when the
         worker no longer holds the lease (nothing changed)."""
         if not isinstance(error, str):
-            raise TypeError(f"error must be a string, got {type(error).__name__}")
+            raise InvalidArgument(f"error must be a string, got {type(error).__name__}")
         if len(error) > MAX_ERROR_CHARS:   # a renderer's whole stderr must not bloat the table
             error = error[:MAX_ERROR_CHARS - 20] + " ... [truncated]"
         kind = text_arg("kind", kind, limit=64)
