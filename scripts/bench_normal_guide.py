@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hairlook.images.denoise import denoise_arrays
-from hairlook.tools.trade import rel_mse
+from hairlook.quality.metrics import rel_mse
 
 ROOT = Path(__file__).resolve().parents[1]
 

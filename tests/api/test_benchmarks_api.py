@@ -18,7 +18,7 @@ import time
 import pytest
 
 from benchkit import table_bmf, trade_doc
-from hairlook.tools.trade import KNOBS, apply_knobs
+from hairlook.quality.knobs import KNOBS, apply_knobs
 from servicekit import Server, tiny_job
 from support import REPO_ROOT, VENV_PYTHON
 
@@ -249,7 +249,7 @@ def test_time_budget_picks_the_pareto_row(svc, tmp_path):
 
 def _trade_model():
     """The trade rows and the cost model the service fits on the posted table alone."""
-    from hairlook.tools import budget, cost_model
+    from hairlook.quality import budget, cost_model
     from hairlook.tools.bench_post import build_post
 
     p = build_post(trade_doc(), commit="7ade", branch="main")

@@ -1,4 +1,4 @@
-"""Time budgets predicted by the cost model (hairlook.tools.cost_model) of a real store and a real
+"""Time budgets predicted by the cost model (hairlook.quality.cost_model) of a real store and a real
 `hairlook serve` (no workers: the finished jobs are written into the store as a worker would leave them,
 metrics.json in the result folder).
 
@@ -19,9 +19,10 @@ import pytest
 from benchkit import trade_doc
 from hairlook.api.routes import benchmarks
 from hairlook.config import Settings
+from hairlook.quality import budget, cost_model
+from hairlook.quality.knobs import apply_knobs
 from hairlook.store import open_store
-from hairlook.tools import bench_post, budget, cost_model
-from hairlook.tools.trade import apply_knobs
+from hairlook.tools import bench_post
 from servicekit import Server
 from support import demo_scene_job
 

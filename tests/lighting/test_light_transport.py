@@ -208,7 +208,7 @@ def test_sun_and_sky_noise_at_16_spp(tmp_path, demo_job_data):
     of the texels), no other light. At 16 spp BSDF sampling alone gave a rel-MSE of 2.5 to 1 610 (by seed) against
     a converged render; with the map importance-sampled under MIS it is 0.057-0.079 over seeds 1-4 (against 1 536
     spp), and no pixel exceeds ten times the converged maximum."""
-    from hairlook.tools.trade import rel_mse
+    from hairlook.quality.metrics import rel_mse
 
     sky = sun_and_sky(tmp_path / "sky.exr")
 

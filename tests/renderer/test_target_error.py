@@ -10,8 +10,8 @@ import json
 import numpy as np
 import pytest
 
+from hairlook.quality.metrics import rel_mse
 from hairlook.schema.job import TARGET_ERROR_SPP_CAP, with_target_error
-from hairlook.tools.trade import rel_mse
 from support import build_job, prepare_scene, read_exr, run_hairpt
 
 pytestmark = pytest.mark.usefixtures("hairpt_path")

@@ -1,5 +1,5 @@
 """The pure parts of the performance dashboard and of time budgets: the regression rule
-(hairlook.tools.regression), the budget selection (hairlook.tools.budget) and the payload of `hairlook bench
+(hairlook.quality.regression), the budget selection (hairlook.quality.budget) and the payload of `hairlook bench
 post` (hairlook.tools.bench_post)."""
 
 from __future__ import annotations
@@ -9,8 +9,9 @@ import math
 import pytest
 
 from benchkit import BASE, TRADE, trade_doc
-from hairlook.tools import bench_post, budget, regression
-from hairlook.tools.regression import Point, judge, judge_series
+from hairlook.quality import budget, regression
+from hairlook.quality.regression import Point, judge, judge_series
+from hairlook.tools import bench_post
 
 
 # ------------------------------------------------------------------------------------------------ regression rule

@@ -1,5 +1,5 @@
-"""The render-time model behind time budgets (hairlook.tools.cost_model) and the budget rule that uses it
-(hairlook.tools.budget.choose_for_job): behaviour, not speed. Nothing here renders: the samples are built
+"""The render-time model behind time budgets (hairlook.quality.cost_model) and the budget rule that uses it
+(hairlook.quality.budget.choose_for_job): behaviour, not speed. Nothing here renders: the samples are built
 from documents and synthetic metrics."""
 
 from __future__ import annotations
@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from benchkit import trade_doc
-from hairlook.tools import bench_post, budget, cost_model
-from hairlook.tools.trade import apply_knobs, standard_job
+from hairlook.quality import budget, cost_model
+from hairlook.quality.knobs import apply_knobs, standard_job
+from hairlook.tools import bench_post
 from support import demo_scene_job
 
 

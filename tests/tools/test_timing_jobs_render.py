@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+from hairlook.quality.knobs import standard_job
 from hairlook.schema.job import validate_job
 from hairlook.tools import bench, peer, service_bench, trade
 
@@ -21,7 +22,7 @@ def test_the_timing_jobs_never_reuse(tmp_path, monkeypatch):
         raise RuntimeError("stop")
 
     monkeypatch.setattr(trade, "render_job", fake_render_job)
-    job = trade.standard_job(quick=True)
+    job = standard_job(quick=True)
     try:
         trade.render_one("hairpt", job, tmp_path)
     except RuntimeError:

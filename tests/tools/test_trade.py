@@ -13,6 +13,7 @@ import sys
 import numpy as np
 import pytest
 
+from hairlook.quality import knobs, metrics
 from hairlook.tools import trade
 from support import hairpt_env, read_exr, write_job_file
 
@@ -21,8 +22,8 @@ from support import hairpt_env, read_exr, write_job_file
 def test_pareto_flags():
     t = [1.0, 2.0, 3.0, 2.0, 5.0, 1.0]
     e = [5.0, 3.0, 1.0, 4.0, 1.0, 6.0]
-    assert trade.pareto_flags(t, e) == [True, True, True, False, False, False]
-    assert trade.pareto_flags([1.0, float("nan")], [1.0, 0.5]) == [True, False]
+    assert metrics.pareto_flags(t, e) == [True, True, True, False, False, False]
+    assert metrics.pareto_flags([1.0, float("nan")], [1.0, 0.5]) == [True, False]
 
 
 def test_rel_mse_and_bias_noise_split():
@@ -30,17 +31,17 @@ def test_rel_mse_and_bias_noise_split():
     ref = np.full((32, 32, 3), 0.5)
     bias = 0.05
     imgs = [ref + bias + rng.normal(0, 0.1, ref.shape) for _ in range(8)]
-    b2, noise = trade.bias_noise(imgs, ref)
-    w = 1.0 / (0.25 + trade.REL_EPS)
+    b2, noise = metrics.bias_noise(imgs, ref)
+    w = 1.0 / (0.25 + metrics.REL_EPS)
     assert b2 == pytest.approx(bias * bias * w, rel=0.15)
     assert noise == pytest.approx(0.01 * w, rel=0.1)
-    assert np.mean([trade.rel_mse(x, ref) for x in imgs]) == pytest.approx(b2 + noise, rel=0.1)
-    assert trade.bias_noise(imgs[:1], ref) == (None, None)
+    assert np.mean([metrics.rel_mse(x, ref) for x in imgs]) == pytest.approx(b2 + noise, rel=0.1)
+    assert metrics.bias_noise(imgs[:1], ref) == (None, None)
 
 
 def test_settings_and_knobs():
-    job = trade.standard_job(quick=True)
-    base = trade.knobs_of(job)
+    job = knobs.standard_job(quick=True)
+    base = knobs.knobs_of(job)
     assert base == {"mode": "lss_emulated", "bsdf": "chiang", "bounces": 6, "roulette": 3, "spp": 16,
                     "strand_fraction": 1.0, "segment_budget": None, "smooth_tangents": True, "denoise": False,
                     "adaptive": None}
@@ -52,17 +53,17 @@ def test_settings_and_knobs():
     assert "mode=lss" not in names and "mode=dots" in names and "denoise=on" in names
     assert "segment_budget=8000" in names and "preview" in names
     assert "roulette=none" in names and "roulette=1" in names and "roulette=3" not in names  # 3 is the baseline
-    assert trade.apply_knobs(job, {"roulette": None})["render"]["roulette_start"] is None
-    j = trade.apply_knobs(job, {"bsdf": "far_field", "spp": 3, "denoise": True, "strand_fraction": 0.5}, seed=9)
+    assert knobs.apply_knobs(job, {"roulette": None})["render"]["roulette_start"] is None
+    j = knobs.apply_knobs(job, {"bsdf": "far_field", "spp": 3, "denoise": True, "strand_fraction": 0.5}, seed=9)
     assert j["scene"]["grooms"][0]["material"]["model"] == "far_field"
     assert j["render"]["spp"] == 3 and j["render"]["denoise"] and j["render"]["seed"] == 9
     assert j["lod"]["strand_fraction"] == 0.5
     # adaptive rows: render.adaptive at the threshold, spp the cap, min_spp 16 (at most the cap)
     assert {"adaptive_0.1", "adaptive_0.05", "adaptive_0.02", "adaptive_0.01"} <= set(names)
-    a = trade.apply_knobs(job, {"adaptive": 0.02, "spp": 256})
+    a = knobs.apply_knobs(job, {"adaptive": 0.02, "spp": 256})
     assert a["render"]["adaptive"] == {"noise_threshold": 0.02, "min_spp": 16} and a["render"]["spp"] == 256
-    assert trade.knobs_of(a)["adaptive"] == 0.02
-    assert trade.apply_knobs(job, {"adaptive": 0.05, "spp": 4})["render"]["adaptive"]["min_spp"] == 4
+    assert knobs.knobs_of(a)["adaptive"] == 0.02
+    assert knobs.apply_knobs(job, {"adaptive": 0.05, "spp": 4})["render"]["adaptive"]["min_spp"] == 4
     ref = trade.reference_job(job, native_lss=False, ref_spp=512)
     assert ref["geometry"]["mode"] == "lss_emulated" and ref["render"]["max_bounces"] == 16
     assert ref["lod"]["segment_budget"] is None and ref["render"]["spp"] == 512
@@ -110,7 +111,7 @@ def test_quick_trade_rows(quick_trade):
     for r in rows:
         for k in ("settings", "time_ms", "rel_mse", "flip", "pareto"):
             assert k in r, k
-        assert set(r["settings"]) == set(trade.KNOBS)
+        assert set(r["settings"]) == set(knobs.KNOBS)
         assert r["time_ms"] > 0 and np.isfinite(r["rel_mse"]) and 0 <= r["flip"] <= 1
         assert isinstance(r["pareto"], bool)
     by = {r["setting"]: r for r in rows}

@@ -4,10 +4,10 @@ choice and the document with its knobs applied.
 
 The table is the trade's BMF (``trade/<setting>``: ``time_ms``, ``rel_mse``, ... each {value, lower_value,
 upper_value}) plus, per setting, the knobs it names (``trade.json`` rows' ``settings``: mode, bsdf, bounces,
-roulette, spp, strand_fraction, segment_budget, smooth_tangents, denoise; see hairlook.tools.trade).
+roulette, spp, strand_fraction, segment_budget, smooth_tangents, denoise; see hairlook.quality.knobs).
 
 Rule (:func:`choose_for_job`, what the service does): every setting of the table is applied to the job at
-hand and its time predicted by the device class's cost model (:mod:`hairlook.tools.cost_model`: the job's
+hand and its time predicted by the device class's cost model (:mod:`hairlook.quality.cost_model`: the job's
 own pixels, samples, bounces, live segments, frame coverage, mode and passes); the one with the lowest
 rel_mse whose *predicted* time is at most the budget wins, ties to the faster one. The error is the trade's
 (measured on its scene); the time is the job's own. :func:`choose` is the rule without a model: among the
@@ -27,8 +27,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from hairlook.tools import cost_model
-from hairlook.tools.trade import KNOBS, apply_knobs, pareto_flags, standard_job
+from hairlook.quality import cost_model
+from hairlook.quality.knobs import KNOBS, apply_knobs, standard_job
+from hairlook.quality.metrics import pareto_flags
 
 TRADE_PREFIX = "trade/"
 TIME_MEASURE = "time_ms"
@@ -185,7 +186,7 @@ def trade_samples(rows: list[TradeRow], meta: Mapping[str, Any] | None) -> list[
 
 
 def apply_choice(document: Mapping[str, Any], choice: Choice) -> dict:
-    """A copy of the job document with the chosen knobs set (hairlook.tools.trade.apply_knobs)."""
+    """A copy of the job document with the chosen knobs set (hairlook.quality.knobs.apply_knobs)."""
     return apply_knobs(dict(document), dict(choice.knobs))
 
 

@@ -20,7 +20,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from hairlook.tools.budget import infer_device_class
+from hairlook.quality.budget import infer_device_class
 
 
 class PostError(ValueError):

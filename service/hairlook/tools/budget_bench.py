@@ -2,7 +2,7 @@
 
 Two sets of renders, interleaved so that the drift of a shared machine hits both alike:
 
-* **the trade table**: the trade's scene (``trade.standard_job(quick=True)``, 48 x 48, 500 strands x 10
+* **the trade table**: the trade's scene (``quality.knobs.standard_job(quick=True)``, 48 x 48, 500 strands x 10
   segments: what CI posts) rendered once per trade setting of the full sweep (``trade.sweep_settings``: spp 1 to
   256, bounces 0 to 16, dots, far-field, roulette, LOD, denoise and the combos), ``seeds`` times each, one
   ``hairpt render`` process per render as ``hairlook trade`` does. Its ``time_ms`` (hairpt ``timings_ms.total``
@@ -19,7 +19,7 @@ Two sets of renders, interleaved so that the drift of a shared machine hits both
 Each job is predicted twice, the way a budget would have predicted it when it was submitted:
 
 * **before**: the trade row's ``time_ms`` as measured (the table-row method);
-* **after**: :mod:`hairlook.tools.cost_model`, fitted on the trade table and on every *other* job
+* **after**: :mod:`hairlook.quality.cost_model`, fitted on the trade table and on every *other* job
   (leave-one-out), evaluated on the job's document alone (its segment count estimated from the groom source
   and LOD, never read from its metrics). Also **after, table only**: fitted on the trade table alone (a device
   with no finished jobs yet).
@@ -45,8 +45,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hairlook.tools import cost_model
-from hairlook.tools.trade import apply_knobs, knobs_of, standard_job, sweep_settings
+from hairlook.quality import cost_model
+from hairlook.quality.knobs import apply_knobs, knobs_of, standard_job
+from hairlook.tools.trade import sweep_settings
 
 GOAL = 0.30                    # |predicted / actual - 1| <= GOAL counts as held
 STYLES = ("straight", "wavy", "curly")

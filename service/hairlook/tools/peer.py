@@ -45,8 +45,9 @@ each renderer at its own best settings and judged against its own converged imag
   fit); Cycles uniform (adaptive sampling off) and Cycles with adaptive sampling (Blender's threshold 0.01 and its
   automatic minimum, the spp as its maximum), both also with its OpenImageDenoise
   denoiser (albedo + normal guides; the bpy 5.0.1 wheel has OIDN: ``_cycles.with_openimagedenoise``). Whole
-  processes as above, median of ``--runs``, ours and Cycles interleaved; rel-MSE (``trade.rel_mse``) and FLIP
-  (``trade.flip_error``) of each image against its renderer's reference;
+  processes as above, median of ``--runs``, ours and Cycles interleaved; rel-MSE
+  (``hairlook.quality.metrics.rel_mse``) and FLIP (``hairlook.quality.metrics.flip_error``) of each image against
+  its renderer's reference;
 * target: ``--target-rel-mse``, default the rel-MSE ours reaches un-denoised at ``--spp`` (the equal-samples run's
   image: "how long does each renderer need for the quality of our 16-spp image"). The time to reach it is
   interpolated log-log between the two sweep points (in spp order) that bracket it; never extrapolated ("not
@@ -90,8 +91,9 @@ from hairlook.config import settings, source_checkout
 from hairlook.images.denoise import read_denoised
 from hairlook.images.io import read_beauty
 from hairlook.prepare.pipeline import prepare
+from hairlook.quality.fingerprint import renderer_fingerprint
+from hairlook.quality.metrics import flip_error, rel_mse  # one rel-MSE / FLIP as `hairlook trade`
 from hairlook.renderer import require_hairpt
-from hairlook.tools.trade import _renderer_fingerprint, flip_error, rel_mse  # one rel-MSE / FLIP / cache key
 
 BPY_VERSION = "5.0.1"
 
@@ -742,8 +744,9 @@ def format_equal_samples(res: dict) -> str:
 
 # ------------------------------------------------------------------------------------------------ time to equal quality
 # The user-facing comparison: how long each renderer, at its own best settings, takes to reach one image quality.
-# Quality = rel-MSE (hairlook.tools.trade.rel_mse, the same function as `hairlook trade`) of a render against the
-# renderer's own high-spp reference of the same scene; FLIP (trade.flip_error) is reported beside it.
+# Quality = rel-MSE (hairlook.quality.metrics.rel_mse, the same function as `hairlook trade`) of a render
+# against the renderer's own high-spp reference of the same scene; FLIP (quality.metrics.flip_error) is reported
+# beside it.
 QUALITY_SPP = (1, 2, 4, 8, 16, 32)
 # "cycles" is Cycles with adaptive sampling (the name kept from the four-variant sweep, for old peer.json / BMF)
 VARIANTS = ("ours", "ours_denoised", "ours_adaptive", "ours_adaptive_denoised",
@@ -881,7 +884,7 @@ def reference_key(renderer: str, base_job: dict, ref_spp: int, hairpt: str | Non
     for k in ("spp", "seed", "roulette_start", "denoise", "aovs"):
         j["render"].pop(k, None)
     if renderer == "ours":
-        version = _renderer_fingerprint(hairpt or require_hairpt())
+        version = renderer_fingerprint(hairpt or require_hairpt())
     else:
         version = BPY_VERSION + hashlib.sha256(BLENDER_SCRIPT.encode()).hexdigest()
     env = j["scene"].get("environment", {})

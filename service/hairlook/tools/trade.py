@@ -1,21 +1,24 @@
 """Speed vs accuracy (``hairlook trade``): sweep the quality knobs of a job against a cached high-quality reference.
 
-For a job (default: the standard scene, :func:`standard_job`) a reference is rendered once (Chiang BSDF, native
-LSS where the device has it else emulated LSS, 16 hair bounces, full LOD, smooth tangents, many samples) and
-cached under ``OUT/cache/<hash>/`` (the hash covers the reference job and the renderer binary and shaders).
-Then every setting of the sweep is rendered with several seeds and compared with it:
+For a job (default: the standard scene, :func:`hairlook.quality.knobs.standard_job`) a reference is rendered
+once (Chiang BSDF, native LSS where the device has it else emulated LSS, 16 hair bounces, full LOD, smooth
+tangents, many samples) and cached under ``OUT/cache/<hash>/`` (the hash covers the reference job and the
+renderer binary and shaders, :func:`hairlook.quality.fingerprint.renderer_fingerprint`). Then every setting of
+the sweep is rendered with several seeds and compared with it:
 
-* knobs: ``mode`` (dots / lss_emulated / lss), ``bsdf`` (far_field / chiang), ``bounces`` (render.max_bounces),
-  ``roulette`` (render.roulette_start: Russian roulette from that bounce, None = off), ``spp``,
-  ``strand_fraction`` and ``segment_budget`` (LOD), ``smooth_tangents``, ``denoise`` (OIDN, :mod:`hairlook.denoise`).
-  Each is swept alone around the baseline (the job's own values) and in the combinations users pick (``COMBOS``);
-* per setting: ``time_ms`` (hairpt's own ``timings_ms.total`` -- device init, acceleration structures, pipelines,
-  passes, read-back -- plus the denoiser; mean over seeds), ``wall_ms`` (prepare + hairpt process + denoise),
-  the GPU pass times, BLAS bytes, ``rel_mse`` (mean over seeds of mean((x - ref)^2 / (ref^2 + 0.01)) over pixels
-  and RGB), ``flip`` (HDR-FLIP, flip-evaluator, mean over seeds) and ``bias2`` / ``noise``: with K seeds,
-  ``noise`` = the per-pixel sample variance across seeds in the same relative weighting (the variance part of
-  one render's rel_mse) and ``bias2`` = max(0, rel_mse(mean of the K renders) - noise / K), so
-  rel_mse ~ bias2 + noise. bias2 also holds the reference's own noise, ``ref_noise_est`` in the summary;
+* knobs (:mod:`hairlook.quality.knobs`): ``mode`` (dots / lss_emulated / lss), ``bsdf`` (far_field / chiang),
+  ``bounces`` (render.max_bounces), ``roulette`` (render.roulette_start: Russian roulette from that bounce,
+  None = off), ``spp``, ``strand_fraction`` and ``segment_budget`` (LOD), ``smooth_tangents``, ``denoise``
+  (OIDN, :mod:`hairlook.images.denoise`). Each is swept alone around the baseline (the job's own values) and in
+  the combinations users pick (``COMBOS``);
+* per setting (the error measures: :mod:`hairlook.quality.metrics`): ``time_ms`` (hairpt's own
+  ``timings_ms.total`` -- device init, acceleration structures, pipelines, passes, read-back -- plus the
+  denoiser; mean over seeds), ``wall_ms`` (prepare + hairpt process + denoise), the GPU pass times, BLAS bytes,
+  ``rel_mse`` (mean over seeds of mean((x - ref)^2 / (ref^2 + 0.01)) over pixels and RGB), ``flip`` (HDR-FLIP,
+  flip-evaluator, mean over seeds) and ``bias2`` / ``noise``: with K seeds, ``noise`` = the per-pixel sample
+  variance across seeds in the same relative weighting (the variance part of one render's rel_mse) and
+  ``bias2`` = max(0, rel_mse(mean of the K renders) - noise / K), so rel_mse ~ bias2 + noise. bias2 also holds
+  the reference's own noise, ``ref_noise_est`` in the summary;
 * ``pareto``: true on the frontier of (time_ms, rel_mse): no other setting is at least as fast and at least
   as accurate and strictly better in one.
 
@@ -41,91 +44,18 @@ from typing import Any
 import numpy as np
 
 from hairlook.images.io import read_beauty
+from hairlook.quality.fingerprint import renderer_fingerprint
+from hairlook.quality.knobs import KNOBS, apply_knobs, knobs_of, standard_job
+from hairlook.quality.metrics import bias_noise, flip_error, pareto_flags, rel_mse
 from hairlook.renderer import list_devices, render_job, require_hairpt
 from hairlook.schema.job import load_job, validate_job
-
-KNOBS = ("mode", "bsdf", "bounces", "roulette", "spp", "strand_fraction", "segment_budget", "smooth_tangents",
-         "denoise", "adaptive")
-# adaptive: render.adaptive's noise threshold (None: off), with min_spp ADAPTIVE_MIN_SPP (at most spp) and spp the cap
-REL_EPS = 1e-2  # rel_mse denominator offset: (x - ref)^2 / (ref^2 + REL_EPS)
-ADAPTIVE_MIN_SPP = 16
 
 
 class TradeError(ValueError):
     """Unusable trade arguments (bad job, impossible setting)."""
 
 
-# ------------------------------------------------------------------------------------------------ scenes
-def standard_job(quick: bool = False) -> dict:
-    """The standard trade scene: a wavy groom on a head sphere under a key light and a uniform sky. The quick
-    variant (CI) is 500 strands x 10 segments at 48 x 48; the full one 2000 x 16 at 128 x 128."""
-    strands, segs, size = (500, 10, 48) if quick else (2000, 16, 128)
-    return {
-        "scene": {
-            "grooms": [{"source": f"builtin:wavy?strands={strands}&segments={segs}&seed=7",
-                        "material": {"model": "chiang", "melanin": 0.35, "longitudinal_roughness": 0.3,
-                                     "azimuthal_roughness": 0.3}}],
-            "meshes": [{"source": "builtin:sphere", "radius": 1.0, "albedo": [0.18, 0.18, 0.18]}],
-            "camera": {"position": [0.0, -4.0, 0.8], "look_at": [0.0, 0.0, 0.45], "up": [0.0, 0.0, 1.0],
-                       "focal_length_mm": 50.0, "sensor_width_mm": 36.0},
-            "lights": [{"type": "directional", "direction_to_light": [1.0, -1.0, 2.0], "irradiance": 3.0}],
-            "environment": {"type": "uniform", "radiance": [0.5, 0.5, 0.5]},
-        },
-        "geometry": {"mode": "lss_emulated", "smooth_tangents": True},
-        "lod": {"strand_fraction": 1.0, "segment_budget": None},
-        "render": {"width": size, "height": size, "spp": 16, "max_bounces": 6, "max_opaque_bounces": 2,
-                   "seed": 1},
-    }
-
-
-def knobs_of(job: dict) -> dict:
-    """The job's own knob values (the sweep's baseline)."""
-    j = validate_job(job)
-    return {"mode": j.geometry.mode, "bsdf": j.scene.grooms[0].material.model if j.scene.grooms else "chiang",
-            "bounces": j.render.max_bounces, "roulette": j.render.roulette_start, "spp": j.render.spp,
-            "strand_fraction": j.lod.strand_fraction,
-            "segment_budget": j.lod.segment_budget, "smooth_tangents": j.geometry.smooth_tangents,
-            "denoise": j.render.denoise,
-            "adaptive": j.render.adaptive.noise_threshold if j.render.adaptive else None}
-
-
-def apply_knobs(job: dict, knobs: dict, seed: int | None = None) -> dict:
-    """A copy of the job with the knob values set (bsdf on every groom; LOD knobs on the job's lod and every
-    groom's lod override removed so the job-level value applies)."""
-    j = copy.deepcopy(job)
-    if "mode" in knobs:
-        j.setdefault("geometry", {})["mode"] = knobs["mode"]
-    if "smooth_tangents" in knobs:
-        j.setdefault("geometry", {})["smooth_tangents"] = bool(knobs["smooth_tangents"])
-    if "bsdf" in knobs:
-        for g in j.get("scene", {}).get("grooms", []):
-            g.setdefault("material", {})["model"] = knobs["bsdf"]
-    r = j.setdefault("render", {})
-    if "bounces" in knobs:
-        r["max_bounces"] = int(knobs["bounces"])
-    if "roulette" in knobs:  # render.roulette_start; None = off
-        r["roulette_start"] = None if knobs["roulette"] is None else int(knobs["roulette"])
-    if "spp" in knobs:
-        r["spp"] = int(knobs["spp"])
-    if "denoise" in knobs:
-        r["denoise"] = bool(knobs["denoise"])
-    if "adaptive" in knobs:
-        t = knobs["adaptive"]
-        r["adaptive"] = None if t is None else {"noise_threshold": float(t),
-                                                 "min_spp": max(2, min(ADAPTIVE_MIN_SPP, int(r.get("spp", 16))))}
-    if seed is not None:
-        r["seed"] = int(seed)
-    lod = j.setdefault("lod", {})
-    for k in ("strand_fraction", "segment_budget"):
-        if k in knobs:
-            lod[k] = knobs[k]
-    if "strand_fraction" in knobs:  # a groom's own strand_fraction would override the knob
-        for g in j.get("scene", {}).get("grooms", []):
-            if isinstance(g.get("lod"), dict):
-                g["lod"].pop("strand_fraction", None)
-    return j
-
-
+# ------------------------------------------------------------------------------------------------ reference
 def reference_knobs(native_lss: bool) -> dict:
     return {"mode": "lss" if native_lss else "lss_emulated", "bsdf": "chiang", "bounces": 16, "roulette": None,
             "strand_fraction": 1.0, "segment_budget": None, "smooth_tangents": True, "denoise": False,
@@ -208,20 +138,6 @@ def _fmt(v: Any) -> str:
 
 
 # ------------------------------------------------------------------------------------------------ rendering
-def _renderer_fingerprint(exe: str) -> str:
-    """Hash input for the cache: the hairpt binary and the compiled shaders next to it."""
-    h = hashlib.sha256()
-    p = Path(exe)
-    files = [p] + sorted((p.parent / "shaders").glob("*.spv")) if (p.parent / "shaders").is_dir() else [p]
-    for f in files:
-        try:
-            st = f.stat()
-            h.update(f"{f.name}:{st.st_size}:{int(st.st_mtime)}".encode())
-        except OSError:
-            pass
-    return h.hexdigest()
-
-
 def _device_native_lss(exe: str, device: int | str | None) -> tuple[bool, str]:
     d = list_devices(exe, device).find(device)
     if d is None:
@@ -255,7 +171,7 @@ def render_one(exe: str, job: dict, out_dir: Path, device: int | str | None = No
 def get_reference(exe: str, job: dict, cache_root: Path, device: int | None, refresh: bool,
                   progress: bool) -> tuple[np.ndarray, dict, Path, bool]:
     """(rgb, metrics, dir, cached?) of the reference; rendered once per (reference job, renderer)."""
-    key = hashlib.sha256((json.dumps(job, sort_keys=True) + _renderer_fingerprint(exe)).encode()).hexdigest()[:16]
+    key = hashlib.sha256((json.dumps(job, sort_keys=True) + renderer_fingerprint(exe)).encode()).hexdigest()[:16]
     d = cache_root / key
     exr, met = d / "render.exr", d / "metrics.json"
     if exr.is_file() and met.is_file() and not refresh:
@@ -266,50 +182,7 @@ def get_reference(exe: str, job: dict, cache_root: Path, device: int | None, ref
     return r.rgb, r.metrics, d, False
 
 
-# ------------------------------------------------------------------------------------------------ metrics
-def rel_mse(x: np.ndarray, ref: np.ndarray) -> float:
-    return float(np.mean((x - ref) ** 2 / (ref * ref + REL_EPS)))
-
-
-def flip_error(x: np.ndarray, ref: np.ndarray) -> float:
-    """Mean HDR-FLIP (flip-evaluator); NaN when the package is missing."""
-    try:
-        import flip_evaluator as flip
-    except ImportError:
-        return float("nan")
-    _, mean, _ = flip.evaluate(np.ascontiguousarray(np.maximum(ref, 0), np.float32),
-                               np.ascontiguousarray(np.maximum(x, 0), np.float32), "HDR",
-                               applyMagma=False)
-    return float(mean)
-
-
-def bias_noise(images: list[np.ndarray], ref: np.ndarray) -> tuple[float | None, float | None]:
-    """(bias2, noise) in rel_mse units from K >= 2 renders with different seeds; (None, None) for K = 1."""
-    k = len(images)
-    if k < 2:
-        return None, None
-    stack = np.stack(images)
-    w = 1.0 / (ref * ref + REL_EPS)
-    noise = float(np.mean(w * stack.var(axis=0, ddof=1)))
-    bias2 = max(0.0, rel_mse(stack.mean(axis=0), ref) - noise / k)
-    return bias2, noise
-
-
-def pareto_flags(times: list[float], errors: list[float]) -> list[bool]:
-    """True where no other point is <= in both and < in one (finite values only)."""
-    n = len(times)
-    flags = []
-    for i in range(n):
-        ti, ei = times[i], errors[i]
-        if not (math.isfinite(ti) and math.isfinite(ei)):
-            flags.append(False)
-            continue
-        dominated = any(j != i and times[j] <= ti and errors[j] <= ei and (times[j] < ti or errors[j] < ei)
-                        for j in range(n) if math.isfinite(times[j]) and math.isfinite(errors[j]))
-        flags.append(not dominated)
-    return flags
-
-
+# ------------------------------------------------------------------------------------------------ budgets
 GPU_PASSES = ("blas_build", "hair_geometry", "tlas_build", "opaque_primary", "hair_primary", "path_tracing",
               "pipeline_create", "pipeline_warmup")
 
@@ -591,5 +464,4 @@ def write_outputs(out: Path, rows: list[dict], summary: dict) -> dict:
     return {k: str(v) for k, v in files.items()}
 
 
-__all__ = ["TradeError", "run_trade", "standard_job", "pareto_flags", "rel_mse", "bias_noise",
-           "format_table", "apply_knobs", "sweep_settings"]
+__all__ = ["TradeError", "format_table", "run_trade", "sweep_settings"]

@@ -1,7 +1,7 @@
 """/v1/benchmarks: the CI performance dashboard's data. Ingest BMF results with their provenance, list them,
-export them (BMF JSON, CSV), judge a run against its baseline (hairlook.tools.regression), and the time budget
-of a job submission (hairlook.tools.budget: the settings of the latest trade table of a device class, each
-timed for the job at hand by the device class's cost model, hairlook.tools.cost_model, fitted on that table and
+export them (BMF JSON, CSV), judge a run against its baseline (hairlook.quality.regression), and the time budget
+of a job submission (hairlook.quality.budget: the settings of the latest trade table of a device class, each
+timed for the job at hand by the device class's cost model, hairlook.quality.cost_model, fitted on that table and
 on the class's finished jobs; GET /v1/benchmarks/cost-model shows it)."""
 
 from __future__ import annotations
@@ -23,12 +23,12 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import JSONResponse, Response
 
 from hairlook.api.deps import get_store, require_writer
+from hairlook.quality import budget as budgets
+from hairlook.quality import cost_model
+from hairlook.quality.knobs import KNOBS
+from hairlook.quality.regression import BASELINE_RUNS, RULE, Point, judge
 from hairlook.store import BenchRunRecord, InvalidCursor, JobRecord, JobStatus, Store
 from hairlook.store.cursor import encode_cursor
-from hairlook.tools import budget as budgets
-from hairlook.tools import cost_model
-from hairlook.tools.regression import BASELINE_RUNS, RULE, Point, judge
-from hairlook.tools.trade import KNOBS
 
 router = APIRouter(prefix="/v1/benchmarks", tags=["benchmarks"])
 
@@ -257,7 +257,7 @@ def run_view(rec: BenchRunRecord) -> dict[str, Any]:
 
 def regressions(store: Store, run: BenchRunRecord) -> list[dict[str, Any]]:
     """Every measure of ``run`` judged against its baseline: the previous runs of the same device and branch
-    that have the measure (hairlook.tools.regression.RULE)."""
+    that have the measure (hairlook.quality.regression.RULE)."""
     earlier, _ = store.list_bench_runs(device=run.device, branch=run.branch, limit=_HISTORY_SCAN,
                                        cursor=encode_cursor(run.time, run.id), results=True)
     earlier.reverse()   # oldest first

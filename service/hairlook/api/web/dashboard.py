@@ -3,8 +3,8 @@ CDN) and its plots, drawn on the server by matplotlib (Agg) as SVG: ``/dashboard
 the seed table's benchmarks over the runs of a device and branch, each run's lower/upper bounds, regressions
 marked) and ``/dashboard/pareto.svg`` (the speed-accuracy front of the latest ``hairlook trade`` table of a
 device class). The data is what POST /v1/benchmarks stored (hairlook.api.routes.benchmarks); the regression
-rule is hairlook.tools.regression.RULE, stated on the page. The "Time budgets" panel shows each device class's
-cost model (hairlook.tools.cost_model, what ?time_budget_ms= predicts with): what it was fitted on, its
+rule is hairlook.quality.regression.RULE, stated on the page. The "Time budgets" panel shows each device class's
+cost model (hairlook.quality.cost_model, what ?time_budget_ms= predicts with): what it was fitted on, its
 coefficients and its held-out error over the class's last finished jobs, and the budgeted jobs' recorded
 prediction against their real time.
 """
@@ -24,10 +24,10 @@ from jinja2 import Environment, PackageLoader, select_autoescape
 
 from hairlook.api.deps import get_store
 from hairlook.api.routes.benchmarks import MODEL_ERROR_JOBS, cost_models, regressions
+from hairlook.quality import budget as budgets
+from hairlook.quality import cost_model
+from hairlook.quality.regression import BASELINE_RUNS, MIN_BASELINE_RUNS, RULE, THRESHOLD, Point, judge_series
 from hairlook.store import BenchRunRecord, Store
-from hairlook.tools import budget as budgets
-from hairlook.tools import cost_model
-from hairlook.tools.regression import BASELINE_RUNS, MIN_BASELINE_RUNS, RULE, THRESHOLD, Point, judge_series
 
 router = APIRouter(include_in_schema=False)
 
