@@ -134,15 +134,53 @@ def test_morton_codes_bits():
     assert c[2] > c[3]  # x is the most significant axis
 
 
-def test_melanin_sigma_a_formula():
-    for mel, red in [(0.0, 0.0), (0.5, 0.0), (0.8, 0.3), (0.99999, 1.0)]:
-        m = -math.log(max(1 - mel, 1e-4))
-        expect = [m * (1 - red) * e + m * red * p for e, p in zip((0.506, 0.841, 1.653), (0.343, 0.733, 1.924), strict=True)]
-        assert sigma_a_from_melanin(mel, red) == pytest.approx(expect)
-    b = 0.3
-    d = 5.969 - 0.215 * b + 2.532 * b**2 - 10.73 * b**3 + 5.574 * b**4 + 0.245 * b**5
-    assert sigma_a_from_color([0.5, 0.25, 1.0], b) == pytest.approx([(math.log(0.5) / d) ** 2,
-                                                                     (math.log(0.25) / d) ** 2, 0.0])
+# pbrt's published absorption of the two pigments per unit concentration (HairBxDF::SigmaAFromConcentration):
+# eumelanin and pheomelanin. The Cycles convention hairlook follows (../shared/REFERENCE.md) scales each pigment
+# to its own unit, so its pure-pigment limits are these spectra up to a factor: the channel ratios are the same.
+PBRT_EUMELANIN = np.array([0.419, 0.697, 1.37])
+PBRT_PHEOMELANIN = np.array([0.187, 0.4, 1.05])
+
+
+def _sa(melanin, redness):
+    return np.array(sigma_a_from_melanin(melanin, redness))
+
+
+def test_melanin_absorption_properties():
+    for red in (0.0, 0.4, 1.0):
+        assert np.all(_sa(0.0, red) == 0)             # no pigment: a clear fibre
+        s = np.array([_sa(m, red) for m in np.linspace(0.0, 0.999, 60)])
+        assert np.all(np.diff(s, axis=0) > 0)         # more pigment absorbs more, in every channel
+        assert np.all(s[1:, 0] < s[1:, 1]) and np.all(s[1:, 1] < s[1:, 2])   # red passes most: hair, never blue
+    # melanin is the fraction of light one unit of fibre absorbs: two units in a row ((1 - m)^2 passes) absorb
+    # twice the optical depth
+    for m in (0.1, 0.5, 0.9):
+        assert _sa(1 - (1 - m) ** 2, 0.3) == pytest.approx(2 * _sa(m, 0.3))
+    # the limits: redness 0 is eumelanin alone, 1 pheomelanin alone (pbrt's spectra up to scale); in between a mix
+    for red, ref in ((0.0, PBRT_EUMELANIN), (1.0, PBRT_PHEOMELANIN)):
+        ratio = _sa(0.6, red) / ref
+        assert ratio.std() < 2e-3 * ratio.mean(), (red, ratio)
+    for red in (0.25, 0.5, 0.8):
+        assert _sa(0.6, red) == pytest.approx((1 - red) * _sa(0.6, 0.0) + red * _sa(0.6, 1.0))
+    # pheomelanin is the red pigment: the more of it, the more blue is absorbed relative to red
+    blue_to_red = [s[2] / s[0] for s in (_sa(0.6, r) for r in np.linspace(0.0, 1.0, 11))]
+    assert np.all(np.diff(blue_to_red) > 0)
+    # melanin 1 (no light passes) is clamped to a finite absorption, the one just below it
+    assert np.all(np.isfinite(_sa(1.0, 0.5))) and _sa(1.0, 0.5) == pytest.approx(_sa(1 - 1e-4, 0.5))
+
+
+def test_colour_absorption_properties():
+    def sa(c, b=0.3):
+        return np.array(sigma_a_from_color(c, b))
+
+    assert np.all(sa([1.0, 1.0, 1.0]) == 0)           # white hair absorbs nothing
+    levels = np.linspace(0.05, 1.0, 40)
+    per_level = np.array([sa([c, c, c]) for c in levels])
+    assert np.all(np.diff(per_level[:, 0]) < 0)        # a darker colour needs more absorption
+    assert np.allclose(per_level, per_level[:, :1])    # channels are independent and alike
+    assert sa([0.5, 0.25, 1.0])[1] == pytest.approx(4 * sa([0.5, 0.25, 1.0])[0])   # (ln c)^2: c^2 is 4x
+    # Chiang's fit: the same colour takes more absorption the rougher the hair (azimuthal roughness 0..1)
+    rough = [sa([0.4, 0.4, 0.4], b)[0] for b in np.linspace(0.0, 1.0, 21)]
+    assert np.all(np.diff(rough) > 0)
 
 
 def test_material_variants(tmp_path, write_job):
