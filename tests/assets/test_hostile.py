@@ -116,9 +116,21 @@ def test_policy_allows_paths_inside_the_roots(tree, loader):
     kind = EXT[loader]
     name = {"hair": "g.hair", "usd_curves": "g.usda", "obj": "m.obj", "usd_mesh": "m.usda"}[kind]
     for value in (f"../assets/{name}", str(tree["root"] / "assets" / name), f"link_in_{kind}{SUFFIX[kind]}"):
-        LOADERS[loader](value, tree["jobs"], tree["policy"])
+        _assert_small_asset(kind, LOADERS[loader](value, tree["jobs"], tree["policy"]))
     # the unrestricted policy (the CLI's default) reads outside too
-    LOADERS[loader](f"../../outside/{name}", tree["jobs"], AccessPolicy())
+    _assert_small_asset(kind, LOADERS[loader](f"../../outside/{name}", tree["jobs"], AccessPolicy()))
+
+
+def _assert_small_asset(kind: str, loaded) -> None:
+    """``loaded`` is the asset _write_small_assets wrote: the 4 x 3 straight groom's points, or the triangle."""
+    if kind in ("hair", "usd_curves"):
+        g = builtin_groom("straight", strands=4, segments=3)
+        assert loaded.points.shape == (16, 3) and np.array_equal(loaded.points, g.points)
+        if hasattr(loaded, "strand_offsets"):      # a Groom (read_hair gives the file's HairFile record)
+            assert list(loaded.strand_offsets) == list(g.strand_offsets)
+    else:
+        assert loaded.positions.tolist() == [[0, 0, 0], [1, 0, 0], [0, 1, 0]]
+        assert loaded.indices.tolist() == [[0, 1, 2]]
 
 
 def test_policy_from_settings_restricts_callers_that_pass_none(tree, monkeypatch):
