@@ -178,7 +178,8 @@ def _guarded(call, bad_input: tuple[type[Exception], ...] = ()) -> tuple[object,
 
 # ------------------------------------------------------------------------------------------------ wedge
 def cmd_wedge(args: argparse.Namespace) -> int:
-    from hairlook.tools.wedge import WedgeError, run_wedge
+    from hairlook.batches.wedge import WedgeError
+    from hairlook.tools.wedge import run_wedge
 
     result, code = _guarded(lambda: run_wedge(args.job, args.set or [], args.out, device=args.device,
                                                exposure=args.exposure, quiet=args.quiet), (WedgeError,))

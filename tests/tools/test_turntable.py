@@ -1,4 +1,4 @@
-"""Turntable orbit math (hairlook.tools.turntable): frame angles, the camera orbiting its target with distance and
+"""Turntable orbit math (hairlook.batches.turntable): frame angles, the camera orbiting its target with distance and
 height kept, a light's direction (or a sphere / rect light's position and facing) turned, the environment map and
 the lookdev rig turned, frame 0 the base job, and specs refused naming the field."""
 
@@ -10,8 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from hairlook.schema.job import validate_job
-from hairlook.tools.turntable import (
+from hairlook.batches.turntable import (
     TurntableError,
     TurntableSpec,
     check_job,
@@ -21,6 +20,7 @@ from hairlook.tools.turntable import (
     parse_spec,
     rotate,
 )
+from hairlook.schema.job import validate_job
 from support import build_job
 
 

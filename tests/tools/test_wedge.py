@@ -23,7 +23,7 @@ def test_wedge_honours_denoise(tmp_path):
 
 
 def test_wedge_paths_and_values():
-    from hairlook.tools.wedge import WedgeError, combinations, parse_set, set_path, split_values
+    from hairlook.batches.wedge import WedgeError, combinations, parse_set, set_path, split_values
 
     assert split_values("chiang,far_field") == ["chiang", "far_field"]
     assert split_values("[1, 0.5, 0.2],[1,1,1]") == ["[1, 0.5, 0.2]", "[1,1,1]"]
@@ -77,7 +77,7 @@ def test_wedge_counts_combinations_before_building_them(tmp_path, monkeypatch):
     """2000 x 2000 values would be 4 M job dicts (GBs): refused from the count, in no time, naming it."""
     import time
 
-    from hairlook.tools.wedge import WedgeError, count_combinations, iter_combinations, parse_set
+    from hairlook.batches.wedge import WedgeError, count_combinations, iter_combinations, parse_set
 
     axes = [parse_set("render.spp=" + ",".join(str(i) for i in range(1, 2001))),
             parse_set("render.seed=" + ",".join(str(i) for i in range(2000)))]
@@ -101,7 +101,7 @@ def test_wedge_counts_combinations_before_building_them(tmp_path, monkeypatch):
 def test_wedge_combinations_are_built_one_at_a_time():
     import types
 
-    from hairlook.tools.wedge import iter_combinations, parse_set, validate_combinations
+    from hairlook.batches.wedge import iter_combinations, parse_set, validate_combinations
 
     axes = [parse_set("render.spp=1,2,3"), parse_set("material.coat=0,0.5")]
     job = {"scene": {"grooms": [{}]}}
@@ -120,7 +120,7 @@ def test_wedge_combinations_are_built_one_at_a_time():
     ('{"a": 1, "a": 2}', 'duplicate key "a"'),
 ])
 def test_wedge_values_are_parsed_strictly(text, expect):
-    from hairlook.tools.wedge import WedgeError, parse_set, parse_value
+    from hairlook.batches.wedge import WedgeError, parse_set, parse_value
 
     with pytest.raises(WedgeError) as ei:
         parse_value(text)
@@ -133,7 +133,7 @@ def test_wedge_values_are_parsed_strictly(text, expect):
 def test_contact_sheet_cells_shrink_to_a_bounded_total():
     import numpy as np
 
-    from hairlook.tools.wedge import SHEET_PIXELS, thumbnail
+    from hairlook.batches.sheets import SHEET_PIXELS, thumbnail
 
     img = np.full((1024, 2048, 3), 200, np.uint8)
     assert thumbnail(img, SHEET_PIXELS) is img              # small wedges keep full-size cells
@@ -143,8 +143,8 @@ def test_contact_sheet_cells_shrink_to_a_bounded_total():
 
 
 def test_wedge_errors_keep_the_capped_count():
+    from hairlook.batches.wedge import combinations, parse_set
     from hairlook.schema.job import MAX_ERRORS
-    from hairlook.tools.wedge import combinations, parse_set
 
     bad = json.dumps({f"k{i}": i for i in range(60)})
     with pytest.raises(JobError) as ei:

@@ -1,230 +1,38 @@
-"""Wedges: render every combination of a few job settings and lay the results out as a contact sheet.
+"""``hairlook wedge``: render every combination of a few job settings and lay the results out as a contact sheet.
 
 ``hairlook wedge JOB --set material.model=chiang,far_field --set render.max_bounces=0,1,2,4,8,16 --out DIR``
 
-* each ``--set PATH=V1,V2,...`` names a dotted path into the job (``render.spp``, ``scene.grooms.0.source``,
-  ``scene.lights.0.irradiance``); integers index lists and ``*`` means every element; a path starting with
-  ``material.`` applies to every groom (``scene.grooms.*.material.``). Values are JSON where they parse
-  (``0.5``, ``true``, ``[1, 0.8, 0.6]``, ``null``), else strings; commas inside brackets or quotes do not split;
-* the combinations are counted before any is built: more than ``max_wedge_combinations`` (HAIRLOOK_..., default
-  10 000) is a WedgeError naming the count; then every combination is validated through the job schema before
-  anything renders (an error names the combination and the field), one at a time: a combination's job is built
-  again when it renders instead of all of them being held;
+* each ``--set PATH=V1,V2,...`` is one axis of the wedge, with the semantics of hairlook.batches.wedge (dotted
+  paths into the job, ``*`` for every element, ``material.`` for every groom, JSON values); the combinations are
+  counted, then every one is validated through the job schema before anything renders (an error names the
+  combination and the field), one at a time: a combination's job is built again when it renders instead of all
+  of them being held;
 * renders go to ``DIR/NNN_<label>/`` (render.exr, metrics.json, render.png); ``DIR/contact_sheet.png`` has one
-  labelled cell per render (columns: the last ``--set``, rows: the product of the others) and ``DIR/wedge.json``
-  maps every combination to its EXR, wall time and metrics.
+  labelled cell per render (columns: the last ``--set``, rows: the product of the others; cells shrink to
+  hairlook.batches.sheets.SHEET_PIXELS together) and ``DIR/wedge.json`` maps every combination to its EXR, wall
+  time and metrics.
 """
 
 from __future__ import annotations
 
-import copy
-import itertools
 import json
-import math
-import re
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from hairlook.config import settings
+from hairlook.batches.sheets import SHEET_PIXELS, thumbnail
+from hairlook.batches.wedge import (
+    WedgeError,
+    iter_combinations,
+    label_of,
+    parse_set,
+    slug_of,
+    validate_combinations,
+)
 from hairlook.images.contact_sheet import contact_sheet
 from hairlook.images.io import tonemap_preview
 from hairlook.renderer import RenderFailed, render_job, require_hairpt
-from hairlook.schema.job import MAX_ERRORS, JobError, parse_job_json, read_job_json, validate_job
-
-MATERIAL_ALIAS = ("scene", "grooms", "*", "material")
-
-
-class WedgeError(ValueError):
-    """A --set argument or a combination is unusable."""
-
-
-@dataclass
-class WedgeAxis:
-    path: str
-    values: list[Any]
-
-
-# ------------------------------------------------------------------------------------------------ parsing
-def split_values(text: str) -> list[str]:
-    """Split on commas that are not inside [], {}, () or quotes."""
-    out, cur, depth, quote = [], [], 0, None
-    for ch in text:
-        if quote:
-            cur.append(ch)
-            if ch == quote:
-                quote = None
-            continue
-        if ch in "\"'":
-            quote = ch
-        elif ch in "[{(":
-            depth += 1
-        elif ch in "]})":
-            depth -= 1
-        elif ch == "," and depth == 0:
-            out.append("".join(cur))
-            cur = []
-            continue
-        cur.append(ch)
-    out.append("".join(cur))
-    return [s.strip() for s in out]
-
-
-def parse_value(text: str) -> Any:
-    """A --set value: JSON where it parses (strictly, as a job file: no NaN, no duplicate keys, bounded digits and
-    nesting), else the string itself ('quoted' strings lose their quotes)."""
-    try:
-        json.loads(text, parse_constant=lambda c: c)   # only to tell JSON from a plain string
-    except json.JSONDecodeError:
-        if len(text) >= 2 and text[0] == text[-1] == "'":
-            return text[1:-1]
-        return text
-    except (RecursionError, ValueError):
-        pass                                         # JSON, but one the strict parser below refuses
-    try:
-        return parse_job_json(text, max_bytes=max(len(text), 1))
-    except JobError as e:
-        raise WedgeError(f"value {text[:60]!r}{'...' if len(text) > 60 else ''}: {e.errors[0]}") from None
-
-
-def parse_set(arg: str) -> WedgeAxis:
-    if "=" not in arg:
-        raise WedgeError(f"--set {arg!r}: expected PATH=V1,V2,...")
-    path, _, vals = arg.partition("=")
-    path = path.strip()
-    if not path or any(not p for p in path.split(".")):
-        raise WedgeError(f"--set {arg!r}: empty path component")
-    values = [parse_value(v) for v in split_values(vals)]
-    if not values or any(v == "" for v in values):
-        raise WedgeError(f"--set {arg!r}: empty value")
-    return WedgeAxis(path, values)
-
-
-def path_parts(path: str) -> list[str]:
-    parts = path.split(".")
-    if parts[0] == "material":
-        parts = [*MATERIAL_ALIAS, *parts[1:]]
-    return parts
-
-
-def set_path(data: dict, path: str, value: Any) -> None:
-    """Set ``value`` at the dotted ``path`` of the job dict (creating missing objects; '*' = every element)."""
-
-    def rec(node: Any, parts: list[str], where: str) -> None:
-        key, rest = parts[0], parts[1:]
-        if isinstance(node, list):
-            if key == "*":
-                targets = range(len(node))
-            elif re.fullmatch(r"\d+", key):
-                if int(key) >= len(node):
-                    raise WedgeError(f"{path}: {where} has {len(node)} element(s), no index {key}")
-                targets = [int(key)]
-            else:
-                raise WedgeError(f"{path}: {where} is a list; use an index or '*', not {key!r}")
-            for i in targets:
-                if rest:
-                    if not isinstance(node[i], dict | list):
-                        raise WedgeError(f"{path}: {where}.{i} is not an object")
-                    rec(node[i], rest, f"{where}.{i}")
-                else:
-                    node[i] = copy.deepcopy(value)
-            return
-        if not isinstance(node, dict):
-            raise WedgeError(f"{path}: {where} is not an object")
-        if not rest:
-            node[key] = copy.deepcopy(value)
-            return
-        if key not in node or node[key] is None:
-            if rest[0] == "*" or re.fullmatch(r"\d+", rest[0]):
-                raise WedgeError(f"{path}: {where}.{key} is not in the job (a list to index must exist)")
-            node[key] = {}
-        rec(node[key], rest, f"{where}.{key}" if where else key)
-
-    rec(data, path_parts(path), "")
-
-
-def _short(path: str) -> str:
-    return path.split(".")[-1]
-
-
-def _fmt(v: Any) -> str:
-    return v if isinstance(v, str) else json.dumps(v)
-
-
-def label_of(settings: dict[str, Any], sep: str = " ") -> str:
-    return sep.join(f"{_short(k)}={_fmt(v)}" for k, v in settings.items())
-
-
-def _slug(settings: dict[str, Any]) -> str:
-    s = "_".join(f"{_short(k)}-{_fmt(v)}" for k, v in settings.items())
-    return re.sub(r"[^A-Za-z0-9.+-]+", "_", s)[:80].strip("_")
-
-
-def count_combinations(axes: list[WedgeAxis], limit: int | None = None) -> int:
-    """The number of combinations; WedgeError when it is above ``limit`` (default the max_wedge_combinations
-    setting), before any combination is built."""
-    limit = settings().max_wedge_combinations if limit is None else limit
-    count = math.prod(len(a.values) for a in axes)
-    if count > limit:
-        sizes = " x ".join(f"{len(a.values)} ({a.path})" for a in axes)
-        raise WedgeError(f"the wedge has {count} combinations ({sizes}); at most {limit} allowed "
-                         "(HAIRLOOK_MAX_WEDGE_COMBINATIONS)")
-    return count
-
-
-def iter_combinations(job_data: dict, axes: list[WedgeAxis], source: str | None = None,
-                      validate: bool = True, limit: int | None = None) -> Iterator[tuple[dict, dict]]:
-    """(settings, job dict) for every combination, built one at a time (counted first, see count_combinations);
-    each validated through the schema when ``validate`` (JobError naming the combination otherwise)."""
-    count_combinations(axes, limit)
-    for combo in itertools.product(*[a.values for a in axes]):
-        chosen = {a.path: v for a, v in zip(axes, combo, strict=True)}
-        data = copy.deepcopy(job_data)
-        for p, v in chosen.items():
-            set_path(data, p, v)
-        if validate:
-            try:
-                validate_job(data, source)
-            except JobError as e:
-                raise JobError([f"[wedge {label_of(chosen)}] {line}" for line in e.errors[:MAX_ERRORS]], source,
-                               count=e.count) from None
-        yield chosen, data
-
-
-def combinations(job_data: dict, axes: list[WedgeAxis], source: str | None = None,
-                 limit: int | None = None) -> list[tuple[dict, dict]]:
-    """(settings, job dict) for every combination, each validated through the schema (JobError otherwise).
-    Holds every job dict: run_wedge uses iter_combinations instead."""
-    return list(iter_combinations(job_data, axes, source, limit=limit))
-
-
-def validate_combinations(job_data: dict, axes: list[WedgeAxis], source: str | None = None,
-                          limit: int | None = None) -> int:
-    """Validate every combination without keeping them; returns their number."""
-    n = 0
-    for _ in iter_combinations(job_data, axes, source, limit=limit):
-        n += 1
-    return n
-
-
-# ------------------------------------------------------------------------------------------------ running
-SHEET_PIXELS = 64 << 20      # image pixels of all contact-sheet cells together (cells shrink to fit)
-
-
-def thumbnail(img: Any, max_pixels: int) -> Any:
-    """``img`` (uint8[H, W, 3]) averaged over f x f blocks, the smallest integer f with (H/f)(W/f) <= max_pixels
-    (unchanged when it already fits), so a contact sheet of many renders stays bounded."""
-    h, w = img.shape[:2]
-    f = max(1, math.ceil(math.sqrt(h * w / max(max_pixels, 1))))
-    if f == 1:
-        return img
-    hh, ww = max(h // f, 1), max(w // f, 1)
-    block = img[:hh * f, :ww * f].astype(np.float32).reshape(hh, min(f, h), ww, min(f, w), -1)
-    return np.round(block.mean(axis=(1, 3))).astype(np.uint8)
+from hairlook.schema.job import read_job_json, validate_job
 
 
 def run_wedge(job_path: str | Path, sets: list[str], out_dir: str | Path, device: int | str | None = None,
@@ -248,7 +56,7 @@ def run_wedge(job_path: str | Path, sets: list[str], out_dir: str | Path, device
     out.mkdir(parents=True, exist_ok=True)
     renders, cells = [], []
     for i, (chosen, data) in enumerate(iter_combinations(base, axes, str(job_path), validate=False)):
-        d = out / f"{i:03d}_{_slug(chosen)}"
+        d = out / f"{i:03d}_{slug_of(chosen)}"
         d.mkdir(parents=True, exist_ok=True)
         (d / "job.json").write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
         if not quiet:

@@ -2,20 +2,20 @@
 light orbiting the groom, one job per frame), their contact sheets and turntable animations.
 
 ``POST /v1/batches`` takes ``{"job": <job document>, "wedge": [{"path": "render.spp", "values": [1, 2]}, ...]}``
-with the semantics of ``hairlook wedge`` (hairlook.tools.wedge): dotted paths into the job, integers index lists,
+with the semantics of ``hairlook wedge`` (hairlook.batches.wedge): dotted paths into the job, integers index lists,
 ``*`` every element, ``material.X`` every groom's material; the cartesian product of the values, counted first
 (at most max_wedge_combinations), then every combination validated before any job is queued (a 422 names the
 combination and the field). Each combination becomes a job of the batch, tagged ``wedge``, ``wedge:NNN`` and its
 settings label.
 
 ``POST /v1/batches`` with ``{"job": <job document>, "turntable": {"frames": N, "orbit": "camera" | "light" | ...,
-"degrees": 360, "axis": "up" | "x" | "y" | "z", "light": 0, "fps": 24}}`` (hairlook.tools.turntable) makes N frames,
+"degrees": 360, "axis": "up" | "x" | "y" | "z", "light": 0, "fps": 24}}`` (hairlook.batches.turntable) makes N frames,
 frame k the job turned by k * degrees / N about the axis (through the camera's look_at for the camera); N is
 2..360 and at most max_wedge_combinations, every frame validated before any job is queued. Each frame is a job
 tagged ``turntable`` and ``frame:NNN``. A batch has exactly one of ``wedge`` and ``turntable``.
 
 When the last job ends the batch gets a contact sheet, and a turntable an animated GIF (and WebP where the
-service can write it) at ``/v1/batches/{id}/animation.gif`` (hairlook.worker.batches).
+service can write it) at ``/v1/batches/{id}/animation.gif`` (hairlook.batches.sheets).
 """
 
 from __future__ import annotations
@@ -30,20 +30,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from hairlook.api.deps import get_store, require_writer, state
 from hairlook.api.routes.assets import file_source_errors, rewrite_asset_sources
 from hairlook.api.routes.jobs import _parse_json, _read_body
-from hairlook.config import Settings
-from hairlook.schema.job import MAX_ERRORS, Job, JobError, validate_job
-from hairlook.store import FINAL_STATES, BatchRecord, JobRecord, JobStatus
-from hairlook.tools.turntable import (
-    ORBITS,
-    TurntableError,
-    TurntableSpec,
-    check_job,
-    frame_label,
-    iter_frames,
-    parse_spec,
-)
-from hairlook.tools.wedge import WedgeAxis, WedgeError, count_combinations, iter_combinations, label_of
-from hairlook.worker.batches import (
+from hairlook.batches.sheets import (
     animation_path,
     batch_jobs,
     combination_index,
@@ -52,31 +39,23 @@ from hairlook.worker.batches import (
     frame_tag,
     index_tag,
 )
+from hairlook.batches.turntable import (
+    SPEC_SCHEMA,
+    TurntableError,
+    TurntableSpec,
+    check_job,
+    frame_label,
+    iter_frames,
+    parse_spec,
+)
+from hairlook.batches.wedge import WedgeAxis, WedgeError, count_combinations, iter_combinations, label_of
+from hairlook.config import Settings
+from hairlook.schema.job import MAX_ERRORS, Job, JobError, validate_job
+from hairlook.store import FINAL_STATES, BatchRecord, JobRecord, JobStatus
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"])
 
 MAX_TAG = 128
-
-_TURNTABLE = {
-    "type": "object", "required": ["frames"], "additionalProperties": False,
-    "properties": {
-        "frames": {"type": "integer", "minimum": 2, "maximum": 360,
-                   "description": "number of frames (also at most max_wedge_combinations); frame k is turned by "
-                                  "k * degrees / frames"},
-        "orbit": {"type": "string", "enum": list(ORBITS), "default": "camera",
-                  "description": "camera: the camera orbits its look_at point; light: scene.lights[light] "
-                                 "turns; environment: scene.environment.rotation_deg (a latlong map); rig: "
-                                 "scene.rig.rotation_deg"},
-        "degrees": {"type": "number", "default": 360, "minimum": -3600, "maximum": 3600,
-                    "description": "the whole turn (non-zero; negative turns clockwise about the axis)"},
-        "axis": {"type": "string", "enum": ["up", "x", "y", "z"], "default": "up",
-                 "description": "up: the camera's up vector; x, y, z: a world axis"},
-        "light": {"type": ["integer", "null"], "minimum": 0,
-                  "description": "the light to turn (orbit light only; null or absent: light 0)"},
-        "fps": {"type": "integer", "minimum": 1, "maximum": 50, "default": 24,
-                "description": "frames per second of the animation"},
-    },
-}
 
 _BATCH_BODY = {
     "requestBody": {
@@ -92,7 +71,7 @@ _BATCH_BODY = {
                     "properties": {"path": {"type": "string", "description": "dotted path into the job, e.g. "
                                                                              "render.spp or material.melanin"},
                                    "values": {"type": "array", "minItems": 1}}}},
-                "turntable": _TURNTABLE,
+                "turntable": SPEC_SCHEMA,
             }}}},
     },
 }

@@ -29,8 +29,8 @@ from fastapi.responses import HTMLResponse, JSONResponse, Response
 from jinja2 import Environment, PackageLoader, select_autoescape
 
 from hairlook.api.deps import get_store, state
-from hairlook.api.routes.batches import _TURNTABLE
 from hairlook.api.routes.jobs import _parse_json, _read_body
+from hairlook.batches.turntable import SPEC_SCHEMA as TURNTABLE_SCHEMA
 from hairlook.schema.job import JobError, job_json_schema, validate_job
 from hairlook.schema.sources import BUILTIN_GROOMS, GROOM_PARAMS
 from hairlook.store import NotFound
@@ -90,7 +90,7 @@ def _page(name: str, request: Request, status: int = 200, **context: Any) -> HTM
 @router.get("/", response_class=HTMLResponse)
 async def artist_page(request: Request) -> HTMLResponse:
     return _page("artist.html", request, schema=job_json_schema(), groom_sources=_groom_params(),
-                 turntable=_TURNTABLE,
+                 turntable=TURNTABLE_SCHEMA,
                  limits={"max_wedge_combinations": state(request).settings.max_wedge_combinations})
 
 

@@ -19,9 +19,10 @@ A spec is ``{"frames": N, "orbit": "camera" | "light" | "environment" | "rig", "
 * ``orbit: rig`` adds the angle to ``scene.rig.rotation_deg`` (the rig turns about ``camera.up`` around
   ``camera.look_at``, so the axis is ``"up"``), wrapped likewise; validation moves the rig's lights.
 
-The camera stays in every orbit but ``camera``. ``parse_spec`` checks a spec (TurntableError naming the field, the
-value and what is allowed), ``check_job`` checks it against a validated job (the light index, the environment, the
-rig), ``frame_job`` builds frame k's job document. Pure: no I/O.
+The camera stays in every orbit but ``camera``. ``SPEC_SCHEMA`` is the spec as JSON Schema (the API's request
+body and the artist page), ``parse_spec`` checks a spec (TurntableError naming the field, the value and what is
+allowed), ``check_job`` checks it against a validated job (the light index, the environment, the rig),
+``frame_job`` builds frame k's job document, ``frame_label`` names a frame. Pure: no I/O.
 """
 
 from __future__ import annotations
@@ -47,6 +48,29 @@ FIELDS = ("frames", "orbit", "degrees", "axis", "light", "fps")
 DIGITS = 12          # decimals kept in the rotated vectors (no 1e-16 noise in the frame documents)
 
 Vec = tuple[float, float, float]
+
+
+# The spec as JSON Schema: the turntable of a POST /v1/batches body (the OpenAPI document) and of the artist page.
+SPEC_SCHEMA: dict[str, Any] = {
+    "type": "object", "required": ["frames"], "additionalProperties": False,
+    "properties": {
+        "frames": {"type": "integer", "minimum": MIN_FRAMES, "maximum": MAX_FRAMES,
+                   "description": "number of frames (also at most max_wedge_combinations); frame k is turned by "
+                                  "k * degrees / frames"},
+        "orbit": {"type": "string", "enum": list(ORBITS), "default": "camera",
+                  "description": "camera: the camera orbits its look_at point; light: scene.lights[light] "
+                                 "turns; environment: scene.environment.rotation_deg (a latlong map); rig: "
+                                 "scene.rig.rotation_deg"},
+        "degrees": {"type": "number", "default": 360, "minimum": -int(MAX_DEGREES), "maximum": int(MAX_DEGREES),
+                    "description": "the whole turn (non-zero; negative turns clockwise about the axis)"},
+        "axis": {"type": "string", "enum": list(AXES), "default": "up",
+                 "description": "up: the camera's up vector; x, y, z: a world axis"},
+        "light": {"type": ["integer", "null"], "minimum": 0,
+                  "description": "the light to turn (orbit light only; null or absent: light 0)"},
+        "fps": {"type": "integer", "minimum": 1, "maximum": MAX_FPS, "default": 24,
+                "description": "frames per second of the animation"},
+    },
+}
 
 
 class TurntableError(ValueError):
