@@ -42,7 +42,13 @@ from hairlook.store.checks import (
 )
 from hairlook.store.columns import bound_time
 from hairlook.store.cursor import encode_cursor, keyset_after
-from hairlook.store.errors import IdempotencyConflict, InvalidArgument, InvalidTransition, NotFound, StoreError
+from hairlook.store.errors import (
+    IdempotencyConflict,
+    InvalidArgument,
+    InvalidTransition,
+    NotFound,
+    StoreError,
+)
 from hairlook.store.models import BATCHES, JOBS
 from hairlook.store.records import Heartbeat, JobRecord
 from hairlook.store.status import JobStatus, check_transition, retry_message
