@@ -11,12 +11,15 @@ import threading
 import time
 from pathlib import Path
 
+from hairlook.assets.access import AccessPolicy
+from hairlook.config import settings
 from hairlook.errors import AssetError
 from hairlook.images.denoise import DenoiseError
 from hairlook.renderer import Progress, RendererNotFound, RenderFailed, find_hairpt, list_devices, render_job
 from hairlook.renderer.locate import not_found_message
 from hairlook.renderer.render import OutputInUse
 from hairlook.schema.job import JobError, job_json_schema_text, load_job
+from hairlook.schema.limits import Budget
 from hairlook.schema.scene import scene_json_schema_text
 
 EXIT_BAD_INPUT = 2
@@ -68,9 +71,15 @@ def _exit_code(e: RenderFailed) -> int:
 
 
 # ------------------------------------------------------------------------------------------------ job
+def _inputs() -> tuple[AccessPolicy, Budget]:
+    """What a local command may read and how much: HAIRLOOK_ASSET_ROOTS and the HAIRLOOK_MAX_* limits."""
+    s = settings()
+    return AccessPolicy.from_settings(s), Budget.from_settings(s)
+
+
 def cmd_job_validate(args: argparse.Namespace) -> int:
     try:
-        load_job(args.job)
+        load_job(args.job, max_bytes=settings().max_job_bytes)
     except JobError as e:
         print(str(e))
         return EXIT_BAD_INPUT
@@ -92,7 +101,8 @@ def cmd_prepare(args: argparse.Namespace) -> int:
     from hairlook.prepare.pipeline import prepare
 
     t0 = time.perf_counter()
-    path, code = _guarded(lambda: prepare(args.job, args.out))
+    policy, budget = _inputs()
+    path, code = _guarded(lambda: prepare(args.job, args.out, policy=policy, budget=budget))
     if path is None:
         return code
     if not args.quiet:
@@ -128,8 +138,9 @@ def cmd_render(args: argparse.Namespace) -> int:
 
     def run():
         try:
+            policy, budget = _inputs()
             return render_job(args.job, args.out, device=args.device, exposure=args.exposure, on_progress=bar,
-                              timeout_s=args.time_limit)
+                              timeout_s=args.time_limit, policy=policy, budget=budget)
         except DenoiseError as e:
             raise RenderFailed("internal", f"render finished but denoising failed: {e}") from e
         finally:

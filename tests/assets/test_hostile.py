@@ -31,6 +31,7 @@ from hairlook.assets.grooms import builtin_groom, load_groom
 from hairlook.assets.hairfile import HEADER_SIZE, read_hair, write_groom
 from hairlook.assets.meshes import load_mesh, read_obj
 from hairlook.assets.usd import read_usd_curves, read_usd_mesh, write_usd_curves, write_usd_mesh
+from hairlook.config import Settings
 from hairlook.errors import AssetError
 from hairlook.schema.limits import Budget
 from support import within
@@ -133,15 +134,23 @@ def _assert_small_asset(kind: str, loaded) -> None:
         assert loaded.indices.tolist() == [[0, 1, 2]]
 
 
-def test_policy_from_settings_restricts_callers_that_pass_none(tree, monkeypatch):
-    monkeypatch.setenv("HAIRLOOK_ASSET_ROOTS", json.dumps([str(tree["root"])]))
+def test_the_policy_is_injected_from_settings_never_read_from_the_environment(tree, monkeypatch):
+    policy = AccessPolicy.from_settings(Settings(asset_roots=json.dumps([str(tree["root"])])))
     with pytest.raises(AssetError, match="outside the allowed asset roots"):
-        load_groom("file:../../outside/g.hair", tree["jobs"])
-    load_groom("file:../assets/g.hair", tree["jobs"])
-    monkeypatch.setenv("HAIRLOOK_ASSET_ROOTS", os.pathsep.join([str(tree["outside"]), str(tree["root"])]))
+        load_groom("file:../../outside/g.hair", tree["jobs"], policy=policy)
+    load_groom("file:../assets/g.hair", tree["jobs"], policy=policy)
+    both = AccessPolicy.from_settings(Settings(asset_roots=os.pathsep.join([str(tree["outside"]), str(tree["root"])])))
+    load_groom("file:../../outside/g.hair", tree["jobs"], policy=both)
+    assert not AccessPolicy.from_settings(Settings(asset_roots=None)).restricted
+    # the environment is the entry points' business (CLI, app factory, worker): a loader given no policy reads
+    # what its caller allows, whatever HAIRLOOK_ASSET_ROOTS says
+    monkeypatch.setenv("HAIRLOOK_ASSET_ROOTS", json.dumps([str(tree["root"])]))
     load_groom("file:../../outside/g.hair", tree["jobs"])
-    monkeypatch.delenv("HAIRLOOK_ASSET_ROOTS")
-    assert not AccessPolicy.from_settings().restricted
+    job = tree["jobs"] / "outside-job.json"
+    job.write_text(json.dumps({"schema_version": 1, "scene": {"grooms": [{"source": "file:../../outside/g.hair"}]}}))
+    r = subprocess.run([sys.executable, "-m", "hairlook", "prepare", str(job), "--out", str(tree["jobs"] / "p")],
+                       capture_output=True, text=True, env={**os.environ, "HAIRLOOK_ASSET_ROOTS": str(tree["root"])})
+    assert r.returncode == 2 and "outside the allowed asset roots" in r.stderr, r.stderr
 
 
 def test_resolve_asset_path_names_field_value_and_roots(tree):
@@ -190,10 +199,12 @@ def test_builtin_groom_points_are_checked_before_allocation(monkeypatch):
     assert "2565000000" in str(ei.value) and "limit 10000000" in str(ei.value)
     with pytest.raises(AssetError, match=r"absurd point count 101000000 \(limit 10000000\).*HAIRLOOK_MAX_POINTS"):
         load_groom("builtin:wavy?strands=1000000&segments=100")
-    monkeypatch.setenv("HAIRLOOK_MAX_POINTS", "1000")
+    small = Budget.from_settings(Settings(max_points=1000))
     with pytest.raises(AssetError, match="limit 1000"):
-        load_groom("builtin:wavy?strands=100&segments=10")
-    assert load_groom("builtin:wavy?strands=100&segments=9").num_points == 1000
+        load_groom("builtin:wavy?strands=100&segments=10", budget=small)
+    assert load_groom("builtin:wavy?strands=100&segments=9", budget=small.fresh()).num_points == 1000
+    monkeypatch.setenv("HAIRLOOK_MAX_POINTS", "1000")   # read by the entry points only
+    assert load_groom("builtin:wavy?strands=100&segments=10").num_points == 1100
 
 
 def test_max_points_query_is_capped_and_the_job_total_counts(tmp_path):

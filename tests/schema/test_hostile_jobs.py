@@ -97,10 +97,14 @@ def test_job_size_limit_is_checked_before_parsing(tmp_path, monkeypatch):
     line = _load_err(p, max_bytes=size - 1)
     assert f"{size} bytes" in line and "max_job_bytes" in line
     load_job(p, max_bytes=size)
-    monkeypatch.setenv("HAIRLOOK_MAX_JOB_BYTES", str(size - 1))
-    assert "max_job_bytes" in _load_err(p)
     with pytest.raises(JobError, match="more than the limit"):
-        parse_job_json(p.read_bytes())
+        parse_job_json(p.read_bytes(), max_bytes=size - 1)
+    # the CLI, an entry point, takes the limit from its settings (HAIRLOOK_MAX_JOB_BYTES); the library does not
+    monkeypatch.setenv("HAIRLOOK_MAX_JOB_BYTES", str(size - 1))
+    load_job(p)
+    r = subprocess.run([sys.executable, "-m", "hairlook", "job", "validate", str(p)], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and "max_job_bytes" in r.stdout, r.stdout
 
 
 # ------------------------------------------------------------------------------------------------ text and JSON

@@ -13,8 +13,10 @@ through ``resolve_asset_path``, which
 
 and returns the real path. The error (AssetError) names the field, the value as written and what is allowed.
 
-``policy=None`` everywhere means ``AccessPolicy.from_settings()``: unrestricted unless HAIRLOOK_ASSET_ROOTS is set,
-so a deployment that sets it restricts every loader, even one whose caller passes no policy.
+``policy=None`` means unrestricted: the library never reads the environment. The entry points make the policy and
+pass it down: the CLI ``AccessPolicy.from_settings(settings)`` (HAIRLOOK_ASSET_ROOTS), the service and its workers
+``hairlook.worker.service_policy(settings)`` (the data folder's assets and the asset roots) to every loader of a
+job they read.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from hairlook.config import Settings, settings
+from hairlook.config import Settings
 from hairlook.errors import AssetError
 from hairlook.schema.limits import file_kind
 
@@ -63,8 +65,8 @@ class AccessPolicy:
         return cls(tuple(dict.fromkeys(out)))
 
     @classmethod
-    def from_settings(cls, s: Settings | None = None) -> AccessPolicy:
-        roots = (s or settings()).asset_roots
+    def from_settings(cls, s: Settings) -> AccessPolicy:
+        roots = s.asset_roots
         return cls.anywhere() if roots is None else cls.within(roots)
 
     @property
@@ -90,7 +92,7 @@ UNRESTRICTED = AccessPolicy()
 
 
 def policy_or_default(policy: AccessPolicy | None) -> AccessPolicy:
-    return AccessPolicy.from_settings() if policy is None else policy
+    return UNRESTRICTED if policy is None else policy
 
 
 def _where(field: str | None, value: str) -> str:

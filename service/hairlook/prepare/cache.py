@@ -66,11 +66,11 @@ from typing import Any
 import numpy as np
 
 from hairlook.assets.access import AccessPolicy, policy_or_default, resolve_asset_path
-from hairlook.config import Settings, settings
+from hairlook.config import Settings
 from hairlook.prepare.bvh_order import native_library, order_implementation
 from hairlook.prepare.pipeline import PreparedGeometry
 from hairlook.schema.job import Job
-from hairlook.schema.limits import Budget, open_regular
+from hairlook.schema.limits import Budget, budget_or_default, open_regular
 from hairlook.schema.sources import parse_groom_source, parse_mesh_source
 
 __all__ = ["DEFAULT_PREPARE_CACHE_BYTES", "PREPARE_CACHE_VERSION", "PrepareCache", "geometry_inputs"]
@@ -178,7 +178,7 @@ def geometry_inputs(job: Job, base: str | Path, *, policy: AccessPolicy | None =
     Raises AssetError (or another error) where the loaders would refuse an asset; nothing the policy refuses is
     opened."""
     policy = policy_or_default(policy)
-    limits = budget if budget is not None else Budget.from_settings()
+    limits = budget_or_default(budget)
     base = Path(base)
     files: list[tuple] = []
     sc = job.scene
@@ -251,9 +251,8 @@ class PrepareCache:
         self.tmp = self.root / "tmp"
 
     @classmethod
-    def from_settings(cls, s: Settings | None = None) -> PrepareCache | None:
+    def from_settings(cls, s: Settings) -> PrepareCache | None:
         """The process's cache from Settings (prepare_cache_dir, prepare_cache_bytes); None when it is off."""
-        s = s or settings()
         folder = s.prepare_cache_folder()
         if folder is None or s.prepare_cache_bytes <= 0:
             return None

@@ -51,7 +51,7 @@ from hairlook.schema.job import (
     rect_radiance,
     sphere_radiance,
 )
-from hairlook.schema.limits import Budget
+from hairlook.schema.limits import Budget, budget_or_default
 from hairlook.schema.scene import SCENE_FORMAT, SCENE_VERSION, PreparedScene, scene_json_text
 from hairlook.schema.sources import parse_groom_source
 
@@ -417,12 +417,12 @@ def prepare_job(job: Job, job_path: str | Path, out_dir: str | Path, *, policy: 
                 cache_report: dict[str, Any] | None = None) -> Path:
     """Write ``out_dir/scene.json`` and the binary arrays for an already validated job.
 
-    ``policy``: which files the job may read (None: HAIRLOOK_ASSET_ROOTS, unrestricted when unset); ``budget``:
-    points and bytes for the whole job (one per job, so every asset counts against the same total). ``cache``: a
+    ``policy``: which files the job may read (None: any); ``budget``: points and bytes for the whole job (one per
+    job, so every asset counts against the same total; None: the defaults of ``Budget()``). ``cache``: a
     hairlook.prepare.cache.PrepareCache; the geometry arrays then come from it when an earlier job prepared the
     same geometry (hard links, byte-identical to preparing again) and a prepared geometry is stored in it;
     ``cache_report`` (a dict) receives the outcome (hit, key, bytes, ms)."""
-    limits = budget if budget is not None else Budget.from_settings()
+    limits = budget_or_default(budget)
     job_path = Path(job_path).resolve()
     base = job_path.parent
     out = Path(out_dir)
@@ -739,9 +739,10 @@ def _write_scene(job: Job, job_path: Path, out: Path, geo: PreparedGeometry, *, 
     return path
 
 
-def prepare(job_path: str | Path, out_dir: str | Path, *, policy: AccessPolicy | None = None) -> Path:
+def prepare(job_path: str | Path, out_dir: str | Path, *, policy: AccessPolicy | None = None,
+            budget: Budget | None = None) -> Path:
     """Validate the job file and write the prepared scene; returns the path of scene.json.
 
     Raises JobError for an invalid job and AssetError for unusable assets."""
-    job = load_job(job_path)
-    return prepare_job(job, job_path, out_dir, policy=policy)
+    job = load_job(job_path, max_bytes=budget.max_job_bytes if budget is not None else None)
+    return prepare_job(job, job_path, out_dir, policy=policy, budget=budget)

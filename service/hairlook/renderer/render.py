@@ -39,6 +39,7 @@ from hairlook.renderer.errors import RenderFailed
 from hairlook.renderer.process import Preview, Progress, run_hairpt
 from hairlook.renderer.session import RendererSession
 from hairlook.schema.job import Job, load_job, validate_job
+from hairlook.schema.limits import Budget
 
 
 @dataclass
@@ -59,13 +60,14 @@ class RenderResult:
         return read_denoised(self.exr) if self.denoise is not None else read_beauty(self.exr)
 
 
-def _as_job(job: Job | dict | str | Path, job_path: str | Path | None) -> tuple[Job, Path]:
+def _as_job(job: Job | dict | str | Path, job_path: str | Path | None,
+            budget: Budget | None) -> tuple[Job, Path]:
     """(validated job, the path relative file sources resolve against)."""
     if isinstance(job, Job):
         return job, Path(job_path or "job.json")
     if isinstance(job, dict):
         return validate_job(job, str(job_path) if job_path else None), Path(job_path or "job.json")
-    return load_job(job), Path(job)
+    return load_job(job, max_bytes=budget.max_job_bytes if budget is not None else None), Path(job)
 
 
 OUTPUT_NAMES = ("render.exr", "render.exr.f32", "render.exr.json", "metrics.json", "render.png",
@@ -121,7 +123,7 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
                prepared: str | Path | None = None, device: int | str | None = None, exposure: float = 0.0,
                previews: bool = True, on_progress: Callable[[Progress], None] | None = None,
                timeout_s: float | None = None, cancel: threading.Event | None = None,
-               exe: str | None = None, policy: AccessPolicy | None = None,
+               exe: str | None = None, policy: AccessPolicy | None = None, budget: Budget | None = None,
                pipeline_cache: str | Path | None = None, prepare_cache: PrepareCache | None = None,
                session: RendererSession | None = None,
                on_preview: Callable[[Preview], None] | None = None) -> RenderResult:
@@ -130,9 +132,11 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
     ``job_path``: where a Job or dict came from (relative ``file:`` sources resolve against its folder).
     ``prepared``: a scene.json already prepared from this very job (a benchmark repeating one job); skips
     preparing. ``policy``: the files the job may read (hairlook.assets.access; the service confines them to its
-    asset roots). ``pipeline_cache``: a folder (created if missing) where hairpt keeps a Vulkan pipeline cache
-    per device (``--pipeline-cache``; the service's workers pass Settings.pipeline_cache_folder()).
-    ``prepare_cache``: a hairlook.prepare.cache.PrepareCache (PrepareCache.from_settings()) the geometry arrays are
+    asset roots; None: any). ``budget``: the limits of the job's inputs (hairlook.schema.limits; one per job, made
+    by the entry point from its Settings; None: the defaults of ``Budget()``). ``pipeline_cache``: a folder
+    (created if missing) where hairpt keeps a Vulkan pipeline cache per device (``--pipeline-cache``; the
+    service's workers pass Settings.pipeline_cache_folder()). ``prepare_cache``: a
+    hairlook.prepare.cache.PrepareCache (PrepareCache.from_settings(settings)) the geometry arrays are
     taken from and stored in; metrics.json then reports ``cache.prepare`` {hit, key, bytes, ms}.
     ``session``: a warm renderer (hairlook.renderer.session) to render with instead of a ``hairpt render``
     process; ``device``, ``exe`` and ``pipeline_cache`` are then the session's own. ``on_preview``: called with
@@ -141,7 +145,7 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
     JobError / AssetError for bad input, RendererNotFound, RenderFailed (typed, see hairlook.renderer.errors),
     DenoiseError when the job asked for denoising and it failed."""
     t_start = time.perf_counter()
-    job, base_path = _as_job(job, job_path)
+    job, base_path = _as_job(job, job_path, budget)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with _exclusive(out):
@@ -150,7 +154,7 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
         try:
             result = _render_into(job, base_path, stage, prepared, device=device, exposure=exposure,
                                   previews=previews, on_progress=on_progress, timeout_s=timeout_s, cancel=cancel,
-                                  exe=exe, policy=policy, pipeline_cache=pipeline_cache,
+                                  exe=exe, policy=policy, budget=budget, pipeline_cache=pipeline_cache,
                                   prepare_cache=prepare_cache, session=session, on_preview=on_preview)
             _publish(stage, out)
         finally:
@@ -165,13 +169,14 @@ def render_job(job: Job | dict | str | Path, out: str | Path, *, job_path: str |
 
 
 def _render_into(job: Job, base_path: Path, stage: Path, prepared: str | Path | None, *, device, exposure,
-                 previews, on_progress, timeout_s, cancel, exe, policy, pipeline_cache,
+                 previews, on_progress, timeout_s, cancel, exe, policy, pipeline_cache, budget=None,
                  prepare_cache=None, session=None, on_preview=None) -> RenderResult:
     seconds: dict[str, float] = {}
     t = time.perf_counter()
     prepare_report: dict[str, Any] = {}
     scene = Path(prepared) if prepared is not None else prepare_job(job, base_path, stage / "prepared",
-                                                                    policy=policy, cache=prepare_cache,
+                                                                    policy=policy, budget=budget,
+                                                                    cache=prepare_cache,
                                                                     cache_report=prepare_report)
     seconds["prepare"] = time.perf_counter() - t
 

@@ -1096,7 +1096,7 @@ def parse_job_json(data: bytes | str, source: str | None = None, max_bytes: int 
     """Parse the text of a job document strictly (UTF-8; at most ``max_bytes``, default the budget's
     max_job_bytes; no NaN / Infinity; no duplicate keys; integers of at most MAX_INT_DIGITS digits; nesting at most
     MAX_JSON_DEPTH). Returns the parsed value; raises JobError with one line naming the problem."""
-    limit = Budget.from_settings().max_job_bytes if max_bytes is None else max_bytes
+    limit = Budget().max_job_bytes if max_bytes is None else max_bytes
     if len(data) > limit:
         raise JobError([f"<file>: the job is {len(data)} bytes, more than the limit of {limit} (max_job_bytes)"],
                        source)
@@ -1132,7 +1132,7 @@ def read_job_json(path: str | Path, max_bytes: int | None = None) -> Any:
     """Read a job file (a regular file of at most ``max_bytes``, default the budget's max_job_bytes, checked
     before it is read) and parse it with parse_job_json. Raises JobError naming the file."""
     p = Path(path)
-    limit = Budget.from_settings().max_job_bytes if max_bytes is None else max_bytes
+    limit = Budget().max_job_bytes if max_bytes is None else max_bytes
     try:
         data = read_limited(os.fspath(p), limit, limit_name="max_job_bytes, HAIRLOOK_MAX_JOB_BYTES")
     except InputRefused as e:

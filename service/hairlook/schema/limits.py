@@ -3,8 +3,9 @@
 Every job and asset may come from a stranger (over HTTP), so nothing is allocated or read before its size is known
 to fit:
 
-* ``Budget`` holds the limits (from ``hairlook.config.Settings``: ``max_points``, ``max_points_cap``,
-  ``max_job_points``, ``max_asset_bytes``, ``max_job_bytes``). Loaders call ``point_limit`` / ``check_points``
+* ``Budget`` holds the limits (an entry point makes it with ``Budget.from_settings(settings)``: ``max_points``,
+  ``max_points_cap``, ``max_job_points``, ``max_asset_bytes``, ``max_job_bytes``; a loader given none uses the
+  defaults of ``Budget()``, never the environment). Loaders call ``point_limit`` / ``check_points``
   with the counts a header or a source declares, before any array of that size exists, and ``charge_points``
   with what they return (the job total, when ``max_job_points`` is set and one Budget is passed to every loader of
   a job).
@@ -21,10 +22,10 @@ from __future__ import annotations
 
 import os
 import stat
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import BinaryIO
 
-from hairlook.config import Settings, settings
+from hairlook.config import Settings
 from hairlook.errors import AssetError
 
 __all__ = ["Budget", "InputRefused", "file_kind", "open_regular", "read_limited"]
@@ -111,8 +112,9 @@ def read_at_most(f: BinaryIO, n: int) -> bytes:
 
 @dataclass
 class Budget:
-    """Limits of one job's inputs, checked before allocation. ``Budget.from_settings()`` reads the HAIRLOOK_*
-    environment; pass one Budget to every loader of a job so that ``max_job_points`` counts the job's total."""
+    """Limits of one job's inputs, checked before allocation. ``Budget.from_settings(s)`` takes them from a
+    Settings (the entry points: CLI, app factory, worker); pass one Budget to every loader of a job so that
+    ``max_job_points`` counts the job's total (``fresh()`` gives an uncharged copy for the next job)."""
 
     max_points: int = 10_000_000
     max_points_cap: int = 500_000_000
@@ -122,10 +124,13 @@ class Budget:
     used_points: int = field(default=0, compare=False)
 
     @classmethod
-    def from_settings(cls, s: Settings | None = None) -> Budget:
-        s = s or settings()
+    def from_settings(cls, s: Settings) -> Budget:
         return cls(max_points=s.max_points, max_points_cap=max(s.max_points_cap, 1), max_job_points=s.max_job_points,
                    max_asset_bytes=s.max_asset_bytes, max_job_bytes=s.max_job_bytes)
+
+    def fresh(self) -> Budget:
+        """These limits with nothing charged yet: one per job."""
+        return replace(self, used_points=0)
 
     def point_limit(self, requested: int | None, name: str) -> int:
         """The point limit of one asset: a source's ?max_points=N (at most max_points_cap), else max_points."""
@@ -160,4 +165,5 @@ class Budget:
 
 
 def budget_or_default(budget: Budget | None) -> Budget:
-    return Budget.from_settings() if budget is None else budget
+    """``budget``, or the default limits of ``Budget()`` (the library never reads the environment)."""
+    return Budget() if budget is None else budget

@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from hairlook.assets.access import AccessPolicy
-from hairlook.config import settings
 from hairlook.errors import AssetError
 from hairlook.images.denoise import DenoiseError
 from hairlook.renderer import Progress, RendererNotFound, RenderFailed, render_job
@@ -158,7 +157,11 @@ class StorePort:
         return publish_outputs(self.store, self.outputs, job.id, job.attempts, worker_id, work, timings, device)
 
     def preview(self, job, worker_id, png, info):
-        write_progress(self.outputs, job.id, png, info)
+        # only the lease holder's attempt shows progress: a lost attempt still stopping must not leave a preview
+        # beside the next attempt's result
+        now = self.store.get(job.id)
+        if now.lease_owner == worker_id and now.attempts == job.attempts:
+            write_progress(self.outputs, job.id, png, info)
         return True
 
     def reuse(self, job, worker_id, key, work) -> Reused | None:
@@ -236,11 +239,11 @@ def result_timings(result: Any) -> dict[str, Any]:
 
 def run_attempt(job: JobRecord, port: JobPort, worker_id: str, *, device: str | None, work: Path,
                 lease_s: float, policy: AccessPolicy, job_path: Path, cancel: threading.Event,
-                renderer: WorkerRenderer | None = None) -> JobStatus | None:
+                renderer: WorkerRenderer) -> JobStatus | None:
     """Render ``job`` (already claimed by ``worker_id``) into ``work`` and report its outcome. Returns the job's
     new status, or None when the lease was lost (nothing was reported). Never raises for a job's own failure.
-    ``renderer``: the worker's warm renderer and caches (hairlook.worker.renderers); None: a ``hairpt render``
-    process for this job, with the pipeline cache of the settings."""
+    ``renderer``: what the worker renders with, made once from its settings (hairlook.worker.renderers): the warm
+    renderer (or none: a ``hairpt render`` process per job), the caches and the input limits of a job."""
     lease = Lease(port, job, worker_id, lease_s, cancel)
     lease.start()
     status: JobStatus | None = None
@@ -255,11 +258,9 @@ def run_attempt(job: JobRecord, port: JobPort, worker_id: str, *, device: str | 
             try:
                 result = render_job(document, work, job_path=job_path, device=device,
                                     on_progress=lease.on_progress, timeout_s=job.time_limit_s, cancel=cancel,
-                                    policy=policy,
-                                    pipeline_cache=(renderer.pipeline_cache if renderer is not None
-                                                    else settings().pipeline_cache_folder()),
-                                    prepare_cache=renderer.prepare_cache if renderer is not None else None,
-                                    session=renderer.session if renderer is not None else None,
+                                    policy=policy, budget=renderer.budget(),
+                                    pipeline_cache=renderer.pipeline_cache, prepare_cache=renderer.prepare_cache,
+                                    session=renderer.session,
                                     on_preview=publisher.on_preview if publisher is not None else None)
             finally:
                 if publisher is not None:   # before any outcome: no preview follows the result
@@ -291,11 +292,10 @@ def run_attempt(job: JobRecord, port: JobPort, worker_id: str, *, device: str | 
 
 
 def _publisher(job: JobRecord, port: JobPort, worker_id: str, spp: int,
-               renderer: WorkerRenderer | None) -> PreviewPublisher | None:
+               renderer: WorkerRenderer) -> PreviewPublisher | None:
     """The attempt's progressive previews, when the port takes them and the worker publishes them."""
     send = getattr(port, "preview", None)
-    enabled = renderer.previews if renderer is not None else settings().progress_previews
-    if send is None or not enabled:
+    if send is None or not renderer.previews:
         return None
     return PreviewPublisher(lambda png, info: send(job, worker_id, png, info), attempt=job.attempts,
                             worker_id=worker_id, spp=spp)

@@ -1,21 +1,22 @@
 """What a worker renders with, made once per worker from its settings: the warm renderer of its device
-(hairlook.renderer.RendererSession), the prepare cache and the pipeline-cache folder.
+(hairlook.renderer.RendererSession), the prepare cache, the pipeline-cache folder and the limits of a job's inputs.
 
 The embedded pool makes one per worker thread and the Celery worker one per worker process; both pass it to
-every attempt, so no attempt reads configuration of its own and every job of a worker reuses the same process,
+every attempt, so no attempt reads configuration of its own (``settings()`` is read by the worker's entry point only) and every job of a worker reuses the same process,
 pipelines and cached geometry. ``Settings.warm_renderer`` false: a ``hairpt render`` process per job, as before.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from hairlook.config import Settings
 from hairlook.prepare.cache import PrepareCache
 from hairlook.renderer import RendererNotFound, RendererSession, RenderFailed
+from hairlook.schema.limits import Budget
 
 log = logging.getLogger("hairlook.worker")
 
@@ -26,6 +27,7 @@ class WorkerRenderer:
     prepare_cache: PrepareCache | None = None
     pipeline_cache: Path | None = None
     previews: bool = True              # publish progressive previews while rendering (Settings.progress_previews)
+    limits: Budget = field(default_factory=Budget)   # each job's input limits (Budget.from_settings)
 
     @classmethod
     def for_device(cls, settings: Settings, device: str | None) -> WorkerRenderer:
@@ -35,7 +37,12 @@ class WorkerRenderer:
             session = RendererSession(device=device, pipeline_cache=pipeline_cache,
                                       scene_cache_bytes=settings.scene_cache_bytes)
         return cls(session=session, prepare_cache=PrepareCache.from_settings(settings),
-                   pipeline_cache=pipeline_cache, previews=settings.progress_previews)
+                   pipeline_cache=pipeline_cache, previews=settings.progress_previews,
+                   limits=Budget.from_settings(settings))
+
+    def budget(self) -> Budget:
+        """One job's budget: the worker's limits, nothing charged yet."""
+        return self.limits.fresh()
 
     def start(self) -> dict[str, Any] | None:
         """Start and warm up the renderer before the worker takes its first job (no job pays the compile).
