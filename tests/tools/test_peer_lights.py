@@ -269,8 +269,7 @@ def test_map_orientation_in_cycles_and_ours(tmp_path):
 
     py = peer.peer_python()
     env = dict(os.environ, HAIRLOOK_HAIRPT=require_hairpt())
-    script = tmp_path / "cycles_peer.py"
-    script.write_text(peer.BLENDER_SCRIPT)
+    script = peer.BLENDER_SCRIPT_PATH
     spot = (30.0, 60.0)
     for phi_deg, theta_deg, rot in ((*spot, 0.0), (*spot, -100.0), (200.0, 100.0, 45.0)):
         name = f"p{phi_deg:g}_r{rot:g}"

@@ -1,9 +1,10 @@
 """`hairlook bench peer`: the same scene rendered by the renderer a user would pick instead, Blender Cycles.
 
 The prepared scene (the groom exactly as hairpt gets it: strands as polylines with a radius per point, the head
-mesh, camera, lights, environment, melanin material) is exported to a Blender Python script
-that runs with the peer venv's python (`import bpy`, the PyPI wheel ``bpy==5.0.1``, its own venv with numpy < 2,
-created on demand; default ``<repo>/.venv-peer``, gitignored). Cycles renders it on the CPU with:
+mesh, camera, lights, environment, melanin material) is exported (``peer_scene.json`` and ``.npy`` arrays) for
+the Blender script ``peer_blender.py`` beside this module, which runs with the peer venv's python (`import bpy`,
+the PyPI wheel ``bpy==5.0.1``, its own venv with numpy < 2, created on demand; default ``<repo>/.venv-peer``,
+gitignored). Cycles renders it on the CPU with:
 
 * curves: ``THICK_LINEAR`` (Cycles' linear swept spheres), poly curve type, per-point ``radius`` attribute;
 * hair: Principled Hair BSDF, ``CHIANG`` model, melanin parametrization (Blender's melanin is the same
@@ -387,176 +388,8 @@ def blender_world(env: dict) -> dict[str, Any]:
             "interpolation": "Linear", "projection": "EQUIRECTANGULAR", "colorspace": "Linear Rec.709"}
 
 
-# The Blender side: runs in the peer venv (`python cycles_peer.py peer_scene.json`).
-BLENDER_SCRIPT = r'''
-import json, math, sys, time
-from pathlib import Path
-import numpy as np
-import bpy
-from mathutils import Matrix, Vector
-
-cfg_path = Path(sys.argv[1])
-cfg = json.loads(cfg_path.read_text())
-d = cfg_path.parent
-bpy.ops.wm.read_factory_settings(use_empty=True)
-scene = bpy.context.scene
-scene.render.engine = "CYCLES"
-c = scene.cycles
-c.device = "CPU"
-r = cfg["render"]
-c.samples = r["spp"]
-c.use_adaptive_sampling = bool(r.get("adaptive", False))   # the equal-samples run: off; the quality sweep: on
-if c.use_adaptive_sampling and r.get("adaptive_threshold"):
-    c.adaptive_threshold = r["adaptive_threshold"]
-c.use_denoising = bool(r.get("denoise", False))
-if c.use_denoising:
-    import _cycles
-    if not _cycles.with_openimagedenoise:
-        sys.exit("this Cycles build has no OpenImageDenoise")
-    c.denoiser = "OPENIMAGEDENOISE"        # Blender's defaults: albedo + normal guides, accurate prefilter, high
-    c.denoising_input_passes = "RGB_ALBEDO_NORMAL"
-for k in ("max_bounces", "diffuse_bounces", "glossy_bounces", "transmission_bounces", "volume_bounces",
-          "transparent_max_bounces"):
-    setattr(c, k, r["bounces"])
-c.min_light_bounces = 0
-c.min_transparent_bounces = 0
-c.blur_glossy = 0.0
-c.caustics_reflective = True
-c.caustics_refractive = True
-c.sample_clamp_direct = 0.0
-c.sample_clamp_indirect = 0.0
-c.pixel_filter_type = "BOX"
-c.filter_width = 1.0
-c.seed = r["seed"]
-scene.cycles_curves.shape = "THICK_LINEAR"
-scene.render.resolution_x = r["width"]
-scene.render.resolution_y = r["height"]
-scene.render.resolution_percentage = 100
-scene.render.film_transparent = False
-scene.view_settings.view_transform = "Standard"
-scene.render.image_settings.file_format = "OPEN_EXR"
-scene.render.image_settings.color_depth = "32"
-scene.render.filepath = cfg["output"]
-
-cam = cfg["camera"]
-cd = bpy.data.cameras.new("camera")
-cd.lens = cam["focal_length_mm"]
-cd.sensor_width = cam["sensor_width_mm"]
-cd.sensor_fit = "HORIZONTAL"
-cd.clip_start = 1e-3
-cd.clip_end = 1e5
-co = bpy.data.objects.new("camera", cd)
-pos, at, up = Vector(cam["position"]), Vector(cam["look_at"]), Vector(cam["up"])
-fwd = (at - pos).normalized()
-right = fwd.cross(up).normalized()
-upv = right.cross(fwd)
-co.matrix_world = Matrix(((right.x, upv.x, -fwd.x, pos.x), (right.y, upv.y, -fwd.y, pos.y),
-                          (right.z, upv.z, -fwd.z, pos.z), (0, 0, 0, 1)))
-scene.collection.objects.link(co)
-scene.camera = co
-
-for lt in cfg["lights"]:
-    ld = bpy.data.lights.new(lt["name"], lt["type"])
-    for k, v in lt["data"].items():
-        setattr(ld, k, v)
-    lo = bpy.data.objects.new(lt["name"], ld)
-    lo.matrix_world = Matrix(lt["matrix_world"])
-    scene.collection.objects.link(lo)
-
-world = bpy.data.worlds.new("world")
-world.use_nodes = True
-wn = world.node_tree.nodes
-bg = wn["Background"]
-w = cfg["world"]
-if w["type"] == "uniform":
-    bg.inputs["Color"].default_value = (*w["color"], 1.0)
-else:
-    img = bpy.data.images.load(w["file"])
-    img.colorspace_settings.name = w["colorspace"]
-    tex = wn.new("ShaderNodeTexEnvironment")
-    tex.image = img
-    tex.interpolation = w["interpolation"]
-    tex.projection = w["projection"]
-    tc = wn.new("ShaderNodeTexCoord")
-    mp = wn.new("ShaderNodeMapping")
-    mp.vector_type = w["mapping"]["vector_type"]
-    mp.inputs["Scale"].default_value = w["mapping"]["scale"]
-    mp.inputs["Rotation"].default_value = w["mapping"]["rotation"]
-    world.node_tree.links.new(tc.outputs["Generated"], mp.inputs["Vector"])
-    world.node_tree.links.new(mp.outputs["Vector"], tex.inputs["Vector"])
-    color = tex.outputs["Color"]
-    if any(abs(t - 1.0) > 0 for t in w["tint"]):
-        mul = wn.new("ShaderNodeVectorMath")
-        mul.operation = "MULTIPLY"
-        mul.inputs[1].default_value = w["tint"]
-        world.node_tree.links.new(color, mul.inputs[0])
-        color = mul.outputs["Vector"]
-    world.node_tree.links.new(color, bg.inputs["Color"])
-bg.inputs["Strength"].default_value = w["strength"]
-scene.world = world
-
-for i, m in enumerate(cfg["meshes"]):
-    p = np.load(d / m["positions"])
-    f = np.load(d / m["indices"])
-    me = bpy.data.meshes.new(f"mesh{i}")
-    me.vertices.add(p.shape[0])
-    me.vertices.foreach_set("co", p.ravel())
-    me.loops.add(f.size)
-    me.loops.foreach_set("vertex_index", f.ravel())
-    me.polygons.add(f.shape[0])
-    me.polygons.foreach_set("loop_start", np.arange(0, f.size, 3, dtype=np.int32))
-    me.update()
-    me.shade_smooth()
-    mat = bpy.data.materials.new(f"mesh{i}")
-    mat.use_nodes = True
-    nt = mat.node_tree
-    nt.nodes.clear()
-    bsdf = nt.nodes.new("ShaderNodeBsdfDiffuse")
-    bsdf.inputs["Color"].default_value = (*m["albedo"], 1.0)
-    bsdf.inputs["Roughness"].default_value = 0.0
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    nt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
-    me.materials.append(mat)
-    ob = bpy.data.objects.new(f"mesh{i}", me)
-    scene.collection.objects.link(ob)
-
-for i, g in enumerate(cfg["grooms"]):
-    pts = np.load(d / g["points"])
-    rad = np.load(d / g["radius"])
-    counts = np.load(d / g["counts"])
-    hc = bpy.data.hair_curves.new(f"groom{i}")
-    hc.add_curves(counts.tolist())
-    hc.set_types(type="POLY")
-    hc.position_data.foreach_set("vector", pts.ravel())
-    ra = hc.attributes.get("radius") or hc.attributes.new("radius", "FLOAT", "POINT")
-    ra.data.foreach_set("value", rad)
-    mat = bpy.data.materials.new(f"hair{i}")
-    mat.use_nodes = True
-    nt = mat.node_tree
-    nt.nodes.clear()
-    h = nt.nodes.new("ShaderNodeBsdfHairPrincipled")
-    h.model = "CHIANG"
-    h.parametrization = "MELANIN"
-    h.inputs["Melanin"].default_value = g["melanin"]
-    h.inputs["Melanin Redness"].default_value = g["redness"]
-    h.inputs["Tint"].default_value = (1, 1, 1, 1)
-    h.inputs["Roughness"].default_value = g["roughness"]
-    h.inputs["Radial Roughness"].default_value = g["radial_roughness"]
-    h.inputs["Coat"].default_value = g["coat"]
-    h.inputs["IOR"].default_value = g["ior"]
-    h.inputs["Offset"].default_value = g["offset"]
-    h.inputs["Random Color"].default_value = 0.0
-    h.inputs["Random Roughness"].default_value = 0.0
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    nt.links.new(h.outputs["BSDF"], out.inputs["Surface"])
-    hc.materials.append(mat)
-    ob = bpy.data.objects.new(f"groom{i}", hc)
-    scene.collection.objects.link(ob)
-
-t0 = time.perf_counter()
-bpy.ops.render.render(write_still=True)
-print(f"cycles render call: {time.perf_counter() - t0:.3f} s", flush=True)
-'''
+# The Blender side: runs in the peer venv (``python peer_blender.py peer_scene.json``), a script of its own.
+BLENDER_SCRIPT_PATH = Path(__file__).with_name("peer_blender.py")
 
 
 # ------------------------------------------------------------------------------------------------ timing
@@ -615,8 +448,7 @@ def run_peer(strands: int, segments: int, width: int, height: int, spp: int, bou
         scene_json = prepare(job, work / "prepared")
         cycles_exr = work / "cycles.exr"
         cfg = export_prepared(scene_json, work / "peer", cycles_exr)
-        script = work / "peer" / "cycles_peer.py"
-        script.write_text(BLENDER_SCRIPT)
+        script = BLENDER_SCRIPT_PATH
         ours_cmd = [sys.executable, "-m", "hairlook", "render", str(job), "--out", str(work / "ours"), "--quiet"]
         if device is not None:
             ours_cmd += ["--device", str(device)]
@@ -886,7 +718,7 @@ def reference_key(renderer: str, base_job: dict, ref_spp: int, hairpt: str | Non
     if renderer == "ours":
         version = renderer_fingerprint(hairpt or require_hairpt())
     else:
-        version = BPY_VERSION + hashlib.sha256(BLENDER_SCRIPT.encode()).hexdigest()
+        version = BPY_VERSION + hashlib.sha256(BLENDER_SCRIPT_PATH.read_bytes()).hexdigest()
     env = j["scene"].get("environment", {})
     env_digest = (hashlib.sha256(Path(env["file"]).read_bytes()).hexdigest()
                   if env.get("type") == "latlong" and env.get("file") else None)
@@ -955,8 +787,7 @@ def run_quality(strands: int, segments: int, width: int, height: int, bounces: i
         base_job.write_text(json.dumps(base))
         scene_json = prepare(base_job, work / "prepared")
         base_cfg = export_prepared(scene_json, work / "peer", work / "unused.exr")
-        script = work / "peer" / "cycles_peer.py"
-        script.write_text(BLENDER_SCRIPT)
+        script = BLENDER_SCRIPT_PATH
 
         def ours_cmd(job: dict, name: str) -> tuple[list[str], Path]:
             jp = work / f"job_{name}.json"

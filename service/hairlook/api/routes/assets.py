@@ -134,28 +134,6 @@ def _boundary(request: Request) -> bytes:
     return boundary
 
 
-def _usd_check_code() -> str:
-    return (
-        "import sys\n"
-        "from hairlook.errors import AssetError\n"
-        "from hairlook.assets.access import AccessPolicy\n"
-        "from hairlook.assets.usd import read_usd_curves, read_usd_mesh\n"
-        "path, roots = sys.argv[1], sys.argv[2:]\n"
-        "policy = AccessPolicy.within(roots)\n"
-        "errors = []\n"
-        "for read in (read_usd_curves, read_usd_mesh):\n"
-        "    try:\n"
-        "        read(path, policy=policy)\n"
-        "        sys.exit(0)\n"
-        "    except AssetError as e:\n"
-        "        if 'select one with ?prim=' in str(e):\n"
-        "            sys.exit(0)\n"
-        "        errors.append(str(e))\n"
-        "print('; '.join(errors))\n"
-        "sys.exit(3)\n"
-    )
-
-
 def _validate(path: Path, fmt: str, settings: Settings, shown: str) -> None:
     """The loaders a render uses, on the uploaded file (AssetError naming ``shown``, the upload's name)."""
     policy = service_policy(settings)
@@ -167,7 +145,7 @@ def _validate(path: Path, fmt: str, settings: Settings, shown: str) -> None:
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
         try:
             roots = [str(root) for root in (policy.roots or ())]
-            r = subprocess.run([sys.executable, "-c", _usd_check_code(), str(path), *roots],
+            r = subprocess.run([sys.executable, "-m", "hairlook.assets.usd_check", str(path), *roots],
                                capture_output=True, text=True, timeout=USD_CHECK_TIMEOUT_S, env=env, check=False)
         except subprocess.TimeoutExpired:
             raise AssetError(f"{shown}: reading the USD file took over {USD_CHECK_TIMEOUT_S:.0f} s") from None
