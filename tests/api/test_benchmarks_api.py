@@ -56,10 +56,6 @@ def test_post_needs_the_token_and_stores_the_run(svc):
 
 
 @pytest.mark.parametrize("results, fields, expected", [
-    ({"table/dots": {"hair_primary_ms": {"value": float("nan")}}}, {},
-     ["results.table/dots.hair_primary_ms.value: must be a finite number (got nan)"]),
-    ({"table/dots": {"hair_primary_ms": {"value": 1.0, "upper_value": float("inf")}}}, {},
-     ["results.table/dots.hair_primary_ms.upper_value: must be a finite number (got inf)"]),
     ({"table/dots": {"hair_primary_ms": {"lower_value": 1.0}}}, {},
      ["results.table/dots.hair_primary_ms.value: missing (a finite number is required)"]),
     ({"table/dots": {"hair_primary_ms": {"value": "fast"}, "blas_build_ms": {"value": True}}}, {},
@@ -84,7 +80,6 @@ def test_post_needs_the_token_and_stores_the_run(svc):
 ])
 def test_bad_results_are_422_naming_the_field(svc, results, fields, expected):
     body = {"commit": "c0ffee", "branch": "main", "device": DEVICE, "results": results, **fields}
-    # json.dumps writes NaN / Infinity, which the endpoint reads so that it can name the field
     r = svc.client.post("/v1/benchmarks", content=json.dumps(body), headers={**AUTH,
                                                                             "Content-Type": "application/json"})
     assert r.status_code == 422, r.text
@@ -106,6 +101,12 @@ def test_oversized_and_malformed_bodies(svc):
     assert r.status_code == 422 and "at most 255 characters" in r.json()["errors"][0]
     r = svc.client.post("/v1/benchmarks", content=b"{nope", headers={**AUTH, "Content-Type": "application/json"})
     assert r.status_code == 400 and "malformed JSON" in r.json()["detail"]
+    # NaN and Infinity are not JSON: refused by the one strict reader of every body, as the CLI refuses them
+    for bad in ({"value": float("nan")}, {"value": 1.0, "upper_value": float("inf")}):
+        r = svc.client.post("/v1/benchmarks", content=json.dumps({"commit": "c", "branch": "b", "device": DEVICE,
+                                                                   "results": {"t": {"m": bad}}}),
+                            headers={**AUTH, "Content-Type": "application/json"})
+        assert r.status_code == 400 and "is not JSON (numbers must be finite)" in r.json()["detail"], r.text
     r = svc.client.post("/v1/benchmarks", content=b"{}", headers={**AUTH, "Content-Type": "text/plain"})
     assert r.status_code == 415
 

@@ -17,14 +17,16 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from hairlook.api.deps import ServiceState
+from hairlook.api.deps import Invalid, ServiceState
 from hairlook.api.metrics import ServiceMetrics
 from hairlook.api.routes import assets, batches, benchmarks, internal, jobs, system
 from hairlook.api.web import router as web_router
 from hairlook.api.web.dashboard import router as dashboard_router
 from hairlook.config import Settings
+from hairlook.schema.job import JobError
 from hairlook.store import (
     IdempotencyConflict,
+    InvalidArgument,
     InvalidCursor,
     InvalidTransition,
     NotFound,
@@ -69,6 +71,18 @@ def _install_errors(app: FastAPI) -> None:
         key = e.key.partition(":")[2] or e.key   # the client's key, without the service's namespace
         return _error(409, f"Idempotency-Key {key!r} was first used for job {e.job_id} with a different "
                            f"submission (differs in: {', '.join(e.fields)})", job_id=e.job_id)
+
+    @app.exception_handler(Invalid)
+    async def _invalid(request: Request, e: Invalid):
+        return _error(422, e.detail, errors=e.errors)
+
+    @app.exception_handler(JobError)
+    async def _job(request: Request, e: JobError):
+        return _error(422, f"invalid job: {e.count} error(s)", errors=e.errors)
+
+    @app.exception_handler(InvalidArgument)
+    async def _argument(request: Request, e: InvalidArgument):   # the store's argument checks: one line
+        return _error(422, str(e), errors=[str(e)])
 
     @app.exception_handler(InvalidCursor)
     async def _cursor(request: Request, e: InvalidCursor):

@@ -1,4 +1,12 @@
-"""What the routes share: the service state on ``app.state`` and the bearer-token check of writes."""
+"""What the routes share: the service state on ``app.state``, the bearer-token checks, and the one reader of JSON
+bodies.
+
+Every JSON body, whether a route reads it itself (a job, a batch, a benchmark run) or FastAPI validates it against a
+pydantic model (the /v1/internal routes), is read by ``read_json``: ``application/json`` only (charset UTF-8 when
+one is named; 415 otherwise), at most a limit of bytes (413, from Content-Length before anything is read, or while
+reading), and parsed by the job schema's strict parser (``hairlook.schema.job.parse_job_json``: no duplicate keys,
+NaN, Infinity, integers of more than 64 digits or nesting deeper than the schema allows; 400 naming the problem).
+So a body the CLI's ``hairlook job validate`` refuses is refused over HTTP for the same reason."""
 
 from __future__ import annotations
 
@@ -8,8 +16,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from fastapi import HTTPException, Request
+from fastapi.routing import APIRoute
 
 from hairlook.config import Settings
+from hairlook.schema.job import JobError, parse_job_json
 from hairlook.store import Store
 from hairlook.worker import WorkerPool
 from hairlook.worker.dispatch import CeleryDispatcher
@@ -79,3 +89,105 @@ def require_worker(request: Request) -> None:
     if not ok:
         raise HTTPException(401, "a worker token is required for this request (Authorization: Bearer <token>)",
                             headers={"WWW-Authenticate": "Bearer"})
+
+
+class Invalid(Exception):
+    """A request the service refuses as invalid (422): ``detail`` one line, ``errors`` one line per problem
+    (field, value, what is allowed). The app's handler answers it; routes raise it instead of building 422s."""
+
+    def __init__(self, detail: str, errors: list[str] | None = None):
+        super().__init__(detail)
+        self.detail = detail
+        self.errors = list(errors) if errors is not None else [detail]
+
+    @classmethod
+    def of_job(cls, e: JobError, prefix: str = "", what: str = "job") -> Invalid:
+        """A JobError as a 422: ``prefix`` names where the document sits in the body (e.g. 'job.')."""
+        return cls(f"invalid {what}: {e.count} error(s)", [f"{prefix}{line}" for line in e.errors])
+
+
+# ---------------------------------------------------------------------------------------------------- JSON bodies
+JSON_MEDIA = "application/json"
+
+
+def json_media_error(content_type: str | None, what: str) -> str | None:
+    """Why a Content-Type is not accepted for a JSON body (None: it is): application/json, with at most a
+    charset parameter naming UTF-8."""
+    text = (content_type or "").strip()
+    media, _, params = text.partition(";")
+    if media.strip().lower() != JSON_MEDIA:
+        return f"{what} must be sent as {JSON_MEDIA}, not {text or 'no content type'!r}"
+    for param in params.split(";"):
+        name, _, value = param.partition("=")
+        name, value = name.strip().lower(), value.strip().strip('"').lower()
+        if not name:
+            continue
+        if name != "charset" or value not in ("utf-8", "utf8"):
+            return f"{what} must be sent as {JSON_MEDIA} (UTF-8), not {text!r}"
+    return None
+
+
+async def read_body(request: Request, limit: int, what: str = "the request body") -> bytes:
+    """The body, at most ``limit`` bytes: 413 from a larger Content-Length before anything is read, or as soon
+    as the stream passes the limit; 400 for a Content-Length that is not a number."""
+    declared = request.headers.get("content-length")
+    if declared is not None:
+        if not declared.strip().isdigit():
+            raise HTTPException(400, f"Content-Length {declared[:40]!r} is not a number")
+        if int(declared) > limit:
+            raise HTTPException(413, f"{what} is {int(declared)} bytes; at most {limit} are accepted")
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise HTTPException(413, f"{what} is over {limit} bytes; at most {limit} are accepted")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def parse_json_body(body: bytes, what: str = "the request body") -> Any:
+    """``body`` parsed by the job schema's strict parser; 400 with the one line it refuses with."""
+    if not body.strip():
+        raise HTTPException(400, f"{what} is empty; send a JSON object")
+    try:
+        return parse_job_json(body, max_bytes=len(body))
+    except JobError as e:
+        line = e.errors[0] if e.errors else "not JSON"
+        for prefix in ("<json>: ", "<file>: "):
+            line = line.removeprefix(prefix)
+        raise HTTPException(400, f"malformed JSON: {line}") from None
+
+
+def body_limit(request: Request) -> int:
+    """The largest JSON body the service reads (max_job_bytes: a job is the largest body there is)."""
+    return state(request).settings.max_job_bytes
+
+
+async def read_json(request: Request, *, limit: int | None = None, what: str = "the request body") -> Any:
+    """A JSON body, read and parsed strictly (the module's docstring): 415, 413 or 400 with the reason."""
+    refused = json_media_error(request.headers.get("content-type"), what)
+    if refused:
+        raise HTTPException(415, refused)
+    return parse_json_body(await read_body(request, body_limit(request) if limit is None else limit, what), what)
+
+
+class StrictJSONRequest(Request):
+    """A request whose ``json()`` is ``read_json``: FastAPI's body parsing of pydantic-model bodies goes through
+    the same reader as the routes that read their body themselves."""
+
+    async def json(self) -> Any:
+        if not hasattr(self, "_json"):
+            self._json = await read_json(self)
+        return self._json
+
+
+class StrictJSONRoute(APIRoute):
+    """The route class of every router: its requests are StrictJSONRequests."""
+
+    def get_route_handler(self):
+        handler = super().get_route_handler()
+
+        async def strict(request: Request):
+            return await handler(StrictJSONRequest(request.scope, request.receive))
+
+        return strict

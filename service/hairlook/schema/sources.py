@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 from hairlook.config import DEFAULT_MAX_POINTS, MAX_POINTS_CAP
 
+ASSET_PREFIX = "asset:"   # a service upload (POST /v1/assets): the service rewrites it to a file: source
 BUILTIN_GROOMS = ("straight", "wavy", "curly")
 BUILTIN_MESHES = ("sphere",)
 USD_EXTS = (".usd", ".usda", ".usdc", ".usdz")

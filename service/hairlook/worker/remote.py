@@ -19,6 +19,7 @@ from typing import Any
 
 import httpx
 
+from hairlook.schema.sources import ASSET_PREFIX
 from hairlook.store import Heartbeat, JobStatus
 from hairlook.worker.attempt import strip_non_outputs
 from hairlook.worker.reuse import Reused
@@ -27,7 +28,6 @@ log = logging.getLogger("hairlook.worker.remote")
 
 REPORT_RETRY_S = 120.0        # how long an outcome report keeps trying to reach the API
 PREVIEW_TIMEOUT_S = 10.0      # a progress preview is sent once, never retried: the next one follows
-ASSET_PREFIX = "asset:"
 
 
 class ApiUnavailable(RuntimeError):

@@ -7,17 +7,17 @@ nothing is kept) and kept as ``<data_dir>/assets/<id><ext>``. The same bytes upl
 (200 instead of 201). USD is opened in a child process, so a corrupt file that crashes usd-core costs that
 process only.
 
-Jobs name an upload as ``asset:ID[?query]`` in a groom or mesh ``source``; ``rewrite_asset_sources`` turns it into
-``file:<data_dir>/assets/ID.ext[?query]`` before the job is validated (the schema knows only ``builtin:`` and
-``file:``), and the rewritten document is what is stored.
+Jobs name an upload as ``asset:ID[?query]`` in a groom or mesh ``source``; submission
+(``hairlook.api.submission.rewrite_asset_sources``) turns it into ``file:<data_dir>/assets/ID.ext[?query]`` before
+the job is validated (the schema knows only ``builtin:`` and ``file:``), and the rewritten document is what is
+stored.
 """
 
 from __future__ import annotations
 
-import copy
 import hashlib
+import json
 import os
-import re
 import subprocess
 import sys
 import tempfile
@@ -29,34 +29,23 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import FileResponse, JSONResponse
 from python_multipart.multipart import MultipartParser, parse_options_header
 
-from hairlook.api.deps import get_store, require_writer, state
-from hairlook.assets.access import resolve_asset_path
+from hairlook.api.deps import Invalid, StrictJSONRoute, get_store, require_writer, state
+from hairlook.api.submission import asset_path, assets_dir
 from hairlook.config import Settings
 from hairlook.errors import AssetError
-from hairlook.schema.job import Job
-from hairlook.schema.sources import split_file_source
-from hairlook.store import AssetRecord, NotFound, Store
+from hairlook.schema.limits import Budget
+from hairlook.schema.sources import ASSET_PREFIX
+from hairlook.store import AssetRecord, NotFound
 from hairlook.worker import service_policy
 
-router = APIRouter(prefix="/v1/assets", tags=["assets"])
+router = APIRouter(prefix="/v1/assets", tags=["assets"], route_class=StrictJSONRoute)
 
 EXTENSIONS: dict[str, str] = {".hair": "hair", ".obj": "obj", ".usd": "usd", ".usda": "usd", ".usdc": "usd",
                               ".usdz": "usd"}
-ASSET_PREFIX = "asset:"
 USD_CHECK_TIMEOUT_S = 120.0
 _CHUNK = 1 << 16
-_ID = re.compile(r"[0-9a-f]{64}")
 
-__all__ = ["ASSET_PREFIX", "EXTENSIONS", "asset_path", "rewrite_asset_sources", "router"]
-
-def assets_dir(settings: Settings) -> Path:
-    return Path(settings.data_dir) / "assets"
-
-
-def asset_path(settings: Settings, rec: AssetRecord) -> Path:
-    """Where an asset's bytes are kept: <data_dir>/assets/<id><ext>."""
-    return assets_dir(settings) / f"{rec.id}{Path(rec.filename).suffix.lower()}"
-
+__all__ = ["EXTENSIONS", "router"]
 
 def asset_view(rec: AssetRecord) -> dict[str, Any]:
     return {**rec.to_json(), "source": f"{ASSET_PREFIX}{rec.id}", "url": f"/v1/assets/{rec.id}"}
@@ -137,6 +126,7 @@ def _boundary(request: Request) -> bytes:
 def _validate(path: Path, fmt: str, settings: Settings, shown: str) -> None:
     """The loaders a render uses, on the uploaded file (AssetError naming ``shown``, the upload's name)."""
     policy = service_policy(settings)
+    budget = Budget.from_settings(settings)
 
     def named(msg: str) -> str:
         return msg.replace(str(path), shown)
@@ -145,7 +135,9 @@ def _validate(path: Path, fmt: str, settings: Settings, shown: str) -> None:
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
         try:
             roots = [str(root) for root in (policy.roots or ())]
-            r = subprocess.run([sys.executable, "-m", "hairlook.assets.usd_check", str(path), *roots],
+            limits = json.dumps({k: getattr(budget, k) for k in ("max_points", "max_points_cap", "max_job_points",
+                                                                 "max_asset_bytes", "max_job_bytes")})
+            r = subprocess.run([sys.executable, "-m", "hairlook.assets.usd_check", str(path), limits, *roots],
                                capture_output=True, text=True, timeout=USD_CHECK_TIMEOUT_S, env=env, check=False)
         except subprocess.TimeoutExpired:
             raise AssetError(f"{shown}: reading the USD file took over {USD_CHECK_TIMEOUT_S:.0f} s") from None
@@ -160,11 +152,11 @@ def _validate(path: Path, fmt: str, settings: Settings, shown: str) -> None:
             from hairlook.assets.groom_types import check_groom
             from hairlook.assets.hairfile import read_hair
 
-            check_groom(read_hair(path, policy=policy).to_groom(), shown)
+            check_groom(read_hair(path, policy=policy, budget=budget).to_groom(), shown)
         else:
             from hairlook.assets.meshes import read_obj
 
-            read_obj(path, policy=policy)
+            read_obj(path, policy=policy, budget=budget)
     except AssetError as e:
         raise AssetError(named(str(e))) from None
 
@@ -225,7 +217,7 @@ async def upload_asset(request: Request) -> JSONResponse:
             raise HTTPException(415, f"file {filename!r}: extension {ext or '(none)'!r} is not an asset type; "
                                      f"allowed: {', '.join(EXTENSIONS)}")
         if up.size == 0:
-            raise HTTPException(422, f"{filename}: the file is empty")
+            raise Invalid(f"{filename}: the file is empty")
         asset_id = up.sha.hexdigest()
         final = folder / f"{asset_id}{ext}"
         try:
@@ -242,7 +234,7 @@ async def upload_asset(request: Request) -> JSONResponse:
         try:
             await anyio.to_thread.run_sync(_validate, tmp, fmt, settings, filename)
         except AssetError as e:
-            raise HTTPException(422, str(e)) from None
+            raise Invalid(str(e)) from None
         await anyio.to_thread.run_sync(_keep, tmp, final)
         kept = True
         rec, created = await anyio.to_thread.run_sync(
@@ -262,11 +254,8 @@ async def list_assets(
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
 ) -> dict[str, Any]:
     store = get_store(request)
-    try:
-        records, next_cursor = await anyio.to_thread.run_sync(
-            lambda: store.list_assets(kind=kind, limit=limit, cursor=cursor))
-    except ValueError as e:
-        raise HTTPException(422, str(e)) from None
+    records, next_cursor = await anyio.to_thread.run_sync(
+        lambda: store.list_assets(kind=kind, limit=limit, cursor=cursor))
     return {"assets": [asset_view(r) for r in records], "next_cursor": next_cursor}
 
 
@@ -288,72 +277,3 @@ async def get_asset_content(request: Request, asset_id: str) -> FileResponse:
     if not path.is_file():
         raise HTTPException(404, f"asset {asset_id}: its file is missing on the service")
     return FileResponse(path, media_type="application/octet-stream", filename=rec.filename)
-
-
-# ------------------------------------------------------------------------------------------------ jobs
-def _rewrite_one(value: Any, field: str, store: Store, settings: Settings, errors: list[str]) -> Any:
-    if not isinstance(value, str) or not value.startswith(ASSET_PREFIX):
-        return value
-    ident, sep, query = value[len(ASSET_PREFIX):].partition("?")
-    if not _ID.fullmatch(ident):
-        errors.append(f"{field}: {value!r}: an asset id is the 64-character SHA-256 hex an upload returned")
-        return value
-    try:
-        rec = store.get_asset(ident)
-    except NotFound:
-        errors.append(f"{field}: {value!r}: no asset {ident} (upload it with POST /v1/assets)")
-        return value
-    path = asset_path(settings, rec)
-    if not path.is_file():
-        errors.append(f"{field}: {value!r}: the asset's file is missing on the service")
-        return value
-    return f"file:{path}{sep}{query}"
-
-
-def rewrite_asset_sources(document: Any, store: Store, settings: Settings) -> tuple[Any, list[str]]:
-    """``document`` with every ``asset:ID[?query]`` groom or mesh source turned into
-    ``file:<data_dir>/assets/ID.ext[?query]`` (a copy; the input is unchanged), and one error line per unknown
-    or malformed id, naming the field. A document without asset sources comes back as it is."""
-    if not isinstance(document, dict):
-        return document, []
-    scene = document.get("scene")
-    if not isinstance(scene, dict):
-        return document, []
-    errors: list[str] = []
-    out = None
-    for key in ("grooms", "meshes"):
-        items = scene.get(key)
-        if not isinstance(items, list):
-            continue
-        for i, item in enumerate(items):
-            if isinstance(item, dict) and isinstance(item.get("source"), str) \
-                    and item["source"].startswith(ASSET_PREFIX):
-                if out is None:
-                    out = copy.deepcopy(document)
-                out["scene"][key][i]["source"] = _rewrite_one(item["source"], f"scene.{key}.{i}.source", store,
-                                                              settings, errors)
-    return (document if out is None else out), errors
-
-
-def file_source_errors(job: Job, settings: Settings) -> list[str]:
-    """One line per file a job names (``file:`` groom and mesh sources, the environment map) that a service
-    job may not read: outside data_dir/assets and the asset roots (absolute paths, '..', symbolic links out
-    of a root), missing, not a regular file (a device, a FIFO), or over max_asset_bytes. Checked at submission
-    so the client hears it at once as a 422 naming the field; the worker checks again when it loads."""
-    policy = service_policy(settings)
-    base = assets_dir(settings)
-    wanted: list[tuple[str, str]] = []
-    for key, items in (("grooms", job.scene.grooms), ("meshes", job.scene.meshes)):
-        for i, item in enumerate(items):
-            if item.source.startswith("file:"):
-                wanted.append((f"scene.{key}.{i}.source", split_file_source(item.source)))
-    env = job.scene.environment
-    if env.file:
-        wanted.append(("scene.environment.file", env.file))
-    errors = []
-    for field, path in wanted:
-        try:
-            resolve_asset_path(path, base, policy, field=field, max_bytes=settings.max_asset_bytes)
-        except AssetError as e:
-            errors.append(str(e))
-    return errors

@@ -27,35 +27,24 @@ import anyio
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import FileResponse, JSONResponse
 
-from hairlook.api.deps import get_store, require_writer, state
-from hairlook.api.routes.assets import file_source_errors, rewrite_asset_sources
-from hairlook.api.routes.jobs import _parse_json, _read_body
+from hairlook.api import submission
+from hairlook.api.deps import Invalid, StrictJSONRoute, get_store, read_json, require_writer, state
 from hairlook.batches.sheets import (
     animation_path,
     batch_jobs,
     combination_index,
     ensure_animation,
     ensure_contact_sheet,
-    frame_tag,
-    index_tag,
 )
 from hairlook.batches.turntable import (
     SPEC_SCHEMA,
     TurntableError,
-    TurntableSpec,
-    check_job,
-    frame_label,
-    iter_frames,
     parse_spec,
 )
-from hairlook.batches.wedge import WedgeAxis, WedgeError, count_combinations, iter_combinations, label_of
-from hairlook.config import Settings
-from hairlook.schema.job import MAX_ERRORS, Job, JobError, validate_job
+from hairlook.batches.wedge import WedgeAxis
 from hairlook.store import FINAL_STATES, BatchRecord, JobRecord, JobStatus
 
-router = APIRouter(prefix="/v1/batches", tags=["batches"])
-
-MAX_TAG = 128
+router = APIRouter(prefix="/v1/batches", tags=["batches"], route_class=StrictJSONRoute)
 
 _BATCH_BODY = {
     "requestBody": {
@@ -79,30 +68,21 @@ _BATCH_BODY = {
 
 def _axes(raw: Any) -> list[WedgeAxis]:
     if not isinstance(raw, list) or not raw:
-        raise HTTPException(422, "wedge: a non-empty list of {\"path\": ..., \"values\": [...]} is required")
+        raise Invalid("wedge: a non-empty list of {\"path\": ..., \"values\": [...]} is required")
     axes = []
     for i, a in enumerate(raw):
         if not isinstance(a, dict) or set(a) - {"path", "values"}:
-            raise HTTPException(422, f"wedge.{i}: an object with exactly 'path' and 'values' is required")
+            raise Invalid(f"wedge.{i}: an object with exactly 'path' and 'values' is required")
         path, values = a.get("path"), a.get("values")
         if not isinstance(path, str) or not path.strip() or any(not p for p in path.strip().split(".")):
-            raise HTTPException(422, f"wedge.{i}.path: a dotted path without empty parts is required, "
-                                     f"got {path!r}")
+            raise Invalid(f"wedge.{i}.path: a dotted path without empty parts is required, got {path!r}")
         if not isinstance(values, list) or not values:
-            raise HTTPException(422, f"wedge.{i}.values: a non-empty list is required, got {values!r}")
+            raise Invalid(f"wedge.{i}.values: a non-empty list is required, got {values!r}")
         axes.append(WedgeAxis(path.strip(), values))
     paths = [a.path for a in axes]
     if len(set(paths)) != len(paths):
-        raise HTTPException(422, f"wedge: a path is set twice: {paths}")
+        raise Invalid(f"wedge: a path is set twice: {paths}")
     return axes
-
-
-def _tag_label(label: str) -> str:
-    return label if len(label) <= MAX_TAG else label[:MAX_TAG - 3] + "..."
-
-
-def _invalid(detail: str, errors: list[str]) -> JSONResponse:
-    return JSONResponse({"detail": detail, "errors": errors[:MAX_ERRORS]}, status_code=422)
 
 
 @router.post("", status_code=201, dependencies=[Depends(require_writer)], openapi_extra=_BATCH_BODY,
@@ -118,126 +98,36 @@ async def create_batch(
 ) -> JSONResponse:
     st = state(request)
     settings = st.settings
-    ctype = request.headers.get("content-type", "")
-    media = ctype.split(";")[0].strip().lower()
-    if media != "application/json" and not media.endswith("+json"):
-        raise HTTPException(415, f"a batch must be sent as application/json, not {ctype or 'no content type'!r}")
-    body = _parse_json(await _read_body(request, settings.max_job_bytes))
+    body = await read_json(request, limit=settings.max_job_bytes, what="the batch")
     if not isinstance(body, dict):
-        raise HTTPException(422, "a batch is an object with 'job' and exactly one of 'wedge' or 'turntable'")
+        raise Invalid("a batch is an object with 'job' and exactly one of 'wedge' or 'turntable'")
     unknown = sorted(str(k) for k in body if k not in ("job", "wedge", "turntable"))
     if unknown:
-        raise HTTPException(422, f"a batch is an object with 'job' and exactly one of 'wedge' or 'turntable'; "
-                                 f"unknown field(s): {', '.join(unknown)}")
+        raise Invalid(f"a batch is an object with 'job' and exactly one of 'wedge' or 'turntable'; "
+                      f"unknown field(s): {', '.join(unknown)}")
     kinds = [k for k in ("wedge", "turntable") if k in body]
     if len(kinds) != 1:
-        raise HTTPException(422, "a batch has exactly one of 'wedge' or 'turntable', got "
-                                 + ("both" if kinds else "neither"))
+        raise Invalid("a batch has exactly one of 'wedge' or 'turntable', got " + ("both" if kinds else "neither"))
     base = body.get("job")
     if not isinstance(base, dict):
-        raise HTTPException(422, "job: a job document (JSON object) is required")
+        raise Invalid("job: a job document (JSON object) is required")
+    store = get_store(request)
     if kinds == ["turntable"]:
         try:
             turntable = parse_spec(body["turntable"], max_frames=settings.max_wedge_combinations)
         except TurntableError as e:
-            return _invalid(f"invalid turntable: {e}", [str(e)])
-        return await _create_turntable(request, base, turntable, priority)
-    axes = _axes(body.get("wedge"))
-    store = get_store(request)
-    base, errors = await anyio.to_thread.run_sync(rewrite_asset_sources, base, store, settings)
-    if errors:
-        return _invalid(f"invalid job: {len(errors)} error(s)", [f"job.{e}" for e in errors])
-    limit = settings.max_wedge_combinations
-
-    def check() -> list[dict[str, Any]]:
-        _readable(validate_job(base), settings, "job")
-        count_combinations(axes, limit)
-        combos = []
-        for i, (chosen, data) in enumerate(iter_combinations(base, axes, limit=limit)):
-            if any(a.path.endswith((".source", ".file")) for a in axes):   # a wedge over the files themselves
-                _readable(validate_job(data), settings, f"[{label_of(chosen)}] job")
-            combos.append({"index": i, "settings": chosen, "label": label_of(chosen)})
-        return combos
-
-    try:
-        combos = await anyio.to_thread.run_sync(check)
-    except WedgeError as e:
-        return _invalid(f"invalid wedge: {e}", [str(e)])
-    except JobError as e:
-        return _invalid(f"invalid job: {e.count} error(s)", list(e.errors))
-    spec = {"job": base, "wedge": [{"path": a.path, "values": a.values} for a in axes], "combinations": combos}
-
-    def submit() -> tuple[BatchRecord, list[str]]:
-        batch = store.create_batch("wedge", spec)
-        ids = []
-        for i, (chosen, data) in enumerate(iter_combinations(base, axes, validate=False, limit=limit)):
-            rec, _ = store.submit(data, priority=priority, batch_id=batch.id,
-                                  tags=["wedge", index_tag(i), _tag_label(label_of(chosen))])
-            ids.append(rec.id)
-        return batch, ids
-
-    return await _submitted(request, submit)
-
-
-def _readable(job: Job, settings: Settings, where: str) -> Job:
-    """``job`` when every file it names may be read by a service job; else JobError naming each field."""
-    errors = file_source_errors(job, settings)
-    if errors:
-        raise JobError([f"{where}.{e}" for e in errors])
-    return job
-
-
-async def _submitted(request: Request, submit: Any) -> JSONResponse:
-    st = state(request)
-    try:
-        batch, job_ids = await anyio.to_thread.run_sync(submit)
-    except (ValueError, TypeError) as e:   # the store's argument checks
-        raise HTTPException(422, str(e)) from None
+            raise Invalid(f"invalid turntable: {e}", [str(e)]) from None
+        batch, job_ids = await anyio.to_thread.run_sync(
+            lambda: submission.submit_turntable(store, settings, base, turntable, priority))
+    else:
+        axes = _axes(body.get("wedge"))
+        batch, job_ids = await anyio.to_thread.run_sync(
+            lambda: submission.submit_wedge(store, settings, base, axes, priority))
     if st.pool is not None:
         st.pool.wake()
     return JSONResponse({"id": batch.id, "kind": batch.kind, "job_ids": job_ids, "count": len(job_ids),
                          "url": f"/v1/batches/{batch.id}"},
                         status_code=201, headers={"Location": f"/v1/batches/{batch.id}"})
-
-
-async def _create_turntable(request: Request, base: dict[str, Any], turntable: TurntableSpec,
-                            priority: int) -> JSONResponse:
-    settings = state(request).settings
-    store = get_store(request)
-    base, errors = await anyio.to_thread.run_sync(rewrite_asset_sources, base, store, settings)
-    if errors:
-        return _invalid(f"invalid job: {len(errors)} error(s)", [f"job.{e}" for e in errors])
-
-    def check() -> list[dict[str, Any]]:
-        check_job(turntable, _readable(validate_job(base), settings, "job"))
-        combos = []
-        for k, angle, data in iter_frames(base, turntable):
-            try:
-                validate_job(data)
-            except JobError as e:
-                raise JobError([f"[turntable {frame_label(k, angle)}] {line}" for line in e.errors[:MAX_ERRORS]],
-                               count=e.count) from None
-            combos.append({"index": k, "angle": angle, "label": frame_label(k, angle),
-                           "settings": {"angle_deg": angle}})
-        return combos
-
-    try:
-        combos = await anyio.to_thread.run_sync(check)
-    except TurntableError as e:
-        return _invalid(f"invalid turntable: {e}", [str(e)])
-    except JobError as e:
-        return _invalid(f"invalid job: {e.count} error(s)", list(e.errors))
-    spec = {"job": base, "turntable": turntable.to_json(), "combinations": combos}
-
-    def submit() -> tuple[BatchRecord, list[str]]:
-        batch = store.create_batch("turntable", spec)
-        ids = []
-        for k, _, data in iter_frames(base, turntable):
-            rec, _ = store.submit(data, priority=priority, batch_id=batch.id, tags=["turntable", frame_tag(k)])
-            ids.append(rec.id)
-        return batch, ids
-
-    return await _submitted(request, submit)
 
 
 def _summary(batch: BatchRecord, jobs: list[JobRecord], sheet: Path | None,

@@ -25,8 +25,9 @@ from fastapi import Path as PathParam
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.datastructures import UploadFile
 
-from hairlook.api.deps import get_store, require_worker, state
-from hairlook.api.routes.assets import ASSET_PREFIX
+from hairlook.api.deps import Invalid, StrictJSONRoute, get_store, require_worker, state
+from hairlook.schema.job import JobError, parse_job_json
+from hairlook.schema.sources import ASSET_PREFIX
 from hairlook.store import JobRecord, JobStatus
 from hairlook.worker import data_dirs
 from hairlook.worker.attempt import publish_outputs
@@ -34,6 +35,7 @@ from hairlook.worker.previews import PNG_SIGNATURE, clear_progress, write_progre
 from hairlook.worker.reuse import publish_reused
 
 router = APIRouter(prefix="/v1/internal", tags=["internal"], dependencies=[Depends(require_worker)],
+                   route_class=StrictJSONRoute,
                    responses={401: {"description": "no or a bad worker token"}})
 _NO_JOB = {404: {"description": "no such job"}}
 
@@ -108,11 +110,8 @@ async def _attempt_over(request: Request, job: JobRecord, worker_id: str) -> Non
 @router.post("/workers/{worker_id}")
 async def register_worker(request: Request, worker_id: WorkerId, body: Registration) -> dict[str, Any]:
     store = get_store(request)
-    try:
-        rec = await anyio.to_thread.run_sync(lambda: store.upsert_worker(
-            worker_id, name=body.name, devices=body.devices, queues=body.queues))
-    except (ValueError, TypeError) as e:
-        raise HTTPException(422, str(e)) from None
+    rec = await anyio.to_thread.run_sync(lambda: store.upsert_worker(
+        worker_id, name=body.name, devices=body.devices, queues=body.queues))
     return {"id": rec.id, "heartbeat_s": 10.0}
 
 
@@ -200,18 +199,18 @@ async def job_canceled(request: Request, job_id: JobId, body: Ack) -> dict[str, 
 
 def _manifest(text: Any, count: int) -> list[str]:
     try:
-        names = json.loads(text) if isinstance(text, str) else None
-    except ValueError:
+        names = parse_job_json(text) if isinstance(text, str) else None
+    except JobError:
         names = None
     if not isinstance(names, list) or len(names) != count:
-        raise HTTPException(422, f"manifest: a JSON list naming each of the {count} uploaded file(s) is required")
+        raise Invalid(f"manifest: a JSON list naming each of the {count} uploaded file(s) is required")
     for n in names:
         parts = n.split("/") if isinstance(n, str) else []
         if not parts or len(parts) > 4 or not all(_NAME.fullmatch(p) for p in parts):
-            raise HTTPException(422, f"manifest: {n!r} is not an allowed output name (relative, at most 4 "
+            raise Invalid(f"manifest: {n!r} is not an allowed output name (relative, at most 4 "
                                      f"levels of [A-Za-z0-9._-], no '..' or hidden parts)")
     if len(set(names)) != len(names):
-        raise HTTPException(422, "manifest: a file is named twice")
+        raise Invalid("manifest: a file is named twice")
     return names
 
 
@@ -240,24 +239,24 @@ async def upload_result(request: Request, job_id: JobId) -> dict[str, Any]:
     try:
         worker_id = form.get("worker_id")
         if not isinstance(worker_id, str) or not re.fullmatch(_WORKER_RE, worker_id):
-            raise HTTPException(422, f"worker_id: {worker_id!r} is not a worker id")
+            raise Invalid(f"worker_id: {worker_id!r} is not a worker id")
         try:
             attempt = int(str(form.get("attempt")))
         except ValueError:
-            raise HTTPException(422, f"attempt: {form.get('attempt')!r} is not an integer") from None
+            raise Invalid(f"attempt: {form.get('attempt')!r} is not an integer") from None
         try:
-            timings = json.loads(str(form.get("timings") or "{}"))
+            timings = parse_job_json(str(form.get("timings") or "{}"))
             seconds = float(str(form.get("seconds") or 0))
-        except ValueError:
-            raise HTTPException(422, "timings / seconds: a JSON object and a number are required") from None
+        except (JobError, ValueError):
+            raise Invalid("timings / seconds: a JSON object and a number are required") from None
         if not isinstance(timings, dict) or not math.isfinite(seconds) or seconds < 0:
-            raise HTTPException(422, "timings / seconds: a JSON object and a finite number >= 0 are required")
+            raise Invalid("timings / seconds: a JSON object and a finite number >= 0 are required")
         device = form.get("device")
         if device is not None and (not isinstance(device, str) or len(device) > 255):
-            raise HTTPException(422, "device: a device UUID of at most 255 characters is required")
+            raise Invalid("device: a device UUID of at most 255 characters is required")
         files = [f for f in form.getlist("files") if isinstance(f, UploadFile)]
         if not files:
-            raise HTTPException(422, "files: at least one output file is required")
+            raise Invalid("files: at least one output file is required")
         names = _manifest(form.get("manifest"), len(files))
         job = await anyio.to_thread.run_sync(store.get, job_id)
         if job.status is not JobStatus.running or job.lease_owner != worker_id or job.attempts != attempt:
@@ -320,7 +319,7 @@ async def upload_preview(request: Request, job_id: JobId,
         chunks.append(chunk)
     png = b"".join(chunks)
     if not png.startswith(PNG_SIGNATURE):
-        raise HTTPException(422, "the body is not a PNG")
+        raise Invalid("the body is not a PNG")
     job = await anyio.to_thread.run_sync(store.get, job_id)
     if job.status is not JobStatus.running or job.lease_owner != worker_id or job.attempts != attempt:
         raise HTTPException(409, f"job {job_id}: worker {worker_id} does not hold the lease of attempt "

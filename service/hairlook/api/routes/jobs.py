@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -18,15 +17,15 @@ import anyio
 from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 
-from hairlook.api.deps import client_namespace, get_store, require_writer, state
-from hairlook.api.routes.assets import file_source_errors, rewrite_asset_sources
-from hairlook.api.routes.benchmarks import budget_view, choose_budget, record_budget
-from hairlook.schema.job import TARGET_ERROR_SPP_CAP, JobError, validate_job, with_target_error
-from hairlook.store import FINAL_STATES, InvalidCursor, JobRecord, JobStatus, NotFound, Store
+from hairlook.api import submission
+from hairlook.api.budgets import budget_view
+from hairlook.api.deps import StrictJSONRoute, client_namespace, get_store, read_json, require_writer, state
+from hairlook.schema.job import TARGET_ERROR_SPP_CAP
+from hairlook.store import FINAL_STATES, JobRecord, JobStatus, NotFound, Store
 from hairlook.worker import data_dirs
 from hairlook.worker.previews import current_for, progress_png, progress_stamp, read_progress
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=StrictJSONRoute)
 
 # The outputs a client may download, by name (never a path): name -> media type.
 OUTPUTS: dict[str, str] = {
@@ -57,44 +56,6 @@ def job_view(rec: JobRecord, *, document: bool = False) -> dict[str, Any]:
     if document:
         out["document"] = rec.document
     return out
-
-
-def _reject_constant(name: str) -> Any:
-    raise ValueError(f"{name} is not JSON (numbers must be finite)")
-
-
-async def _read_body(request: Request, limit: int) -> bytes:
-    declared = request.headers.get("content-length")
-    if declared is not None:
-        try:
-            if int(declared) > limit:
-                raise HTTPException(413, f"the job document is {int(declared)} bytes; at most {limit} are accepted")
-        except ValueError:
-            raise HTTPException(400, f"Content-Length {declared!r} is not a number") from None
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise HTTPException(413, f"the job document is over {limit} bytes; at most {limit} are accepted")
-        chunks.append(chunk)
-    return b"".join(chunks)
-
-
-def _parse_json(body: bytes) -> Any:
-    if not body.strip():
-        raise HTTPException(400, "the request body is empty; send a job document (JSON object)")
-    try:
-        text = body.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise HTTPException(400, f"the request body is not UTF-8: {e}") from None
-    try:
-        return json.loads(text, parse_constant=_reject_constant)
-    except json.JSONDecodeError as e:
-        raise HTTPException(400, f"malformed JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
-    except ValueError as e:
-        raise HTTPException(400, f"malformed JSON: {e}") from None
-    except RecursionError:
-        raise HTTPException(400, "malformed JSON: nested too deeply") from None
 
 
 _JOB_BODY = {
@@ -134,56 +95,24 @@ async def submit_job(
                                                               "returns the first job (200)")] = None,
 ) -> Response:
     st = state(request)
-    ctype = request.headers.get("content-type", "")
-    media = ctype.split(";")[0].strip().lower()
-    if media != "application/json" and not media.endswith("+json"):
-        raise HTTPException(415, f"the job must be sent as application/json, not {ctype or 'no content type'!r}")
-    body = await _read_body(request, st.settings.max_job_bytes)
-    document = _parse_json(body)
-    if target_error is not None:
-        if time_budget_ms is not None:
-            raise HTTPException(422, "target_error and time_budget_ms: give one of the two (a quality target or a "
-                                     "time budget), or neither and the job's own settings")
-        document = with_target_error(document, target_error)
-    if time_limit_s is not None and not (math.isfinite(time_limit_s)
-                                         and time_limit_s <= st.settings.max_time_limit_s):
-        raise HTTPException(422, f"time_limit_s: {time_limit_s!r} is not allowed; a finite number of seconds "
-                                 f"> 0 and at most {st.settings.max_time_limit_s:g} (max_time_limit_s)")
+    document = await read_json(request, limit=st.settings.max_job_bytes, what="the job document")
     store = get_store(request)
-    document, asset_errors = await anyio.to_thread.run_sync(rewrite_asset_sources, document, store, st.settings)
-    if asset_errors:   # asset:ID sources that name no upload
-        return JSONResponse({"detail": f"invalid job: {len(asset_errors)} error(s)", "errors": asset_errors},
-                            status_code=422)
-    budget = None
-    try:
-        job = validate_job(document)
-        if time_budget_ms is not None:   # knobs from the latest trade table (422 when none or nothing fits)
-            document, *budget = await anyio.to_thread.run_sync(choose_budget, store, document, time_budget_ms,
-                                                               device_class)
-            job = validate_job(document)
-    except JobError as e:
-        return JSONResponse({"detail": f"invalid job: {e.count} error(s)", "errors": e.errors}, status_code=422)
-    file_errors = await anyio.to_thread.run_sync(file_source_errors, job, st.settings)
-    if file_errors:   # files a service job may not read (outside the asset roots, missing, devices ...)
-        return JSONResponse({"detail": f"invalid job: {len(file_errors)} error(s)", "errors": file_errors},
-                            status_code=422)
-    key = None if idempotency_key is None else f"{client_namespace(request)}:{idempotency_key}"
-    try:
-        rec, created = await anyio.to_thread.run_sync(lambda: store.submit(
-            document, priority=priority, tags=tag or (), requires=requires, time_limit_s=time_limit_s,
-            max_attempts=max_attempts, idempotency_key=key))
-    except (ValueError, TypeError) as e:   # the store's argument checks: one line naming the argument
-        raise HTTPException(422, str(e)) from None
-    view = job_view(rec)
-    if budget:
-        await anyio.to_thread.run_sync(lambda: record_budget(store, rec.id, *budget))
-        view["budget"] = await anyio.to_thread.run_sync(budget_view, store, rec)
-    if created and st.pool is not None:
+    options = submission.JobOptions(priority=priority, tags=tuple(tag or ()), requires=requires, time_limit_s=time_limit_s,
+                         max_attempts=max_attempts,
+                         idempotency_key=None if idempotency_key is None
+                         else f"{client_namespace(request)}:{idempotency_key}")
+    done = await anyio.to_thread.run_sync(lambda: submission.submit_job(
+        store, st.settings, document, options, target_error=target_error, time_budget_ms=time_budget_ms,
+        device_class=device_class))
+    view = job_view(done.record)
+    if done.budget is not None:
+        view["budget"] = done.budget
+    if done.created and st.pool is not None:
         st.pool.wake()
-    headers = {"Location": f"/v1/jobs/{rec.id}"}
-    if not created:
+    headers = {"Location": f"/v1/jobs/{done.record.id}"}
+    if not done.created:
         headers["Idempotent-Replayed"] = "true"
-    return JSONResponse(view, status_code=201 if created else 200, headers=headers)
+    return JSONResponse(view, status_code=201 if done.created else 200, headers=headers)
 
 
 @router.get("")
@@ -196,13 +125,8 @@ async def list_jobs(
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
 ) -> dict[str, Any]:
     store = get_store(request)
-    try:
-        records, next_cursor = await anyio.to_thread.run_sync(
-            lambda: store.list_jobs(status=status, tag=tag, batch_id=batch, limit=limit, cursor=cursor))
-    except InvalidCursor as e:
-        raise HTTPException(400, str(e)) from None
-    except ValueError as e:
-        raise HTTPException(422, str(e)) from None
+    records, next_cursor = await anyio.to_thread.run_sync(
+        lambda: store.list_jobs(status=status, tag=tag, batch_id=batch, limit=limit, cursor=cursor))
     return {"jobs": [job_view(r) for r in records], "next_cursor": next_cursor}
 
 

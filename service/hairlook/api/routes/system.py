@@ -9,9 +9,9 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from hairlook.api.deps import get_store, state
+from hairlook.api.deps import StrictJSONRoute, get_store, state
 
-router = APIRouter()
+router = APIRouter(route_class=StrictJSONRoute)
 
 
 @router.get("/healthz", tags=["system"], responses={503: {"description": "the job store does not answer"}})

@@ -22,14 +22,15 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import HTMLResponse, Response
 from jinja2 import Environment, PackageLoader, select_autoescape
 
-from hairlook.api.deps import get_store
-from hairlook.api.routes.benchmarks import MODEL_ERROR_JOBS, cost_models, regressions
+from hairlook.api.budgets import MODEL_ERROR_JOBS, cost_models
+from hairlook.api.deps import StrictJSONRoute, get_store
+from hairlook.api.routes.benchmarks import regressions
 from hairlook.quality import budget as budgets
 from hairlook.quality import cost_model
 from hairlook.quality.regression import BASELINE_RUNS, MIN_BASELINE_RUNS, RULE, THRESHOLD, Point, judge_series
 from hairlook.store import BenchRunRecord, Store
 
-router = APIRouter(include_in_schema=False)
+router = APIRouter(include_in_schema=False, route_class=StrictJSONRoute)
 
 # The seed table: columns (benchmark, label) and rows (measure, label, unit)
 MODES = (("table/off", "hair off"), ("table/dots", "DOTS"), ("table/lss_emulated", "LSS emulated"),

@@ -28,14 +28,13 @@ from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from jinja2 import Environment, PackageLoader, select_autoescape
 
-from hairlook.api.deps import get_store, state
-from hairlook.api.routes.jobs import _parse_json, _read_body
+from hairlook.api.deps import StrictJSONRoute, get_store, read_json, state
 from hairlook.batches.turntable import SPEC_SCHEMA as TURNTABLE_SCHEMA
 from hairlook.schema.job import JobError, job_json_schema, validate_job
 from hairlook.schema.sources import BUILTIN_GROOMS, GROOM_PARAMS
 from hairlook.store import NotFound
 
-router = APIRouter(include_in_schema=False)
+router = APIRouter(include_in_schema=False, route_class=StrictJSONRoute)
 
 _STATIC_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,100}")
 _MEDIA = {".js": "text/javascript; charset=utf-8", ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml",
@@ -119,7 +118,7 @@ def lighting_of(document: Any) -> dict[str, Any]:
 
 @router.post("/ui/lights")
 async def lights_of_a_document(request: Request) -> Response:
-    document = _parse_json(await _read_body(request, state(request).settings.max_job_bytes))
+    document = await read_json(request, what="the job document")
     try:
         return JSONResponse(lighting_of(document))
     except JobError as e:

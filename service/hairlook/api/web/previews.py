@@ -29,12 +29,12 @@ import anyio
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, Response
 
-from hairlook.api.deps import get_store
+from hairlook.api.deps import Invalid, StrictJSONRoute, get_store
 from hairlook.images.io import linear_to_srgb, tonemap_preview, write_png
 from hairlook.schema.job import job_json_schema
 from hairlook.store import JobStatus
 
-router = APIRouter()
+router = APIRouter(route_class=StrictJSONRoute)
 
 View = Literal["beauty", "denoised", "albedo", "specular_albedo", "normal", "depth", "roughness", "ids",
                "model_ids", "alpha"]
@@ -236,7 +236,7 @@ def _difference(request: Request, a: str, b: str, aov: str, exposure: float) -> 
     _, path_b = _job_exr(request, b, "B")
     ca, cb = _read_exr(path_a), _read_exr(path_b)
     if (ca.width, ca.height) != (cb.width, cb.height):
-        raise HTTPException(422, f"job A {a} is {ca.width}x{ca.height} and job B {b} is {cb.width}x{cb.height}: "
+        raise Invalid(f"job A {a} is {ca.width}x{ca.height} and job B {b} is {cb.width}x{cb.height}: "
                                  f"only renders of the same size can be compared")
     va = _view_of(ca, aov, f"job A {a}").astype(np.float64)
     vb = _view_of(cb, aov, f"job B {b}").astype(np.float64)
