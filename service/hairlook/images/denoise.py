@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from hairlook.images.io import write_image
+from hairlook.images.io import read_exr, write_image
 
 DENOISED_CHANNELS = ("denoised.R", "denoised.G", "denoised.B")
 
@@ -82,20 +82,10 @@ def _pad(a: np.ndarray) -> np.ndarray:
 
 
 def _read_exr(path: Path) -> tuple[Any, np.ndarray]:
-    import OpenImageIO as oiio
-
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise DenoiseError(f"{path}: cannot open image: {oiio.geterror()}")
     try:
-        spec = inp.spec()
-        px = inp.read_image(0, 0, 0, spec.nchannels, "float")
-        if px is None:
-            raise DenoiseError(f"{path}: cannot read image: {inp.geterror()}")
-        spec = oiio.ImageSpec(spec)  # a copy that outlives the input
-    finally:
-        inp.close()
-    return spec, np.asarray(px, np.float32).reshape(spec.height, spec.width, spec.nchannels)
+        return read_exr(path)
+    except OSError as e:
+        raise DenoiseError(str(e)) from None
 
 
 def denoise_exr(exr_path: str | Path, metrics_path: str | Path | None = None, quality: str = "high") -> dict:

@@ -1,4 +1,5 @@
-"""Image helpers (OpenImageIO): EXR beauty -> sRGB PNG preview, and the one image writer (write_image)."""
+"""Image helpers (OpenImageIO): the one EXR reader (read_exr), EXR beauty -> sRGB PNG preview, and the one image
+writer (write_image)."""
 
 from __future__ import annotations
 
@@ -7,22 +8,29 @@ from pathlib import Path
 import numpy as np
 
 
-def read_beauty(exr_path: str | Path) -> np.ndarray:
-    """float32[H,W,3] beauty (channels R, G, B; the first three channels if those are not named so)."""
+def read_exr(path: str | Path):
+    """(the image's ``oiio.ImageSpec``, a copy that outlives the file; float32[H,W,C] of every channel of its
+    first subimage). OSError naming the file when it cannot be opened or read."""
     import OpenImageIO as oiio
 
-    inp = oiio.ImageInput.open(str(exr_path))
+    inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        raise OSError(f"{exr_path}: cannot open image: {oiio.geterror()}")
+        raise OSError(f"{path}: cannot open image: {oiio.geterror()}")
     try:
         spec = inp.spec()
-        names = list(spec.channelnames)
         pixels = inp.read_image(0, 0, 0, spec.nchannels, "float")
         if pixels is None:
-            raise OSError(f"{exr_path}: cannot read image: {inp.geterror()}")
+            raise OSError(f"{path}: cannot read image: {inp.geterror()}")
+        spec = oiio.ImageSpec(spec)
     finally:
         inp.close()
-    pixels = np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    return spec, np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
+
+
+def read_beauty(exr_path: str | Path) -> np.ndarray:
+    """float32[H,W,3] beauty (channels R, G, B; the first three channels if those are not named so)."""
+    spec, pixels = read_exr(exr_path)
+    names = list(spec.channelnames)
     if all(c in names for c in ("R", "G", "B")):
         idx = [names.index(c) for c in ("R", "G", "B")]
     else:

@@ -18,6 +18,7 @@ renders of different sizes 422. The EXR is read with OpenImageIO, at most a few 
 
 from __future__ import annotations
 
+import logging
 import math
 import tempfile
 import threading
@@ -30,7 +31,7 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, Response
 
 from hairlook.api.deps import Invalid, StrictJSONRoute, get_store
-from hairlook.images.io import linear_to_srgb, tonemap_preview, write_png
+from hairlook.images.io import linear_to_srgb, read_exr, tonemap_preview, write_png
 from hairlook.schema.job import job_json_schema
 from hairlook.store import JobStatus
 
@@ -78,13 +79,12 @@ class _Channels:
         return self.pixels[..., idx]
 
 
+log = logging.getLogger("hairlook.api")
 _cache: OrderedDict[tuple[str, int, int], _Channels] = OrderedDict()
 _cache_lock = threading.Lock()
 
 
 def _read_exr(path: Path) -> _Channels:
-    import OpenImageIO as oiio
-
     st = path.stat()
     key = (str(path), st.st_mtime_ns, st.st_size)
     with _cache_lock:
@@ -92,19 +92,12 @@ def _read_exr(path: Path) -> _Channels:
         if hit is not None:
             _cache.move_to_end(key)
             return hit
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise HTTPException(500, f"the job's render.exr cannot be opened: {oiio.geterror()}")
     try:
-        spec = inp.spec()
-        names = list(spec.channelnames)
-        px = inp.read_image(0, 0, 0, spec.nchannels, "float")
-        if px is None:
-            raise HTTPException(500, f"the job's render.exr cannot be read: {inp.geterror()}")
-        height, width, nch = spec.height, spec.width, spec.nchannels
-    finally:
-        inp.close()
-    entry = _Channels(names, np.asarray(px, np.float32).reshape(height, width, nch))
+        spec, pixels = read_exr(path)
+    except OSError:   # a result the worker published; its path stays on the service
+        log.exception("job output %s cannot be read", path)
+        raise HTTPException(500, "the job's render.exr cannot be read") from None
+    entry = _Channels(list(spec.channelnames), pixels)
     with _cache_lock:
         _cache[key] = entry
         while len(_cache) > CACHE_ENTRIES or (len(_cache) > 1 and
