@@ -43,10 +43,10 @@ lint: venv
 	$(VENV)/bin/lint-imports
 
 test: build lint
-	HAIRLOOK_HAIRPT=$(HAIRPT) $(PY) -m pytest -q -m "not slow" tests
+	HAIRLOOK_HAIRPT=$(HAIRPT) $(PY) -m pytest -q -m "not slow" --durations=25 tests
 
 test-all: build lint
-	HAIRLOOK_HAIRPT=$(HAIRPT) $(PY) -m pytest -q tests
+	HAIRLOOK_HAIRPT=$(HAIRPT) $(PY) -m pytest -q --durations=25 tests
 
 # Optional, not part of demo or test: hairpt built against Debian trixie's Mesa 26.1 lavapipe, in a root outside
 # the repository (docs/TRIXIE.md: measured not worth it for the default geometry; kept for re-checking).

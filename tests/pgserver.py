@@ -18,7 +18,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import tempfile
 import threading
@@ -28,6 +27,8 @@ from pathlib import Path
 
 import psycopg
 import pytest
+
+from support import free_port
 
 PG_INSTALL_HINT = ("PostgreSQL server binaries (initdb, postgres) not found under /usr/lib/postgresql/*/bin: "
                    "install them with `apt-get install postgresql` (Debian 12: postgresql-15), the store "
@@ -41,12 +42,6 @@ def pg_bin_dir() -> Path | None:
         if (d / "initdb").is_file() and (d / "postgres").is_file():
             return d
     return None
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class PostgresServer:
@@ -81,7 +76,7 @@ class PostgresServer:
         if init.returncode != 0:
             pytest.fail(f"initdb failed ({init.returncode}):\n{init.stdout}\n{init.stderr}", pytrace=False)
         for _ in range(3):
-            self.port = _free_port()
+            self.port = free_port()
             if self._launch():
                 return
         pytest.fail(f"postgres did not start; log:\n{self.log.read_text(errors='replace')[-4000:]}",

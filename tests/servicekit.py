@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import time
 from pathlib import Path
@@ -14,7 +13,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from support import REPO_ROOT, VENV_PYTHON, build_job, hairpt_env
+from support import REPO_ROOT, VENV_PYTHON, build_job, free_port, hairpt_env
 
 FINAL = {"succeeded", "failed", "canceled"}
 
@@ -23,12 +22,6 @@ def tiny_job(**render) -> dict:
     """A render of a few seconds at most on lavapipe: 24x24 pixels, 2 spp unless told; rendered every time
     (``reuse`` false unless told: the tests submit the same tiny job again and again and watch it run)."""
     return build_job(render={"width": 24, "height": 24, "spp": 2, "reuse": False, **render})
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def processes_mentioning(text: str) -> list[int]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import socket
 import subprocess
 import threading
 from pathlib import Path
@@ -14,6 +15,24 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 VENV_PYTHON = REPO_ROOT / ".venv" / "bin" / "python"
+# The stand-in renderer (tests/standin/hairpt: hairpt's command line, events and output files, no pixels worth
+# looking at, its faults on demand) for the tests of mechanics: queues, leases, routing, pages, drivers.
+STANDIN = REPO_ROOT / "tests" / "standin" / "hairpt"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def standin_env(mode: str | None = None, **extra: str) -> dict:
+    """The environment variables that point hairlook at the stand-in renderer (HAIRPT_STANDIN_MODE: a fault)."""
+    env = {"HAIRLOOK_HAIRPT": str(STANDIN), **extra}
+    if mode:
+        env["HAIRPT_STANDIN_MODE"] = mode
+    return env
 
 
 def within(fn, seconds: float = 20.0) -> Any:

@@ -13,15 +13,9 @@ import time
 import httpx
 import pytest
 
-from support import REPO_ROOT, VENV_PYTHON, hairpt_env
+from support import REPO_ROOT, VENV_PYTHON, free_port, hairpt_env
 
 SCRIPT = REPO_ROOT / "scripts" / "demo.py"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _demo_module():
@@ -32,7 +26,7 @@ def _demo_module():
 
 
 def test_make_demo_runs_the_script_with_the_port_and_exit_flag():
-    port = _free_port()
+    port = free_port()
     # -o build: the recipe only, without the set-up that `make demo` does first
     out = subprocess.run(["make", "-n", "-o", "build", "demo", "DEMO_EXIT=1", f"DEMO_PORT={port}"], cwd=REPO_ROOT,
                          capture_output=True, text=True, timeout=60, check=True).stdout
@@ -52,7 +46,7 @@ def test_a_busy_port_falls_back_to_a_free_one(capsys):
     assert port != busy and 0 < port < 65536
     msg = capsys.readouterr().out
     assert f"port {busy} on 127.0.0.1 is busy" in msg and f"serving on port {port} instead" in msg
-    free = _free_port()
+    free = free_port()
     assert demo.choose_port("127.0.0.1", free) == free
 
 
@@ -70,7 +64,7 @@ def test_one_demo_per_data_folder(tmp_path):
 
 @pytest.mark.slow
 def test_demo_exit_renders_every_job_and_stops_the_service(tmp_path):
-    port = _free_port()
+    port = free_port()
     data = tmp_path / "demo-service"
     (data / "outputs" / "stale").mkdir(parents=True)      # an earlier run's folder: the demo starts afresh
     t0 = time.monotonic()

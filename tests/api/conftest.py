@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from servicekit import FINAL, Server, free_port, processes_mentioning, renderer_processes, rendering, tiny_job
+from servicekit import FINAL, Server, processes_mentioning, renderer_processes, rendering, tiny_job
+from support import free_port
 
 __all__ = ["FINAL", "Server", "free_port", "processes_mentioning", "renderer_processes", "rendering", "tiny_job"]
 

@@ -4,24 +4,9 @@ from __future__ import annotations
 
 import os
 import signal
-import stat
-import sys
 import time
 
-STAND_IN = '''#!{python}
-import json, os, signal, sys
-args = sys.argv[1:]
-if args[0] == "devices":
-    print(json.dumps({{"version": 1, "selected": 0, "devices": [{{
-        "index": 0, "uuid": "00112233-4455-6677-8899-aabbccddeeff", "name": "stand-in gpu", "type": "cpu",
-        "backend": "lavapipe", "driver": {{"name": "x", "info": "y", "id": 13}}, "api_version": "1.3.0",
-        "ray_tracing_pipeline": True, "ray_query": True, "native_lss": False, "can_trace": True,
-        "selected": True, "memory": {{}}, "limits": {{}}}}]}}))
-    sys.exit(0)
-print(json.dumps({{"event": "progress", "batch": 1, "batches": 4, "samples": 1, "spp": 4, "elapsed_s": 0.1}}),
-      flush=True)
-os.kill(os.getpid(), signal.SIGSEGV)
-'''
+from support import standin_env
 
 
 def test_writes_need_the_bearer_token_and_it_is_never_logged(make_server, kit):
@@ -53,11 +38,9 @@ def test_writes_need_the_bearer_token_and_it_is_never_logged(make_server, kit):
     assert "s3cret" not in s.log
 
 
-def test_a_crashing_renderer_fails_the_job_and_the_service_keeps_serving(make_server, kit, tmp_path):
-    exe = tmp_path / "crashing-hairpt"
-    exe.write_text(STAND_IN.format(python=sys.executable))
-    exe.chmod(exe.stat().st_mode | stat.S_IEXEC)
-    s = make_server("crash", HAIRLOOK_HAIRPT=str(exe), HAIRLOOK_LEASE_S="3")
+def test_a_crashing_renderer_fails_the_job_and_the_service_keeps_serving(make_server, kit):
+    """The stand-in renderer segfaults in every render (after two progress events)."""
+    s = make_server("crash", HAIRLOOK_LEASE_S="3", **standin_env("segv"))
     first = s.submit(kit.tiny_job(), max_attempts=2)
     done = s.wait(first["id"], timeout=60)
     assert done["status"] == "failed", done

@@ -40,8 +40,8 @@ from packaging.utils import canonicalize_name
 
 from pgserver import acquire_server, release_server
 from redisserver import RedisServer
-from servicekit import FINAL, Server, free_port, tiny_job
-from support import REPO_ROOT, VENV_PYTHON, hairpt_env
+from servicekit import FINAL, Server, tiny_job
+from support import REPO_ROOT, VENV_PYTHON, free_port, hairpt_env
 
 DOCKER = REPO_ROOT / "docker"
 DOCKERFILES = {name: DOCKER / f"Dockerfile.{name}" for name in ("api", "worker", "worker-nvidia")}

@@ -5,28 +5,28 @@ from __future__ import annotations
 
 import json
 import os
-import stat
 import subprocess
-import sys
 import threading
 
 import pytest
 
 from hairlook.renderer import RenderFailed, render_job
 from hairlook.renderer.render import OutputInUse
-from support import VENV_PYTHON, hairpt_env, read_exr, write_job_file
+from support import STANDIN, VENV_PYTHON, hairpt_env, read_exr, standin_env, write_job_file
 
 TINY = {"width": 24, "height": 16, "spp": 2}
 
 
 def _hairlook_render(job, out):
+    """`hairlook render` on the stand-in renderer (20 ms a sample): the lock and the outputs are the point."""
     return subprocess.Popen([str(VENV_PYTHON), "-m", "hairlook", "render", str(job), "--out", str(out), "--quiet"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=hairpt_env())
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=hairpt_env(**standin_env(HAIRPT_STANDIN_SAMPLE_S="0.02")))
 
 
 def test_two_renders_into_one_folder_never_swap(tmp_path):
     """Two different jobs started together into one --out, many times: one renders, the other is refused with
-    the reason, and the folder holds exactly the winner's job."""
+    the reason, and the folder holds exactly the winner's job (renderer: the stand-in)."""
     a = write_job_file(tmp_path / "a", render={**TINY, "width": 24})
     b = write_job_file(tmp_path / "b", render={**TINY, "width": 40, "spp": 24})
     out = tmp_path / "shared"
@@ -81,28 +81,15 @@ def test_previous_outputs_do_not_survive(tmp_path):
                                                      "render.png"]
 
 
-STAND_IN = r'''#!{python}
-import json, os, signal, sys
-args = sys.argv[1:]
-out = args[args.index("--out") + 1]
-mode = os.environ["FAKE_MODE"]
-open(os.path.join(out, "render.exr"), "wb").write(b"v/1\x01 truncated")
-if mode == "killed":
-    os.kill(os.getpid(), signal.SIGKILL)
-print(json.dumps({{"event": "done", "exr": os.path.join(out, "render.exr"), "metrics": os.path.join(out, "m")}}))
-'''
-
-
 @pytest.mark.parametrize("mode,kind", [("killed", "signal"), ("done_without_metrics", "protocol")])
 def test_a_failed_run_leaves_nothing_under_final_names(tmp_path, monkeypatch, demo_job_path, mode, kind):
-    exe = tmp_path / "stand-in"
-    exe.write_text(STAND_IN.format(python=sys.executable))
-    exe.chmod(exe.stat().st_mode | stat.S_IEXEC)
+    """The stand-in renderer writes a truncated render.exr under its final name, then is killed or reports done
+    without a metrics.json."""
     out = tmp_path / "o"
     out.mkdir()
     (out / "render.exr").write_text("the previous run's")
-    monkeypatch.setenv("FAKE_MODE", mode)
+    monkeypatch.setenv("HAIRPT_STANDIN_MODE", mode)
     with pytest.raises(RenderFailed) as e:
-        render_job(demo_job_path, out, exe=str(exe))
+        render_job(demo_job_path, out, exe=str(STANDIN))
     assert e.value.kind == kind
     assert sorted(os.listdir(out)) == [".hairlook.lock"], "no partial, stale or half-written output"
