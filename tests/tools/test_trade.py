@@ -1,7 +1,9 @@
 """`hairlook trade` (speed vs accuracy) and `render.denoise` (OIDN through pyoidn), on the real device.
 
-The quick trade (standard scene at 48 x 48, 2 seeds per setting, 256-spp reference) runs once per module
-(~20 s on lavapipe, 2 cores); the full sweep is a benchmark (`hairlook trade`), not a test."""
+The quick trade (standard scene at 48 x 48, 2 seeds per setting, 256-spp reference) runs once per module: on the
+stand-in renderer for the driver (rows, frontier, files, reference cache; a few seconds), on the real one for the
+physics of the table (~30 s on lavapipe, 2 cores: slow, `make test-all`). The full sweep is a benchmark
+(`hairlook trade`), not a test."""
 
 from __future__ import annotations
 
@@ -9,13 +11,14 @@ import csv
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from hairlook.quality import knobs, metrics
 from hairlook.tools import trade
-from support import hairpt_env, read_exr, write_job_file
+from support import hairpt_env, read_exr, standin_env, write_job_file
 
 
 # ------------------------------------------------------------------------------------------------ pure functions
@@ -95,18 +98,42 @@ def test_render_denoise_adds_layer(tmp_path, hairpt_path):
 
 
 # ------------------------------------------------------------------------------------------------ quick trade
+def _trade(out, env) -> dict:
+    proc = subprocess.run([sys.executable, "-m", "hairlook", "trade", "--quick", "--json", "--out", str(out)],
+                          capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout)
+
+
 @pytest.fixture(scope="module")
 def quick_trade(tmp_path_factory, device_list):
+    """`hairlook trade --quick` on the real renderer (~30 s on lavapipe, 2 cores): the physics of the table."""
     out = tmp_path_factory.mktemp("trade")
-    proc = subprocess.run([sys.executable, "-m", "hairlook", "trade", "--quick", "--json", "--out", str(out)],
-                          capture_output=True, text=True, env=hairpt_env(), timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return out, json.loads(proc.stdout)
+    return out, _trade(out, hairpt_env())
 
 
+@pytest.fixture(scope="module")
+def standin_trade(tmp_path_factory):
+    """The same sweep on the stand-in renderer (a few seconds): the driver's rows, frontier, files and reference
+    cache, whatever the pixels."""
+    out = tmp_path_factory.mktemp("trade-standin")
+    return out, _trade(out, hairpt_env(**standin_env()))
+
+
+@pytest.mark.slow
 def test_quick_trade_rows(quick_trade):
     _, data = quick_trade
-    rows = data["rows"]
+    _check_rows(data["rows"])
+    by = {r["setting"]: r for r in data["rows"]}
+    # physics the table must show: more samples -> less noise; no bounces -> strongly biased; denoise lowers
+    # the error of the same render
+    assert by["spp=64"]["noise"] < by["baseline"]["noise"] < by["spp=4"]["noise"]
+    assert by["bounces=0"]["bias2"] > 5 * by["baseline"]["bias2"]
+    assert by["denoise=on"]["rel_mse"] < by["baseline"]["rel_mse"]
+    assert by["strand_fraction=0.5"]["blas_bytes"] < by["baseline"]["blas_bytes"]
+
+
+def _check_rows(rows) -> None:
     assert len(rows) >= 10
     for r in rows:
         for k in ("settings", "time_ms", "rel_mse", "flip", "pareto"):
@@ -114,27 +141,26 @@ def test_quick_trade_rows(quick_trade):
         assert set(r["settings"]) == set(knobs.KNOBS)
         assert r["time_ms"] > 0 and np.isfinite(r["rel_mse"]) and 0 <= r["flip"] <= 1
         assert isinstance(r["pareto"], bool)
-    by = {r["setting"]: r for r in rows}
     assert any(r["pareto"] for r in rows)
-    # physics the table must show: more samples -> less noise; no bounces -> strongly biased; denoise lowers
-    # the error of the same render
-    assert by["spp=64"]["noise"] < by["baseline"]["noise"] < by["spp=4"]["noise"]
-    assert by["bounces=0"]["bias2"] > 5 * by["baseline"]["bias2"]
-    assert by["denoise=on"]["rel_mse"] < by["baseline"]["rel_mse"]
-    assert by["strand_fraction=0.5"]["blas_bytes"] < by["baseline"]["blas_bytes"]
     # the frontier: no row is both faster and more accurate than a frontier row
     for f in (r for r in rows if r["pareto"]):
         assert not any(o["time_ms"] < f["time_ms"] and o["rel_mse"] < f["rel_mse"] for o in rows)
 
 
-def test_quick_trade_files(quick_trade):
-    out, data = quick_trade
+def test_trade_driver_rows_files_and_reference_cache(standin_trade):
+    out, data = standin_trade
+    rows = data["rows"]
+    _check_rows(rows)
+    assert [r["setting"] for r in rows][:2] == ["baseline", "mode=dots"] and "denoise=on" in {r["setting"] for r in rows}
+    summary = json.loads((out / "trade.json").read_text())["summary"]
+    assert summary["reference"]["cached"] is False and summary["quick"] and summary["seeds"] == 2
     with (out / "trade.csv").open() as f:
-        rows = list(csv.DictReader(f))
-    assert len(rows) == len(data["rows"]) and "gpu_path_tracing_ms" in rows[0]
+        csv_rows = list(csv.DictReader(f))
+    assert len(csv_rows) == len(rows) and "gpu_path_tracing_ms" in csv_rows[0]
     bmf = json.loads((out / "trade.bmf.json").read_text())
     assert set(bmf["trade/baseline"]) >= {"time_ms", "rel_mse", "flip", "blas_bytes"}
     assert (out / "pareto.png").stat().st_size > 1000
     report = (out / "report.md").read_text()
     assert "Best setting per time budget" in report and "Pareto frontier" in report
-    assert any((out / "cache").iterdir()), "the reference is cached"
+    ref = Path(summary["reference"]["dir"])
+    assert ref.parent == out / "cache" and (ref / "render.exr").is_file(), "the reference is cached"
