@@ -43,7 +43,8 @@ def test_export_puts_camera_and_groom_in_one_space(tmp_path):
 # ------------------------------------------------------------------------------------------------------------
 # Time to equal quality: the real Cycles (bpy in the peer venv, created on demand) and the real hairpt on a tiny
 # scene. One sweep (1 and 4 spp, both renderers, denoised and not) serves most tests; a second call of one point
-# checks that the cached references are reused.
+# checks that the cached references are reused. Slow (~40 s; make test-all): the peer's one run of Cycles in
+# make test is tests/prepare/test_cycles_light_units.py.
 # ------------------------------------------------------------------------------------------------------------
 TINY = {"strands": 200, "segments": 6, "width": 32, "height": 32, "bounces": 3}
 REF_SPP = 32
@@ -68,6 +69,7 @@ def test_time_to_target_interpolates_and_never_extrapolates():
     assert peer.time_to_target([1.0, 2.0, 3.0], [0.1, 0.02, 0.05], 0.03)["between_spp_index"] == [0, 1]
 
 
+@pytest.mark.slow
 def test_quality_sweep_error_falls_with_spp_for_both_renderers(quality):
     res, out = quality
     v = res["variants"]
@@ -84,6 +86,7 @@ def test_quality_sweep_error_falls_with_spp_for_both_renderers(quality):
     assert (out / "peer_quality.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_quality_time_to_target_inside_and_outside_the_sweep(quality):
     res, _ = quality
     v = res["variants"]
@@ -106,6 +109,7 @@ def test_quality_time_to_target_inside_and_outside_the_sweep(quality):
     assert "ours / Cycles (time to target): raw" in text
 
 
+@pytest.mark.slow
 def test_quality_bmf_keys(quality):
     res, _ = quality
     bmf = res["bmf"]
@@ -120,6 +124,7 @@ def test_quality_bmf_keys(quality):
     assert all(isinstance(x["value"], float) for m in bmf.values() for x in m.values())
 
 
+@pytest.mark.slow
 def test_quality_reference_is_cached_and_target_outside_is_not_reached(quality):
     first, out = quality
     refs = {k: Path(r["dir"]) / "reference.npy" for k, r in first["references"].items()}

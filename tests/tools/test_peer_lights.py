@@ -264,25 +264,45 @@ def _spot_offset(img: np.ndarray) -> tuple[float, float, int]:
     return float(xs.mean() - (img.shape[1] - 1) / 2), float(ys.mean() - (img.shape[0] - 1) / 2), int(xs.size)
 
 
+def _spot_job(tmp_path: Path, phi_deg: float, theta_deg: float, rot: float) -> tuple[str, dict]:
+    """A camera aimed where our convention puts the spot of a map (turned by ``rot``) at nothing but the map."""
+    name = f"p{phi_deg:g}_r{rot:g}"
+    _spot_map(tmp_path / f"{name}.exr", phi_deg, theta_deg)
+    look = _direction(phi_deg + rot, theta_deg)      # where our convention puts the spot, turned by rot
+    job = {"scene": {"grooms": [],
+                     "meshes": [{"source": "builtin:sphere", "radius": 0.01, "center": (-50 * look).tolist()}],
+                     "camera": {"position": [0, 0, 0], "look_at": look.tolist(), "up": [0, 0, 1],
+                                "focal_length_mm": 60, "sensor_width_mm": 36},   # 33 deg wide, 0.5 deg a pixel
+                     "lights": [],
+                     "environment": {"type": "latlong", "file": str(tmp_path / f"{name}.exr"),
+                                     "radiance": [1, 1, 1], "rotation_deg": rot}},
+           "render": {"width": 64, "height": 64, "spp": 4, "max_bounces": 1, "aovs": [], "reuse": False}}
+    return name, job
+
+
+SPOT_CASES = ((30.0, 60.0, 0.0), (30.0, 60.0, -100.0), (200.0, 100.0, 45.0))
+
+
+def test_map_orientation_in_ours(tmp_path):
+    """hairpt alone (the cheap half of the next test): the spot lands in the middle of the frame at each rotation."""
+    from hairlook.renderer import render_job
+
+    for phi_deg, theta_deg, rot in SPOT_CASES:
+        name, job = _spot_job(tmp_path, phi_deg, theta_deg, rot)
+        r = render_job(job, tmp_path / name, job_path=tmp_path / f"{name}.json", previews=False)
+        dx, dy, n = _spot_offset(read_beauty(r.exr))
+        assert n > 50 and math.hypot(dx, dy) < 1.5, (phi_deg, theta_deg, rot, dx, dy, n)
+
+
+@pytest.mark.slow        # ~16 s: five Cycles renders (make test-all); Cycles in make test: test_cycles_light_units
 def test_map_orientation_in_cycles_and_ours(tmp_path):
     from hairlook.renderer import require_hairpt
 
     py = peer.peer_python()
     env = dict(os.environ, HAIRLOOK_HAIRPT=require_hairpt())
     script = peer.BLENDER_SCRIPT_PATH
-    spot = (30.0, 60.0)
-    for phi_deg, theta_deg, rot in ((*spot, 0.0), (*spot, -100.0), (200.0, 100.0, 45.0)):
-        name = f"p{phi_deg:g}_r{rot:g}"
-        _spot_map(tmp_path / f"{name}.exr", phi_deg, theta_deg)
-        look = _direction(phi_deg + rot, theta_deg)      # where our convention puts the spot, turned by rot
-        job = {"scene": {"grooms": [],
-                         "meshes": [{"source": "builtin:sphere", "radius": 0.01, "center": (-50 * look).tolist()}],
-                         "camera": {"position": [0, 0, 0], "look_at": look.tolist(), "up": [0, 0, 1],
-                                    "focal_length_mm": 60, "sensor_width_mm": 36},   # 33 deg wide, 0.5 deg a pixel
-                         "lights": [],
-                         "environment": {"type": "latlong", "file": str(tmp_path / f"{name}.exr"),
-                                         "radiance": [1, 1, 1], "rotation_deg": rot}},
-               "render": {"width": 64, "height": 64, "spp": 4, "max_bounces": 1, "aovs": [], "reuse": False}}
+    for phi_deg, theta_deg, rot in SPOT_CASES:
+        name, job = _spot_job(tmp_path, phi_deg, theta_deg, rot)
         jp = tmp_path / f"{name}.json"
         jp.write_text(json.dumps(job))
         r = subprocess.run([sys.executable, "-m", "hairlook", "render", str(jp), "--out", str(tmp_path / name),
