@@ -224,9 +224,11 @@ def _check_big(tmp_path: Path, size: int, proc) -> None:
     assert np.allclose(last[..., :3], 0.5), "the sky in the last row (the last tile) is wrong"
 
 
+@pytest.mark.slow
 def test_8200_square_renders_in_tiles(tmp_path):
     """8200 x 8200 (above maxRayDispatchInvocationCount 2^26 and, at 16 B per pixel, above maxStorageBufferRange)
-    used to end with signal 11 in the driver; it renders in tiles (measured 38 s, 2.3 GB)."""
+    used to end with signal 11 in the driver; it renders in tiles (measured 38 s, 2.3 GB). Slow (test-all):
+    make test tiles small frames under lowered limits (test_frame_over_limits_is_tiled_bit_identically)."""
     scene = _prepare(tmp_path, "s", _big_frame_job(8200, []))
     _check_big(tmp_path, 8200, _render(scene, tmp_path / "o", timeout=900, check=False))
 
