@@ -181,9 +181,11 @@ def test_celery_worker_previews_are_uploaded_and_reach_the_events_stream(make_se
                 proc.wait()
 
 
+@pytest.mark.slow
 def test_the_first_preview_bench_prints_medians(tmp_path):
     """`hairlook bench service --only preview` on a small job, one run each way: BMF with the claim-to-first-preview
-    time (previews on) and the claim-to-final time of both services."""
+    time (previews on) and the claim-to-final time of both services. A benchmark driver: slow (test-all); the
+    service bench's driver runs in make test on the stand-in renderer (tests/tools/test_service_bench.py)."""
     job = tmp_path / "job.json"
     job.write_text(json.dumps(build_job(render={"width": 96, "height": 96, "spp": 16, "spp_per_batch": 2})))
     out = tmp_path / "bmf.json"

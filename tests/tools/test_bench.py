@@ -1,5 +1,6 @@
 """`hairlook bench table` and `bench scaling` on the real renderer, tiny: the BMF they write has the seed's rows
-for every mode, ratios to DOTS, and fitted exponents that follow from what the renderer reports."""
+for every mode, ratios to DOTS, and fitted exponents that follow from what the renderer reports. The scaling run
+on the real renderer is slow (test-all); make test runs its driver on the stand-in renderer."""
 
 from __future__ import annotations
 
@@ -8,12 +9,14 @@ import math
 import subprocess
 import sys
 
-from support import hairpt_env
+import pytest
+
+from support import hairpt_env, standin_env
 
 
-def _bench(*args) -> dict:
+def _bench(*args, env: dict | None = None) -> dict:
     p = subprocess.run([sys.executable, "-m", "hairlook", "bench", *args, "--json"], capture_output=True, text=True,
-                       env=hairpt_env(), timeout=600)
+                       env=env or hairpt_env(), timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]
     return json.loads(p.stdout)
 
@@ -32,6 +35,18 @@ def test_table_rows_and_ratios():
     assert 0 < e["hair_blas_bytes_per_segment"]["value"] < d["hair_blas_bytes_per_segment"]["value"]
 
 
+def test_scaling_driver_on_the_standin():
+    """The driver of `bench scaling` (runs, fits, BMF) on the stand-in renderer, which reports BLAS bytes in
+    proportion to the segments and a coverage that grows with the strands."""
+    res = _bench("scaling", "--counts", "2000,8000,32000", "--segments", "16", "--width", "32", "--height", "32",
+                 "--runs", "1", "--plot", "/dev/null", env=hairpt_env(**standin_env()))
+    ex = {k.removeprefix("exponent_"): v["value"] for k, v in res["scaling/lss_emulated"].items()}
+    assert set(ex) >= {"blas_build_ms", "hair_blas_bytes", "hair_primary_ms", "hair_coverage",
+                       "hair_primary_us_per_hit"}
+    assert ex["hair_blas_bytes"] == pytest.approx(1.0) and ex["hair_coverage"] > 0
+
+
+@pytest.mark.slow
 def test_scaling_exponents():
     res = _bench("scaling", "--counts", "2000,8000,32000", "--segments", "16", "--width", "32", "--height", "32",
                  "--runs", "1", "--plot", "/dev/null")

@@ -1,5 +1,6 @@
 """`hairlook bench service` in a very small configuration: it starts its own services, renders, and writes BMF
-JSON whose numbers are finite (and positive, except the overhead: a difference of two medians)."""
+JSON whose numbers are finite (and positive, except the overhead: a difference of two medians). In make test the
+services render with the stand-in renderer (the driver is the point); on the real renderer it is slow (test-all)."""
 
 from __future__ import annotations
 
@@ -7,14 +8,18 @@ import json
 import math
 import subprocess
 
-from support import REPO_ROOT, VENV_PYTHON, hairpt_env
+import pytest
+
+from support import REPO_ROOT, VENV_PYTHON, hairpt_env, standin_env
 
 
-def test_service_bench_writes_bmf(tmp_path):
+@pytest.mark.parametrize("renderer", ["standin", pytest.param("hairpt", marks=pytest.mark.slow)])
+def test_service_bench_writes_bmf(tmp_path, renderer):
     out = tmp_path / "bmf.json"
+    env = hairpt_env(**(standin_env() if renderer == "standin" else {}))
     r = subprocess.run([str(VENV_PYTHON), "-m", "hairlook", "bench", "service", "--runs", "2", "--queued", "2",
                         "--clients", "5", "--requests", "4", "--json", str(out)],
-                       cwd=REPO_ROOT, env=hairpt_env(), capture_output=True, text=True, timeout=300)
+                       cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "queue overhead" in r.stdout and "API latency" in r.stdout
     bmf = json.loads(out.read_text())
