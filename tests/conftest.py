@@ -57,6 +57,17 @@ def make_job(tmp_path):
 
 
 @pytest.fixture(scope="session")
+def redis_server(tmp_path_factory):
+    """One redis-server for the session's distributed-queue tests; each service takes a database of its own
+    (``redis_server.database()``, ``redis_server.url_for(db)``)."""
+    from redisserver import RedisServer
+
+    r = RedisServer(tmp_path_factory.mktemp("redis")).start()
+    yield r
+    r.stop()
+
+
+@pytest.fixture(scope="session")
 def device_list() -> list:
     """The devices of `hairpt devices --json` (dicts)."""
     proc = run_hairpt("devices", "--json", check=True)

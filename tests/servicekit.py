@@ -1,6 +1,7 @@
 """A real service for the tests that talk HTTP (api/, client/, web/): `python -m hairlook serve` in a subprocess on
-a free port, its data in a temporary folder, the real hairpt (lavapipe on CI); started when /healthz answers,
-stopped (SIGINT) by its owner."""
+a free port, its data in a temporary folder, the real hairpt (lavapipe on CI) unless told otherwise; started when
+/healthz answers, stopped (SIGINT) by its owner. With the Celery queue (CeleryService): its broker a database of
+the session's redis-server and `hairlook worker` processes (CeleryWorker) rendering for it."""
 
 from __future__ import annotations
 
@@ -145,3 +146,104 @@ class Server:
             if time.monotonic() > deadline:
                 raise AssertionError(f"job {job_id} still {j['status']} after {timeout} s: {j}\n{self.log[-3000:]}")
             time.sleep(0.1)
+
+
+# ------------------------------------------------------------------------------------------------ Celery
+WORKER_TOKEN = "worker-secret-7c1d"
+API_TOKEN = "api-secret-91ab"
+
+
+class CeleryWorker:
+    """`python -m hairlook worker` in its own session (so kill -9 of the group takes its prefork child too)."""
+
+    def __init__(self, root: Path, name: str, server_url: str, broker: str, **env: str):
+        self.name = name
+        self.data_dir = root / name
+        self.log_path = root / f"{name}-worker.log"
+        env = {"HAIRLOOK_WORKER_TOKEN": WORKER_TOKEN, **env}
+        self.env = hairpt_env(HAIRLOOK_DATA_DIR=str(self.data_dir), HAIRLOOK_SERVER=server_url,
+                              HAIRLOOK_BROKER_URL=broker, **env)
+        for k in ("HAIRLOOK_DATABASE_URL", "HAIRLOOK_API_TOKEN", "HAIRLOOK_QUEUE"):
+            self.env.pop(k, None)
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, *args: str) -> CeleryWorker:
+        log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen([str(VENV_PYTHON), "-m", "hairlook", "worker", *args], cwd=REPO_ROOT,
+                                     env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        log.close()
+        return self
+
+    @property
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def children(self) -> list[int]:
+        """The prefork pool's process (the one that runs the task and hairpt's parent)."""
+        if self.proc is None:
+            return []
+        try:
+            text = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children").read_text()
+        except OSError:
+            return []
+        return [int(p) for p in text.split()]
+
+    def kill_group(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        os.killpg(self.proc.pid, signal.SIGTERM)
+        try:
+            self.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+
+
+def wait_registered(s: Server, n: int, timeout: float = 60.0) -> list[dict]:
+    """The Celery workers in /v1/workers once there are at least ``n``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ws = [w for w in s.client.get("/v1/workers").json()["workers"] if w["id"].endswith("-celery")]
+        if len(ws) >= n:
+            return ws
+        time.sleep(0.2)
+    raise AssertionError(f"{n} worker(s) did not register within {timeout} s:\n{s.log[-3000:]}")
+
+
+class CeleryService:
+    """`hairlook serve` on the Celery queue, its broker a database of its own in the session's redis-server, and
+    the `hairlook worker` processes that render for it (tokens API_TOKEN and WORKER_TOKEN, lease 3 s)."""
+
+    def __init__(self, root: Path, redis):
+        self.root = root
+        self.redis = redis
+        self.db = redis.database()
+        self.broker = redis.url_for(self.db)
+        self.server: Server | None = None
+        self.workers: list[CeleryWorker] = []
+
+    def start(self, name: str = "api", **env: str) -> Server:
+        env = {"HAIRLOOK_QUEUE": "celery", "HAIRLOOK_BROKER_URL": self.broker, "HAIRLOOK_WORKER_TOKEN": WORKER_TOKEN,
+               "HAIRLOOK_API_TOKEN": API_TOKEN, "HAIRLOOK_LEASE_S": "3", **env}
+        self.server = Server(self.root / name, workers=None, **env)
+        self.server.start()
+        self.server.client.headers["Authorization"] = f"Bearer {API_TOKEN}"
+        return self.server
+
+    def worker(self, name: str, *args: str, **env: str) -> CeleryWorker:
+        assert self.server is not None, "start the API first"
+        w = CeleryWorker(self.root, name, f"http://127.0.0.1:{self.server.port}", self.broker,
+                         **{"HAIRLOOK_LEASE_S": "3", **env})
+        self.workers.append(w)
+        return w.start(*args)
+
+    def stop(self) -> None:
+        for w in self.workers:
+            w.stop()
+        if self.server is not None:
+            self.server.stop()

@@ -4,7 +4,16 @@ from __future__ import annotations
 
 import pytest
 
-from servicekit import FINAL, Server, processes_mentioning, renderer_processes, rendering, tiny_job
+from servicekit import (
+    FINAL,
+    CeleryService,
+    Server,
+    processes_mentioning,
+    renderer_processes,
+    rendering,
+    tiny_job,
+    wait_registered,
+)
 from support import free_port
 
 __all__ = ["FINAL", "Server", "free_port", "processes_mentioning", "renderer_processes", "rendering", "tiny_job"]
@@ -35,6 +44,29 @@ def server(tmp_path_factory):
     yield s
     code = s.stop()
     assert code == 0, f"hairlook serve exited with {code} on SIGINT:\n{s.log[-3000:]}"
+
+
+@pytest.fixture
+def celery_service(tmp_path, redis_server):
+    """A Celery service of the test's own (CeleryService: .start(**env) the API, .worker(name) its workers; a
+    database of the session's redis-server as its broker), stopped at teardown."""
+    svc = CeleryService(tmp_path, redis_server)
+    yield svc
+    svc.stop()
+
+
+@pytest.fixture(scope="session")
+def celery_stack(tmp_path_factory, redis_server):
+    """One Celery service for the session's tests that do not disturb each other: the API (tokens, lease 3 s) and
+    one registered worker, ``w1``. A test follows its own jobs only; counts it checks are differences."""
+    svc = CeleryService(tmp_path_factory.mktemp("celery-stack"), redis_server)
+    s = svc.start()
+    svc.worker("w1")
+    wait_registered(s, 1)
+    yield svc
+    svc.stop()
+    assert not svc.server.proc.returncode, f"hairlook serve exited with {svc.server.proc.returncode}:\n" \
+                                            f"{svc.server.log[-3000:]}"
 
 
 @pytest.fixture(scope="session")

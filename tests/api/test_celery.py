@@ -1,10 +1,15 @@
-"""The distributed queue with real parts: Debian's redis-server, `hairlook serve` with HAIRLOOK_QUEUE=celery on a
-real uvicorn, `hairlook worker` Celery processes rendering on lavapipe and talking to the API over HTTP only.
+"""The distributed queue with real parts: Debian's redis-server (one for the session, a database per service),
+`hairlook serve` with HAIRLOOK_QUEUE=celery on a real uvicorn, `hairlook worker` Celery processes rendering on
+lavapipe and talking to the API over HTTP only.
 
-Covered: a job renders through a worker and its outputs download; capability routing (a job that needs native
-LSS never reaches a lavapipe worker, one that needs lavapipe does); the worker's registration (devices, queues)
-in /v1/workers; a cancel reaches a distributed render; a lost broker message is sent again; kill -9 of worker
-processes at random points over 20+ jobs leaves every job succeeded exactly once.
+On the session's shared Celery service (conftest's ``celery_stack``: one API, one worker): a job renders through a
+worker and its outputs download; capability routing (a job that needs native LSS never reaches a lavapipe worker,
+one that needs lavapipe does); the worker's registration (devices, queues) in /v1/workers; a resubmitted job is
+answered from the first result; the internal routes need the worker token; a cancel reaches a distributed render.
+On services of their own: a lost broker message is sent again; kill -9 of worker processes (a render's prefork
+child, a whole worker) mid-render leaves every job succeeded exactly once: a few scripted kills over 6 jobs here,
+random kills over 22 jobs in the slow variant (make test-all), and kill -9 of the embedded service over 20 jobs
+(slow; its short variant is test_service_lifecycle.py's kill -9 mid-render).
 """
 
 from __future__ import annotations
@@ -12,124 +17,33 @@ from __future__ import annotations
 import os
 import random
 import signal
-import subprocess
 import time
-from pathlib import Path
 
 import OpenImageIO as oiio
 import pytest
 
-from redisserver import RedisServer
-from support import REPO_ROOT, VENV_PYTHON, hairpt_env
-
-WORKER_TOKEN = "worker-secret-7c1d"
-API_TOKEN = "api-secret-91ab"
+from servicekit import API_TOKEN, WORKER_TOKEN, wait_registered
 
 
-class CeleryWorker:
-    """`python -m hairlook worker` in its own session (so kill -9 of the group takes its prefork child too)."""
-
-    def __init__(self, root: Path, name: str, server_url: str, broker: str, **env: str):
-        self.name = name
-        self.data_dir = root / name
-        self.log_path = root / f"{name}-worker.log"
-        self.env = hairpt_env(HAIRLOOK_DATA_DIR=str(self.data_dir), HAIRLOOK_SERVER=server_url,
-                              HAIRLOOK_BROKER_URL=broker, HAIRLOOK_WORKER_TOKEN=WORKER_TOKEN, **env)
-        for k in ("HAIRLOOK_DATABASE_URL", "HAIRLOOK_API_TOKEN", "HAIRLOOK_QUEUE"):
-            self.env.pop(k, None)
-        self.proc: subprocess.Popen | None = None
-
-    def start(self, *args: str) -> CeleryWorker:
-        log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen([str(VENV_PYTHON), "-m", "hairlook", "worker", *args], cwd=REPO_ROOT,
-                                     env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-        log.close()
-        return self
-
-    @property
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
-
-    def children(self) -> list[int]:
-        """The prefork pool's process (the one that runs the task and hairpt's parent)."""
-        if self.proc is None:
-            return []
-        try:
-            text = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children").read_text()
-        except OSError:
-            return []
-        return [int(p) for p in text.split()]
-
-    def kill_group(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(10)
-
-    def stop(self) -> None:
-        if self.proc is None or self.proc.poll() is not None:
-            return
-        os.killpg(self.proc.pid, signal.SIGTERM)
-        try:
-            self.proc.wait(30)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait()
+def _metric(s, line_prefix: str) -> float:
+    """The value of the /metrics sample whose line starts with ``line_prefix`` (0 when absent)."""
+    for line in s.client.get("/metrics").text.splitlines():
+        if line.startswith(line_prefix + " "):
+            return float(line.split()[-1])
+    return 0.0
 
 
-@pytest.fixture
-def redis(tmp_path):
-    r = RedisServer(tmp_path / "redis").start()
-    yield r
-    r.stop()
-
-
-@pytest.fixture
-def celery_service(tmp_path, make_server, redis):
-    """start(**env) -> the API on the Celery queue; worker(name, *args, **env) -> a started worker."""
-    workers: list[CeleryWorker] = []
-    holder: dict = {}
-
-    def start(**env: str):
-        env = {"HAIRLOOK_QUEUE": "celery", "HAIRLOOK_BROKER_URL": redis.url, "HAIRLOOK_WORKER_TOKEN": WORKER_TOKEN,
-               "HAIRLOOK_API_TOKEN": API_TOKEN, "HAIRLOOK_LEASE_S": "3", **env}
-        s = make_server("api", workers=None, **env)
-        s.client.headers["Authorization"] = f"Bearer {API_TOKEN}"
-        holder["server"] = s
-        return s
-
-    def worker(name: str, *args: str, **env: str) -> CeleryWorker:
-        s = holder["server"]
-        w = CeleryWorker(tmp_path, name, f"http://127.0.0.1:{s.port}", redis.url, HAIRLOOK_LEASE_S="3", **env)
-        workers.append(w)
-        return w.start(*args)
-
-    start.worker = worker
-    start.workers = workers
-    yield start
-    for w in workers:
-        w.stop()
-
-
-def _wait_registered(s, n: int, timeout: float = 60.0) -> list[dict]:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        ws = [w for w in s.client.get("/v1/workers").json()["workers"] if w["id"].endswith("-celery")]
-        if len(ws) >= n:
-            return ws
-        time.sleep(0.2)
-    raise AssertionError(f"{n} worker(s) did not register within {timeout} s:\n{s.log[-3000:]}")
-
-
-def test_a_job_renders_on_a_celery_worker_and_capabilities_route_it(celery_service, kit, tmp_path):
-    s = celery_service()
-    w = celery_service.worker("w1")
-    (reg,) = _wait_registered(s, 1)
+def test_a_job_renders_on_a_celery_worker_and_capabilities_route_it(celery_stack, kit, tmp_path):
+    s, (w,) = celery_stack.server, celery_stack.workers
+    (reg,) = wait_registered(s, 1)
     assert reg["embedded"] is False
     assert "hairlook.any" in reg["queues"] and "hairlook.lavapipe" in reg["queues"]
     assert "hairlook.native_lss" not in reg["queues"]
     dev = reg["devices"][0]
     assert dev["backend"] == "lavapipe" and dev["native_lss"] is False and dev["memory"]["device_local_bytes"] > 0
 
+    succeeded = 'hairlook_render_seconds_count{outcome="succeeded"}'
+    before = {k: _metric(s, k) for k in (succeeded, "hairlook_queue_wait_seconds_count")}
     plain = s.submit(kit.tiny_job())
     on_lavapipe = s.submit(kit.tiny_job(seed=3), requires="lavapipe")
     native = s.submit(kit.tiny_job(seed=4), requires="native_lss")
@@ -153,18 +67,15 @@ def test_a_job_renders_on_a_celery_worker_and_capabilities_route_it(celery_servi
     # the API alone wrote the outputs; the worker's own folder holds no result
     assert (s.data_dir / "outputs" / plain["id"] / "1" / "render.exr").is_file()
     assert not list((w.data_dir / "tmp").iterdir())
-    metrics = s.client.get("/metrics").text
-    assert 'hairlook_render_seconds_count{outcome="succeeded"} 2.0' in metrics
-    assert 'hairlook_workers{activity="idle"} 1.0' in metrics
-    assert "hairlook_queue_wait_seconds_count 2.0" in metrics
+    assert {k: _metric(s, k) - v for k, v in before.items()} == {k: 2.0 for k in before}
+    assert _metric(s, 'hairlook_workers{activity="idle"}') == 1.0
+    assert s.client.post(f"/v1/jobs/{native['id']}/cancel").json()["status"] == "canceled"   # the next test's queue
 
 
-def test_a_resubmitted_job_is_answered_by_the_api_without_a_render(celery_service, kit):
+def test_a_resubmitted_job_is_answered_by_the_api_without_a_render(celery_stack, kit):
     """The worker keys the job, the API finds the earlier result (POST /v1/internal/jobs/{id}/reuse) and
     publishes its outputs as this job's; the worker uploads nothing."""
-    s = celery_service()
-    w = celery_service.worker("w1")
-    _wait_registered(s, 1)
+    s, (w,) = celery_stack.server, celery_stack.workers
     doc = kit.tiny_job(width=16, height=16, spp=1, seed=505, reuse=True)
     first = s.wait(s.submit(doc)["id"], timeout=120)
     again = s.wait(s.submit(doc)["id"], timeout=120)
@@ -177,8 +88,8 @@ def test_a_resubmitted_job_is_answered_by_the_api_without_a_render(celery_servic
     assert not list((w.data_dir / "tmp").iterdir())
 
 
-def test_internal_routes_need_the_worker_token(celery_service, kit):
-    s = celery_service()
+def test_internal_routes_need_the_worker_token(celery_stack, kit):
+    s = celery_stack.server
     job = s.submit(kit.tiny_job())
     body = {"worker_id": "intruder", "capabilities": []}
     for headers in ({}, {"Authorization": "Bearer wrong"}):
@@ -193,10 +104,8 @@ def test_internal_routes_need_the_worker_token(celery_service, kit):
     assert ok.status_code == 422 and "worker_id" in ok.text
 
 
-def test_a_cancel_stops_a_distributed_render(celery_service, kit):
-    s = celery_service()
-    w = celery_service.worker("w1")
-    _wait_registered(s, 1)
+def test_a_cancel_stops_a_distributed_render(celery_stack, kit):
+    s, (w,) = celery_stack.server, celery_stack.workers
     job = s.submit(kit.tiny_job(width=32, height=32, spp=100000))
     s.wait(job["id"], until=lambda j: j["status"] == "running" and j["progress"] > 0, timeout=90)
     assert s.client.post(f"/v1/jobs/{job['id']}/cancel").status_code == 200
@@ -206,14 +115,15 @@ def test_a_cancel_stops_a_distributed_render(celery_service, kit):
     assert not kit.processes_mentioning(str(w.data_dir / "tmp" / job["id"])), "hairpt outlived the cancel"
 
 
-def test_a_lost_broker_message_is_sent_again(celery_service, kit, redis):
-    s = celery_service(HAIRLOOK_REDISPATCH_S="2")
+def test_a_lost_broker_message_is_sent_again(celery_service, kit):
+    s = celery_service.start(HAIRLOOK_REDISPATCH_S="2")
+    redis, db = celery_service.redis, celery_service.db
     jobs = [s.submit(kit.tiny_job(seed=i)) for i in range(3)]
     deadline = time.monotonic() + 20
-    while _messages(redis, "hairlook.any") < 3 and time.monotonic() < deadline:
+    while _messages(redis, db, "hairlook.any") < 3 and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert _messages(redis, "hairlook.any") == 3           # sent, nobody consumes yet
-    assert redis.cli("flushall") == "OK"                     # the broker loses every message
+    assert _messages(redis, db, "hairlook.any") == 3        # sent, nobody consumes yet
+    assert redis.cli("flushdb", db=db) == "OK"               # the broker loses every message
     time.sleep(2.5)
     celery_service.worker("w1")
     for job in jobs:
@@ -221,10 +131,11 @@ def test_a_lost_broker_message_is_sent_again(celery_service, kit, redis):
         assert done["status"] == "succeeded" and done["attempts"] == 1, done
 
 
-def _messages(redis, queue: str) -> int:
+def _messages(redis, db: int, queue: str) -> int:
     """Messages waiting in a queue: the broker keeps one list per priority level (``queue``, ``queue:1`` ...)."""
-    keys = [k for k in redis.cli("--raw", "keys", f"{queue}*").split() if k == queue or k.startswith(queue + ":")]
-    return sum(int(redis.cli("llen", k) or 0) for k in keys)
+    keys = [k for k in redis.cli("--raw", "keys", f"{queue}*", db=db).split()
+            if k == queue or k.startswith(queue + ":")]
+    return sum(int(redis.cli("llen", k, db=db) or 0) for k in keys)
 
 
 def _kill_at_random(workers, stop_at: float, rng: random.Random, log: list[str]) -> None:
@@ -242,10 +153,46 @@ def _kill_at_random(workers, stop_at: float, rng: random.Random, log: list[str])
             w.start()
 
 
-def test_kill_9_of_celery_workers_over_20_jobs_loses_and_duplicates_nothing(celery_service, kit):
-    s = celery_service()
+def _wait_rendering(s, jobs, timeout: float = 60.0) -> dict:
+    """A job of ``jobs`` whose renderer has reported progress."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for job in jobs:
+            j = s.client.get(f"/v1/jobs/{job['id']}").json()
+            if j["status"] == "running" and (j.get("progress") or 0) > 0:
+                return j
+        time.sleep(0.05)
+    raise AssertionError(f"no job was rendering within {timeout} s:\n{s.log[-3000:]}")
+
+
+def test_kill_9_of_celery_workers_mid_render_loses_and_duplicates_nothing(celery_service, kit):
+    """The short variant: two workers, 6 jobs; kill -9 of the render process (prefork child) of every busy worker
+    mid-render, then of a whole worker mid-render (started again); every job succeeds exactly once."""
+    s = celery_service.start()
     workers = [celery_service.worker("w1"), celery_service.worker("w2")]
-    _wait_registered(s, 2)
+    wait_registered(s, 2)
+    jobs = [s.submit(kit.tiny_job(width=32, height=32, spp=400, seed=i), max_attempts=10) for i in range(6)]
+    _wait_rendering(s, jobs)
+    children = [pid for w in workers for pid in w.children()]
+    assert children, "no prefork child to kill"
+    for pid in children:
+        os.kill(pid, signal.SIGKILL)
+    _wait_rendering(s, jobs)
+    workers[0].kill_group()
+    workers[0].start()
+    for job in jobs:
+        done = s.wait(job["id"], timeout=180)
+        assert done["status"] == "succeeded", (done, workers[0].log[-2000:], workers[1].log[-2000:])
+    assert sum(s.client.get(f"/v1/jobs/{j['id']}").json()["attempts"] for j in jobs) > len(jobs), \
+        "no kill hit a render"
+    _assert_one_result_each(s, jobs)
+
+
+@pytest.mark.slow
+def test_kill_9_of_celery_workers_over_20_jobs_loses_and_duplicates_nothing(celery_service, kit):
+    s = celery_service.start()
+    workers = [celery_service.worker("w1"), celery_service.worker("w2")]
+    wait_registered(s, 2)
     jobs = [s.submit(kit.tiny_job(width=32, height=32, spp=24, seed=i), max_attempts=10) for i in range(22)]
     rng = random.Random(20261216)
     kills: list[str] = []
@@ -261,6 +208,7 @@ def test_kill_9_of_celery_workers_over_20_jobs_loses_and_duplicates_nothing(cele
     _assert_one_result_each(s, jobs)
 
 
+@pytest.mark.slow
 def test_kill_9_of_the_embedded_service_over_20_jobs_loses_and_duplicates_nothing(make_server, kit):
     s = make_server("embedded-kill9", workers=1, HAIRLOOK_LEASE_S="2")
     jobs = [s.submit(kit.tiny_job(width=32, height=32, spp=24, seed=i), max_attempts=10) for i in range(20)]

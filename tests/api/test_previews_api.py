@@ -10,8 +10,6 @@ each time; the URL serves that PNG while the job runs; once the job has succeede
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import time
 from pathlib import Path
@@ -19,14 +17,11 @@ from pathlib import Path
 import httpx
 import pytest
 
-from redisserver import RedisServer
 from servicekit import Server
 from support import REPO_ROOT, VENV_PYTHON, build_job, hairpt_env
 
 # 24 two-sample batches of 144 x 112: a second or more on lavapipe, several previews at >= 250 ms
 SLOW = {"width": 144, "height": 112, "spp": 48, "spp_per_batch": 2, "reuse": False}
-WORKER_TOKEN = "worker-token-previews"
-API_TOKEN = "api-token-previews"
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -96,8 +91,10 @@ def test_embedded_worker_previews_reach_the_events_stream(make_server):
     check_result_is_not_a_preview(s, job["id"], s.data_dir / "outputs")
 
 
-def test_the_progress_preview_route_and_the_internal_upload_refuse_what_is_not_current(make_server):
-    s = make_server(workers=0, HAIRLOOK_LEASE_S="5")
+def test_the_progress_preview_route_and_the_internal_upload_refuse_what_is_not_current(make_server, redis_server):
+    # the internal API exists on the celery queue only; no worker consumes it here: the test plays the worker
+    s = make_server(workers=0, HAIRLOOK_LEASE_S="5", HAIRLOOK_QUEUE="celery",
+                    HAIRLOOK_BROKER_URL=redis_server.url_for(redis_server.database()))
     job = s.submit(build_job(render=SLOW))
     jid = job["id"]
     r = s.client.get(f"/v1/jobs/{jid}/progress.png")
@@ -140,45 +137,15 @@ def test_the_progress_preview_route_and_the_internal_upload_refuse_what_is_not_c
 
 
 # ------------------------------------------------------------------------------------------------ Celery
-@pytest.fixture
-def redis(tmp_path):
-    r = RedisServer(tmp_path / "redis").start()
-    yield r
-    r.stop()
-
-
-def test_celery_worker_previews_are_uploaded_and_reach_the_events_stream(make_server, redis, tmp_path):
-    s = make_server("api", workers=None, HAIRLOOK_QUEUE="celery", HAIRLOOK_BROKER_URL=redis.url,
-                    HAIRLOOK_WORKER_TOKEN=WORKER_TOKEN, HAIRLOOK_API_TOKEN=API_TOKEN, HAIRLOOK_LEASE_S="5")
-    s.client.headers["Authorization"] = f"Bearer {API_TOKEN}"
-    data_dir = tmp_path / "w1"
-    env = hairpt_env(HAIRLOOK_DATA_DIR=str(data_dir), HAIRLOOK_SERVER=f"http://127.0.0.1:{s.port}",
-                     HAIRLOOK_BROKER_URL=redis.url, HAIRLOOK_WORKER_TOKEN=WORKER_TOKEN, HAIRLOOK_LEASE_S="5")
-    for k in ("HAIRLOOK_DATABASE_URL", "HAIRLOOK_API_TOKEN", "HAIRLOOK_QUEUE", "HAIRLOOK_PROGRESS_PREVIEWS"):
-        env.pop(k, None)
-    log_path = tmp_path / "w1-worker.log"
-    with open(log_path, "ab") as log:
-        proc = subprocess.Popen([str(VENV_PYTHON), "-m", "hairlook", "worker"], cwd=REPO_ROOT, env=env,
-                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    try:
-        deadline = time.monotonic() + 90
-        while not [w for w in s.client.get("/v1/workers").json()["workers"] if w["id"].endswith("-celery")]:
-            assert time.monotonic() < deadline and proc.poll() is None, log_path.read_text()[-3000:]
-            time.sleep(0.2)
-        job = s.submit(build_job(render=SLOW))
-        fetched = []
-        events = follow(s, job["id"], lambda d: fetched.append((d, s.client.get(d["url"]))))
-        check_previews(s, job["id"], events, fetched)
-        check_result_is_not_a_preview(s, job["id"], s.data_dir / "outputs")
-        assert not list((data_dir / "tmp").iterdir())   # the worker keeps nothing of it
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+def test_celery_worker_previews_are_uploaded_and_reach_the_events_stream(celery_stack):
+    """On the session's Celery service (conftest's celery_stack): its worker uploads the previews over HTTP."""
+    s, (w,) = celery_stack.server, celery_stack.workers
+    job = s.submit(build_job(render=SLOW))
+    fetched = []
+    events = follow(s, job["id"], lambda d: fetched.append((d, s.client.get(d["url"]))))
+    check_previews(s, job["id"], events, fetched)
+    check_result_is_not_a_preview(s, job["id"], s.data_dir / "outputs")
+    assert not list((w.data_dir / "tmp").iterdir())   # the worker keeps nothing of it
 
 
 @pytest.mark.slow

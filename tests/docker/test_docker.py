@@ -19,7 +19,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -39,8 +38,7 @@ from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
 from pgserver import acquire_server, release_server
-from redisserver import RedisServer
-from servicekit import FINAL, Server, tiny_job
+from servicekit import FINAL, WORKER_TOKEN, CeleryWorker, Server, tiny_job
 from support import REPO_ROOT, VENV_PYTHON, free_port, hairpt_env
 
 DOCKER = REPO_ROOT / "docker"
@@ -51,17 +49,6 @@ VENV_BIN = VENV_PYTHON.parent
 HADOLINT = VENV_BIN / "hadolint"
 SECRET_NAME = re.compile(r"TOKEN|PASSWORD|SECRET|_KEY$", re.I)
 
-
-def _load_celery_helpers():
-    """tests/api/test_celery.py's CeleryWorker and WORKER_TOKEN (a test module, so loaded from its file)."""
-    path = REPO_ROOT / "tests" / "api" / "test_celery.py"
-    spec = importlib.util.spec_from_file_location("hairlook_tests_api_celery", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-celery_helpers = _load_celery_helpers()
 
 
 # ------------------------------------------------------------------------------------------------ Dockerfiles
@@ -599,7 +586,7 @@ class ImageCommandServer(Server):
         return self.wait_healthy(" ".join(args), timeout)
 
 
-class ImageCommandWorker(celery_helpers.CeleryWorker):
+class ImageCommandWorker(CeleryWorker):
     """tests/api/test_celery.py's CeleryWorker started with an image's exact command line."""
 
     def start(self, *argv: str):
@@ -626,16 +613,15 @@ def postgres():
 
 
 @pytest.fixture
-def redis(tmp_path):
-    r = RedisServer(tmp_path / "redis").start()
-    yield r
-    r.stop()
+def redis(redis_server):
+    """A database of the session's redis-server (its url) for the compose stack's broker."""
+    return redis_server.url_for(redis_server.database())
 
 
 def test_the_images_commands_serve_render_and_report_health(compose, stages, tmp_path, redis, postgres):
     services = compose["services"]
     api_token = "compose-api-token-3f9e"
-    secrets = {"HAIRLOOK_API_TOKEN": api_token, "HAIRLOOK_WORKER_TOKEN": celery_helpers.WORKER_TOKEN,
+    secrets = {"HAIRLOOK_API_TOKEN": api_token, "HAIRLOOK_WORKER_TOKEN": WORKER_TOKEN,
                "POSTGRES_PASSWORD": "compose-db-password"}
     resolved = interpolate(services, {**read_env_file(ENV_EXAMPLE), **secrets})
     db = postgres.create_database()
@@ -646,7 +632,7 @@ def test_the_images_commands_serve_render_and_report_health(compose, stages, tmp
     assert api_cmd[:2] == ["hairlook", "serve"], api_cmd
     urls = {f"postgresql://hairlook:{secrets['POSTGRES_PASSWORD']}@postgres:5432/hairlook":
             f"postgresql://postgres@127.0.0.1:{postgres.port}/{db}",
-            "redis://redis:6379/0": redis.url}
+            "redis://redis:6379/0": redis}
     api_env = {k: v for k, v in local_env(api_final, tmp_path / "api").items() if k != "HAIRLOOK_DATA_DIR"}
     for key, value in resolved["api"]["environment"].items():
         api_env[key] = _local_url(value, urls) if "://" in value else value
@@ -667,7 +653,7 @@ def test_the_images_commands_serve_render_and_report_health(compose, stages, tmp
         worker_cmd = command_of(resolved["worker"], stages["worker"])
         assert worker_cmd[:2] == ["hairlook", "worker"], worker_cmd
         wenv = dict(resolved["worker"]["environment"])
-        assert wenv.pop("HAIRLOOK_WORKER_TOKEN") == celery_helpers.WORKER_TOKEN
+        assert wenv.pop("HAIRLOOK_WORKER_TOKEN") == WORKER_TOKEN
         server_url = wenv.pop("HAIRLOOK_SERVER")
         assert server_url == "http://api:8000" and api_cmd[api_cmd.index("--port") + 1] == "8000"
         broker = _local_url(wenv.pop("HAIRLOOK_BROKER_URL"), urls)
