@@ -280,7 +280,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from hairlook.config import Settings
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    app = create_app(Settings(), workers=args.workers)
+    try:
+        app = create_app(Settings(), workers=args.workers)
+    except ValueError as e:   # a setting refused (pydantic's ValidationError is a ValueError): nothing started
+        _err(f"hairlook serve: refused to start: {e}")
+        return EXIT_BAD_INPUT
     server = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port, log_level="info",
                                            timeout_graceful_shutdown=5))
     try:

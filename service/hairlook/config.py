@@ -112,8 +112,18 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(1 << 30, ge=1, description="bytes of one uploaded asset")
     max_time_limit_s: float = Field(
         86400.0, gt=0, le=30 * 86400,
-        description="the longest time_limit_s a submission may ask for; also the limit of a job that names none "
-                    "on a distributed worker")
+        description="the longest time_limit_s a submission may ask for")
+    default_time_limit_s: float = Field(
+        3600.0, gt=0, le=30 * 86400,
+        description="the time limit of an attempt whose job names none (every worker applies it; a timeout is "
+                    "final)")
+    max_samples: int = Field(
+        1 << 34, ge=1, description="the most pixel samples (width x height x render.spp, the cap) a submitted job "
+                                   "may ask for; more is refused at submission (422)")
+    max_render_bytes: int = Field(
+        16 << 30, ge=1 << 20, description="the most memory a submitted job's render may be estimated to need "
+                                          "(hairlook.quality.bounds: its image and AOV channels); more is refused at "
+                                          "submission (422)")
 
     # ---- the distributed queue (HAIRLOOK_QUEUE=celery: `hairlook worker` processes on other machines or GPUs)
     queue: Literal["embedded", "celery"] = Field(
@@ -122,8 +132,9 @@ class Settings(BaseSettings):
                                 "processes consume")
     broker_url: str = Field("redis://127.0.0.1:6379/0", description="the Celery broker (Redis)")
     worker_token: Annotated[tuple[SecretStr, ...], NoDecode] = Field(
-        (), description="comma-separated bearer tokens of distributed workers (the /v1/internal routes); a "
-                        "worker sends the first. Unset: the api_token tokens are accepted there. Never logged")
+        (), description="comma-separated bearer tokens of distributed workers (the /v1/internal routes, which "
+                        "accept only these; an API token never does); a worker sends the first. Required on the "
+                        "celery queue when api_token is set. Never logged")
     redispatch_s: float = Field(
         600.0, gt=0, le=30 * 86400,
         description="a queued job whose message was sent longer ago than this is sent again (a broker that "
@@ -141,7 +152,11 @@ class Settings(BaseSettings):
             return ()
         if isinstance(v, str | SecretStr):
             text = v.get_secret_value() if isinstance(v, SecretStr) else v
-            return tuple(t.strip() for t in text.split(",") if t.strip())
+            tokens = tuple(t.strip() for t in text.split(",") if t.strip())
+            if text.strip() and not tokens:   # ' , ' would start a service open to everyone, without a word
+                raise ValueError("the token list holds separators but no token; give tokens (comma-separated) "
+                                 "or leave it unset")
+            return tokens
         return v
 
     def store_url(self) -> str:
@@ -166,8 +181,8 @@ class Settings(BaseSettings):
         return tuple(t.get_secret_value() for t in self.api_token)
 
     def worker_tokens(self) -> tuple[str, ...]:
-        """The tokens /v1/internal accepts: worker_token, else the API's tokens."""
-        return tuple(t.get_secret_value() for t in self.worker_token) or self.tokens()
+        """The tokens /v1/internal accepts: worker_token's only."""
+        return tuple(t.get_secret_value() for t in self.worker_token)
 
     @field_validator("asset_roots", mode="before")
     @classmethod

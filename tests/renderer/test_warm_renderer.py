@@ -185,7 +185,7 @@ def test06_cancel_stops_within_a_second(tmp_path, session):
 def test07_time_limit_fails_with_timeout_and_the_session_goes_on(tmp_path, session):
     with pytest.raises(RenderFailed) as e:
         render_job(_slow_job(tmp_path), tmp_path / "o1", previews=False, session=session, timeout_s=1.0)
-    assert e.value.kind == "timeout" and e.value.transient
+    assert e.value.kind == "timeout" and not e.value.transient   # the same limit runs out again: final
     r = render_job(_job(tmp_path, "next", {}), tmp_path / "o2", previews=False, session=session)
     assert r.exr.is_file()
 

@@ -342,6 +342,26 @@ def test_cancel_requested_then_worker_lost_is_canceled(store, clock):
     assert got.status is CANCEL and got.error is None
 
 
+def test_a_canceled_job_keeps_no_error_of_an_earlier_attempt(store, clock):
+    """A timeout (transient, requeued), then a cancel: every way to canceled clears error and error_kind."""
+    paths = {
+        "queued": lambda j: store.request_cancel(j.id),
+        "acknowledged": lambda j: (store.request_cancel(j.id), store.canceled(j.id, "w1")),
+        "transient_failure": lambda j: (store.request_cancel(j.id),
+                                        store.fail(j.id, "w1", "timeout again", kind="timeout", transient=True)),
+        "lease_lost": lambda j: (store.request_cancel(j.id), clock.advance(60), store.requeue_expired()),
+    }
+    for name, cancel in paths.items():
+        job = _running(store, max_attempts=3)
+        assert store.fail(job.id, "w1", "time limit of 1 s", kind="timeout", transient=True) is Q
+        assert store.get(job.id).error_kind == "timeout"
+        if name != "queued":
+            assert store.claim("w1", set(), 30.0).id == job.id
+        cancel(job)
+        got = store.get(job.id)
+        assert got.status is CANCEL and got.error is None and got.error_kind is None, (name, got)
+
+
 def test_cancel_requested_then_transient_failure_is_canceled(store):
     job = _running(store)
     store.request_cancel(job.id)

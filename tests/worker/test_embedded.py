@@ -124,9 +124,10 @@ def test_bad_input_fails_for_good(service, tmp_path):
 def test_time_limit_is_a_typed_failure(service):
     settings, store, start = service
     start()
-    job, _ = store.submit(tiny(width=32, height=32, spp=100000), time_limit_s=1.5, max_attempts=1)
+    job, _ = store.submit(tiny(width=32, height=32, spp=100000), time_limit_s=1.5, max_attempts=3)
     done = wait(store, job.id)
-    assert done.status is JobStatus.failed and done.error_kind == "timeout", done
+    # final at the first timeout: the same limit would run out again (no 3 x 1.5 s held)
+    assert done.status is JobStatus.failed and done.error_kind == "timeout" and done.attempts == 1, done
     assert not hairpt_of(settings.data_dir / "tmp", job.id)
 
 

@@ -158,6 +158,9 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True,
     """The service app. ``start_workers`` False: the API only (no embedded pool); ``workers`` overrides
     settings.workers."""
     settings = settings or Settings()
+    if settings.queue == "celery" and settings.tokens() and not settings.worker_tokens():
+        raise ValueError("HAIRLOOK_WORKER_TOKEN: the celery queue's workers need a token of their own when the API "
+                         "has tokens (HAIRLOOK_API_TOKEN); an API token does not open the internal API")
     service = ServiceState(settings=settings)
     service.metrics = ServiceMetrics(service)
 

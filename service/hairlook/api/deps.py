@@ -75,9 +75,14 @@ def client_namespace(request: Request) -> str:
 
 
 def require_worker(request: Request) -> None:
-    """The /v1/internal routes need a worker token (worker_token, else an api_token) when the service has
-    one: 401 otherwise. Compared in constant time, never echoed or logged."""
-    tokens = state(request).settings.worker_tokens()
+    """The /v1/internal routes exist on the celery queue only (404 on the embedded one: its workers are threads
+    of the service) and need a worker token (worker_token; never an API token) when the service has one: 401
+    otherwise. Compared in constant time, never echoed or logged."""
+    settings = state(request).settings
+    if settings.queue != "celery":
+        raise HTTPException(404, "the internal API is off: this service renders with its embedded workers "
+                                 "(HAIRLOOK_QUEUE=embedded)")
+    tokens = settings.worker_tokens()
     if not tokens:
         return
     scheme, _, given = request.headers.get("authorization", "").partition(" ")

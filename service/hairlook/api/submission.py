@@ -3,11 +3,12 @@
 
 * ``rewrite_asset_sources``: ``asset:ID[?query]`` groom and mesh sources become ``file:<data_dir>/assets/ID.ext``
   (the uploads, hairlook.api.routes.assets) before the job is validated.
-* ``file_source_errors``: every file a job names is one a service job may read (the service policy), checked at
-  submission so the client hears it at once; the worker checks again when it loads.
+* ``admission_errors``: every file a job names is one a service job may read (the service policy; the worker
+  checks again when it loads), and its render is within the service's bounds of samples and memory
+  (hairlook.quality.bounds); checked at submission so the client hears it at once.
 * ``submit_job``: the whole pipeline of one job (quality target or time budget, validation, file checks, the
   store); ``submit_wedge`` and ``submit_turntable`` that of a batch (every combination or frame validated and
-  file-checked before any job is queued). They raise ``Invalid`` (422), a JobError (422) or a store error the app
+  admitted before any job is queued). They raise ``Invalid`` (422), a JobError (422) or a store error the app
   maps to its answer.
 """
 
@@ -28,6 +29,7 @@ from hairlook.batches.turntable import TurntableError, TurntableSpec, check_job,
 from hairlook.batches.wedge import WedgeAxis, WedgeError, iter_combinations, label_of
 from hairlook.config import Settings
 from hairlook.errors import AssetError
+from hairlook.quality.bounds import cost_errors
 from hairlook.schema.job import MAX_ERRORS, Job, JobError, validate_job, with_target_error
 from hairlook.schema.sources import ASSET_PREFIX, split_file_source
 from hairlook.store import AssetRecord, BatchRecord, JobRecord, NotFound, Store
@@ -87,6 +89,13 @@ def rewrite_asset_sources(document: Any, store: Store, settings: Settings) -> tu
                 out["scene"][key][i]["source"] = _rewrite_one(item["source"], f"scene.{key}.{i}.source", store,
                                                               settings, errors)
     return (document if out is None else out), errors
+
+
+def admission_errors(job: Job, settings: Settings) -> list[str]:
+    """Why the service does not take a valid job (empty: it does): a file it may not read, a render over the
+    service's bounds of samples and memory (hairlook.quality.bounds)."""
+    return file_source_errors(job, settings) + cost_errors(job, max_samples=settings.max_samples,
+                                                           max_bytes=settings.max_render_bytes)
 
 
 def file_source_errors(job: Job, settings: Settings) -> list[str]:
@@ -152,9 +161,9 @@ def submit_job(store: Store, settings: Settings, document: Any, options: JobOpti
     if time_budget_ms is not None:   # knobs from the latest trade table (Invalid when none or nothing fits)
         document, *choice = choose_budget(store, document, time_budget_ms, device_class)
         job = validate_job(document)
-    file_errors = file_source_errors(job, settings)
-    if file_errors:   # files a service job may not read (outside the asset roots, missing, devices ...)
-        raise Invalid(f"invalid job: {len(file_errors)} error(s)", file_errors)
+    refused = admission_errors(job, settings)
+    if refused:   # files a service job may not read (outside the asset roots, missing, devices ...), or too costly
+        raise Invalid(f"invalid job: {len(refused)} error(s)", refused)
     rec, created = store.submit(document, priority=options.priority, tags=options.tags,
                                 requires=options.requires, time_limit_s=options.time_limit_s,
                                 max_attempts=options.max_attempts, idempotency_key=options.idempotency_key)
@@ -180,9 +189,9 @@ def _base_document(store: Store, settings: Settings, base: Any) -> Any:
     return base
 
 
-def _readable(job: Job, settings: Settings, where: str) -> Job:
-    """``job`` when every file it names may be read by a service job; else JobError naming each field."""
-    errors = file_source_errors(job, settings)
+def _admitted(job: Job, settings: Settings, where: str) -> Job:
+    """``job`` when the service takes it (admission_errors); else JobError naming each field under ``where``."""
+    errors = admission_errors(job, settings)
     if errors:
         raise JobError([f"{where}.{e}" for e in errors])
     return job
@@ -196,7 +205,7 @@ def submit_wedge(store: Store, settings: Settings, base: Any, axes: list[WedgeAx
     base = _base_document(store, settings, base)
     limit = settings.max_wedge_combinations
     try:
-        _readable(validate_job(base), settings, "job")
+        _admitted(validate_job(base), settings, "job")
         combos = []
         for i, (chosen, data) in enumerate(iter_combinations(base, axes, validate=False, limit=limit)):
             label = label_of(chosen)
@@ -204,7 +213,7 @@ def submit_wedge(store: Store, settings: Settings, base: Any, axes: list[WedgeAx
                 job = validate_job(data)
             except JobError as e:
                 raise JobError([f"[wedge {label}] {line}" for line in e.errors[:MAX_ERRORS]], count=e.count) from None
-            _readable(job, settings, f"[{label}] job")
+            _admitted(job, settings, f"[{label}] job")
             combos.append({"index": i, "settings": chosen, "label": label})
     except WedgeError as e:
         raise Invalid(f"invalid wedge: {e}", [str(e)]) from None
@@ -224,7 +233,7 @@ def submit_turntable(store: Store, settings: Settings, base: Any, turntable: Tur
     ``frame:NNN``. Blocking."""
     base = _base_document(store, settings, base)
     try:
-        check_job(turntable, _readable(validate_job(base), settings, "job"))
+        check_job(turntable, _admitted(validate_job(base), settings, "job"))
     except TurntableError as e:
         raise Invalid(f"invalid turntable: {e}", [str(e)]) from None
     combos = []

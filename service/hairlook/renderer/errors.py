@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import signal as _signal
 
-# hairpt's kinds (renderer_cpp/src/errors.h) and the ones added here. A worker may retry the transient ones.
+# hairpt's kinds (renderer_cpp/src/errors.h) and the ones added here. A worker may retry the transient ones. A
+# timeout is final: the same job under the same limit runs out of time again (retrying it only holds a worker for
+# max_attempts times the limit).
 RENDERER_KINDS = ("usage", "bad_scene", "no_device", "device_lost", "out_of_memory", "internal")
 LOCAL_KINDS = ("signal", "timeout", "cancelled", "protocol")
-TRANSIENT_KINDS = frozenset({"device_lost", "signal", "timeout"})
+TRANSIENT_KINDS = frozenset({"device_lost", "signal"})
 
 
 class RendererNotFound(RuntimeError):

@@ -1035,26 +1035,46 @@ def format_validation_error(err: ValidationError) -> list[str]:
     return lines
 
 
-def _depth_error(data: Any) -> str | None:
-    """A JobError line when ``data`` nests arrays / objects deeper than MAX_JSON_DEPTH (checked without
-    recursion), else None."""
-    stack = [(data, 1)]
+def _unencodable(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return True
+    return False
+
+
+def _structure_error(data: Any) -> str | None:
+    """A JobError line when ``data`` nests arrays / objects deeper than MAX_JSON_DEPTH, or holds a string (a value
+    or a key) with an unpaired UTF-16 surrogate (``"\\ud800"``: valid JSON syntax, but no Unicode text, so
+    nothing can store or print it); checked without recursion. Else None."""
+    stack = [(data, 1, "")]
     while stack:
-        node, depth = stack.pop()
-        if isinstance(node, dict | list | tuple):
+        node, depth, where = stack.pop()
+        if isinstance(node, str):
+            if _unencodable(node):
+                return (f"<json>: {where or 'the document'}: a string with an unpaired UTF-16 surrogate "
+                        "(\\ud800-\\udfff not in a pair); JSON text must be Unicode")
+        elif isinstance(node, dict | list | tuple):
             if depth > MAX_JSON_DEPTH:
                 return (f"<json>: arrays / objects nested more than {MAX_JSON_DEPTH} levels deep (a job needs about "
                         "8)")
-            stack.extend((c, depth + 1) for c in (node.values() if isinstance(node, dict) else node))
+            if isinstance(node, dict):
+                for k, v in node.items():
+                    if _unencodable(k):
+                        return (f"<json>: {where or 'the document'}: a key with an unpaired UTF-16 surrogate; JSON "
+                                "text must be Unicode")
+                    stack.append((v, depth + 1, f"{where}.{k}" if where else k))
+            else:
+                stack.extend((c, depth + 1, f"{where}.{i}" if where else str(i)) for i, c in enumerate(node))
     return None
 
 
 def validate_job(data: Any, source: str | None = None) -> Job:
     """Validate a job document (parsed JSON); raises JobError naming each bad field, its value and what is
     allowed."""
-    depth = _depth_error(data)
-    if depth:
-        raise JobError([depth], source)
+    problem = _structure_error(data)
+    if problem:
+        raise JobError([problem], source)
     try:
         return Job.model_validate(data)
     except ValidationError as err:
@@ -1122,9 +1142,9 @@ def parse_job_json(data: bytes | str, source: str | None = None, max_bytes: int 
                        source) from None
     except ValueError as e:   # e.g. the int-string conversion limit, should a number slip past the hooks
         raise JobError([f"<json>: {' '.join(str(e).split())[:200]}"], source) from None
-    depth = _depth_error(value)
-    if depth:
-        raise JobError([depth], source)
+    problem = _structure_error(value)
+    if problem:
+        raise JobError([problem], source)
     return value
 
 

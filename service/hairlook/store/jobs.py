@@ -314,7 +314,11 @@ class JobOps:
         stmt = (update(JOBS)
                 .where(C.id == job_id, C.status == S.running, C.lease_owner == worker_id)
                 .values(status=outcome(branches, S.failed, lambda st: literal(st.value)),
-                        error=error, error_kind=kind, lease_owner=None, lease_expires_at=None,
+                        error=outcome(branches, S.failed,
+                                      lambda st: null() if st is S.canceled else literal(error)),
+                        error_kind=outcome(branches, S.failed,
+                                           lambda st: null() if st is S.canceled else literal(kind)),
+                        lease_owner=None, lease_expires_at=None,
                         dispatched_at=None,
                         finished_at=outcome(branches, S.failed,
                                             lambda st: null() if st is S.queued else bound_time(now)),
@@ -329,7 +333,7 @@ class JobOps:
         is not held; nothing changed."""
         now = self._now()
         rec = self._transition(job_id, S.running, S.canceled, owner=worker_id, finished_at=now,
-                               lease_owner=None, lease_expires_at=None)
+                               lease_owner=None, lease_expires_at=None, error=None, error_kind=None)
         return rec is not None
 
     def requeue_expired(self, now: datetime | None = None) -> list[str]:
@@ -357,9 +361,9 @@ class JobOps:
                            C.lease_expires_at < bound_time(now))
                     .values(status=outcome(branches, S.failed, lambda st: literal(st.value)),
                             error=outcome(branches, S.failed,
-                                          lambda st: C.error if st is S.canceled else literal(LEASE_LOST_ERROR)),
+                                          lambda st: null() if st is S.canceled else literal(LEASE_LOST_ERROR)),
                             error_kind=outcome(branches, S.failed,
-                                               lambda st: C.error_kind if st is S.canceled
+                                               lambda st: null() if st is S.canceled
                                                else literal(LEASE_LOST_KIND)),
                             finished_at=outcome(branches, S.failed,
                                                 lambda st: null() if st is S.queued else bound_time(now)),
@@ -383,7 +387,8 @@ class JobOps:
         for _ in range(_RACE_RETRIES):
             rec = self.get(job_id)
             if rec.status is S.queued:
-                done = self._transition(job_id, S.queued, S.canceled, finished_at=self._now())
+                done = self._transition(job_id, S.queued, S.canceled, finished_at=self._now(),
+                                        error=None, error_kind=None)
                 if done is not None:
                     return done
             elif rec.status is S.running:

@@ -257,7 +257,8 @@ def run_attempt(job: JobRecord, port: JobPort, worker_id: str, *, device: str | 
             publisher = _publisher(job, port, worker_id, document.render.spp, renderer)
             try:
                 result = render_job(document, work, job_path=job_path, device=device,
-                                    on_progress=lease.on_progress, timeout_s=job.time_limit_s, cancel=cancel,
+                                    on_progress=lease.on_progress, cancel=cancel,
+                                    timeout_s=job.time_limit_s or renderer.time_limit_s,
                                     policy=policy, budget=renderer.budget(),
                                     pipeline_cache=renderer.pipeline_cache, prepare_cache=renderer.prepare_cache,
                                     session=renderer.session,

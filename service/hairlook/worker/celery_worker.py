@@ -116,8 +116,7 @@ class WorkerRuntime:
                 status = port.fail(job.id, self.id, f"the worker could not fetch the job's assets: {e}",
                                    "io", True)
                 return status.value if status else "lease_lost"
-            job = replace(job, document=localize_assets(job.document, files),
-                          time_limit_s=job.time_limit_s or self.settings.max_time_limit_s)
+            job = replace(job, document=localize_assets(job.document, files))
             status = run_attempt(job, port, self.id, device=self.slot.uuid, work=work, lease_s=job.lease_s,
                                  policy=self.policy, job_path=self.assets / "job.json", cancel=threading.Event(),
                                  renderer=self.renderer)

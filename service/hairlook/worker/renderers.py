@@ -28,6 +28,7 @@ class WorkerRenderer:
     pipeline_cache: Path | None = None
     previews: bool = True              # publish progressive previews while rendering (Settings.progress_previews)
     limits: Budget = field(default_factory=Budget)   # each job's input limits (Budget.from_settings)
+    time_limit_s: float | None = None  # an attempt's limit when its job names none (Settings.default_time_limit_s)
 
     @classmethod
     def for_device(cls, settings: Settings, device: str | None) -> WorkerRenderer:
@@ -38,7 +39,7 @@ class WorkerRenderer:
                                       scene_cache_bytes=settings.scene_cache_bytes)
         return cls(session=session, prepare_cache=PrepareCache.from_settings(settings),
                    pipeline_cache=pipeline_cache, previews=settings.progress_previews,
-                   limits=Budget.from_settings(settings))
+                   limits=Budget.from_settings(settings), time_limit_s=settings.default_time_limit_s)
 
     def budget(self) -> Budget:
         """One job's budget: the worker's limits, nothing charged yet."""

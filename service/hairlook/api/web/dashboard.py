@@ -195,6 +195,9 @@ def _figure(w: float, h: float):
     import matplotlib
 
     matplotlib.use("Agg")
+    # Device names, branches and measures are client text: never math text ("$\frac{$" would not parse) nor TeX
+    matplotlib.rcParams["text.parse_math"] = False
+    matplotlib.rcParams["text.usetex"] = False
     from matplotlib.figure import Figure
 
     return Figure(figsize=(w, h), dpi=100)

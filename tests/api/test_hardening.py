@@ -1,0 +1,105 @@
+"""Hostile and careless clients, in process (an ASGI client over create_app): each class of hole found against the
+service is tried with several instances. Nothing a client sends may produce a 500, then or later; the internal
+API is closed where it should be; a token list must hold tokens."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from fastapi.testclient import TestClient
+from pydantic import ValidationError
+
+from benchkit import table_bmf
+from hairlook.api.app import create_app
+from hairlook.config import Settings
+from hairlook.schema.job import ALL_AOVS
+from support import build_job
+
+JOB = build_job(render={"width": 24, "height": 24, "spp": 2})
+JSON_HEADERS = {"Content-Type": "application/json"}
+LONE = ["\\ud800", "\\udfff", "x\\udc00y", "\\ude00\\ud83d"]   # unpaired (and a pair in the wrong order)
+
+
+@pytest.fixture
+def client(tmp_path):
+    with TestClient(create_app(Settings(data_dir=tmp_path / "data"), start_workers=False)) as c:
+        yield c
+
+
+def _bench(device: str = "llvmpipe (LLVM 15.0.6, 256 bits)", branch: str = "main") -> dict:
+    return {"commit": "c0ffee00", "branch": branch, "device": device, "device_class": "lavapipe",
+            "results": table_bmf()}
+
+
+@pytest.mark.parametrize("lone", LONE)
+def test_unpaired_surrogates_are_refused_everywhere_and_nothing_breaks_later(client, lone):
+    """A lone surrogate is valid JSON syntax but no text: once stored, every listing of it would be a 500."""
+    bench = json.dumps(_bench()).replace('"main"', f'"{lone}"')
+    wedge = json.dumps({"job": JOB, "wedge": [{"path": "scene.grooms.0.name", "values": ["V"]}]}).replace(
+        '"V"', f'"{lone}"')
+    job = json.dumps(JOB).replace('"builtin:', f'"{lone}builtin:', 1)
+    for path, body in [("/v1/benchmarks", bench), ("/v1/batches", wedge), ("/v1/jobs", job)]:
+        r = client.post(path, content=body, headers=JSON_HEADERS)
+        assert r.status_code == 400 and "unpaired UTF-16 surrogate" in r.json()["detail"], (path, r.text)
+    for path in ("/v1/benchmarks", "/v1/jobs", "/v1/batches", "/v1/workers", "/dashboard"):
+        assert client.get(path).status_code == 200, path
+
+
+@pytest.mark.parametrize("text", ["$\\frac{$", "$x^$", "$$", "\\$", "a_b^c $\\alpha", "$\\mathrm{$"])
+def test_math_text_in_client_strings_never_breaks_the_plots(client, text):
+    for body in (_bench(device=text), _bench(branch=text)):
+        assert client.post("/v1/benchmarks", json=body).status_code == 201
+    for params in ({"measure": "hair_primary_ms"}, {"measure": "hair_primary_ms", "device": text},
+                   {"measure": text, "branch": text}):
+        r = client.get("/dashboard/history.svg", params=params)
+        assert r.status_code == 200 and r.headers["content-type"].startswith("image/svg+xml"), (params, r.text[:200])
+    assert client.get("/dashboard").status_code == 200
+
+
+@pytest.mark.parametrize("tokens", [" , ", ",", " ,, ,", "\t,\n"])
+def test_a_token_list_without_tokens_refuses_to_start(tokens, monkeypatch):
+    with pytest.raises(ValidationError, match="separators but no token"):
+        Settings(api_token=tokens)
+    assert Settings(api_token="", worker_token=None).tokens() == ()   # unset is unset
+    assert Settings(api_token=" a , b ,").tokens() == ("a", "b")
+    monkeypatch.setenv("HAIRLOOK_WORKER_TOKEN", tokens)
+    with pytest.raises(ValidationError, match="worker_token"):
+        Settings()
+
+
+def test_the_internal_api_is_off_on_the_embedded_queue_and_needs_its_own_token(tmp_path):
+    register = ("/v1/internal/workers/w1", {"name": "w", "devices": [], "queues": []})
+    claim = ("/v1/internal/jobs/" + "0" * 32 + "/claim", {"worker_id": "w1"})
+    api = {"Authorization": "Bearer api-token"}
+    embedded = TestClient(create_app(Settings(data_dir=tmp_path / "e", api_token="api-token"),
+                                     start_workers=False))
+    for path, body in (register, claim):
+        for headers in ({}, api):
+            r = embedded.post(path, json=body, headers=headers)
+            assert r.status_code == 404 and "internal API is off" in r.json()["detail"], r.text
+    with pytest.raises(ValueError, match="HAIRLOOK_WORKER_TOKEN"):
+        create_app(Settings(data_dir=tmp_path / "c", queue="celery", api_token="api-token"))
+    celery = TestClient(create_app(Settings(data_dir=tmp_path / "c", queue="celery", api_token="api-token",
+                                            worker_token="worker-token")))
+    for path, body in (register, claim):
+        for headers in ({}, api, {"Authorization": "Bearer worker-token-not"}):
+            assert celery.post(path, json=body, headers=headers).status_code == 401, (path, headers)
+
+
+@pytest.mark.parametrize("render, words", [
+    ({"width": 1024, "height": 1024, "spp": 1048576}, "max_samples"),
+    ({"width": 16384, "height": 16384, "spp": 1}, "max_render_bytes"),
+    ({"width": 12000, "height": 12000, "spp": 1, "aovs": list(ALL_AOVS)}, "max_render_bytes"),
+])
+def test_a_render_over_the_services_bounds_is_refused_at_submission(client, render, words):
+    r = client.post("/v1/jobs", json=build_job(render=render))
+    assert r.status_code == 422 and any(words in e for e in r.json()["errors"]), r.text
+    wedge = {"job": JOB, "wedge": [{"path": "render.spp", "values": [2, render["spp"]]},
+                                   {"path": "render.width", "values": [render["width"]]},
+                                   {"path": "render.height", "values": [render["height"]]}]}
+    r = client.post("/v1/batches", json=wedge)
+    assert r.status_code == 422 and words in r.text, r.text[:400]
+    assert client.get("/v1/jobs").json()["jobs"] == [] and client.get("/v1/batches").json()["batches"] == []
+    # a deployment sets its own bounds; what fits them is taken
+    assert client.post("/v1/jobs", json=build_job(render={"width": 1024, "height": 1024, "spp": 4096})).status_code == 201
