@@ -198,8 +198,13 @@ def test_a_signal_stops_the_renderer_too(make_job, tmp_path, sig, code):
     """SIGTERM or Ctrl-C to `hairlook render` mid-render: hairpt goes with it, the exit code says why, nothing
     half-written is left under the final names."""
     job = make_job(render={"width": 128, "height": 128, "spp": 100000, "spp_per_batch": 1})
-    proc = subprocess.Popen([str(VENV_PYTHON), "-m", "hairlook", "render", str(job), "--out", str(tmp_path / "o")],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=hairpt_env())
+    # stderr to a file, not a pipe nobody reads while it runs: the progress bar writes a line per batch, and a
+    # full pipe would block hairlook in a write (then in the bar's close after the signal) for good
+    err_path = tmp_path / "stderr.txt"
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen([str(VENV_PYTHON), "-m", "hairlook", "render", str(job), "--out",
+                                 str(tmp_path / "o")], stdout=subprocess.DEVNULL, stderr=err, text=True,
+                                env=hairpt_env())
     deadline = time.monotonic() + 60
     renderer = []
     while time.monotonic() < deadline and not renderer:
@@ -208,13 +213,13 @@ def test_a_signal_stops_the_renderer_too(make_job, tmp_path, sig, code):
     assert renderer, "hairpt never started"
     time.sleep(1.0)
     proc.send_signal(sig)
-    assert proc.wait(30) == code, proc.stderr.read()
+    assert proc.wait(30) == code, err_path.read_text()[-3000:]
     for _ in range(100):
         if not _alive(renderer[0]):
             break
         time.sleep(0.05)
     assert not _alive(renderer[0]), "hairpt outlived hairlook render"
-    assert "Traceback" not in proc.stderr.read()
+    assert "Traceback" not in err_path.read_text()
     assert not (tmp_path / "o" / "render.exr").exists() and not list((tmp_path / "o").glob(".partial-*"))
 
 
