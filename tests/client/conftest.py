@@ -1,8 +1,14 @@
-"""The client tests run `python -m hairlook submit|jobs|job ...` as a subprocess against a real service: the
-Server of tests/servicekit.py (`hairlook serve` on a free port, data in tmp_path, the real hairpt)."""
+"""The client tests run `hairlook submit|jobs|job ...` against a real service: the Server of tests/servicekit.py
+(`hairlook serve` on a free port, data in tmp_path; its renders on the stand-in renderer, since the client never
+looks at pixels). ``ck.run`` calls the command line's ``main`` in this process (its own environment, working
+folder, stdout and stderr: what a subprocess would get, without the interpreter's start-up); ``ck.start`` runs
+`python -m hairlook` as a subprocess (the waiting submits that run beside the test, and the entry point itself)."""
 
 from __future__ import annotations
 
+import contextlib
+import io
+import os
 import subprocess
 from pathlib import Path
 from types import SimpleNamespace
@@ -10,7 +16,7 @@ from types import SimpleNamespace
 import pytest
 
 import servicekit as api
-from support import REPO_ROOT, VENV_PYTHON, hairpt_env
+from support import REPO_ROOT, VENV_PYTHON, hairpt_env, standin_env
 
 Server = api.Server
 TOKEN = "tok-client-7f3a9c"
@@ -26,10 +32,26 @@ def cli_env(**extra: str) -> dict:
 
 
 def run_cli(*args: str, cwd: Path | None = None, env: dict | None = None, timeout: float = 180.0):
-    """`python -m hairlook ARGS` -> CompletedProcess (text); the token never appears in its output."""
-    proc = subprocess.run([str(VENV_PYTHON), "-m", "hairlook", *map(str, args)], cwd=cwd or REPO_ROOT,
-                          env=env if env is not None else cli_env(), capture_output=True, text=True,
-                          timeout=timeout)
+    """`hairlook ARGS` in this process -> CompletedProcess (text); the token never appears in its output.
+    (``timeout`` is the subprocess form's; in process the command's own time limits apply.)"""
+    from hairlook.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    saved_env, saved_cwd = dict(os.environ), os.getcwd()
+    os.environ.clear()
+    os.environ.update(env if env is not None else cli_env())
+    os.chdir(cwd or REPO_ROOT)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main([str(a) for a in args])
+            except SystemExit as e:          # argparse's usage errors
+                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+    finally:
+        os.chdir(saved_cwd)
+        os.environ.clear()
+        os.environ.update(saved_env)
+    proc = subprocess.CompletedProcess(["hairlook", *map(str, args)], code, out.getvalue(), err.getvalue())
     assert TOKEN not in proc.stdout + proc.stderr, "the token was printed"
     return proc
 
@@ -50,7 +72,8 @@ def ck():
 @pytest.fixture(scope="module")
 def auth_server(tmp_path_factory):
     """A service with one worker whose writes need a bearer token (TOKEN is the second of two)."""
-    s = Server(tmp_path_factory.mktemp("client") / "svc", workers=1, HAIRLOOK_API_TOKEN=f"other-token,{TOKEN}")
+    s = Server(tmp_path_factory.mktemp("client") / "svc", workers=1, HAIRLOOK_API_TOKEN=f"other-token,{TOKEN}",
+               **standin_env())
     s.start()
     yield s
     s.stop()
