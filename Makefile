@@ -53,5 +53,21 @@ test-all: build lint
 trixie-runtime: venv
 	./scripts/trixie_runtime.sh
 
+# Container images (docker/README.md): the local Debian base from a mirror (scripts/base_image.sh; pinned by
+# docker/base-image.lock) where no registry can be reached, then the api, worker and worker-nvidia images, each
+# one's size and build time printed. The engine is podman where installed, else docker (HAIRLOOK_ENGINE=docker
+# picks it); scripts/engine.sh adds what podman needs on these machines (--runtime runc with cgroups v1/hybrid,
+# lower --ulimit values where the hard limits are below podman's defaults, --format docker to keep HEALTHCHECK)
+# and nothing for docker. IMAGES picks some (also the compose stand-ins: redis postgres); BASE_IMAGE=registry
+# builds on the Dockerfiles' default debian:12.11@sha256:... instead of the local base.
+.PHONY: images base-image
+IMAGES ?= api worker worker-nvidia
+
+base-image:
+	./scripts/base_image.sh
+
+images:
+	$(if $(BASE_IMAGE),HAIRLOOK_BASE_IMAGE=$(BASE_IMAGE)) ./scripts/images.sh $(IMAGES)
+
 clean:
 	rm -rf $(BUILD) out

@@ -89,11 +89,36 @@ def parse_dockerfile(path: Path) -> list[Stage]:
         if op == "FROM":
             words = args.split()
             name = words[2] if len(words) >= 3 and words[1].upper() == "AS" else None
-            stages.append(Stage(words[0], name))
+            stages.append(Stage(substitute_args(words[0], global_args(path)), name))
+        elif op == "ARG" and not stages:
+            continue                        # a global ARG (before the first FROM): global_args reads them
         else:
             assert stages, f"{path}: {op} before FROM"
             stages[-1].instructions.append((op, args))
     return stages
+
+
+def global_args(path: Path) -> dict[str, str | None]:
+    """The ARGs before a Dockerfile's first FROM ({name: default, None without one}): the only variables a FROM
+    line may use."""
+    out: dict[str, str | None] = {}
+    for raw in path.read_text().splitlines():
+        line = raw.strip()
+        if line.upper().startswith("FROM "):
+            break
+        if line.upper().startswith("ARG "):
+            name, sep, default = line[4:].strip().partition("=")
+            out[name.strip()] = default.strip() if sep else None
+    return out
+
+
+def substitute_args(text: str, args: dict[str, str | None]) -> str:
+    """``$NAME`` / ``${NAME}`` replaced by the ARG's default (a build without --build-arg)."""
+    def sub(m: re.Match) -> str:
+        name = m.group(1) or m.group(2)
+        assert args.get(name) is not None, f"{text}: ARG {name} has no default"
+        return args[name]
+    return re.sub(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}|\$([A-Za-z_][A-Za-z0-9_]*)", sub, text)
 
 
 def exec_form(args: str) -> list[str]:
@@ -175,6 +200,12 @@ def test_base_images_are_pinned_by_digest_and_shared(stages):
             if st.name:
                 names.add(st.name)
     assert len(bases) == 1, f"the Dockerfiles start from different images: {bases}"
+    # the base is the build argument BASE_IMAGE (scripts/base_image.sh's local base where no registry can be
+    # reached); its default is the pinned image, and every external FROM is that argument
+    for name, path in DOCKERFILES.items():
+        assert set(global_args(path)) == {"BASE_IMAGE"}, f"Dockerfile.{name}: global ARGs {global_args(path)}"
+        froms = [line.split()[1] for line in path.read_text().splitlines() if line.upper().startswith("FROM ")]
+        assert froms[0] == "${BASE_IMAGE}", f"Dockerfile.{name}: the first FROM is {froms[0]}, not ${{BASE_IMAGE}}"
 
 
 def _installed_version(pkg: str) -> str | None:
