@@ -9,7 +9,7 @@ if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
 BACKPORTS_LIST=/etc/apt/sources.list.d/hairlook-bookworm-backports.sources
 PKGS_MAIN=(cmake ninja-build g++ pkg-config libvulkan-dev vulkan-tools glslang-tools spirv-tools
            libopenimageio-dev openimageio-tools nlohmann-json3-dev vulkan-validationlayers
-           redis-server postgresql chromium chromium-driver)
+           redis-server postgresql chromium chromium-driver wrk)
 PKGS_BACKPORTS=(mesa-vulkan-drivers)
 
 need=0

@@ -12,6 +12,7 @@ import pytest
 from hairlook.store import (
     LEASE_LOST_ERROR,
     IdempotencyConflict,
+    InvalidArgument,
     InvalidCursor,
     InvalidTransition,
     JobStatus,
@@ -618,3 +619,33 @@ def test_a_succeeded_result_is_found_by_its_reuse_key(store, clock):
         store.find_reusable("not-a-key")
     with pytest.raises(ValueError, match="reuse_key"):
         store.succeed(fourth.id, "w1", "/r", {}, None, reuse_key="A" * 64)
+
+
+def test_get_many_and_listings_without_documents(store):
+    a, _ = store.submit(DOC)
+    b, _ = store.submit({**DOC, "render": {"spp": 3}})
+    got = store.get_many([a.id, b.id, a.id, "0" * 32])
+    assert set(got) == {a.id, b.id} and got[b.id].document == {**DOC, "render": {"spp": 3}}
+    assert store.get_many([]) == {}
+    with pytest.raises(InvalidArgument, match="at most 1000 ids"):
+        store.get_many(str(i) for i in range(1001))
+    page, _ = store.list_jobs(documents=False)
+    full, _ = store.list_jobs()
+    assert [r.id for r in page] == [r.id for r in full] and all(r.document is None for r in page)
+    assert [r for r in full if r.id == a.id][0].document == DOC
+    from dataclasses import replace
+    assert [replace(r, document=None) for r in full] == page   # nothing else differs
+    store.ping()
+
+
+def test_a_retry_unrecords_the_batchs_contact_sheet(store):
+    batch = store.create_batch("wedge", {"combinations": []})
+    job, _ = store.submit(DOC, batch_id=batch.id)
+    other, _ = store.submit(DOC)
+    store.request_cancel(job.id)
+    store.request_cancel(other.id)
+    store.set_contact_sheet(batch.id, "/x/contact_sheet.png")
+    store.retry(other.id)   # not of the batch: the sheet stays
+    assert store.get_batch(batch.id).contact_sheet == "/x/contact_sheet.png"
+    store.retry(job.id)
+    assert store.get_batch(batch.id).contact_sheet is None

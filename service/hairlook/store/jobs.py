@@ -29,6 +29,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.sql import ColumnElement
 
 from hairlook.store.checks import (
+    MAX_PAGE,
     canonical,
     int_arg,
     json_value,
@@ -408,7 +409,9 @@ class JobOps:
 
     def retry(self, job_id: str) -> JobRecord:
         """failed | canceled -> queued with attempts reset to 0 (the job gets its full max_attempts again);
-        error, progress, lease, start and finish times are cleared. Other statuses: InvalidTransition."""
+        error, progress, lease, start and finish times are cleared; its batch's contact sheet, made when the
+        batch had ended, is no longer recorded (it is made again when the batch ends again). Other statuses:
+        InvalidTransition."""
         for _ in range(_RACE_RETRIES):
             rec = self.get(job_id)
             if rec.status not in (S.failed, S.canceled):
@@ -420,6 +423,9 @@ class JobOps:
                                     cancel_requested=False, result_dir=None, timings=None,
                                     dispatched_at=None, reuse_key=None, reused_from=None)
             if done is not None:
+                if done.batch_id is not None:
+                    with self._engine.begin() as conn:
+                        conn.execute(update(BATCHES).where(BATCHES.c.id == done.batch_id).values(contact_sheet=None))
                 return done
         raise StoreError(f"job {job_id}: status kept changing while retrying; try again")
 
@@ -432,13 +438,25 @@ class JobOps:
             raise NotFound("job", job_id)
         return JobRecord.from_row(row)
 
+    def get_many(self, job_ids: Iterable[str]) -> dict[str, JobRecord]:
+        """The jobs of ``job_ids`` that exist, by id, in one query (at most MAX_PAGE ids per call)."""
+        ids = list(dict.fromkeys(job_ids))
+        if len(ids) > MAX_PAGE:
+            raise InvalidArgument(f"get_many: at most {MAX_PAGE} ids per call, got {len(ids)}")
+        if not ids:
+            return {}
+        with self._engine.connect() as conn:
+            rows = conn.execute(select(JOBS).where(C.id.in_(ids))).mappings().all()
+        return {row["id"]: JobRecord.from_row(row) for row in rows}
+
     def list_jobs(self, status: JobStatus | str | None = None, tag: str | None = None,
-                  batch_id: str | None = None, limit: int = 50,
-                  cursor: str | None = None) -> tuple[list[JobRecord], str | None]:
+                  batch_id: str | None = None, limit: int = 50, cursor: str | None = None,
+                  documents: bool = True) -> tuple[list[JobRecord], str | None]:
         """A page of jobs, newest first (created_at DESC, id DESC), optionally one status / tag / batch.
         Returns (records, next_cursor); next_cursor is None on the last page. Pass it back unchanged (with the
         same filters) for the next page: jobs submitted meanwhile are newer than the cursor and never shift
-        or repeat the rest."""
+        or repeat the rest. ``documents`` False: the records' ``document`` is None (not read nor decoded: a
+        listing that does not show them)."""
         limit = page_size(limit)
         where: list[ColumnElement] = []
         if status is not None:
@@ -450,7 +468,9 @@ class JobOps:
         after = keyset_after(C.created_at, C.id, cursor)
         if after is not None:
             where.append(after)
-        stmt = select(JOBS).where(*where).order_by(C.created_at.desc(), C.id.desc()).limit(limit + 1)
+        columns = list(JOBS.c) if documents else [c if c.name != "document" else null().label("document")
+                                                  for c in JOBS.c]
+        stmt = select(*columns).where(*where).order_by(C.created_at.desc(), C.id.desc()).limit(limit + 1)
         with self._engine.connect() as conn:
             rows = conn.execute(stmt).mappings().all()
         records = [JobRecord.from_row(r) for r in rows[:limit]]
@@ -462,6 +482,11 @@ class JobOps:
             return cast(C.tags, JSONB).contains([tag])
         each = func.json_each(C.tags).table_valued("value")
         return exists(select(1).select_from(each).where(each.c.value == tag))
+
+    def ping(self) -> None:
+        """One round trip to the database (raises what the driver raises when it does not answer)."""
+        with self._engine.connect() as conn:
+            conn.execute(select(literal(1))).scalar()
 
     def counts(self) -> dict[JobStatus, int]:
         """How many jobs are in each status (every status present, 0 where none)."""

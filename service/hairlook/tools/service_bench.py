@@ -13,6 +13,11 @@ its own temporary data folder (SQLite store), talking to it over HTTP only:
   concurrent clients (submit latency), then every client issues ``requests`` requests to each of GET /v1/jobs/{id}
   (a random queued job), GET /v1/jobs?limit=50 and GET /healthz, in random order. Latency per request is from
   sending it to having read the whole response, in the client (httpx AsyncClient, one connection per client).
+* read throughput (``--only reads``, not part of the default run; needs ``wrk``): `hairlook serve --workers 0`
+  with ``queued`` jobs, and a bare FastAPI app with one async JSON route (hairlook.tools.bare_app) under the
+  same uvicorn, side by side; ``wrk -t1 -c<connections> -d<seconds>`` on the bare route, /healthz, GET
+  /v1/jobs/{id} and GET /v1/jobs?limit=50, ``rounds`` times in turn. Requests/s and p99 latency per route
+  (medians over the rounds), and each route's requests/s as a ratio to the bare route's of the same round.
 * first preview (``--only preview``, not part of the default run): one job (default examples/demo_job.json, always
   rendered) submitted ``runs`` times to two `hairlook serve --workers 1` side by side, one publishing progressive
   previews and one not (HAIRLOOK_PROGRESS_PREVIEWS=0), runs alternated, both workers warm (their renderer warmed
@@ -57,6 +62,9 @@ READ_ROUTES = ("get_job", "list_jobs", "healthz")
 START_TIMEOUT_S = 60.0
 JOB_TIMEOUT_S = 120.0
 FIRST_PREVIEW_GOAL_MS = 1000.0
+# Requests/s of a read route as a share of the bare FastAPI route's, and its p99 at `connections` (the goals).
+READ_RATIO_GOALS = {"healthz": 0.7, "get_job": 0.4, "list_jobs": 0.15}
+READ_P99_GOALS_MS = {"get_job": 50.0}
 # The service's environment that would point it somewhere other than its own temporary data folder.
 _SERVICE_ENV = ("HAIRLOOK_DATABASE_URL", "HAIRLOOK_API_TOKEN", "HAIRLOOK_WORKERS", "HAIRLOOK_ASSET_ROOTS",
                 "HAIRLOOK_BROKER_URL", "HAIRLOOK_PROGRESS_PREVIEWS", "HAIRLOOK_QUEUE")
@@ -391,10 +399,105 @@ def run_first_preview(runs: int, work: Path, job: dict | None = None) -> dict[st
 
 
 # ------------------------------------------------------------------------------------------------ both
+def _wrk(url: str, connections: int, seconds: float) -> dict[str, float]:
+    """wrk's requests/s and latency percentiles (ms) for ``url``."""
+    import re
+    import shutil
+
+    exe = shutil.which("wrk")
+    if exe is None:
+        raise RuntimeError("wrk is not installed (Debian: apt-get install wrk; scripts/setup_system.sh does)")
+    out = subprocess.run([exe, "-t1", f"-c{connections}", f"-d{seconds:g}s", "--latency", url], capture_output=True,
+                         text=True, timeout=seconds + 60, check=True).stdout
+    units = {"us": 1e-3, "ms": 1.0, "s": 1e3}
+
+    def pct(p: str) -> float:
+        m = re.search(rf"^\s*{p}%\s+([0-9.]+)(us|ms|s)\s*$", out, re.M)
+        return float(m.group(1)) * units[m.group(2)] if m else math.nan
+
+    m = re.search(r"Requests/sec:\s+([0-9.]+)", out)
+    errors = re.search(r"Non-2xx or 3xx responses:\s+(\d+)", out)
+    return {"rps": float(m.group(1)) if m else 0.0, "p50_ms": pct("50"), "p99_ms": pct("99"),
+            "non_2xx": float(errors.group(1)) if errors else 0.0}
+
+
+class _Bare:
+    """The bare FastAPI app under uvicorn in a subprocess (as `hairlook serve` runs uvicorn: log level info)."""
+
+    def __init__(self, log_path: Path):
+        self.log_path, self.port, self.proc = log_path, _free_port(), None
+
+    def __enter__(self) -> _Bare:
+        import httpx
+
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "hairlook.tools.bare_app:app", "--host",
+                                          "127.0.0.1", "--port", str(self.port), "--log-level", "info"],
+                                         stdout=log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            try:
+                if httpx.get(f"http://127.0.0.1:{self.port}/ping", timeout=2).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.__exit__()
+                raise RuntimeError(f"the bare app did not start: {self.log_path.read_text(errors='replace')[-2000:]}")
+            time.sleep(0.1)
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+def run_reads(work: Path, queued: int = 200, connections: int = 50, seconds: float = 10.0, rounds: int = 3,
+              job: dict | None = None) -> dict[str, Any]:
+    import httpx
+
+    job = job or small_job()
+    with Service(work / "reads", workers=0) as svc, _Bare(work / "bare.log") as bare:
+        with httpx.Client(base_url=svc.url, timeout=30.0) as c:
+            ids = []
+            for _ in range(queued):
+                r = c.post("/v1/jobs", json=job)
+                r.raise_for_status()
+                ids.append(r.json()["id"])
+        urls = {"bare": f"http://127.0.0.1:{bare.port}/ping", "healthz": f"{svc.url}/healthz",
+                "get_job": f"{svc.url}/v1/jobs/{ids[len(ids) // 2]}", "list_jobs": f"{svc.url}/v1/jobs?limit=50"}
+        per: dict[str, list[dict[str, float]]] = {k: [] for k in urls}
+        ratios: dict[str, list[float]] = {k: [] for k in urls if k != "bare"}
+        for _ in range(rounds):
+            got = {k: _wrk(u, connections, seconds) for k, u in urls.items()}
+            for k, v in got.items():
+                per[k].append(v)
+                if k != "bare":
+                    ratios[k].append(v["rps"] / got["bare"]["rps"] if got["bare"]["rps"] else math.nan)
+    bmf: dict[str, Any] = {}
+    summary: dict[str, Any] = {}
+    for k, runs in per.items():
+        rps, p99 = [r["rps"] for r in runs], [r["p99_ms"] for r in runs]
+        bmf[k] = {"requests_per_s": _stats(rps), "p99_ms": _stats(p99)}
+        summary[k] = {"rps": statistics.median(rps), "p99_ms": statistics.median(p99),
+                      "non_2xx": sum(r["non_2xx"] for r in runs)}
+        if k in ratios:
+            bmf[k]["ratio_to_bare"] = _stats(ratios[k])
+            summary[k]["ratio"] = statistics.median(ratios[k])
+    goals = {k: summary[k]["ratio"] >= g for k, g in READ_RATIO_GOALS.items()}
+    goals.update({f"{k}_p99": summary[k]["p99_ms"] <= g for k, g in READ_P99_GOALS_MS.items()})
+    return {"bmf": bmf, "summary": summary, "goals": goals, "connections": connections, "seconds": seconds,
+            "rounds": rounds, "queued": queued}
+
+
 def run_service_bench(runs: int = 10, queued: int = 200, clients: int = 50, requests: int = 20,
                       poll_ms: float = 10.0, overhead: bool = True, latency: bool = True,
                       work: Path | None = None, preview: bool = False,
-                      preview_job: dict | None = None) -> dict[str, Any]:
+                      preview_job: dict | None = None, reads: bool = False, connections: int = 50,
+                      seconds: float = 10.0, rounds: int = 3) -> dict[str, Any]:
     tmp = tempfile.TemporaryDirectory(prefix="hairlook-service-bench-") if work is None else None
     work = Path(tmp.name) if tmp else Path(work)
     work.mkdir(parents=True, exist_ok=True)
@@ -410,6 +513,10 @@ def run_service_bench(runs: int = 10, queued: int = 200, clients: int = 50, requ
             res["bmf"]["service/latency/reads"] = {"throughput_rps": {
                 "value": res["latency"]["read_throughput_rps"], "lower_value": res["latency"]["read_throughput_rps"],
                 "upper_value": res["latency"]["read_throughput_rps"]}}
+        if reads:
+            res["reads"] = run_reads(work, queued, connections, seconds, rounds)
+            for route, m in res["reads"]["bmf"].items():
+                res["bmf"][f"service/reads/{route}"] = m
         if preview:
             res["preview"] = run_first_preview(runs, work, preview_job)
             for key, m in res["preview"]["bmf"].items():
@@ -439,6 +546,17 @@ def format_service_table(res: dict[str, Any]) -> str:
                          f"{m['p99_ms']['value']:8.1f} {m['p99_ms']['upper_value']:8.1f}")
         lines.append(f"  reads: {lat['read_throughput_rps']:.0f} requests/s; goal read p99 <= {lat['goal_ms']:g} ms: "
                      f"{'met' if lat['goal_met'] else 'NOT met'}")
+    if "reads" in res:
+        rd = res["reads"]
+        lines.append(f"read throughput: wrk -t1 -c{rd['connections']} -d{rd['seconds']:g}s, {rd['rounds']} rounds in "
+                     f"turn, {rd['queued']} queued jobs; medians")
+        lines.append(f"  {'route':10s} {'req/s':>9s} {'p99 ms':>8s} {'x bare':>7s} {'goal':>6s}")
+        for k, s in rd["summary"].items():
+            goal = READ_RATIO_GOALS.get(k)
+            lines.append(f"  {k:10s} {s['rps']:9.0f} {s['p99_ms']:8.1f} {s.get('ratio', 1.0):7.2f} "
+                         f"{(f'>={goal:g}' if goal else ''):>6s}" + (f"  ({s['non_2xx']:.0f} non-2xx)" if s["non_2xx"]
+                                                                    else ""))
+        lines.append("  goals: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in rd["goals"].items()))
     if "preview" in res:
         pv = res["preview"]
         r = pv["job"].get("render", {})
@@ -467,9 +585,13 @@ def add_service_bench_parser(bench_parser) -> None:
     s.add_argument("--requests", type=int, default=20,
                    help="requests per read route per client (default 20)")
     s.add_argument("--poll-ms", type=float, default=10.0, help="the client's polling interval (default 10)")
-    s.add_argument("--only", choices=("overhead", "latency", "preview"), default=None,
-                   help="run one of them (preview, the time from the claim to the first progressive preview, runs "
-                        "only when asked)")
+    s.add_argument("--only", choices=("overhead", "latency", "preview", "reads"), default=None,
+                   help="run one of them (preview, the time from the claim to the first progressive preview, and "
+                        "reads, the read routes' throughput against a bare FastAPI route with wrk, run only when "
+                        "asked)")
+    s.add_argument("--connections", type=int, default=50, help="wrk's connections for --only reads (default 50)")
+    s.add_argument("--seconds", type=float, default=10.0, help="each wrk run of --only reads (default 10)")
+    s.add_argument("--rounds", type=int, default=3, help="rounds of --only reads (default 3)")
     s.add_argument("--job", type=Path, default=None, metavar="PATH",
                    help="the job of --only preview (default examples/demo_job.json)")
     s.add_argument("--json", type=Path, default=None, metavar="PATH", help="write BMF JSON here")
@@ -483,7 +605,8 @@ def _cmd_service(args) -> int:
             raise SystemExit(f"--{name}: must be at least 1, got {getattr(args, name)}")
     res = run_service_bench(args.runs, args.queued, args.clients, args.requests, args.poll_ms,
                             overhead=args.only in (None, "overhead"), latency=args.only in (None, "latency"),
-                            preview=args.only == "preview",
+                            preview=args.only == "preview", reads=args.only == "reads",
+                            connections=args.connections, seconds=args.seconds, rounds=args.rounds,
                             preview_job=json.loads(args.job.read_text()) if args.job else None)
     for path, doc in ((args.json, res["bmf"]), (args.out, res)):
         if path:
