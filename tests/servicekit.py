@@ -148,6 +148,46 @@ class Server:
             time.sleep(0.1)
 
 
+# ------------------------------------------------------------------------------------------------ in process
+def app_settings(data_dir: Path, **fields):
+    """Settings of a service in ``data_dir`` (SQLite store there), nothing taken from the caller's HAIRLOOK_*
+    service variables: no tokens, no asset roots, the embedded queue, unless ``fields`` say otherwise."""
+    from hairlook.config import Settings
+
+    base = {"data_dir": data_dir, "database_url": None, "api_token": (), "worker_token": (), "asset_roots": None,
+            "queue": "embedded", "workers": 0}
+    return Settings(**{**base, **fields})
+
+
+class InProcessService:
+    """The service's app (hairlook.api.app.create_app with app_settings, start_workers=False) behind starlette's
+    TestClient, for the tests where a server process adds nothing: routes, validation, 4xx bodies, listings,
+    pagination, tokens, OpenAPI. Nothing renders (jobs stay queued). ``client`` is an httpx client like
+    Server.client (base URL http://testserver; a server error is a 500 response, as over HTTP)."""
+
+    def __init__(self, data_dir: Path, **fields):
+        from starlette.testclient import TestClient
+
+        from hairlook.api.app import create_app
+
+        self.data_dir = Path(data_dir)
+        self.settings = app_settings(self.data_dir, **fields)
+        self.app = create_app(self.settings, start_workers=False)
+        self.client = TestClient(self.app, raise_server_exceptions=False)
+
+    def __enter__(self) -> InProcessService:
+        self.client.__enter__()          # the lifespan: opens the store
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.client.__exit__(*exc)
+
+    def submit(self, job: dict, **params) -> dict:
+        r = self.client.post("/v1/jobs", json=job, params=params)
+        assert r.status_code == 201, r.text
+        return r.json()
+
+
 # ------------------------------------------------------------------------------------------------ Celery
 WORKER_TOKEN = "worker-secret-7c1d"
 API_TOKEN = "api-secret-91ab"

@@ -1,7 +1,7 @@
-"""Property-based fuzzing of the REST API against a real `hairlook serve` without workers (nothing renders; every
-submitted job stays queued). schemathesis generates requests for every operation of the checked-in
-api/openapi.json, schema-valid and schema-invalid ones, sends them over HTTP and checks each response: never a
-5xx, and the status code, content type, headers and body as documented. Once with the bearer token (writes get
+"""Property-based fuzzing of the REST API: the service's app in process (create_app without workers, behind
+schemathesis' ASGI client; nothing renders, every submitted job stays queued). schemathesis generates requests for
+every operation of the checked-in api/openapi.json, schema-valid and schema-invalid ones, sends them to the app
+and checks each response: never a 5xx, and the status code, content type, headers and body as documented. Once with the bearer token (writes get
 through to their validation) and once without it (no write may succeed). A status code or a body the document
 does not describe fails the run: the contract is generated from the app (hairlook.api.app documents its error
 bodies, 401s, cursor 400s), so a gap is fixed there, not here.
@@ -44,31 +44,34 @@ EXCLUDED = [positive_data_acceptance]
 
 @pytest.fixture(scope="module")
 def fuzz_server(tmp_path_factory, kit):
-    """A service with a token and no workers; two queued jobs in the store, so lists answer with records."""
-    s = kit.Server(tmp_path_factory.mktemp("fuzz") / "svc", workers=0, HAIRLOOK_API_TOKEN=TOKEN,
-                   HAIRLOOK_MAX_JOB_BYTES="200000", HAIRLOOK_MAX_UPLOAD_BYTES="100000")
-    s.start()
-    for seed in (1, 2):
-        r = s.client.post("/v1/jobs", json=kit.tiny_job(seed=seed), headers=AUTH, params={"tag": "seeded"})
-        assert r.status_code == 201, r.text
-    yield s
-    assert s.stop() == 0, s.log[-3000:]
+    """The app with a token and no workers, in process; two queued jobs in the store, so lists answer with
+    records. Yields schemathesis' ASGI client (a requests session on http://testserver)."""
+    from schemathesis.python import asgi
 
+    from hairlook.api.app import create_app
+    from servicekit import app_settings
 
-def _base_url(server) -> str:
-    return f"http://127.0.0.1:{server.port}"   # known once the service runs, so every call names it
+    settings = app_settings(tmp_path_factory.mktemp("fuzz") / "svc", api_token=TOKEN, max_job_bytes=200000,
+                            max_upload_bytes=100000)
+    with asgi.get_client(create_app(settings, start_workers=False)) as client:
+        for seed in (1, 2):
+            r = client.post("/v1/jobs", json=kit.tiny_job(seed=seed), headers=AUTH, params={"tag": "seeded"})
+            assert r.status_code == 201, r.text
+        yield client
+    asgi.shutdown_lifespans()     # closes the store
 
 
 @schema.parametrize()
 @FUZZ
 def test_authorised_requests_conform(fuzz_server, case):
-    case.call_and_validate(base_url=_base_url(fuzz_server), headers=AUTH, excluded_checks=EXCLUDED)
+    case.call_and_validate(base_url=fuzz_server.base_url, session=fuzz_server, headers=AUTH,
+                           excluded_checks=EXCLUDED)
 
 
 @schema.parametrize()
 @FUZZ
 def test_unauthorised_requests_conform_and_never_write(fuzz_server, case):
-    response = case.call_and_validate(base_url=_base_url(fuzz_server), excluded_checks=EXCLUDED)
+    response = case.call_and_validate(base_url=fuzz_server.base_url, session=fuzz_server, excluded_checks=EXCLUDED)
     if case.method.upper() == "POST":   # every POST is a write
         assert not 200 <= response.status_code < 300, (case.method, case.formatted_path, response.status_code,
                                                        response.text[:500])
@@ -76,6 +79,6 @@ def test_unauthorised_requests_conform_and_never_write(fuzz_server, case):
 
 def test_405_lists_every_method_of_the_path(fuzz_server):
     for path, methods in (("/v1/jobs", {"GET", "POST"}), ("/v1/assets", {"GET", "POST"})):
-        r = fuzz_server.client.request("OPTIONS", path)
+        r = fuzz_server.request("OPTIONS", path)
         assert r.status_code == 405
         assert {m.strip() for m in r.headers.get("allow", "").split(",")} == methods, (path, r.headers)
