@@ -125,6 +125,26 @@ class Settings(BaseSettings):
                                           "(hairlook.quality.bounds: its image and AOV channels); more is refused at "
                                           "submission (422)")
 
+    # ---- retention of the service's data (hairlook.worker.retention: the janitor of `hairlook serve`)
+    retention_days: float = Field(
+        30.0, ge=0, le=36500,
+        description="finished (succeeded, failed, canceled) jobs whose finished_at is older than this many days "
+                    "are removed with their outputs, then the batches left without jobs (with their contact "
+                    "sheets) and the uploaded assets older than this that no remaining job or batch names; "
+                    "0: kept forever")
+    max_data_bytes: int | None = Field(
+        None, ge=1,
+        description="when outputs/, batches/ and assets/ of data_dir hold more bytes than this, the oldest "
+                    "finished jobs (with their outputs and the batches they leave empty), then the oldest "
+                    "unreferenced assets, are removed until they hold at most this; None: no limit")
+    min_free_bytes: int = Field(
+        2 << 30, ge=0,
+        description="new work (job and batch submissions, asset uploads) is refused (507) while the file system "
+                    "of data_dir has fewer free bytes than this; 0: never refused")
+    retention_interval_s: float = Field(
+        600.0, gt=0, le=86400,
+        description="seconds between two runs of the retention policy (retention_days, max_data_bytes)")
+
     # ---- the distributed queue (HAIRLOOK_QUEUE=celery: `hairlook worker` processes on other machines or GPUs)
     queue: Literal["embedded", "celery"] = Field(
         "embedded", description="embedded: `hairlook serve` renders with its own worker threads; celery: it "
