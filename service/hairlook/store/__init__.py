@@ -28,6 +28,9 @@ Choices:
   time_limit_s, max_attempts, batch_id); anything else raises IdempotencyConflict. Callers that serve several
   clients namespace the key (e.g. "<client>:<key>").
 * listing is newest first by (created_at, id); the cursor is that position, opaque (cursor.py).
+* deleting (the retention policy, hairlook.worker.retention) is guarded in SQL like every change: delete_jobs
+  takes only jobs in a final state (never a queued or running one; their idempotency keys go with them),
+  delete_batch only a batch no job belongs to, delete_asset only an asset no job's document or batch's spec names.
 * times come from the store's clock (system UTC by default, injectable): the hosts sharing a store need NTP
   and leases far longer than their clock skew.
 
@@ -47,13 +50,13 @@ from hairlook.store.errors import (
 )
 from hairlook.store.jobs import LEASE_LOST_ERROR, LEASE_LOST_KIND
 from hairlook.store.models import BATCH_KINDS
-from hairlook.store.records import AssetRecord, BatchRecord, Heartbeat, JobRecord, WorkerRecord
+from hairlook.store.records import AssetRecord, BatchRecord, FinishedJob, Heartbeat, JobRecord, WorkerRecord
 from hairlook.store.status import FINAL_STATES, RETRYABLE, TRANSITIONS, JobStatus, check_transition
 from hairlook.store.store import Store
 
 __all__ = [
     "BATCH_KINDS", "FINAL_STATES", "LEASE_LOST_ERROR", "LEASE_LOST_KIND", "RETRYABLE", "TRANSITIONS",
-    "AssetRecord", "BatchRecord", "BenchRunRecord", "Heartbeat", "HistoryPoint", "IdempotencyConflict",
+    "AssetRecord", "BatchRecord", "BenchRunRecord", "FinishedJob", "Heartbeat", "HistoryPoint", "IdempotencyConflict",
     "InvalidArgument", "InvalidCursor", "InvalidTransition", "JobBudgetRecord", "JobRecord", "JobStatus", "NotFound", "Store",
     "StoreError", "WorkerRecord", "check_transition", "content_id", "create_store_engine", "open_store",
 ]

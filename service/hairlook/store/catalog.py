@@ -9,12 +9,12 @@ from collections.abc import Callable, Iterable, Mapping
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import insert, select, update
+from sqlalchemy import Text, cast, delete, exists, insert, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 
-from hairlook.store.checks import int_arg, json_value, page_size, text_arg
+from hairlook.store.checks import int_arg, json_value, page_size, text_arg, time_arg
 from hairlook.store.columns import bound_time
 from hairlook.store.cursor import encode_cursor, keyset_after
 from hairlook.store.errors import InvalidArgument, NotFound
@@ -22,6 +22,16 @@ from hairlook.store.models import ASSETS, BATCH_KINDS, BATCHES, JOBS, WORKERS
 from hairlook.store.records import AssetRecord, BatchRecord, WorkerRecord
 
 _SHA256_HEX = re.compile(r"[0-9a-f]{64}")
+_HEX_RUN = re.compile(r"[0-9a-f]{64,}")
+_SCAN_ROWS = 500   # documents read per round trip when looking for asset references
+
+
+def _hex_ids(text: str | None) -> set[str]:
+    """Every 64-character run of lower-case hex digits in ``text``: the asset ids it may name."""
+    out: set[str] = set()
+    for run in _HEX_RUN.findall(text or ""):
+        out.update(run[i:i + 64] for i in range(len(run) - 63))
+    return out
 
 
 def content_id(data: bytes) -> str:
@@ -91,6 +101,31 @@ class CatalogOps:
             raise NotFound("batch", batch_id)
         return BatchRecord.from_row(row)
 
+    def empty_batches(self, created_before: datetime, limit: int = 500) -> list[BatchRecord]:
+        """Batches that no job belongs to (any more), created before ``created_before`` (a batch being submitted
+        has no jobs for a moment), oldest first, at most ``limit``."""
+        before = time_arg("created_before", created_before)
+        limit = page_size(limit)
+        no_jobs = ~exists().where(JOBS.c.batch_id == BATCHES.c.id)
+        stmt = (select(BATCHES).where(BATCHES.c.created_at < bound_time(before), no_jobs)
+                .order_by(BATCHES.c.created_at.asc(), BATCHES.c.id.asc()).limit(limit))
+        with self._engine.connect() as conn:
+            return [BatchRecord.from_row(r) for r in conn.execute(stmt).mappings().all()]
+
+    def delete_batch(self, batch_id: str) -> BatchRecord | None:
+        """Delete the batch if no job belongs to it (one guarded statement). Returns the deleted batch, or None:
+        it still has jobs, or there is no such batch (nothing changed). Its folder (contact sheet, animation)
+        is the caller's to remove, after this."""
+        text_arg("batch_id", batch_id, limit=64)
+        no_jobs = ~exists().where(JOBS.c.batch_id == batch_id)
+        try:
+            with self._engine.begin() as conn:
+                row = conn.execute(delete(BATCHES).where(BATCHES.c.id == batch_id, no_jobs)
+                                   .returning(*BATCHES.c)).mappings().first()
+        except IntegrityError:   # a job joined the batch meanwhile (PostgreSQL: the foreign key stops the delete)
+            return None
+        return None if row is None else BatchRecord.from_row(row)
+
     # --------------------------------------------------------------------------------------------- assets
 
     def add_asset(self, asset_id: str, filename: str, kind: str, size: int) -> tuple[AssetRecord, bool]:
@@ -123,6 +158,49 @@ class CatalogOps:
         where = [] if kind is None else [ASSETS.c.kind == kind]
         with self._engine.connect() as conn:
             return _page(conn, ASSETS, AssetRecord, where, limit, cursor)
+
+    def _names_asset(self, asset_id: str):
+        """The condition "some job's document or some batch's spec names ``asset_id``" (its text contains it)."""
+        return or_(exists().where(cast(JOBS.c.document, Text).contains(asset_id)),
+                   exists().where(cast(BATCHES.c.spec, Text).contains(asset_id)))
+
+    def unreferenced_assets(self, created_before: datetime, limit: int = 500) -> list[AssetRecord]:
+        """Assets created before ``created_before`` that no job's document and no batch's spec names, oldest
+        first, at most ``limit``. An asset is named where its id appears in the document's text: submission
+        writes it as ``file:<data_dir>/assets/<id><ext>[?query]`` into the groom and mesh sources (any other
+        appearance of the id keeps the asset too). One pass over the documents and specs."""
+        before = time_arg("created_before", created_before)
+        limit = page_size(limit)
+        named: set[str] = set()
+        with self._engine.connect() as conn:
+            candidates = conn.execute(select(ASSETS).where(ASSETS.c.created_at < bound_time(before))
+                                      .order_by(ASSETS.c.created_at.asc(), ASSETS.c.id.asc())).mappings().all()
+            if not candidates:
+                return []
+            for table, column in ((JOBS, JOBS.c.document), (BATCHES, BATCHES.c.spec)):
+                last = ""
+                while True:   # keyset pages by id: no long-open cursor, the same on both backends
+                    rows = conn.execute(select(table.c.id, cast(column, Text)).where(table.c.id > last)
+                                        .order_by(table.c.id).limit(_SCAN_ROWS)).all()
+                    for _, text_ in rows:
+                        named |= _hex_ids(text_)
+                    if len(rows) < _SCAN_ROWS:
+                        break
+                    last = rows[-1][0]
+        out = [AssetRecord.from_row(r) for r in candidates if r["id"] not in named]
+        return out[:limit]
+
+    def delete_asset(self, asset_id: str) -> AssetRecord | None:
+        """Delete the asset's record if no job's document and no batch's spec names it (one guarded statement:
+        a job submitted meanwhile that names it keeps it). Returns the deleted record, or None: it is named, or
+        there is no such asset (nothing changed). Its file is the caller's to remove, after this."""
+        if not isinstance(asset_id, str) or not _SHA256_HEX.fullmatch(asset_id):
+            raise InvalidArgument(f"asset id must be the 64-character lower-case SHA-256 hex of the content, "
+                                  f"got {asset_id!r}")
+        with self._engine.begin() as conn:
+            row = conn.execute(delete(ASSETS).where(ASSETS.c.id == asset_id, ~self._names_asset(asset_id))
+                               .returning(*ASSETS.c)).mappings().first()
+        return None if row is None else AssetRecord.from_row(row)
 
     # -------------------------------------------------------------------------------------------- workers
 

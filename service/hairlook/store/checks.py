@@ -7,6 +7,7 @@ import json
 import math
 import re
 from collections.abc import Iterable
+from datetime import datetime
 from typing import Any
 
 from hairlook.store.db import json_dumps
@@ -47,6 +48,27 @@ def seconds_arg(name: str, value: Any, *, optional: bool = False) -> float | Non
     if not math.isfinite(value) or value <= 0:
         raise InvalidArgument(f"{name} must be a finite number of seconds > 0, got {value}")
     return value
+
+
+def time_arg(name: str, value: Any, *, optional: bool = False) -> datetime | None:
+    """A timezone-aware datetime (or None when ``optional``)."""
+    if value is None and optional:
+        return None
+    if not isinstance(value, datetime):
+        raise InvalidArgument(f"{name} must be a timezone-aware datetime, got {value!r}")
+    if value.tzinfo is None or value.utcoffset() is None:
+        raise InvalidArgument(f"{name} must be a timezone-aware datetime, got the naive {value.isoformat()}")
+    return value
+
+
+def ids_arg(name: str, values: Any, *, limit: int = 64) -> list[str]:
+    """A collection of ids (not one string), each a text_arg, duplicates dropped, at most MAX_PAGE."""
+    if isinstance(values, str | bytes) or not isinstance(values, Iterable):
+        raise InvalidArgument(f"{name} must be a collection of ids, got {values!r}")
+    ids = list(dict.fromkeys(text_arg(f"{name} item", v, limit=limit) for v in values))
+    if len(ids) > MAX_PAGE:
+        raise InvalidArgument(f"{name}: at most {MAX_PAGE} ids per call, got {len(ids)}")
+    return ids
 
 
 def text_arg(name: str, value: Any, *, limit: int = MAX_ID_CHARS, optional: bool = False) -> str | None:

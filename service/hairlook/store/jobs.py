@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterable, Mapping
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, case, cast, exists, func, insert, literal, null, or_, select, update
+from sqlalchemy import and_, case, cast, delete, exists, func, insert, literal, null, or_, select, update
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
@@ -31,6 +31,7 @@ from sqlalchemy.sql import ColumnElement
 from hairlook.store.checks import (
     MAX_PAGE,
     canonical,
+    ids_arg,
     int_arg,
     json_value,
     page_size,
@@ -40,6 +41,7 @@ from hairlook.store.checks import (
     status_arg,
     tags_arg,
     text_arg,
+    time_arg,
 )
 from hairlook.store.columns import bound_time
 from hairlook.store.cursor import encode_cursor, keyset_after
@@ -50,9 +52,9 @@ from hairlook.store.errors import (
     NotFound,
     StoreError,
 )
-from hairlook.store.models import BATCHES, JOBS
-from hairlook.store.records import Heartbeat, JobRecord
-from hairlook.store.status import JobStatus, check_transition, retry_message
+from hairlook.store.models import BATCHES, JOBS, WORKERS
+from hairlook.store.records import FinishedJob, Heartbeat, JobRecord
+from hairlook.store.status import FINAL_STATES, JobStatus, check_transition, retry_message
 
 S = JobStatus
 C = JOBS.c
@@ -428,6 +430,58 @@ class JobOps:
                         conn.execute(update(BATCHES).where(BATCHES.c.id == done.batch_id).values(contact_sheet=None))
                 return done
         raise StoreError(f"job {job_id}: status kept changing while retrying; try again")
+
+    # ----------------------------------------------------------------------------------------- retention
+
+    @staticmethod
+    def _deletable(before: datetime | None) -> list[ColumnElement]:
+        """The jobs retention may delete: in a final state (a queued or running job never), finished before
+        ``before`` when given."""
+        where = [C.status.in_(sorted(s.value for s in FINAL_STATES)), C.finished_at.is_not(None)]
+        if before is not None:
+            where.append(C.finished_at < bound_time(before))
+        return where
+
+    def finished_jobs(self, before: datetime | None = None, *, limit: int = 500,
+                      after: tuple[datetime, str] | None = None) -> list[FinishedJob]:
+        """Jobs in a final state (succeeded, failed, canceled), oldest finished first (finished_at, then id),
+        at most ``limit``: those finished before ``before`` when given; ``after``: the (finished_at, id) of the
+        last job of the previous page, for the next one."""
+        before = time_arg("before", before, optional=True)
+        limit = page_size(limit)
+        where = self._deletable(before)
+        if after is not None:
+            if not isinstance(after, tuple) or len(after) != 2:
+                raise InvalidArgument(f"after must be a (finished_at, id) pair, got {after!r}")
+            at = time_arg("after[0]", after[0])
+            ident = text_arg("after[1]", after[1], limit=64)
+            where.append(or_(C.finished_at > bound_time(at), and_(C.finished_at == bound_time(at), C.id > ident)))
+        stmt = (select(C.id, C.status, C.batch_id, C.result_dir, C.finished_at).where(*where)
+                .order_by(C.finished_at.asc(), C.id.asc()).limit(limit))
+        with self._engine.connect() as conn:
+            return [FinishedJob.from_row(r) for r in conn.execute(stmt).mappings().all()]
+
+    def delete_jobs(self, job_ids: Iterable[str], *, finished_before: datetime | None = None) -> list[FinishedJob]:
+        """Delete those of ``job_ids`` (at most MAX_PAGE) that are in a final state, and finished before
+        ``finished_before`` when given, in one transaction; a queued or running job is never deleted (nor is an
+        id that is not there: both are skipped), so a job retried meanwhile stays. A deleted job is gone with
+        all it owns: its Idempotency-Key (a later submission with that key is a new job), its time budget
+        (job_budgets, ON DELETE CASCADE), a worker's stale current_job (set to None). Returns the deleted
+        jobs, oldest finished first: their files (result_dir, the outputs) are the caller's to remove, after
+        this."""
+        ids = ids_arg("job_ids", job_ids)
+        before = time_arg("finished_before", finished_before, optional=True)
+        if not ids:
+            return []
+        where = [C.id.in_(ids), *self._deletable(before)]
+        with self._engine.begin() as conn:
+            # first a write (SQLite: the write lock, before anything is read), then no worker row names a job
+            # about to go (workers.current_job is a foreign key)
+            conn.execute(update(WORKERS).where(WORKERS.c.current_job.in_(select(C.id).where(*where)))
+                         .values(current_job=None))
+            rows = conn.execute(delete(JOBS).where(*where)
+                                .returning(C.id, C.status, C.batch_id, C.result_dir, C.finished_at)).mappings().all()
+        return sorted((FinishedJob.from_row(r) for r in rows), key=lambda j: (j.finished_at, j.id))
 
     # ------------------------------------------------------------------------------------------- reading
 

@@ -119,6 +119,8 @@ class Job(Base):
         Index(None, "status", "dispatched_at"),
         # reuse: WHERE reuse_key = :key AND status = 'succeeded'
         Index(None, "reuse_key", "status"),
+        # retention (hairlook.worker.retention): final jobs ORDER BY finished_at, id, optionally finished_at < :t
+        Index(None, "finished_at", "id"),
     )
 
 

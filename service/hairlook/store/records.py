@@ -79,6 +79,22 @@ class JobRecord(_Record):
 
 
 @dataclass(frozen=True, slots=True)
+class FinishedJob(_Record):
+    """A job in a final state as the retention policy sees it (hairlook.store.Store.finished_jobs, delete_jobs)."""
+
+    id: str
+    status: JobStatus
+    batch_id: str | None
+    result_dir: str | None            # its published output folder (a succeeded job's), else None
+    finished_at: datetime
+
+    @classmethod
+    def from_row(cls, row: Mapping[str, Any]) -> FinishedJob:
+        return cls(id=row["id"], status=JobStatus(row["status"]), batch_id=row["batch_id"],
+                   result_dir=row["result_dir"], finished_at=row["finished_at"])
+
+
+@dataclass(frozen=True, slots=True)
 class BatchRecord(_Record):
     id: str
     kind: str                         # "wedge" | "turntable"
