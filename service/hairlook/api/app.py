@@ -23,6 +23,7 @@ from hairlook.api.routes import assets, batches, benchmarks, internal, jobs, sys
 from hairlook.api.web import router as web_router
 from hairlook.api.web.dashboard import router as dashboard_router
 from hairlook.config import Settings
+from hairlook.contract import ErrorBody
 from hairlook.schema.job import JobError
 from hairlook.store import (
     IdempotencyConflict,
@@ -111,18 +112,10 @@ def _install_errors(app: FastAPI) -> None:
         return _error(422, "; ".join(errors) or "invalid request", errors=errors)
 
 
-ERROR_SCHEMA = {
-    "title": "Error", "type": "object", "required": ["detail"],
-    "properties": {"detail": {"type": "string", "description": "one line: what was refused and why"},
-                   "errors": {"type": "array", "items": {"type": "string"},
-                              "description": "invalid requests and jobs: one line per field (path, value, "
-                                             "what is allowed)"}},
-}
-
-
 def _document_errors(app: FastAPI) -> None:
-    """The OpenAPI document says what the handlers above send: every 4xx body is ERROR_SCHEMA (not FastAPI's
-    default 422 body), writes may be 401, a cursor may be 400, a JSON body may be 400 (malformed)."""
+    """The OpenAPI document says what the handlers above send: every 4xx body is hairlook.contract.ErrorBody (as
+    the component HTTPValidationError, where FastAPI's own 422s point; not FastAPI's default 422 body), writes may
+    be 401, a cursor may be 400, a JSON body may be 400 (malformed)."""
     base = app.openapi
 
     def openapi() -> dict:
@@ -130,7 +123,7 @@ def _document_errors(app: FastAPI) -> None:
             return app.openapi_schema
         doc = base()
         schemas = doc.setdefault("components", {}).setdefault("schemas", {})
-        schemas["HTTPValidationError"] = ERROR_SCHEMA
+        schemas["HTTPValidationError"] = ErrorBody.model_json_schema()
         schemas.pop("ValidationError", None)
         for path, item in doc.get("paths", {}).items():
             for method, op in item.items():
@@ -144,7 +137,7 @@ def _document_errors(app: FastAPI) -> None:
                 if "application/json" in op.get("requestBody", {}).get("content", {}):
                     responses.setdefault("400", {"description": "a body that is not JSON"})
                 for status, r in responses.items():
-                    if status.startswith("4") and status != "422":
+                    if status.startswith("4"):
                         r.setdefault("content", {"application/json": {
                             "schema": {"$ref": "#/components/schemas/HTTPValidationError"}}})
         app.openapi_schema = doc

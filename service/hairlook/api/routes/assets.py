@@ -32,6 +32,7 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from hairlook.api.deps import Invalid, StrictJSONRoute, get_store, require_writer, state
 from hairlook.api.submission import asset_path, assets_dir
 from hairlook.config import Settings
+from hairlook.contract import Asset, AssetList, answer
 from hairlook.errors import AssetError
 from hairlook.schema.limits import Budget
 from hairlook.schema.sources import ASSET_PREFIX
@@ -173,7 +174,8 @@ def _keep(tmp: Path, final: Path) -> None:
                  "type": "object", "required": ["file"],
                  "properties": {"file": {"type": "string", "format": "binary",
                                          "description": "a .hair, .usd/.usda/.usdc/.usdz or .obj file"}}}}}}},
-             responses={200: {"description": "the same content was uploaded before: that asset"},
+             response_model=Asset, response_model_exclude_unset=True,
+             responses={200: {"model": Asset, "description": "the same content was uploaded before: that asset"},
                         400: {"description": "malformed multipart body or no 'file' part"},
                         401: {"description": "no or a bad token"},
                         413: {"description": "the file is over max_upload_bytes"},
@@ -225,7 +227,7 @@ async def upload_asset(request: Request) -> JSONResponse:
         except NotFound:
             existing = None
         if existing is not None and asset_path(settings, existing).is_file():
-            return JSONResponse(asset_view(existing), status_code=200,
+            return JSONResponse(answer(Asset, asset_view(existing)), status_code=200,
                                 headers={"Location": f"/v1/assets/{asset_id}"})
         # validate under the final name's extension (the loaders pick the format by it)
         checked = tmp.with_suffix(ext)   # still the upload's own (random) name: concurrent uploads never meet
@@ -239,14 +241,14 @@ async def upload_asset(request: Request) -> JSONResponse:
         kept = True
         rec, created = await anyio.to_thread.run_sync(
             lambda: store.add_asset(asset_id, filename, fmt, up.size))
-        return JSONResponse(asset_view(rec), status_code=201 if created else 200,
+        return JSONResponse(answer(Asset, asset_view(rec)), status_code=201 if created else 200,
                             headers={"Location": f"/v1/assets/{asset_id}"})
     finally:
         if not kept:
             tmp.unlink(missing_ok=True)
 
 
-@router.get("")
+@router.get("", response_model=AssetList, response_model_exclude_unset=True)
 async def list_assets(
     request: Request,
     kind: Annotated[str | None, Query(max_length=32, description="hair | obj | usd")] = None,
@@ -259,7 +261,8 @@ async def list_assets(
     return {"assets": [asset_view(r) for r in records], "next_cursor": next_cursor}
 
 
-@router.get("/{asset_id}", responses={404: {"description": "no such asset"}})
+@router.get("/{asset_id}", response_model=Asset, response_model_exclude_unset=True,
+            responses={404: {"description": "no such asset"}})
 async def get_asset(request: Request, asset_id: str) -> dict[str, Any]:
     store = get_store(request)
     rec = await anyio.to_thread.run_sync(store.get_asset, asset_id)

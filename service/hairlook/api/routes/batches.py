@@ -42,6 +42,7 @@ from hairlook.batches.turntable import (
     parse_spec,
 )
 from hairlook.batches.wedge import WedgeAxis
+from hairlook.contract import Batch, BatchCreated, BatchList, answer
 from hairlook.store import FINAL_STATES, BatchRecord, JobRecord, JobStatus
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"], route_class=StrictJSONRoute)
@@ -86,6 +87,7 @@ def _axes(raw: Any) -> list[WedgeAxis]:
 
 
 @router.post("", status_code=201, dependencies=[Depends(require_writer)], openapi_extra=_BATCH_BODY,
+             response_model=BatchCreated, response_model_exclude_unset=True,
              responses={400: {"description": "malformed JSON"}, 401: {"description": "no or a bad token"},
                         413: {"description": "body over max_job_bytes"},
                         415: {"description": "not application/json"},
@@ -125,8 +127,8 @@ async def create_batch(
             lambda: submission.submit_wedge(store, settings, base, axes, priority))
     if st.pool is not None:
         st.pool.wake()
-    return JSONResponse({"id": batch.id, "kind": batch.kind, "job_ids": job_ids, "count": len(job_ids),
-                         "url": f"/v1/batches/{batch.id}"},
+    return JSONResponse(answer(BatchCreated, {"id": batch.id, "kind": batch.kind, "job_ids": job_ids,
+                                              "count": len(job_ids), "url": f"/v1/batches/{batch.id}"}),
                         status_code=201, headers={"Location": f"/v1/batches/{batch.id}"})
 
 
@@ -156,7 +158,7 @@ def _summary(batch: BatchRecord, jobs: list[JobRecord], sheet: Path | None,
             "animation_webp": f"/v1/batches/{batch.id}/animation.webp" if animations.get("webp") else None}
 
 
-@router.get("")
+@router.get("", response_model=BatchList, response_model_exclude_unset=True)
 async def list_batches(
     request: Request,
     cursor: Annotated[str | None, Query(max_length=512)] = None,
@@ -169,7 +171,8 @@ async def list_batches(
                          "url": f"/v1/batches/{b.id}"} for b in records], "next_cursor": next_cursor}
 
 
-@router.get("/{batch_id}", responses={404: {"description": "no such batch"}})
+@router.get("/{batch_id}", response_model=Batch, response_model_exclude_unset=True,
+            responses={404: {"description": "no such batch"}})
 async def get_batch(request: Request, batch_id: str) -> dict[str, Any]:
     store = get_store(request)
     settings = state(request).settings

@@ -20,6 +20,15 @@ from fastapi.responses import JSONResponse, Response
 
 from hairlook.api.budgets import MODEL_ERROR_JOBS, cost_models
 from hairlook.api.deps import Invalid, StrictJSONRoute, get_store, read_json, require_writer
+from hairlook.contract import (
+    BenchExport,
+    BenchRun,
+    BenchRunDetail,
+    BenchRunList,
+    CostModel,
+    TradeTable,
+    answer,
+)
 from hairlook.quality import budget as budgets
 from hairlook.quality.knobs import KNOBS
 from hairlook.quality.regression import BASELINE_RUNS, RULE, Point, judge
@@ -257,6 +266,7 @@ _POST_BODY = {
 
 
 @router.post("", status_code=201, dependencies=[Depends(require_writer)], openapi_extra=_POST_BODY,
+             response_model=BenchRun, response_model_exclude_unset=True,
              responses={400: {"description": "malformed JSON"}, 401: {"description": "no or a bad token"},
                         413: {"description": "body over MAX_BENCH_BYTES"},
                         415: {"description": "not application/json"},
@@ -271,7 +281,8 @@ async def post_benchmarks(request: Request) -> JSONResponse:
         fields["results"], commit=fields["commit"], branch=fields["branch"], device=fields["device"],
         device_class=fields["device_class"], time=fields["time"], settings=fields["settings"],
         meta=fields["meta"]))
-    return JSONResponse(run_view(rec), status_code=201, headers={"Location": f"/v1/benchmarks/{rec.id}"})
+    return JSONResponse(answer(BenchRun, run_view(rec)), status_code=201,
+                        headers={"Location": f"/v1/benchmarks/{rec.id}"})
 
 
 Text = Annotated[str | None, Query(max_length=MAX_NAME)]
@@ -282,7 +293,7 @@ async def _runs(request: Request, **kw) -> tuple[list[BenchRunRecord], str | Non
     return await anyio.to_thread.run_sync(lambda: store.list_bench_runs(**kw))
 
 
-@router.get("")
+@router.get("", response_model=BenchRunList, response_model_exclude_unset=True)
 async def list_benchmarks(request: Request, device: Text = None, branch: Text = None, device_class: Text = None,
                           cursor: Annotated[str | None, Query(max_length=512)] = None,
                           limit: Annotated[int, Query(ge=1, le=500)] = 50,
@@ -294,7 +305,7 @@ async def list_benchmarks(request: Request, device: Text = None, branch: Text = 
     return {"runs": [run_view(r) for r in runs], "next_cursor": nxt}
 
 
-@router.get("/export.json")
+@router.get("/export.json", response_model=BenchExport, response_model_exclude_unset=True)
 async def export_json(request: Request, device: Text = None, branch: Text = None, device_class: Text = None,
                       limit: Annotated[int, Query(ge=1, le=EXPORT_MAX)] = EXPORT_MAX) -> JSONResponse:
     """The newest runs with their BMF results: {"runs": [{id, time, commit, branch, device, device_class,
@@ -302,7 +313,8 @@ async def export_json(request: Request, device: Text = None, branch: Text = None
     runs, _ = await _runs(request, device=device, branch=branch, device_class=device_class, limit=limit,
                           results=True)
     keep = ("id", "time", "commit", "branch", "device", "device_class", "settings", "results")
-    return JSONResponse({"runs": [{k: v for k, v in run_view(r).items() if k in keep} for r in runs]},
+    return JSONResponse(answer(BenchExport, {"runs": [{k: v for k, v in run_view(r).items() if k in keep}
+                                                      for r in runs]}),
                         headers={"Content-Disposition": 'attachment; filename="benchmarks.json"'})
 
 
@@ -329,7 +341,8 @@ async def export_csv(request: Request, device: Text = None, branch: Text = None,
                     headers={"Content-Disposition": 'attachment; filename="benchmarks.csv"'})
 
 
-@router.get("/trade", responses={404: {"description": "no trade table for that device class"}})
+@router.get("/trade", response_model=TradeTable, response_model_exclude_unset=True,
+            responses={404: {"description": "no trade table for that device class"}})
 async def latest_trade(request: Request,
                        device_class: Annotated[str, Query(max_length=64, description="hairpt backend")]
                        ) -> dict[str, Any]:
@@ -344,7 +357,7 @@ async def latest_trade(request: Request,
                       "knobs": r.knobs} for r in rows]}
 
 
-@router.get("/cost-model")
+@router.get("/cost-model", response_model=CostModel, response_model_exclude_unset=True)
 async def get_cost_model(request: Request,
                          device_class: Annotated[str, Query(max_length=64, description="hairpt backend")],
                          errors: Annotated[bool, Query(description="also the held-out error over the class's "
@@ -366,7 +379,8 @@ async def get_cost_model(request: Request,
     return await anyio.to_thread.run_sync(read)
 
 
-@router.get("/{run_id}", responses={404: {"description": "no such run"}})
+@router.get("/{run_id}", response_model=BenchRunDetail, response_model_exclude_unset=True,
+            responses={404: {"description": "no such run"}})
 async def get_benchmark(request: Request, run_id: str) -> dict[str, Any]:
     """One run with its results and each measure judged against its baseline (``rule``)."""
     store = get_store(request)

@@ -26,6 +26,15 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.datastructures import UploadFile
 
 from hairlook.api.deps import Invalid, StrictJSONRoute, get_store, require_worker, state
+from hairlook.contract import (
+    AttemptOutcome,
+    ClaimAnswer,
+    LeaseAnswer,
+    PreviewTaken,
+    ReuseAnswer,
+    WorkerKnown,
+    WorkerRegistered,
+)
 from hairlook.schema.job import JobError, parse_job_json
 from hairlook.schema.sources import ASSET_PREFIX
 from hairlook.store import JobRecord, JobStatus
@@ -107,7 +116,7 @@ async def _attempt_over(request: Request, job: JobRecord, worker_id: str) -> Non
         await anyio.to_thread.run_sync(clear_progress, data_dirs(state(request).settings)["outputs"], job.id)
 
 
-@router.post("/workers/{worker_id}")
+@router.post("/workers/{worker_id}", response_model=WorkerRegistered, response_model_exclude_unset=True)
 async def register_worker(request: Request, worker_id: WorkerId, body: Registration) -> dict[str, Any]:
     store = get_store(request)
     rec = await anyio.to_thread.run_sync(lambda: store.upsert_worker(
@@ -115,7 +124,8 @@ async def register_worker(request: Request, worker_id: WorkerId, body: Registrat
     return {"id": rec.id, "heartbeat_s": 10.0}
 
 
-@router.post("/workers/{worker_id}/heartbeat", responses={404: {"description": "no such job"}})
+@router.post("/workers/{worker_id}/heartbeat", response_model=WorkerKnown, response_model_exclude_unset=True,
+             responses={404: {"description": "no such job"}})
 async def worker_heartbeat(request: Request, worker_id: WorkerId, body: WorkerBeat) -> dict[str, Any]:
     store = get_store(request)
     known = await anyio.to_thread.run_sync(store.worker_heartbeat, worker_id, body.current_job)
@@ -144,9 +154,9 @@ def _remote_document(document: Any, assets_root: Path) -> tuple[Any, list[dict[s
     return out, list(assets.values())
 
 
-@router.post("/jobs/{job_id}/claim", responses={**_NO_JOB, 409: {"description": "the job cannot be claimed (not "
-                                                                               "queued, or it needs another "
-                                                                               "capability)"}})
+@router.post("/jobs/{job_id}/claim", response_model=ClaimAnswer, response_model_exclude_unset=True,
+             responses={**_NO_JOB, 409: {"description": "the job cannot be claimed (not queued, or it needs "
+                                                        "another capability)"}})
 async def claim_job(request: Request, job_id: JobId, body: Claim) -> dict[str, Any]:
     st = state(request)
     store = get_store(request)
@@ -165,7 +175,7 @@ async def claim_job(request: Request, job_id: JobId, body: Claim) -> dict[str, A
             "lease_s": lease_s, "assets": assets}
 
 
-@router.post("/jobs/{job_id}/heartbeat")
+@router.post("/jobs/{job_id}/heartbeat", response_model=LeaseAnswer, response_model_exclude_unset=True)
 async def job_heartbeat(request: Request, job_id: JobId, body: JobBeat) -> dict[str, Any]:
     st = state(request)
     store = get_store(request)
@@ -174,7 +184,8 @@ async def job_heartbeat(request: Request, job_id: JobId, body: JobBeat) -> dict[
     return {"held": hb.held, "cancel_requested": hb.cancel_requested, "lease_s": st.settings.lease_s}
 
 
-@router.post("/jobs/{job_id}/fail", responses=_NO_JOB)
+@router.post("/jobs/{job_id}/fail", response_model=AttemptOutcome, response_model_exclude_unset=True,
+             responses=_NO_JOB)
 async def fail_job(request: Request, job_id: JobId, body: Failure) -> dict[str, Any]:
     store = get_store(request)
     before = await anyio.to_thread.run_sync(store.get, job_id)
@@ -186,7 +197,8 @@ async def fail_job(request: Request, job_id: JobId, body: Failure) -> dict[str, 
     return {"status": None if status is None else status.value}
 
 
-@router.post("/jobs/{job_id}/canceled", responses=_NO_JOB)
+@router.post("/jobs/{job_id}/canceled", response_model=AttemptOutcome, response_model_exclude_unset=True,
+             responses=_NO_JOB)
 async def job_canceled(request: Request, job_id: JobId, body: Ack) -> dict[str, Any]:
     store = get_store(request)
     before = await anyio.to_thread.run_sync(store.get, job_id)
@@ -214,7 +226,7 @@ def _manifest(text: Any, count: int) -> list[str]:
     return names
 
 
-@router.post("/jobs/{job_id}/result",
+@router.post("/jobs/{job_id}/result", response_model=AttemptOutcome, response_model_exclude_unset=True,
              openapi_extra={"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
                  "type": "object", "required": ["worker_id", "attempt", "manifest", "files"],
                  "properties": {"worker_id": {"type": "string"}, "attempt": {"type": "integer"},
@@ -292,7 +304,7 @@ async def upload_result(request: Request, job_id: JobId) -> dict[str, Any]:
 _Count = Annotated[int, Query(ge=0, le=1 << 30)]
 
 
-@router.post("/jobs/{job_id}/preview",
+@router.post("/jobs/{job_id}/preview", response_model=PreviewTaken, response_model_exclude_unset=True,
              openapi_extra={"requestBody": {"required": True, "content": {"image/png": {"schema": {
                  "type": "string", "format": "binary"}}}}},
              responses={**_NO_JOB, 409: {"description": "the worker does not hold this attempt's lease"},
@@ -330,7 +342,7 @@ async def upload_preview(request: Request, job_id: JobId,
     return {"samples": samples}
 
 
-@router.post("/jobs/{job_id}/reuse",
+@router.post("/jobs/{job_id}/reuse", response_model=ReuseAnswer, response_model_exclude_unset=True,
              responses={**_NO_JOB, 409: {"description": "the worker does not hold this attempt's lease"}})
 async def reuse_result(request: Request, job_id: JobId, body: ReuseAsk) -> dict[str, Any]:
     """Answer the claimed job from the result of an earlier job with the same reuse key (hairlook.worker.reuse),

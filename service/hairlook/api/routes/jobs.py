@@ -20,6 +20,7 @@ from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from hairlook.api import submission
 from hairlook.api.budgets import budget_view
 from hairlook.api.deps import StrictJSONRoute, client_namespace, get_store, read_json, require_writer, state
+from hairlook.contract import Job, JobDetail, JobList, answer
 from hairlook.schema.job import TARGET_ERROR_SPP_CAP
 from hairlook.store import FINAL_STATES, JobRecord, JobStatus, NotFound, Store
 from hairlook.worker import data_dirs
@@ -69,7 +70,9 @@ _JOB_BODY = {
 
 
 @router.post("", status_code=201, dependencies=[Depends(require_writer)], openapi_extra=_JOB_BODY,
-             responses={200: {"description": "an Idempotency-Key replay: the job first submitted with it"},
+             response_model=Job, response_model_exclude_unset=True,
+             responses={200: {"model": Job, "description": "an Idempotency-Key replay: the job first submitted "
+                                                           "with it"},
                         400: {"description": "malformed JSON"}, 401: {"description": "no or a bad token"},
                         409: {"description": "Idempotency-Key reused for a different submission"},
                         413: {"description": "body over max_job_bytes"},
@@ -112,10 +115,10 @@ async def submit_job(
     headers = {"Location": f"/v1/jobs/{done.record.id}"}
     if not done.created:
         headers["Idempotent-Replayed"] = "true"
-    return JSONResponse(view, status_code=201 if done.created else 200, headers=headers)
+    return JSONResponse(answer(Job, view), status_code=201 if done.created else 200, headers=headers)
 
 
-@router.get("")
+@router.get("", response_model=JobList, response_model_exclude_unset=True)
 async def list_jobs(
     request: Request,
     status: JobStatus | None = None,
@@ -130,14 +133,16 @@ async def list_jobs(
     return {"jobs": [job_view(r) for r in records], "next_cursor": next_cursor}
 
 
-@router.get("/{job_id}", responses={404: {"description": "no such job"}})
+@router.get("/{job_id}", response_model=JobDetail, response_model_exclude_unset=True,
+            responses={404: {"description": "no such job"}})
 async def get_job(request: Request, job_id: str) -> dict[str, Any]:
     store = get_store(request)
     rec = await anyio.to_thread.run_sync(store.get, job_id)
     return {**job_view(rec, document=True), "budget": await anyio.to_thread.run_sync(budget_view, store, rec)}
 
 
-@router.post("/{job_id}/cancel", dependencies=[Depends(require_writer)],
+@router.post("/{job_id}/cancel", dependencies=[Depends(require_writer)], response_model=Job,
+             response_model_exclude_unset=True,
              responses={404: {"description": "no such job"}, 409: {"description": "the job has succeeded or failed"}})
 async def cancel_job(request: Request, job_id: str) -> dict[str, Any]:
     store = get_store(request)
@@ -145,7 +150,8 @@ async def cancel_job(request: Request, job_id: str) -> dict[str, Any]:
     return job_view(rec)
 
 
-@router.post("/{job_id}/retry", dependencies=[Depends(require_writer)],
+@router.post("/{job_id}/retry", dependencies=[Depends(require_writer)], response_model=Job,
+             response_model_exclude_unset=True,
              responses={404: {"description": "no such job"},
                         409: {"description": "only failed or canceled jobs can be retried"}})
 async def retry_job(request: Request, job_id: str) -> dict[str, Any]:

@@ -10,22 +10,24 @@ from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from hairlook.api.deps import StrictJSONRoute, get_store, state
+from hairlook.contract import Health, HealthUnavailable, WorkerList, answer
 
 router = APIRouter(route_class=StrictJSONRoute)
 
 
-@router.get("/healthz", tags=["system"], responses={503: {"description": "the job store does not answer"}})
+@router.get("/healthz", tags=["system"], response_model=Health, response_model_exclude_unset=True,
+            responses={503: {"model": HealthUnavailable, "description": "the job store does not answer"}})
 async def healthz(request: Request) -> JSONResponse:
     st = state(request)
     if st.store is None:
-        return JSONResponse({"status": "starting"}, status_code=503)
+        return JSONResponse(answer(HealthUnavailable, {"status": "starting"}), status_code=503)
     try:
         await anyio.to_thread.run_sync(st.store.counts)
     except Exception as e:
-        return JSONResponse({"status": "unavailable", "detail": f"the job store does not answer: "
-                                                                f"{type(e).__name__}"}, status_code=503)
+        return JSONResponse(answer(HealthUnavailable, {"status": "unavailable", "detail": f"the job store does "
+                                                       f"not answer: {type(e).__name__}"}), status_code=503)
     workers = len(st.pool.workers) if st.pool is not None else 0
-    return JSONResponse({"status": "ok", "store": st.store.backend, "workers": workers})
+    return JSONResponse(answer(Health, {"status": "ok", "store": st.store.backend, "workers": workers}))
 
 
 @router.get("/metrics", tags=["system"], response_class=Response,
@@ -36,7 +38,7 @@ async def metrics(request: Request) -> Response:
     return Response(body, media_type=CONTENT_TYPE_LATEST)
 
 
-@router.get("/v1/workers", tags=["workers"])
+@router.get("/v1/workers", tags=["workers"], response_model=WorkerList, response_model_exclude_unset=True)
 async def list_workers(request: Request) -> dict[str, Any]:
     store = get_store(request)
     st = state(request)

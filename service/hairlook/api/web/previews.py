@@ -24,21 +24,21 @@ import tempfile
 import threading
 from collections import OrderedDict
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 import anyio
 import numpy as np
 from fastapi import APIRouter, HTTPException, Query, Request, Response
 
 from hairlook.api.deps import Invalid, StrictJSONRoute, get_store
+from hairlook.contract import AovName, Comparison, JobAovs, JobSchemaDocument
 from hairlook.images.io import linear_to_srgb, read_exr, tonemap_preview, write_png
 from hairlook.schema.job import job_json_schema
 from hairlook.store import JobStatus
 
 router = APIRouter(route_class=StrictJSONRoute)
 
-View = Literal["beauty", "denoised", "albedo", "specular_albedo", "normal", "depth", "roughness", "ids",
-               "model_ids", "alpha"]
+View = AovName   # the views, as the contract names them (the aovs answer and the query parameters)
 # view -> (channels in the EXR, whether exposure applies)
 VIEWS: dict[str, tuple[tuple[str, ...], bool]] = {
     "beauty": (("R", "G", "B"), True),
@@ -52,6 +52,7 @@ VIEWS: dict[str, tuple[tuple[str, ...], bool]] = {
     "model_ids": (("hair.model_id",), False),
     "alpha": (("A",), False),
 }
+assert tuple(VIEWS) == get_args(View), "VIEWS and hairlook.contract.AovName name the same views"
 NO_HIT_DEPTH = 1.0e9          # hairpt writes 1e10 where the camera ray hits nothing
 CACHE_ENTRIES = 8
 CACHE_BYTES = 256 << 20
@@ -181,13 +182,13 @@ def _png(img8: np.ndarray, headers: dict[str, str] | None = None) -> Response:
 
 
 # ------------------------------------------------------------------------------------------------ routes
-@router.get("/v1/schema/job", tags=["schema"])
+@router.get("/v1/schema/job", tags=["schema"], response_model=JobSchemaDocument)
 async def get_job_schema() -> dict[str, Any]:
     """The job document's JSON Schema (api/job.schema.json): fields, defaults, ranges, enums, descriptions."""
     return job_json_schema()
 
 
-@router.get("/v1/jobs/{job_id}/aovs", tags=["previews"],
+@router.get("/v1/jobs/{job_id}/aovs", tags=["previews"], response_model=JobAovs, response_model_exclude_unset=True,
             responses={404: {"description": "no such job, or it has no render.exr"},
                        409: {"description": "the job has not succeeded"}})
 async def get_job_aovs(request: Request, job_id: str) -> dict[str, Any]:
@@ -298,7 +299,8 @@ async def get_compare_png(
     return await anyio.to_thread.run_sync(make)
 
 
-@router.get("/v1/compare", tags=["previews"], responses=_COMPARE_ERRORS)
+@router.get("/v1/compare", tags=["previews"], response_model=Comparison, response_model_exclude_unset=True,
+            responses=_COMPARE_ERRORS)
 async def get_compare(
     request: Request,
     a: Annotated[str, _A], b: Annotated[str, _B],
