@@ -126,9 +126,10 @@ def test_unreachable_server(ck, tmp_path):
 
 
 def test_client_imports_no_service_internals():
+    # the API's models (hairlook.contract, on the store's JobStatus) are the client's too; the service is not
     code = ("import sys, hairlook.client.commands, hairlook.client.http; "
-            "bad = [m for m in sys.modules if m.split('.')[:2] in (['hairlook', 'api'], ['hairlook', 'worker'], "
-            "['hairlook', 'store'])]; print(bad); sys.exit(1 if bad else 0)")
+            "bad = [m for m in sys.modules if m.split('.')[:2] in (['hairlook', 'api'], ['hairlook', 'worker'])]; "
+            "print(bad); sys.exit(1 if bad or 'hairlook.contract' not in sys.modules else 0)")
     p = subprocess.run([str(VENV_PYTHON), "-c", code], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stdout + p.stderr
 

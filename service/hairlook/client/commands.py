@@ -4,7 +4,8 @@ to a running ``hairlook serve`` over HTTP (hairlook.client.http).
 The service is --server, else HAIRLOOK_SERVER (Settings.server); the token is --token, else the first of
 HAIRLOOK_API_TOKEN. Exit codes: 0 done, 1 the job failed or was canceled (or an output could not be written),
 2 the service refused the request (4xx: its detail and field errors on stderr; 401: a token is needed) or a local
-input is bad, 3 the service cannot be reached, 4 the service failed (5xx).
+input is bad, 3 the service cannot be reached, 4 the service failed (5xx) or answered with a body that is not its
+contract's (hairlook.contract).
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-if TYPE_CHECKING:   # the HTTP client (httpx) loads only when a client command runs
+if TYPE_CHECKING:   # the HTTP client (httpx) and the contract load only when a client command runs
     from hairlook.client.http import ClientError, HairlookClient
+    from hairlook.contract import Job, JobDetail, JobEvent, JobStatus
 
 EXIT_JOB_FAILED = 1
 EXIT_REFUSED = 2
@@ -80,7 +82,7 @@ def _report(e: ClientError, server: str) -> int:
         if e.errors and "; ".join(e.errors) != e.detail:
             for line in e.errors:
                 _err(f"  {line}")
-        return EXIT_REFUSED if e.status < 500 else EXIT_SERVER_ERROR
+        return EXIT_REFUSED if 400 <= e.status < 500 else EXIT_SERVER_ERROR
     _err(f"hairlook: {e}")
     return EXIT_SERVER_ERROR
 
@@ -107,16 +109,16 @@ class _WaitBar:
     def __init__(self, quiet: bool):
         self.quiet, self.bar = quiet, None
 
-    def __call__(self, job: dict[str, Any]) -> None:
+    def __call__(self, job: JobEvent | JobDetail) -> None:
         if self.quiet:
             return
-        status = str(job.get("status", "?"))
+        status = job.status.value
         if self.bar is None:
             from tqdm import tqdm
 
             self.bar = tqdm(total=100, file=sys.stderr, dynamic_ncols=True, desc=f"{status:>9}",
                             bar_format="{desc} {percentage:3.0f}%|{bar}| [{elapsed}]")
-        progress = 1.0 if status == "succeeded" else float(job.get("progress") or 0.0)
+        progress = 1.0 if status == "succeeded" else float(job.progress or 0.0)
         self.bar.n = round(min(max(progress, 0.0), 1.0) * 100, 1)
         self.bar.set_description_str(f"{status:>9}", refresh=False)
         self.bar.refresh()
@@ -133,10 +135,10 @@ def _safe_output(name: str, url: Any) -> bool:
             and name not in (".", "..") and "/" not in name and "\\" not in name and "\0" not in name)
 
 
-def _download_outputs(client: HairlookClient, job: dict[str, Any], out: Path) -> int:
-    outputs = job.get("outputs") or {}
+def _download_outputs(client: HairlookClient, job: JobDetail, out: Path) -> int:
+    outputs = job.outputs
     if not outputs:
-        _err(f"hairlook: job {job['id']} succeeded but the service lists no outputs")
+        _err(f"hairlook: job {job.id} succeeded but the service lists no outputs")
         return EXIT_JOB_FAILED
     for name, url in outputs.items():
         if not _safe_output(name, url):
@@ -151,17 +153,17 @@ def _download_outputs(client: HairlookClient, job: dict[str, Any], out: Path) ->
     return 0
 
 
-def _finish(client: HairlookClient, job: dict[str, Any], out: str | None) -> int:
-    status = job.get("status")
+def _finish(client: HairlookClient, job: JobDetail, out: str | None) -> int:
+    status = job.status.value
     if status == "succeeded":
-        folder = Path(out) if out else Path(job["id"])
+        folder = Path(out) if out else Path(job.id)
         return _download_outputs(client, job, folder)
-    error = job.get("error")
+    error = job.error
     if status == "failed":
-        kind = f" ({job['error_kind']})" if job.get("error_kind") else ""
-        _err(f"hairlook: job {job['id']} failed{kind}: {error or 'no reason given'}")
+        kind = f" ({job.error_kind})" if job.error_kind else ""
+        _err(f"hairlook: job {job.id} failed{kind}: {error or 'no reason given'}")
     else:
-        _err(f"hairlook: job {job['id']} was canceled" + (f": {error}" if error else ""))
+        _err(f"hairlook: job {job.id} was canceled" + (f": {error}" if error else ""))
     return EXIT_JOB_FAILED
 
 
@@ -181,15 +183,15 @@ def cmd_submit(args: argparse.Namespace) -> int:
         job, created = client.submit(body, priority=args.priority, tags=args.tag or (), requires=args.requires,
                                      time_limit_s=args.time_limit, max_attempts=args.max_attempts,
                                      idempotency_key=args.idempotency_key)
-        print(job["id"], flush=True)
+        print(job.id, flush=True)
         if not created:
-            _err(f"hairlook: Idempotency-Key {args.idempotency_key!r} was used before: job {job['id']} "
-                 f"({job.get('status')})")
+            _err(f"hairlook: Idempotency-Key {args.idempotency_key!r} was used before: job {job.id} "
+                 f"({job.status.value})")
         if not args.wait:
             return 0
         bar = _WaitBar(args.quiet)
         try:
-            final = client.wait(job["id"], bar)
+            final = client.wait(job.id, bar)
         finally:
             bar.close()
         return _finish(client, final, args.out)
@@ -212,12 +214,15 @@ def _one_line(text: Any, width: int = 60) -> str:
     return line if len(line) <= width else line[: width - 1] + "…"
 
 
-def format_jobs_table(jobs: list[dict[str, Any]]) -> str:
+def _json_of(job: Job | JobDetail) -> dict[str, Any]:
+    """The job as the service sent it (the keys it has, none it lacks)."""
+    return job.model_dump(mode="json", exclude_unset=True)
+
+
+def format_jobs_table(jobs: list[Job]) -> str:
     cols = ("id", "status", "progress", "tags", "created", "device", "error")
-    rows = [[str(j.get("id", "")), str(j.get("status", "")),
-             f"{float(j.get('progress') or 0.0) * 100:.0f}%",
-             ",".join(j.get("tags") or ()), _when(j.get("created_at")), str(j.get("device") or ""),
-             _one_line(j.get("error"))] for j in jobs]
+    rows = [[j.id, j.status.value, f"{float(j.progress or 0.0) * 100:.0f}%", ",".join(j.tags),
+             _when(j.created_at), str(j.device or ""), _one_line(j.error)] for j in jobs]
     widths = [max(len(c), *(len(r[i]) for r in rows)) if rows else len(c) for i, c in enumerate(cols)]
     lines = ["  ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True)).rstrip()]
     lines += ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows]
@@ -233,7 +238,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
         jobs = list(client.iter_jobs(status=args.status, tag=args.tag, batch=args.batch,
                                      limit=args.limit or None, page_size=args.page_size))
         if args.json:
-            print(json.dumps(jobs, indent=1))
+            print(json.dumps([_json_of(j) for j in jobs], indent=1))
         elif not jobs:
             print("no jobs")
         else:
@@ -248,22 +253,22 @@ _SHOW = ("id", "status", "progress", "priority", "tags", "batch_id", "requires",
          "created_at", "started_at", "finished_at", "time_limit_s", "error", "reused_from", "timings", "outputs")
 
 
-def format_job(job: dict[str, Any]) -> str:
+def format_job(job: Job | JobDetail) -> str:
     lines = []
     for key in _SHOW:
-        v = job.get(key)
+        v = getattr(job, key)
         if key == "progress":
             v = f"{float(v or 0.0) * 100:.0f}%"
+        elif key == "status":
+            v = v.value + (" (cancel requested)" if v.value == "running" and job.cancel_requested else "")
         elif key == "attempts":
-            v = f"{v} of {job.get('max_attempts')}"
+            v = f"{v} of {job.max_attempts}"
         elif key == "tags":
             v = ", ".join(v or ()) or None
         elif key.endswith("_at"):
             v = _when(v) or None
-        elif key == "error" and v and job.get("error_kind"):
-            v = f"{v} ({job['error_kind']})"
-        elif key == "status" and v == "running" and job.get("cancel_requested"):
-            v = "running (cancel requested)"
+        elif key == "error" and v and job.error_kind:
+            v = f"{v} ({job.error_kind})"
         elif key == "outputs":
             v = ", ".join(v or {}) or None
         elif key == "timings":
@@ -279,7 +284,7 @@ def format_job(job: dict[str, Any]) -> str:
 def cmd_job_show(args: argparse.Namespace) -> int:
     def run(client: HairlookClient) -> int:
         job = client.get_job(args.id)
-        print(json.dumps(job, indent=1) if args.json else format_job(job))
+        print(json.dumps(_json_of(job), indent=1) if args.json else format_job(job))
         return 0
 
     return _run(args, run)
@@ -288,10 +293,10 @@ def cmd_job_show(args: argparse.Namespace) -> int:
 def cmd_job_cancel(args: argparse.Namespace) -> int:
     def run(client: HairlookClient) -> int:
         job = client.cancel_job(args.id)
-        status = job.get("status")
-        if status == "running" and job.get("cancel_requested"):
+        status = job.status.value
+        if status == "running" and job.cancel_requested:
             status = "running (cancel requested; the worker stops it)"
-        print(f"{job.get('id', args.id)}: {status}")
+        print(f"{job.id}: {status}")
         return 0
 
     return _run(args, run)
@@ -303,6 +308,16 @@ def _connection_args(p: argparse.ArgumentParser) -> None:
                    help="the service (default HAIRLOOK_SERVER, else http://127.0.0.1:8000)")
     p.add_argument("--token", default=None, metavar="T",
                    help="bearer token for writes (default: the first of HAIRLOOK_API_TOKEN)")
+
+
+def _job_status(text: str) -> JobStatus:
+    from hairlook.contract import JobStatus  # the service's statuses, loaded only when --status is given
+
+    try:
+        return JobStatus(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a job status; one of: "
+                                         f"{', '.join(s.value for s in JobStatus)}") from None
 
 
 def _positive_seconds(text: str) -> float:
@@ -338,7 +353,8 @@ def add_client_parsers(sub: argparse._SubParsersAction, job_sub: argparse._SubPa
 
     j = sub.add_parser("jobs", help="list the service's jobs, newest first")
     _connection_args(j)
-    j.add_argument("--status", default=None, choices=["queued", "running", "succeeded", "failed", "canceled"])
+    j.add_argument("--status", default=None, type=_job_status, metavar="STATUS",
+                   help="only jobs in this status (one of the service's job statuses)")
     j.add_argument("--tag", default=None, metavar="T")
     j.add_argument("--batch", default=None, metavar="B", help="jobs of this batch")
     j.add_argument("--limit", type=int, default=50, metavar="N", help="at most N jobs (default 50; 0: all)")

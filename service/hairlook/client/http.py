@@ -1,8 +1,11 @@
 """A small synchronous HTTP client of the render service's /v1 API (httpx), for the command line and scripts.
 
-It talks HTTP only. Every failure is one of two exceptions that carry a one-line message: ``Unreachable`` (no
-connection, or the connection broke) and ``ApiError`` (the service answered with a 4xx / 5xx; its ``detail``
-and ``errors`` are kept). The bearer token is sent in a header and appears in no message or repr.
+It talks HTTP only, and reads every answer with the service's own models (hairlook.contract: a ``Job``, a
+``JobDetail``, a ``JobList`` page, the events' ``JobEvent``), so the statuses and keys it knows are the service's.
+Every failure is one of two exceptions that carry a one-line message: ``Unreachable`` (no connection, or the
+connection broke) and ``ApiError`` (the service answered with a 4xx / 5xx, its ``detail`` and ``errors`` kept; or
+with a body that does not fit the contract). The bearer token is sent in a header and appears in no message or
+repr.
 """
 
 from __future__ import annotations
@@ -12,12 +15,25 @@ import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TypeVar
 from urllib.parse import quote
 
 import httpx
+from pydantic import BaseModel, ValidationError
 
-FINAL = frozenset({"succeeded", "failed", "canceled"})
+from hairlook.contract import (
+    FINAL_STATES,
+    ErrorBody,
+    Job,
+    JobDetail,
+    JobEvent,
+    JobList,
+    JobStatus,
+    PreviewEvent,
+    parse,
+)
+
+M = TypeVar("M", bound=BaseModel)
 DEFAULT_TIMEOUT_S = 30.0
 # The service sends a keep-alive comment every 15 s on an idle event stream; a stream silent for this long
 # has dropped.
@@ -60,6 +76,12 @@ def _reason(e: httpx.TransportError) -> str:
 def _api_error(r: httpx.Response) -> ApiError:
     detail: str = r.reason_phrase or f"HTTP {r.status_code}"
     errors: list[str] = []
+    try:   # the service's error body
+        known = parse(ErrorBody, r.content)
+        return ApiError(r.status_code, known.detail, known.errors or [], method=r.request.method,
+                        url=str(r.request.url))
+    except ValidationError:
+        pass   # a proxy's or another server's answer: whatever it says
     try:
         body = r.json()
     except (ValueError, UnicodeDecodeError):
@@ -131,18 +153,13 @@ class HairlookClient:
             raise _api_error(r)
         return r
 
-    def _json(self, method: str, path: str, **kw) -> Any:
-        r = self._request(method, path, **kw)
-        try:
-            return r.json()
-        except ValueError:
-            raise ApiError(r.status_code, f"the answer to {method} {path} is not JSON", method=method,
-                           url=str(r.request.url)) from None
+    def _answer(self, model: type[M], method: str, path: str, **kw) -> M:
+        return _parse_answer(model, self._request(method, path, **kw))
 
     # ------------------------------------------------------------------------------------------ jobs
     def submit(self, body: bytes, *, priority: int | None = None, tags: list[str] | tuple[str, ...] = (),
                requires: str | None = None, time_limit_s: float | None = None, max_attempts: int | None = None,
-               idempotency_key: str | None = None) -> tuple[dict[str, Any], bool]:
+               idempotency_key: str | None = None) -> tuple[Job, bool]:
         """POST /v1/jobs with ``body`` (a job document's bytes, sent as they are). Returns (the job, created):
         created is False for an Idempotency-Key replay (the job first submitted with the key)."""
         params: list[tuple[str, str]] = []
@@ -159,24 +176,24 @@ class HairlookClient:
         if idempotency_key is not None:
             headers["Idempotency-Key"] = idempotency_key
         r = self._request("POST", "/v1/jobs", content=body, params=params, headers=headers)
-        return r.json(), r.status_code == 201
+        return _parse_answer(Job, r), r.status_code == 201
 
-    def get_job(self, job_id: str) -> dict[str, Any]:
-        return self._json("GET", f"/v1/jobs/{_seg(job_id)}")
+    def get_job(self, job_id: str) -> JobDetail:
+        return self._answer(JobDetail, "GET", f"/v1/jobs/{_seg(job_id)}")
 
-    def cancel_job(self, job_id: str) -> dict[str, Any]:
-        return self._json("POST", f"/v1/jobs/{_seg(job_id)}/cancel")
+    def cancel_job(self, job_id: str) -> Job:
+        return self._answer(Job, "POST", f"/v1/jobs/{_seg(job_id)}/cancel")
 
-    def list_page(self, *, status: str | None = None, tag: str | None = None, batch: str | None = None,
-                  cursor: str | None = None, limit: int = 50) -> tuple[list[dict[str, Any]], str | None]:
+    def list_page(self, *, status: JobStatus | None = None, tag: str | None = None, batch: str | None = None,
+                  cursor: str | None = None, limit: int = 50) -> tuple[list[Job], str | None]:
         """One page of GET /v1/jobs: (jobs, next cursor or None)."""
         params = {k: v for k, v in (("status", status), ("tag", tag), ("batch", batch), ("cursor", cursor))
                   if v is not None}
-        page = self._json("GET", "/v1/jobs", params={**params, "limit": str(limit)})
-        return list(page.get("jobs") or []), page.get("next_cursor")
+        page = self._answer(JobList, "GET", "/v1/jobs", params={**params, "limit": str(limit)})
+        return page.jobs, page.next_cursor
 
-    def iter_jobs(self, *, status: str | None = None, tag: str | None = None, batch: str | None = None,
-                  limit: int | None = 50, page_size: int = 100) -> Iterator[dict[str, Any]]:
+    def iter_jobs(self, *, status: JobStatus | None = None, tag: str | None = None, batch: str | None = None,
+                  limit: int | None = 50, page_size: int = 100) -> Iterator[Job]:
         """Jobs newest first across pages (following next_cursor), at most ``limit`` of them (None: all)."""
         cursor, seen = None, 0
         while True:
@@ -190,9 +207,10 @@ class HairlookClient:
             if not cursor or not jobs:
                 return
 
-    def events(self, job_id: str) -> Iterator[tuple[str, dict[str, Any]]]:
-        """The job's server-sent events as (event, data) until the stream ends (after a final status).
-        A dropped stream raises Unreachable; a 404 raises ApiError before the first event."""
+    def events(self, job_id: str) -> Iterator[tuple[str, JobEvent | PreviewEvent]]:
+        """The job's server-sent events as (event, data) until the stream ends (after a final status): ``status``
+        and ``progress`` events as JobEvents, ``preview`` events as PreviewEvents (others, and data that does not
+        fit, are skipped). A dropped stream raises Unreachable; a 404 raises ApiError before the first event."""
         timeout = httpx.Timeout(DEFAULT_TIMEOUT_S, read=EVENTS_READ_TIMEOUT_S)
         try:
             with self._http.stream("GET", f"/v1/jobs/{_seg(job_id)}/events", timeout=timeout,
@@ -201,12 +219,13 @@ class HairlookClient:
                     r.read()
                     raise _api_error(r)
                 for event, data in parse_sse(r.iter_lines()):
-                    try:
-                        payload = json.loads(data)
-                    except ValueError:
+                    model = _EVENTS.get(event)
+                    if model is None:
                         continue
-                    if isinstance(payload, dict):
-                        yield event, payload
+                    try:
+                        yield event, parse(model, data)
+                    except ValidationError:
+                        continue
         except httpx.TransportError as e:
             raise Unreachable(self.server, _reason(e)) from None
 
@@ -230,16 +249,18 @@ class HairlookClient:
             part.unlink(missing_ok=True)
         return dest
 
-    def wait(self, job_id: str, on_update: Callable[[dict[str, Any]], None] | None = None, *,
-             poll_s: float = 0.5, reconnect_s: float = 30.0) -> dict[str, Any]:
-        """Follow the job until it is final and return it as GET /v1/jobs/{id} shows it then. Updates come from
-        the event stream; once it drops, from polling the job (a service that stays unreachable for
-        ``reconnect_s`` seconds raises Unreachable)."""
+    def wait(self, job_id: str, on_update: Callable[[JobEvent | JobDetail], None] | None = None, *,
+             poll_s: float = 0.5, reconnect_s: float = 30.0) -> JobDetail:
+        """Follow the job until it is final and return it as GET /v1/jobs/{id} shows it then. Updates (the
+        status and progress events, or the polled job) come from the event stream; once it drops, from polling
+        the job (a service that stays unreachable for ``reconnect_s`` seconds raises Unreachable)."""
         notify = on_update or (lambda _job: None)
         try:
             for _event, data in self.events(job_id):
+                if not isinstance(data, JobEvent):
+                    continue
                 notify(data)
-                if data.get("status") in FINAL:
+                if data.status in FINAL_STATES:
                     return self.get_job(job_id)
         except Unreachable:
             pass
@@ -256,9 +277,26 @@ class HairlookClient:
                 continue
             down_since = None
             notify(job)
-            if job.get("status") in FINAL:
+            if job.status in FINAL_STATES:
                 return job
             time.sleep(poll_s)
+
+
+_EVENTS: dict[str, type[JobEvent] | type[PreviewEvent]] = {"status": JobEvent, "progress": JobEvent,
+                                                           "preview": PreviewEvent}
+
+
+def _parse_answer(model: type[M], r: httpx.Response) -> M:
+    """A 2xx answer as ``model`` (ApiError when it is not JSON or does not fit: not this service, or another
+    version of its contract)."""
+    try:
+        return parse(model, r.content)
+    except ValidationError as e:
+        first = e.errors()[0] if e.error_count() else {}
+        where = ".".join(str(p) for p in first.get("loc", ())) or "the body"
+        raise ApiError(r.status_code, f"the answer to {r.request.method} {r.request.url.path} is not a "
+                                      f"{model.__name__} of this service's API ({where}: {first.get('msg', e)})",
+                       method=r.request.method, url=str(r.request.url)) from None
 
 
 def _seg(text: str) -> str:

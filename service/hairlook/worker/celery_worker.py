@@ -111,7 +111,7 @@ class WorkerRuntime:
         log.info("%s: job %s attempt %d on %s", self.id, job.id, job.attempts, self.slot.uuid or "default")
         try:
             try:
-                files = {a["id"]: self.client.fetch_asset(a, self.assets) for a in job.assets}
+                files = {a.id: self.client.fetch_asset(a, self.assets) for a in job.assets}
             except Exception as e:
                 status = port.fail(job.id, self.id, f"the worker could not fetch the job's assets: {e}",
                                    "io", True)

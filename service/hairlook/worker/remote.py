@@ -3,7 +3,8 @@ token. ``ApiPort`` is the JobPort of hairlook.worker.attempt for a job claimed t
 (multipart) and published by the API, so a worker needs no database and no shared output folder.
 
 Calls that report an outcome are retried for a while when the API does not answer (it may be restarting);
-a heartbeat is not (the next one follows soon, and a lease outlives several missed beats).
+a heartbeat is not (the next one follows soon, and a lease outlives several missed beats). Every answer is read
+with the API's own models (hairlook.contract): a body that does not fit them is an ApiMismatch, never a guess.
 """
 
 from __future__ import annotations
@@ -15,16 +16,30 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import httpx
+from pydantic import BaseModel, ValidationError
 
+from hairlook.contract import (
+    AttemptOutcome,
+    ClaimAnswer,
+    ClaimAsset,
+    ErrorBody,
+    JobStatus,
+    LeaseAnswer,
+    ReuseAnswer,
+    WorkerKnown,
+    WorkerRegistered,
+    parse,
+)
 from hairlook.schema.sources import ASSET_PREFIX
-from hairlook.store import Heartbeat, JobStatus
+from hairlook.store import Heartbeat
 from hairlook.worker.attempt import strip_non_outputs
 from hairlook.worker.reuse import Reused
 
 log = logging.getLogger("hairlook.worker.remote")
+M = TypeVar("M", bound=BaseModel)
 
 REPORT_RETRY_S = 120.0        # how long an outcome report keeps trying to reach the API
 PREVIEW_TIMEOUT_S = 10.0      # a progress preview is sent once, never retried: the next one follows
@@ -32,6 +47,18 @@ PREVIEW_TIMEOUT_S = 10.0      # a progress preview is sent once, never retried: 
 
 class ApiUnavailable(RuntimeError):
     """The API did not answer (or answered 5xx) for longer than the call may wait."""
+
+
+class ApiMismatch(RuntimeError):
+    """The API answered with a body that is not its contract's (another version of the service?)."""
+
+
+def _answer(model: type[M], r: httpx.Response, what: str) -> M:
+    try:
+        return parse(model, r.content)
+    except ValidationError as e:
+        raise ApiMismatch(f"{what}: the API's answer is not a {model.__name__} ({e.error_count()} error(s): "
+                          f"{e.errors()[0].get('msg') if e.error_count() else e})") from None
 
 
 @dataclass(frozen=True)
@@ -44,7 +71,7 @@ class ClaimedJob:
     max_attempts: int
     time_limit_s: float | None
     lease_s: float
-    assets: tuple[dict[str, Any], ...]
+    assets: tuple[ClaimAsset, ...]
 
 
 class ApiClient:
@@ -76,20 +103,22 @@ class ApiClient:
     @staticmethod
     def _detail(r: httpx.Response) -> str:
         try:
-            return str(r.json().get("detail", r.text))
-        except ValueError:
+            return parse(ErrorBody, r.content).detail
+        except ValidationError:
             return r.text[:300]
 
     # ---- workers
-    def register(self, worker_id: str, *, name: str, devices: list[dict[str, Any]], queues: list[str]) -> None:
+    def register(self, worker_id: str, *, name: str, devices: list[dict[str, Any]],
+                 queues: list[str]) -> WorkerRegistered:
         r = self._call("POST", f"/v1/internal/workers/{worker_id}",
                        json={"name": name, "devices": devices, "queues": queues})
         if r.status_code != 200:
             raise RuntimeError(f"the API refused this worker's registration: {r.status_code} {self._detail(r)}")
+        return _answer(WorkerRegistered, r, f"registration of {worker_id}")
 
     def worker_heartbeat(self, worker_id: str, current_job: str | None) -> bool:
         r = self._call("POST", f"/v1/internal/workers/{worker_id}/heartbeat", json={"current_job": current_job})
-        return r.status_code == 200 and bool(r.json().get("known"))
+        return r.status_code == 200 and _answer(WorkerKnown, r, f"heartbeat of {worker_id}").known
 
     # ---- jobs
     def claim(self, job_id: str, worker_id: str, capabilities: list[str]) -> ClaimedJob | None:
@@ -101,24 +130,23 @@ class ApiClient:
             return None
         if r.status_code != 200:
             raise RuntimeError(f"claim of job {job_id}: {r.status_code} {self._detail(r)}")
-        body = r.json()
-        j = body["job"]
-        return ClaimedJob(j["id"], j["document"], j["attempts"], j["max_attempts"], j.get("time_limit_s"),
-                          float(body["lease_s"]), tuple(body.get("assets") or ()))
+        body = _answer(ClaimAnswer, r, f"claim of job {job_id}")
+        j = body.job
+        return ClaimedJob(j.id, j.document, j.attempts, j.max_attempts, j.time_limit_s, float(body.lease_s),
+                          tuple(body.assets))
 
     def heartbeat(self, job_id: str, worker_id: str, lease_s: float, progress: float | None = None) -> Heartbeat:
         r = self._call("POST", f"/v1/internal/jobs/{job_id}/heartbeat",
                        json={"worker_id": worker_id, "progress": progress})
         if r.status_code != 200:
             raise ApiUnavailable(f"heartbeat of job {job_id}: {r.status_code} {self._detail(r)}")
-        body = r.json()
-        return Heartbeat(held=bool(body["held"]), cancel_requested=bool(body.get("cancel_requested")))
+        body = _answer(LeaseAnswer, r, f"heartbeat of job {job_id}")
+        return Heartbeat(held=body.held, cancel_requested=body.cancel_requested)
 
     def _status(self, r: httpx.Response, what: str) -> JobStatus | None:
         if r.status_code != 200:
             raise RuntimeError(f"{what}: {r.status_code} {self._detail(r)}")
-        s = r.json().get("status")
-        return None if s is None else JobStatus(s)
+        return _answer(AttemptOutcome, r, what).status
 
     def fail(self, job_id: str, worker_id: str, error: str, kind: str, transient: bool,
              seconds: float = 0.0) -> JobStatus | None:
@@ -182,15 +210,14 @@ class ApiClient:
             return Reused(None, "")
         if r.status_code != 200:
             raise RuntimeError(f"reuse lookup of job {job_id}: {r.status_code} {self._detail(r)}")
-        body = r.json()
-        if not body.get("reused_from"):
+        body = _answer(ReuseAnswer, r, f"reuse lookup of job {job_id}")
+        if not body.reused_from:
             return None
-        s = body.get("status")
-        return Reused(None if s is None else JobStatus(s), str(body["reused_from"]))
+        return Reused(body.status, body.reused_from)
 
-    def fetch_asset(self, asset: dict[str, Any], cache: Path) -> Path:
+    def fetch_asset(self, asset: ClaimAsset, cache: Path) -> Path:
         """The uploaded asset in the worker's cache (downloaded once; its SHA-256 is its id)."""
-        ident, filename = asset["id"], asset["file"]
+        ident, filename = asset.id, asset.file
         if "/" in filename or filename.startswith(".") or not filename.startswith(ident):
             raise RuntimeError(f"asset {ident}: unexpected file name {filename!r}")
         dest = cache / filename
