@@ -35,11 +35,14 @@ def make_server(tmp_path):
         s.stop()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def server(tmp_path_factory):
-    """One service shared by a module's tests: 1 worker, lease 3 s, jobs of at most 200 kB."""
+    """One service for the session's API tests that do not disturb each other (jobs, assets, batches, reuse,
+    turntables, the web endpoints): 1 worker, lease 3 s, jobs of at most 200 kB, uploads of at most 100 kB, wedges
+    of at most 8 combinations. A test follows its own jobs (ids, tags); what it counts it counts before and after."""
     s = Server(tmp_path_factory.mktemp("api") / "svc", workers=1, HAIRLOOK_LEASE_S="3",
-               HAIRLOOK_MAX_JOB_BYTES="200000")
+               HAIRLOOK_MAX_JOB_BYTES="200000", HAIRLOOK_MAX_UPLOAD_BYTES="100000",
+               HAIRLOOK_MAX_WEDGE_COMBINATIONS="8")
     s.start()
     yield s
     code = s.stop()

@@ -14,12 +14,9 @@ UPLOAD_LIMIT = 100_000
 
 
 @pytest.fixture(scope="module")
-def svc(tmp_path_factory, kit):
-    s = kit.Server(tmp_path_factory.mktemp("assets") / "svc", workers=1, HAIRLOOK_LEASE_S="3",
-                   HAIRLOOK_MAX_UPLOAD_BYTES=str(UPLOAD_LIMIT))
-    s.start()
-    yield s
-    assert s.stop() == 0, s.log[-3000:]
+def svc(server):
+    """The session's shared service (tests/api/conftest.py: uploads of at most UPLOAD_LIMIT bytes)."""
+    return server
 
 
 @pytest.fixture(scope="module")

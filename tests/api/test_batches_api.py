@@ -10,12 +10,9 @@ import pytest
 
 
 @pytest.fixture(scope="module")
-def svc(tmp_path_factory, kit):
-    s = kit.Server(tmp_path_factory.mktemp("batches") / "svc", workers=1, HAIRLOOK_LEASE_S="3",
-                   HAIRLOOK_MAX_WEDGE_COMBINATIONS="6")
-    s.start()
-    yield s
-    assert s.stop() == 0, s.log[-3000:]
+def svc(server):
+    """The session's shared service (tests/api/conftest.py: wedges of at most 8 combinations)."""
+    return server
 
 
 def _png_size(data: bytes) -> tuple[int, int]:
@@ -74,8 +71,8 @@ def test_bad_combinations_are_422_naming_them_and_nothing_is_queued(svc, kit):
     assert any("[wedge spp=-1]" in e and "render.spp" in e for e in errors), errors
 
     r = svc.client.post("/v1/batches", json={"job": kit.tiny_job(),
-                                             "wedge": [{"path": "render.seed", "values": list(range(7))}]})
-    assert r.status_code == 422 and "7 combinations" in r.json()["detail"], r.text
+                                             "wedge": [{"path": "render.seed", "values": list(range(9))}]})
+    assert r.status_code == 422 and "9 combinations" in r.json()["detail"], r.text
     r = svc.client.post("/v1/batches", json={"job": kit.tiny_job(),
                                              "wedge": [{"path": "scene.lights.5.irradiance", "values": [1]}]})
     assert r.status_code == 422 and "no index 5" in r.json()["detail"], r.text

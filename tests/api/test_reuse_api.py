@@ -14,11 +14,9 @@ from servicekit import Server, tiny_job
 
 
 @pytest.fixture(scope="module")
-def svc(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("reuse") / "svc", workers=1, HAIRLOOK_LEASE_S="3")
-    s.start()
-    yield s
-    assert s.stop() == 0, s.log[-3000:]
+def svc(server):
+    """The session's shared service (tests/api/conftest.py); the jobs here are their own (seeds 101...)."""
+    return server
 
 
 def job(seed: int, melanin: float = 0.4, **render) -> dict:

@@ -17,12 +17,9 @@ FAILED_RGB = (110, 24, 24)
 
 
 @pytest.fixture(scope="module")
-def svc(tmp_path_factory, kit):
-    s = kit.Server(tmp_path_factory.mktemp("turntable") / "svc", workers=1, HAIRLOOK_LEASE_S="3",
-                   HAIRLOOK_MAX_WEDGE_COMBINATIONS="8")
-    s.start()
-    yield s
-    assert s.stop() == 0, s.log[-3000:]
+def svc(server):
+    """The session's shared service (tests/api/conftest.py: wedges of at most 8 combinations)."""
+    return server
 
 
 def _wait_done(svc, batch_id: str, timeout: float = 120.0) -> dict:
