@@ -30,6 +30,7 @@ from jinja2 import Environment, PackageLoader, select_autoescape
 
 from hairlook.api.deps import StrictJSONRoute, get_store, read_json, state
 from hairlook.batches.turntable import SPEC_SCHEMA as TURNTABLE_SCHEMA
+from hairlook.contract import job_statuses
 from hairlook.schema.job import JobError, job_json_schema, validate_job
 from hairlook.schema.sources import BUILTIN_GROOMS, GROOM_PARAMS
 from hairlook.store import NotFound
@@ -82,7 +83,8 @@ def _groom_params() -> dict[str, Any]:
 def _page(name: str, request: Request, status: int = 200, **context: Any) -> HTMLResponse:
     settings = state(request).settings
     html = _env().get_template(name).render(
-        auth_required=bool(settings.tokens()), page=name.removesuffix(".html"), **context)
+        auth_required=bool(settings.tokens()), page=name.removesuffix(".html"), job_statuses=job_statuses(),
+        **context)
     return HTMLResponse(html, status_code=status, headers={"Cache-Control": "no-cache"})
 
 

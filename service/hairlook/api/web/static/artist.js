@@ -1164,7 +1164,7 @@
       return;
     }
     if ($("batch-card").dataset.batchId !== id) return;
-    const ended = b.counts.succeeded + b.counts.failed + b.counts.canceled;
+    const ended = [...FINAL].reduce((n, s) => n + (b.counts[s] || 0), 0);
     $("batch-title").textContent = `${b.kind === "wedge" ? "Wedge" : "Turntable"} ${id.slice(0, 8)}`;
     $("batch-state").textContent = `${ended} / ${b.count} ended` + (b.counts.failed ? `, ${b.counts.failed} failed` : "") + (b.done ? " — done" : "");
     $("batch-bar").style.width = (100 * ended / Math.max(1, b.count)).toFixed(1) + "%";

@@ -137,7 +137,11 @@ const HL = (() => {
     },
   };
 
-  const FINAL = new Set(["succeeded", "failed", "canceled"]);
+  /* The job statuses and the final ones, as the service's JobStatus has them (rendered into the page from
+     hairlook.contract.job_statuses; the same enum as components.schemas.JobStatus of /openapi.json). */
+  const JOB_STATUSES = JSON.parse(document.getElementById("job-statuses").textContent);
+  const STATUSES = Object.freeze([...JOB_STATUSES.statuses]);
+  const FINAL = new Set(JOB_STATUSES.final);
 
   function statusBadge(status) {
     return el("span", { class: "status " + status, text: status });
@@ -195,6 +199,6 @@ const HL = (() => {
 
   document.addEventListener("DOMContentLoaded", initTokenField);
 
-  return { api, ApiError, el, fill, toast, fmt, FINAL, statusBadge, token, setToken, kvTable, renderBudget,
+  return { api, ApiError, el, fill, toast, fmt, STATUSES, FINAL, statusBadge, token, setToken, kvTable, renderBudget,
            showAuthBanner, clearAuthBanner, authRequired };
 })();
