@@ -103,3 +103,70 @@ def test_a_render_over_the_services_bounds_is_refused_at_submission(client, rend
     assert client.get("/v1/jobs").json()["jobs"] == [] and client.get("/v1/batches").json()["batches"] == []
     # a deployment sets its own bounds; what fits them is taken
     assert client.post("/v1/jobs", json=build_job(render={"width": 1024, "height": 1024, "spp": 4096})).status_code == 201
+
+
+# ------------------------------------------------------------------------------------------------ batches
+def _wait(predicate, timeout_s=30.0):
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not (got := predicate()):
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.05)
+    return got
+
+
+def test_sheets_are_made_once_in_the_background_at_thumbnail_size(client, monkeypatch):
+    """A canceled 8 x 8192² wedge: no request makes its sheet (each answers at once); the app's builder makes
+    it once however many ask, from placeholders of thumbnail size (not 8 blocks of 8192²)."""
+    import time
+
+    from hairlook.batches import sheets
+
+    made = []
+    real = sheets._write_contact_sheet
+
+    def counted(*a, **kw):
+        made.append(time.monotonic())
+        time.sleep(0.3)   # long enough for the requests below to overlap it
+        return real(*a, **kw)
+
+    monkeypatch.setattr(sheets, "_write_contact_sheet", counted)
+    big = build_job(render={"width": 8192, "height": 8192, "spp": 1, "aovs": []})
+    r = client.post("/v1/batches", json={"job": big, "wedge": [{"path": "render.seed", "values": list(range(8))}]})
+    assert r.status_code == 201, r.text
+    bid = r.json()["id"]
+    t0 = time.monotonic()
+    summary = client.post(f"/v1/batches/{bid}/cancel").json()   # queued jobs: canceled at once
+    assert summary["counts"]["canceled"] == 8 and summary["done"], summary
+    for _ in range(5):
+        r = client.get(f"/v1/batches/{bid}/contact-sheet.png")
+        assert r.status_code in (200, 404)
+        if r.status_code == 404:
+            assert "being made" in r.json()["detail"] and r.headers["retry-after"] == "2", r.text
+        client.get(f"/v1/batches/{bid}")
+    assert time.monotonic() - t0 < 5.0
+    b = _wait(lambda: (x := client.get(f"/v1/batches/{bid}").json())["contact_sheet"] and x)
+    assert len(made) == 1, made
+    png = client.get(b["contact_sheet"])
+    assert png.status_code == 200
+    import struct
+    w, h = struct.unpack(">II", png.content[16:24])
+    assert w * h <= 8 * sheets.CELL_PIXELS * 1.3, (w, h)   # eight cells of a thumbnail each, and their labels
+
+
+def test_a_retry_in_an_ended_batch_withdraws_its_sheet(client):
+    r = client.post("/v1/batches", json={"job": JOB, "wedge": [{"path": "render.seed", "values": [1, 2]}]})
+    bid, ids = r.json()["id"], r.json()["job_ids"]
+    client.post(f"/v1/batches/{bid}/cancel")
+    _wait(lambda: client.get(f"/v1/batches/{bid}").json()["contact_sheet"])
+    assert client.get(f"/v1/batches/{bid}/contact-sheet.png").status_code == 200
+    assert client.post(f"/v1/jobs/{ids[0]}/retry").status_code == 200
+    b = client.get(f"/v1/batches/{bid}").json()
+    assert b["contact_sheet"] is None and not b["done"]
+    r = client.get(f"/v1/batches/{bid}/contact-sheet.png")
+    assert r.status_code == 404 and "1 of 2 have" in r.json()["detail"], r.text
+    # canceling the batch again cancels what is left and the sheet is made anew
+    assert client.post(f"/v1/batches/{bid}/cancel").json()["counts"]["canceled"] == 2
+    _wait(lambda: client.get(f"/v1/batches/{bid}").json()["contact_sheet"])
+    assert client.post("/v1/batches/" + "0" * 32 + "/cancel").status_code == 404

@@ -30,6 +30,13 @@ def client(tmp_path):
         yield c
 
 
+@pytest.fixture
+def internal(tmp_path):
+    """An app on the celery queue (the internal API exists there), its lifespan not run: no broker needed; a body
+    is read before the route needs the store."""
+    return TestClient(create_app(Settings(data_dir=tmp_path / "celery", queue="celery")))
+
+
 def _cli_refusal(text: str) -> str:
     with pytest.raises(JobError) as ei:
         parse_job_json(text)
@@ -46,7 +53,7 @@ STRICT = [
 
 
 @pytest.mark.parametrize("name, body, reason", STRICT, ids=[s[0] for s in STRICT])
-def test_every_json_body_is_read_by_the_job_reader(client, name, body, reason):
+def test_every_json_body_is_read_by_the_job_reader(client, internal, name, body, reason):
     expect = _cli_refusal(body)
     assert reason in expect
     benchmark = '{"commit": "c", "branch": "b", "device": "d", "results": {"x": {"t": {"value": 1}}}, "commit": "d"}'
@@ -61,7 +68,7 @@ def test_every_json_body_is_read_by_the_job_reader(client, name, body, reason):
     r = client.post("/v1/benchmarks", content=benchmark, headers=JSON_HEADERS)
     assert r.status_code == 400 and "duplicate key" in r.json()["detail"], r.text
     # a pydantic-model body (the internal API) is read by the same reader
-    r = client.post("/v1/internal/workers/w1", content='{"name": "a", "name": "b"}', headers=JSON_HEADERS)
+    r = internal.post("/v1/internal/workers/w1", content='{"name": "a", "name": "b"}', headers=JSON_HEADERS)
     assert r.status_code == 400 and "duplicate key" in r.json()["detail"], r.text
 
 
@@ -70,13 +77,13 @@ def test_every_json_body_is_read_by_the_job_reader(client, name, body, reason):
     ("application/evil+json", 415), ("application/json; charset=latin-1", 415), ("application/json; x=1", 415),
     ("text/plain", 415), (None, 415),
 ])
-def test_json_bodies_are_application_json_in_utf_8(client, ctype, status):
+def test_json_bodies_are_application_json_in_utf_8(client, internal, ctype, status):
     headers = {"Content-Type": ctype} if ctype else {}
     r = client.post("/v1/jobs", content=TEXT.encode(), headers=headers)
     assert r.status_code == status, (ctype, r.text[:300])
     if status == 415:
         assert "application/json" in r.json()["detail"]
-        r = client.post("/v1/internal/workers/w1", content=b'{"name": "a"}', headers=headers)
+        r = internal.post("/v1/internal/workers/w1", content=b'{"name": "a"}', headers=headers)
         assert r.status_code in (415, 422), (ctype, r.text)   # no content type: FastAPI's own 422 for the model
 
 

@@ -22,6 +22,7 @@ from hairlook.api.metrics import ServiceMetrics
 from hairlook.api.routes import assets, batches, benchmarks, internal, jobs, system
 from hairlook.api.web import router as web_router
 from hairlook.api.web.dashboard import router as dashboard_router
+from hairlook.batches.sheets import SheetBuilder
 from hairlook.config import Settings
 from hairlook.contract import ErrorBody
 from hairlook.schema.job import JobError
@@ -161,6 +162,7 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True,
     async def lifespan(app: FastAPI):
         data_dirs(settings)
         service.store = await anyio.to_thread.run_sync(open_store, settings.store_url())
+        service.sheets = SheetBuilder(service.store, settings)
         log.info("job store: %s; data: %s", service.store.url, Path(settings.data_dir))
         if settings.queue == "celery":
             # distributed workers (hairlook worker) render; this process dispatches, reaps and publishes
@@ -179,6 +181,7 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True,
             if service.pool is not None:
                 log.info("stopping the workers")
                 await anyio.to_thread.run_sync(service.pool.stop)
+            await anyio.to_thread.run_sync(service.sheets.close)
             store, service.store = service.store, None
             store.close()
 

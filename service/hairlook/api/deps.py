@@ -31,6 +31,7 @@ class ServiceState:
     store: Store | None = None
     pool: WorkerPool | CeleryDispatcher | None = None   # who renders: embedded threads, or Celery workers
     metrics: Any = None
+    sheets: Any = None        # hairlook.batches.sheets.SheetBuilder: batch sheets made in the background
     extra: dict[str, Any] = field(default_factory=dict)
 
 

@@ -9,8 +9,8 @@
   of them being held;
 * renders go to ``DIR/NNN_<label>/`` (render.exr, metrics.json, render.png); ``DIR/contact_sheet.png`` has one
   labelled cell per render (columns: the last ``--set``, rows: the product of the others; cells shrink to
-  hairlook.batches.sheets.SHEET_PIXELS together) and ``DIR/wedge.json`` maps every combination to its EXR, wall
-  time and metrics.
+  hairlook.batches.sheets.SHEET_PIXELS together, CELL_PIXELS each) and ``DIR/wedge.json`` maps every combination
+  to its EXR, wall time and metrics.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hairlook.batches.sheets import SHEET_PIXELS, thumbnail
+from hairlook.batches.sheets import cell_pixels, thumbnail
 from hairlook.batches.wedge import (
     WedgeError,
     iter_combinations,
@@ -71,7 +71,7 @@ def run_wedge(job_path: str | Path, sets: list[str], out_dir: str | Path, device
                                seconds=e.seconds, stderr=e.stderr) from e
         secs = time.perf_counter() - t0
         png = r.denoised_preview or r.preview
-        img = thumbnail(tonemap_preview(r.beauty(), exposure), SHEET_PIXELS // n_combos)
+        img = thumbnail(tonemap_preview(r.beauty(), exposure), cell_pixels(n_combos))
         cells.append((label_of(chosen, "\n"), img))
         renders.append({"index": i, "settings": chosen, "label": label_of(chosen), "dir": str(d),
                         "exr": str(r.exr), "png": str(png), "seconds": secs,

@@ -29,13 +29,7 @@ from fastapi.responses import FileResponse, JSONResponse
 
 from hairlook.api import submission
 from hairlook.api.deps import Invalid, StrictJSONRoute, get_store, read_json, require_writer, state
-from hairlook.batches.sheets import (
-    animation_path,
-    batch_jobs,
-    combination_index,
-    ensure_animation,
-    ensure_contact_sheet,
-)
+from hairlook.batches.sheets import batch_jobs, combination_index, current_animation, current_sheet
 from hairlook.batches.turntable import (
     SPEC_SCHEMA,
     TurntableError,
@@ -43,7 +37,7 @@ from hairlook.batches.turntable import (
 )
 from hairlook.batches.wedge import WedgeAxis
 from hairlook.contract import Batch, BatchCreated, BatchList, answer
-from hairlook.store import FINAL_STATES, BatchRecord, JobRecord, JobStatus
+from hairlook.store import FINAL_STATES, BatchRecord, InvalidTransition, JobRecord, JobStatus
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"], route_class=StrictJSONRoute)
 
@@ -182,15 +176,38 @@ async def get_batch(request: Request, batch_id: str) -> dict[str, Any]:
         jobs = batch_jobs(store, batch_id)
         # a retried job makes an earlier sheet stale: the link shows again when the batch has ended again
         done = bool(jobs) and all(j.status in FINAL_STATES for j in jobs)
-        sheet = ensure_contact_sheet(store, settings, batch_id) if done else None
+        sheet = current_sheet(store, batch_id) if done else None
+        if done and sheet is None:
+            _make_sheet(request, batch_id)
         animations: dict[str, Path | None] = {}
-        if done and batch.kind == "turntable":
-            animations["gif"] = ensure_animation(store, settings, batch_id, "gif")
-            webp = animation_path(settings, batch_id, "webp")
-            animations["webp"] = webp if webp.is_file() else None
+        if sheet is not None and batch.kind == "turntable":
+            animations = {kind: current_animation(store, settings, batch_id, kind) for kind in ("gif", "webp")}
         return _summary(batch, jobs, sheet, animations)
 
     return await anyio.to_thread.run_sync(read)
+
+
+@router.post("/{batch_id}/cancel", response_model=Batch, response_model_exclude_unset=True,
+             dependencies=[Depends(require_writer)], responses={404: {"description": "no such batch"}})
+async def cancel_batch(request: Request, batch_id: str) -> dict[str, Any]:
+    """Cancel every job of the batch that has not ended (a queued one at once, a running one at its worker's next
+    heartbeat, as POST /v1/jobs/{id}/cancel does); ended jobs stay as they are. Returns the batch afterwards."""
+    store = get_store(request)
+
+    def cancel() -> dict[str, Any]:
+        batch = store.get_batch(batch_id)
+        for job in batch_jobs(store, batch_id):
+            if job.status not in FINAL_STATES:
+                try:
+                    store.request_cancel(job.id)
+                except InvalidTransition:   # it ended meanwhile
+                    pass
+        jobs = batch_jobs(store, batch_id)
+        if jobs and all(j.status in FINAL_STATES for j in jobs) and current_sheet(store, batch_id) is None:
+            _make_sheet(request, batch_id)
+        return _summary(batch, jobs, None, {})
+
+    return await anyio.to_thread.run_sync(cancel)
 
 
 @router.get("/{batch_id}/contact-sheet.png", response_class=FileResponse,
@@ -198,15 +215,32 @@ async def get_batch(request: Request, batch_id: str) -> dict[str, Any]:
                        404: {"description": "no such batch, or some of its jobs have not ended"}})
 async def get_contact_sheet(request: Request, batch_id: str) -> FileResponse:
     store = get_store(request)
-    settings = state(request).settings
-    sheet = await anyio.to_thread.run_sync(ensure_contact_sheet, store, settings, batch_id)
+    sheet = await anyio.to_thread.run_sync(current_sheet, store, batch_id)
     if sheet is None:
-        raise HTTPException(404, f"batch {batch_id} has no contact sheet yet: it is written when every job "
-                                 f"of the batch has ended")
+        raise HTTPException(404, await anyio.to_thread.run_sync(_no_sheet, request, store, batch_id),
+                            headers={"Retry-After": "2"})
     return FileResponse(sheet, media_type="image/png", filename="contact_sheet.png")
 
 
-def _no_animation(store: Any, batch_id: str, kind: str) -> str:
+def _make_sheet(request: Request, batch_id: str) -> None:
+    """Ask the app's background builder for the sheet of an ended batch that has none (a request never makes
+    one itself: hairlook.batches.sheets.SheetBuilder)."""
+    builder = state(request).sheets
+    if builder is not None:
+        builder.request(batch_id)
+
+
+def _no_sheet(request: Request, store: Any, batch_id: str) -> str:
+    jobs = batch_jobs(store, batch_id)
+    ended = sum(j.status in FINAL_STATES for j in jobs)
+    if ended < len(jobs) or not jobs:
+        return (f"batch {batch_id} has no contact sheet yet: it is made when every job of the batch has ended "
+                f"({ended} of {len(jobs)} have)")
+    _make_sheet(request, batch_id)
+    return f"batch {batch_id} has ended; its contact sheet is being made: retry in a moment"
+
+
+def _no_animation(request: Request, store: Any, batch_id: str, kind: str) -> str:
     batch = store.get_batch(batch_id)
     if batch.kind != "turntable":
         return (f"batch {batch_id} is a {batch.kind} batch: only turntable batches have an animation "
@@ -216,6 +250,9 @@ def _no_animation(store: Any, batch_id: str, kind: str) -> str:
     if ended < len(jobs) or not jobs:
         return (f"batch {batch_id} has no animation yet: it is written when every job of the batch has ended "
                 f"({ended} of {len(jobs)} have)")
+    if current_sheet(store, batch_id) is None:
+        _make_sheet(request, batch_id)
+        return f"batch {batch_id} has ended; its animation is being made with its contact sheet: retry in a moment"
     if kind == "webp":
         return (f"batch {batch_id} has no WebP animation: this service cannot write animated WebP (Pillow with "
                 f"WebP support is needed); the GIF is at /v1/batches/{batch_id}/animation.gif")
@@ -225,9 +262,10 @@ def _no_animation(store: Any, batch_id: str, kind: str) -> str:
 async def _animation(request: Request, batch_id: str, kind: str, media_type: str) -> FileResponse:
     store = get_store(request)
     settings = state(request).settings
-    path = await anyio.to_thread.run_sync(ensure_animation, store, settings, batch_id, kind)
+    path = await anyio.to_thread.run_sync(current_animation, store, settings, batch_id, kind)
     if path is None:
-        raise HTTPException(404, await anyio.to_thread.run_sync(_no_animation, store, batch_id, kind))
+        raise HTTPException(404, await anyio.to_thread.run_sync(_no_animation, request, store, batch_id, kind),
+                            headers={"Retry-After": "2"})
     return FileResponse(path, media_type=media_type, filename=f"animation.{kind}")
 
 

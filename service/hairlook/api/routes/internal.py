@@ -45,7 +45,9 @@ from hairlook.worker.reuse import publish_reused
 
 router = APIRouter(prefix="/v1/internal", tags=["internal"], dependencies=[Depends(require_worker)],
                    route_class=StrictJSONRoute,
-                   responses={401: {"description": "no or a bad worker token"}})
+                   responses={401: {"description": "no or a bad worker token"},
+                              404: {"description": "the internal API is off (the embedded queue: "
+                                                   "HAIRLOOK_QUEUE=embedded), or no such job"}})
 _NO_JOB = {404: {"description": "no such job"}}
 
 WorkerId = Annotated[str, PathParam(min_length=1, max_length=255, pattern=r"^[A-Za-z0-9@._:-]+$")]
