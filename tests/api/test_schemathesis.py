@@ -9,12 +9,15 @@ bodies, 401s, cursor 400s), so a gap is fixed there, not here.
 
 from __future__ import annotations
 
+import datetime
 import json
 
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis import GenerationMode
+from schemathesis.core.failures import FailureGroup
+from schemathesis.openapi.checks import JsonSchemaError
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from support import REPO_ROOT
@@ -38,7 +41,9 @@ FUZZ = settings(max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, data
 # positive_data_acceptance (schema-valid requests must be accepted) is off: the document describes a job body
 # only as {"type": "object"} pointing at api/job.schema.json, a wedge's paths and a cursor only as strings, so
 # almost every schema-valid submission is rightly an invalid job (422) or an unknown cursor. Every other check
-# (no 5xx, status codes, content types, headers, response bodies, rejection of schema-invalid data) stays on.
+# (no 5xx, status codes, content types, headers, response bodies against their models: not_a_server_error,
+# status_code_conformance, content_type_conformance, response_headers_conformance, response_schema_conformance,
+# negative_data_rejection, ...) stays on; test_the_checks_validate_response_bodies shows the body check fails.
 EXCLUDED = [positive_data_acceptance]
 
 
@@ -82,3 +87,46 @@ def test_405_lists_every_method_of_the_path(fuzz_server):
         r = fuzz_server.request("OPTIONS", path)
         assert r.status_code == 405
         assert {m.strip() for m in r.headers.get("allow", "").split(",")} == methods, (path, r.headers)
+
+
+# ------------------------------------------------------------------------------------------------ body conformance
+@pytest.fixture(scope="module")
+def a_job_answer(tmp_path_factory, kit):
+    """GET /v1/jobs/{id} of a queued job, from the app in process."""
+    from fastapi.testclient import TestClient
+
+    from hairlook.api.app import create_app
+    from hairlook.config import Settings
+
+    with TestClient(create_app(Settings(data_dir=tmp_path_factory.mktemp("body")), start_workers=False)) as c:
+        job = c.post("/v1/jobs", json=kit.tiny_job()).json()
+        return c.get(f"/v1/jobs/{job['id']}").json()
+
+
+def _validate(body: dict) -> None:
+    import httpx
+
+    case = schema["/v1/jobs/{job_id}"]["GET"].Case(path_parameters={"job_id": body["id"]})
+    request = httpx.Request("GET", f"http://127.0.0.1/v1/jobs/{body['id']}")
+    response = httpx.Response(200, json=body, request=request)
+    response.elapsed = datetime.timedelta(milliseconds=5)   # as a transport sets it
+    case.validate_response(response, excluded_checks=EXCLUDED)
+
+
+DRIFTS = {
+    "an_unknown_key": lambda b: {**b, "lease_owner": "w-1"},
+    "a_missing_key": lambda b: {k: v for k, v in b.items() if k != "progress"},
+    "an_unknown_status": lambda b: {**b, "status": "paused"},
+    "a_wrong_type": lambda b: {**b, "attempts": "1"},
+    "a_null_that_is_never_null": lambda b: {**b, "outputs": None},
+}
+
+
+def test_the_checks_validate_response_bodies(a_job_answer):
+    """The checks the fuzzing runs (every built-in but positive_data_acceptance) include
+    response_schema_conformance, and the document's models are strict: a body its model does not describe fails."""
+    _validate(a_job_answer)
+    for name, drift in DRIFTS.items():
+        with pytest.raises(FailureGroup) as e:
+            _validate(drift(a_job_answer))
+        assert any(isinstance(f, JsonSchemaError) for f in e.value.exceptions), (name, e.value)
