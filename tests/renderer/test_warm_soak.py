@@ -108,7 +108,10 @@ def _check(rss, device, starts, n):
     assert starts == 1, "no fault of these jobs needed a new renderer process"
 
 
-def test_soak_300_jobs(tmp_path, hairpt_path):
-    rss, device, starts = _soak(tmp_path, hairpt_path, 300)
-    _check(rss, device, starts, 300)
-    print(f"soak 300: rss MiB {[round(r / 2**20, 1) for r in rss]}; device bytes between jobs {max(device)}")
+@pytest.mark.parametrize("n", [150, pytest.param(300, marks=pytest.mark.slow)])
+def test_soak(tmp_path, hairpt_path, n):
+    """150 jobs in make test (every kind of job at least once after the warm-up's 100, the resident set over 50);
+    the 300-job soak is slow (make test-all)."""
+    rss, device, starts = _soak(tmp_path, hairpt_path, n)
+    _check(rss, device, starts, n)
+    print(f"soak {n}: rss MiB {[round(r / 2**20, 1) for r in rss]}; device bytes between jobs {max(device)}")
