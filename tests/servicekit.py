@@ -17,6 +17,7 @@ import pytest
 from support import REPO_ROOT, VENV_PYTHON, build_job, free_port, hairpt_env
 
 FINAL = {"succeeded", "failed", "canceled"}
+WEB_TOKEN = "lookdev-token"       # the write token of the page tests' shared service (tests/web/conftest.py)
 
 
 def tiny_job(**render) -> dict:
@@ -166,7 +167,11 @@ class InProcessService:
     Server.client (base URL http://testserver; a server error is a 500 response, as over HTTP)."""
 
     def __init__(self, data_dir: Path, **fields):
-        from starlette.testclient import TestClient
+        import warnings
+
+        with warnings.catch_warnings():     # starlette's note that it would rather drive httpx2
+            warnings.filterwarnings("ignore", message="Using `httpx` with `starlette.testclient`")
+            from starlette.testclient import TestClient
 
         from hairlook.api.app import create_app
 

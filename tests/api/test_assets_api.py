@@ -9,6 +9,7 @@ import pytest
 
 from hairlook.assets.grooms import builtin_groom
 from hairlook.assets.hairfile import write_groom
+from servicekit import InProcessService
 
 UPLOAD_LIMIT = 100_000
 
@@ -111,13 +112,13 @@ def test_render_a_job_using_an_uploaded_groom(svc, kit, hair_bytes):
         assert any("scene.grooms.0.source" in e and "no asset" in e for e in r.json()["errors"]), r.json()
 
 
-def test_writes_need_the_token_when_configured(make_server, hair_bytes):
-    s = make_server("tok", workers=0, HAIRLOOK_API_TOKEN="s3cret")
-    assert _upload(s, "head.hair", hair_bytes).status_code == 401
-    r = s.client.post("/v1/assets", files={"file": ("head.hair", hair_bytes)},
-                      headers={"Authorization": "Bearer s3cret"})
-    assert r.status_code == 201, r.text
-    assert s.client.get("/v1/assets").status_code == 200
+def test_writes_need_the_token_when_configured(tmp_path, hair_bytes):
+    with InProcessService(tmp_path / "tok", api_token="s3cret") as s:      # the app in process: routes only
+        assert _upload(s, "head.hair", hair_bytes).status_code == 401
+        r = s.client.post("/v1/assets", files={"file": ("head.hair", hair_bytes)},
+                          headers={"Authorization": "Bearer s3cret"})
+        assert r.status_code == 201, r.text
+        assert s.client.get("/v1/assets").status_code == 200
 
 
 def test_usd_curves_upload_is_checked_in_a_child_process(svc, tmp_path):

@@ -1,6 +1,6 @@
-"""Time budgets predicted by the cost model (hairlook.quality.cost_model) of a real store and a real
-`hairlook serve` (no workers: the finished jobs are written into the store as a worker would leave them,
-metrics.json in the result folder).
+"""Time budgets predicted by the cost model (hairlook.quality.cost_model) of a real store and the service's app in
+process (no workers: the finished jobs are written into the store as a worker would leave them, metrics.json in
+the result folder).
 
 * the model of a device class is refitted from the finished jobs the store holds, and its predictions follow;
 * POST /v1/jobs?time_budget_ms= times each trade setting for the job at hand: a demo-sized job gets fewer
@@ -23,7 +23,7 @@ from hairlook.quality import budget, cost_model
 from hairlook.quality.knobs import apply_knobs
 from hairlook.store import open_store
 from hairlook.tools import bench_post
-from servicekit import Server
+from servicekit import InProcessService
 from support import demo_scene_job
 
 TOKEN = "budget-secret"
@@ -113,13 +113,12 @@ def test_the_model_is_refitted_from_finished_jobs_and_predictions_follow(tmp_pat
 # ------------------------------------------------------------------------------------------------ the route
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("budget") / "svc", workers=0, HAIRLOOK_API_TOKEN=TOKEN)
-    s.start()
-    store = open_store(Settings(data_dir=s.data_dir).store_url())
-    s.trade_run = post_trade(store)
-    store.close()
-    yield s
-    assert s.stop() == 0, s.log[-3000:]
+    """The app in process (no workers: the routes choose, nothing renders), a trade table in its store."""
+    with InProcessService(tmp_path_factory.mktemp("budget") / "svc", api_token=TOKEN) as s:
+        store = open_store(Settings(data_dir=s.data_dir).store_url())
+        s.trade_run = post_trade(store)
+        store.close()
+        yield s
 
 
 def _local_model() -> tuple[list, cost_model.CostModel]:

@@ -1,17 +1,26 @@
-"""The service as a process: bearer tokens, a crashing renderer, kill -9 mid-render then restart, Ctrl-C."""
+"""The service as a process: a crashing renderer, kill -9 mid-render then restart, Ctrl-C; and its bearer tokens
+(the app in process)."""
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import time
 
+from servicekit import InProcessService
 from support import standin_env
 
 
-def test_writes_need_the_bearer_token_and_it_is_never_logged(make_server, kit):
-    s = make_server("auth", workers=0, HAIRLOOK_API_TOKEN="s3cret-token-a, s3cret-token-b")
-    c = s.client
+def test_writes_need_the_bearer_token_and_it_is_never_logged(tmp_path, kit, caplog):
+    """The app in process (routes and tokens; no workers), every log record of the service captured."""
+    caplog.set_level(logging.DEBUG)
+    with InProcessService(tmp_path / "auth", api_token="s3cret-token-a, s3cret-token-b") as s:
+        _check_tokens(s.client, kit)
+    assert caplog.records and "s3cret" not in caplog.text
+
+
+def _check_tokens(c, kit) -> None:
     r = c.post("/v1/jobs", json=kit.tiny_job())
     assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
     assert "bearer token is required" in r.json()["detail"]
@@ -34,8 +43,6 @@ def test_writes_need_the_bearer_token_and_it_is_never_logged(make_server, kit):
     b = c.post("/v1/jobs", json=kit.tiny_job(), headers={"Authorization": "Bearer s3cret-token-b",
                                                           "Idempotency-Key": "k1"})
     assert a.status_code == b.status_code == 201 and a.json()["id"] != b.json()["id"]
-    s.stop()
-    assert "s3cret" not in s.log
 
 
 def test_a_crashing_renderer_fails_the_job_and_the_service_keeps_serving(make_server, kit):
