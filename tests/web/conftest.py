@@ -1,8 +1,9 @@
 """Browser tests: Playwright for Python driving Debian's Chromium (headless) against a real `hairlook serve`.
 
 ``browser`` is one Chromium per session; ``page`` a fresh page per test whose console errors fail the test;
-``shot(page, name)`` saves a screenshot under tests/artifacts/web/. Each module starts its own service
-(tests/servicekit.py). A missing Chromium is a failure with the
+``shot(page, name)`` saves a screenshot under tests/artifacts/web/. ``web_service`` is one service for the
+session's page tests (tests/servicekit.py: 1 worker, lease 3 s, writes need servicekit.WEB_TOKEN); the dashboard
+starts its own (no workers, its benchmark runs). A missing Chromium is a failure with the
 install hint (scripts/setup_system.sh installs it), not a skip.
 """
 
@@ -14,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from servicekit import WEB_TOKEN, Server
 from support import REPO_ROOT
 
 ARTIFACTS = REPO_ROOT / "tests" / "artifacts" / "web"
@@ -37,6 +39,18 @@ def browser():
         b = p.chromium.launch(executable_path=exe, headless=True, args=["--no-sandbox", "--disable-gpu"])
         yield b
         b.close()
+
+
+@pytest.fixture(scope="session")
+def web_service(tmp_path_factory):
+    """The service of the artist page, quality and progressive-preview tests; each follows its own jobs (the
+    quality tests add the trade table last, see test_artist_quality.py). ``url``: its address."""
+    s = Server(tmp_path_factory.mktemp("web") / "svc", workers=1, HAIRLOOK_LEASE_S="3", HAIRLOOK_API_TOKEN=WEB_TOKEN)
+    s.start()
+    s.client.headers["Authorization"] = f"Bearer {WEB_TOKEN}"
+    s.url = f"http://127.0.0.1:{s.port}"
+    yield s
+    s.stop()
 
 
 @pytest.fixture

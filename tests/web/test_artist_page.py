@@ -6,8 +6,8 @@ the A/B slider and the difference view work between two jobs; a long job is canc
 uploaded from the page; the time-budget field is sent as ``time_budget_ms``. A 401 without the token is shown.
 Screenshots of each step go to tests/artifacts/web/.
 
-One service for the module (1 worker, a token for writes); every render is tiny (32x32, 2 spp, a few hundred
-strands).
+The session's page-test service (tests/web/conftest.py: 1 worker, a token for writes); every render is tiny
+(32x32, 2 spp, a few hundred strands).
 """
 
 from __future__ import annotations
@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 
 from hairlook.schema.job import validate_job
-from servicekit import Server
+from servicekit import WEB_TOKEN
 from support import build_job
 
-TOKEN = "lookdev-token"
+TOKEN = WEB_TOKEN
 TIMEOUT_MS = 120_000
 
 
@@ -34,13 +34,9 @@ def tiny_doc(**material) -> dict:
 
 
 @pytest.fixture(scope="module")
-def svc(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("artist") / "svc", workers=1, HAIRLOOK_LEASE_S="3", HAIRLOOK_API_TOKEN=TOKEN)
-    s.start()
-    s.client.headers["Authorization"] = f"Bearer {TOKEN}"
-    s.url = f"http://127.0.0.1:{s.port}"
-    yield s
-    s.stop()
+def svc(web_service):
+    """The session's page-test service (tests/web/conftest.py)."""
+    return web_service
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,9 @@ serve` rendering on lavapipe: one radio group picks how the quality is set, exac
 The fields of the other two ways are hidden and not submitted; switching back keeps what was typed. Screenshots
 go to tests/artifacts/web/ (quality_*.png).
 
-One service for the module (1 worker, a token for writes); the tests run in file order: the trade table is
-posted by the last one only (before it the service has none).
+The session's page-test service (tests/web/conftest.py: 1 worker, a token for writes); the tests run in file
+order: the trade table is posted by the last one only (before it the service has none; no other page test posts
+one).
 """
 
 from __future__ import annotations
@@ -29,20 +30,16 @@ from benchkit import TRADE, trade_doc
 from hairlook.config import Settings
 from hairlook.store import open_store
 from hairlook.tools import bench_post
-from servicekit import Server
+from servicekit import WEB_TOKEN
 
-TOKEN = "quality-token"
+TOKEN = WEB_TOKEN
 TIMEOUT_MS = 120_000
 
 
 @pytest.fixture(scope="module")
-def svc(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("quality") / "svc", workers=1, HAIRLOOK_LEASE_S="3", HAIRLOOK_API_TOKEN=TOKEN)
-    s.start()
-    s.client.headers["Authorization"] = f"Bearer {TOKEN}"
-    s.url = f"http://127.0.0.1:{s.port}"
-    yield s
-    s.stop()
+def svc(web_service):
+    """The session's page-test service (tests/web/conftest.py)."""
+    return web_service
 
 
 def open_form(page, svc) -> None:

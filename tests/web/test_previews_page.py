@@ -10,7 +10,6 @@ import re
 
 import pytest
 
-from servicekit import Server
 from support import build_job
 
 TIMEOUT_MS = 180_000
@@ -41,12 +40,9 @@ RECORDER = """() => {
 
 
 @pytest.fixture(scope="module")
-def svc(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("progressive") / "svc", workers=1, HAIRLOOK_LEASE_S="5")
-    s.start()
-    s.url = f"http://127.0.0.1:{s.port}"
-    yield s
-    s.stop()
+def svc(web_service):
+    """The session's page-test service (tests/web/conftest.py)."""
+    return web_service
 
 
 def test_the_job_page_replaces_the_image_with_each_preview_then_the_result(page, shot, svc):
