@@ -63,7 +63,7 @@ def test_a_crashing_renderer_fails_the_job_and_the_service_keeps_serving(make_se
 
 def test_kill_9_mid_render_then_restart_finishes_the_job_exactly_once(make_server, kit):
     s = make_server("kill9", HAIRLOOK_LEASE_S="2")
-    job = s.submit(kit.tiny_job(width=32, height=32, spp=3000))   # seconds, even on a warm renderer
+    job = s.submit(kit.tiny_job(width=32, height=32, spp=1000))   # 2-3 s on lavapipe: killed while it renders
     s.wait(job["id"], until=kit.rendering, timeout=60)
     time.sleep(0.5)
     s.kill9()
