@@ -25,6 +25,16 @@ def dash(tmp_path_factory):
     s.stop()
 
 
+def test_empty_dashboard(dash, page, shot):
+    """Before anything is posted (the first test of the module: ``posted`` has not run yet)."""
+    assert dash.client.get("/v1/benchmarks").json()["runs"] == [], "run before the posts (file order)"
+    page.goto(f"http://127.0.0.1:{dash.port}/dashboard")
+    assert "No benchmark results yet" in page.locator("#empty").inner_text()
+    none = dash.client.get("/dashboard/pareto.svg", params={"device_class": "lavapipe"})
+    assert none.status_code == 200 and "<svg" in none.text
+    shot(page, "dashboard_empty")
+
+
 def _post(svc, body):
     r = svc.client.post("/v1/benchmarks", json=body, headers=AUTH)
     assert r.status_code == 201, r.text
@@ -115,16 +125,3 @@ def test_dashboard_seed_table_history_regression_and_pareto(dash, posted, page, 
     page.wait_for_function("() => [...document.querySelectorAll('img.history')]"
                            ".every(i => i.complete && i.naturalWidth > 0)")
     shot(page, "dashboard_nvidia")
-
-
-def test_empty_dashboard(tmp_path, page, shot):
-    s = Server(tmp_path / "empty", workers=0)
-    s.start()
-    try:
-        page.goto(f"http://127.0.0.1:{s.port}/dashboard")
-        assert "No benchmark results yet" in page.locator("#empty").inner_text()
-        none = s.client.get("/dashboard/pareto.svg", params={"device_class": "lavapipe"})
-        assert none.status_code == 200 and "<svg" in none.text
-        shot(page, "dashboard_empty")
-    finally:
-        s.stop()
