@@ -145,6 +145,13 @@ class Settings(BaseSettings):
         600.0, gt=0, le=86400,
         description="seconds between two runs of the retention policy (retention_days, max_data_bytes)")
 
+    max_event_streams: int = Field(
+        1000, ge=1, le=100_000, description="job event streams (GET /v1/jobs/{id}/events) open at once; one more is "
+                                            "answered 429")
+    max_event_streams_per_client: int = Field(
+        32, ge=1, le=100_000, description="event streams one client (its bearer token, else its address) may hold "
+                                          "open; one more is answered 429")
+
     # ---- the distributed queue (HAIRLOOK_QUEUE=celery: `hairlook worker` processes on other machines or GPUs)
     queue: Literal["embedded", "celery"] = Field(
         "embedded", description="embedded: `hairlook serve` renders with its own worker threads; celery: it "

@@ -170,3 +170,17 @@ def test_a_retry_in_an_ended_batch_withdraws_its_sheet(client):
     assert client.post(f"/v1/batches/{bid}/cancel").json()["counts"]["canceled"] == 2
     _wait(lambda: client.get(f"/v1/batches/{bid}").json()["contact_sheet"])
     assert client.post("/v1/batches/" + "0" * 32 + "/cancel").status_code == 404
+
+
+def test_new_work_is_refused_while_the_disk_is_nearly_full(tmp_path):
+    import shutil
+
+    free = shutil.disk_usage(tmp_path).free
+    with TestClient(create_app(Settings(data_dir=tmp_path / "data", min_free_bytes=free * 4),
+                               start_workers=False)) as c:
+        for path, kw in [("/v1/jobs", {"json": JOB}),
+                         ("/v1/batches", {"json": {"job": JOB, "wedge": [{"path": "render.seed", "values": [1]}]}}),
+                         ("/v1/assets", {"files": {"file": ("g.hair", b"HAIR", "application/octet-stream")}})]:
+            r = c.post(path, **kw)
+            assert r.status_code == 507 and "HAIRLOOK_MIN_FREE_BYTES" in r.json()["detail"], (path, r.text)
+        assert c.get("/v1/jobs").status_code == 200 and c.get("/healthz").status_code == 200

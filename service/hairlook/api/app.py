@@ -18,10 +18,13 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from hairlook.api.deps import Invalid, ServiceState
+from hairlook.api.events import EventHub
 from hairlook.api.metrics import ServiceMetrics
 from hairlook.api.routes import assets, batches, benchmarks, internal, jobs, system
+from hairlook.api.security import SecurityHeaders
 from hairlook.api.web import router as web_router
 from hairlook.api.web.dashboard import router as dashboard_router
+from hairlook.api.web.docs import router as docs_router
 from hairlook.batches.sheets import SheetBuilder
 from hairlook.config import Settings
 from hairlook.contract import ErrorBody
@@ -37,6 +40,7 @@ from hairlook.store import (
 )
 from hairlook.worker import WorkerPool, data_dirs
 from hairlook.worker.dispatch import CeleryDispatcher
+from hairlook.worker.retention import Janitor
 
 log = logging.getLogger("hairlook.api")
 
@@ -163,6 +167,10 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True,
         data_dirs(settings)
         service.store = await anyio.to_thread.run_sync(open_store, settings.store_url())
         service.sheets = SheetBuilder(service.store, settings)
+        janitor = Janitor.for_service(service.store, settings).start()   # the retention policy
+        service.events = EventHub(service.store, data_dirs(settings)["outputs"],
+                                  max_streams=settings.max_event_streams,
+                                  max_streams_per_client=settings.max_event_streams_per_client)
         log.info("job store: %s; data: %s", service.store.url, Path(settings.data_dir))
         if settings.queue == "celery":
             # distributed workers (hairlook worker) render; this process dispatches, reaps and publishes
@@ -182,14 +190,17 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True,
                 log.info("stopping the workers")
                 await anyio.to_thread.run_sync(service.pool.stop)
             await anyio.to_thread.run_sync(service.sheets.close)
+            await anyio.to_thread.run_sync(janitor.stop)
             store, service.store = service.store, None
             store.close()
 
     app = FastAPI(title="hairlook render service", version=API_VERSION, lifespan=lifespan,
                   description="Submit hair lookdev jobs (the document `hairlook render` reads), follow them, "
                               "download their EXR, metrics and previews. Writes need a bearer token when the "
-                              "service has one.")
+                              "service has one.",
+                  docs_url=None, redoc_url=None)   # /docs is served from the service (api/web/docs.py), no CDN
     app.state.service = service
+    app.add_middleware(SecurityHeaders)
     _install_errors(app)
     app.include_router(system.router)
     app.include_router(jobs.router)
@@ -199,5 +210,6 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True,
     app.include_router(benchmarks.router)
     app.include_router(dashboard_router)   # the CI performance dashboard (/dashboard) and its SVG plots
     app.include_router(web_router)   # the artist pages (/, /jobs/{id}) and their /v1 previews
+    app.include_router(docs_router)  # /docs: the API reference
     _document_errors(app)
     return app

@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
+import anyio
 from fastapi import HTTPException, Request
 from fastapi.routing import APIRoute
 
@@ -23,6 +25,9 @@ from hairlook.schema.job import JobError, parse_job_json
 from hairlook.store import Store
 from hairlook.worker import WorkerPool
 from hairlook.worker.dispatch import CeleryDispatcher
+from hairlook.worker.retention import disk_refusal
+
+T = TypeVar("T")
 
 
 @dataclass
@@ -32,6 +37,7 @@ class ServiceState:
     pool: WorkerPool | CeleryDispatcher | None = None   # who renders: embedded threads, or Celery workers
     metrics: Any = None
     sheets: Any = None        # hairlook.batches.sheets.SheetBuilder: batch sheets made in the background
+    events: Any = None        # hairlook.api.events.EventHub: every job event stream fed from one poller
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -44,6 +50,16 @@ def get_store(request: Request) -> Store:
     if st is None:
         raise HTTPException(503, "the job store is not open (the service is starting or stopping)")
     return st
+
+
+async def read_store(store: Store, fn: Callable[..., T], *args: Any) -> T:
+    """Run a store read for a route. On SQLite it runs right here: a read of the local file in WAL mode never waits
+    for a writer and takes well under a millisecond, less than the hop to a worker thread and back, which was most
+    of a read route's time. On PostgreSQL (a network round trip) it runs in a worker thread. Writes always go to a
+    thread (anyio.to_thread), whatever the backend: a SQLite writer may wait for the lock."""
+    if store.backend == "sqlite":
+        return fn(*args)
+    return await anyio.to_thread.run_sync(lambda: fn(*args))
 
 
 def require_writer(request: Request) -> None:
@@ -66,6 +82,14 @@ def require_writer(request: Request) -> None:
     raise HTTPException(401, detail, headers={"WWW-Authenticate": "Bearer"})
 
 
+def require_disk_space(request: Request) -> None:
+    """New work (a job, a batch, an upload) needs room: 507 with the reason while the data directory's disk has
+    less than min_free_bytes free (hairlook.worker.retention.disk_refusal; one statvfs)."""
+    line = disk_refusal(state(request).settings)
+    if line is not None:
+        raise HTTPException(507, line)
+
+
 def client_namespace(request: Request) -> str:
     """Who is writing, for namespacing Idempotency-Keys: a digest of the bearer token when the service has
     tokens (two clients' equal keys never meet), else "public". Call after require_writer."""
@@ -73,6 +97,15 @@ def client_namespace(request: Request) -> str:
         return "public"
     given = request.headers.get("authorization", "").partition(" ")[2].strip()
     return "t" + hashlib.sha256(given.encode()).hexdigest()[:16]
+
+
+def stream_client(request: Request) -> str:
+    """Who holds a long-lived stream, for its per-client bound: the bearer token's namespace when the request
+    carries one, else the peer address (a proxy in front makes every client one: bound it there)."""
+    given = request.headers.get("authorization", "").partition(" ")[2].strip()
+    if given:
+        return "t" + hashlib.sha256(given.encode()).hexdigest()[:16]
+    return "ip:" + (request.client.host if request.client else "?")
 
 
 def require_worker(request: Request) -> None:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, fields
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import insert, select
+from sqlalchemy import bindparam, insert, select
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 
@@ -34,6 +34,10 @@ MAX_RESULTS_PER_RUN = 20_000     # measures of one run (benchmarks x measures)
 
 R = BENCH_RUNS.c
 M = BENCH_RESULTS.c
+
+
+# Read statements built once (a route's reads then skip building and cache-keying a statement per call)
+_BUDGET_OF = select(JOB_BUDGETS).where(JOB_BUDGETS.c.job_id == bindparam("job_id"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -284,5 +288,5 @@ class BenchmarkOps:
     def get_job_budget(self, job_id: str) -> JobBudgetRecord | None:
         """The budget choice of a job, or None when it was submitted without a time budget."""
         with self._engine.connect() as conn:
-            row = conn.execute(select(JOB_BUDGETS).where(JOB_BUDGETS.c.job_id == job_id)).mappings().first()
+            row = conn.execute(_BUDGET_OF, {"job_id": job_id}).mappings().first()
         return None if row is None else JobBudgetRecord.from_row(row)

@@ -22,7 +22,21 @@ from collections.abc import Callable, Iterable, Mapping
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, case, cast, delete, exists, func, insert, literal, null, or_, select, update
+from sqlalchemy import (
+    and_,
+    bindparam,
+    case,
+    cast,
+    delete,
+    exists,
+    func,
+    insert,
+    literal,
+    null,
+    or_,
+    select,
+    update,
+)
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
@@ -70,6 +84,9 @@ _RACE_RETRIES = 16   # re-reads when a guarded update lost a race (each loss mea
 # The fields a repeated Idempotency-Key must agree on.
 _SUBMISSION_FIELDS = ("document", "priority", "tags", "requires", "time_limit_s", "max_attempts", "batch_id")
 
+# Read statements built once (a route's reads then skip building and cache-keying a statement per call)
+_JOB_BY_ID = select(JOBS).where(JOBS.c.id == bindparam("job_id"))
+
 
 class JobOps:
     """Job methods of hairlook.store.Store (which supplies ``_engine`` and ``_clock``)."""
@@ -110,7 +127,7 @@ class JobOps:
 
     def _get_row(self, job_id: str):
         with self._engine.connect() as conn:
-            return conn.execute(select(JOBS).where(C.id == job_id)).mappings().first()
+            return conn.execute(_JOB_BY_ID, {"job_id": job_id}).mappings().first()
 
     # --------------------------------------------------------------------------------------------- submit
 

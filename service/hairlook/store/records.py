@@ -7,6 +7,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from datetime import datetime
 from enum import Enum
+from functools import cache
 from typing import Any
 
 from hairlook.store.status import JobStatus
@@ -22,16 +23,28 @@ def _json_value(v: Any) -> Any:
     return v
 
 
+_PLAIN = (str, int, float, bool, type(None))
+
+
+@cache
+def _names(cls: type) -> tuple[str, ...]:
+    """The field names of a record class (``dataclasses.fields`` walks the class on every call)."""
+    return tuple(f.name for f in fields(cls))
+
+
 class _Record:
     __slots__ = ()
 
     @classmethod
     def from_row(cls, row: Mapping[str, Any]):
-        kw = {f.name: row[f.name] for f in fields(cls)}
-        return cls(**kw)
+        return cls(**{n: row[n] for n in _names(cls)})
 
     def to_json(self) -> dict[str, Any]:
-        return {f.name: _json_value(getattr(self, f.name)) for f in fields(self)}
+        out = {}
+        for n in _names(type(self)):
+            v = getattr(self, n)
+            out[n] = v if type(v) in _PLAIN else _json_value(v)   # most values are plain: no isinstance chain
+        return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,7 +80,7 @@ class JobRecord(_Record):
 
     @classmethod
     def from_row(cls, row: Mapping[str, Any]) -> JobRecord:
-        kw = {f.name: row[f.name] for f in fields(cls)}
+        kw = {n: row[n] for n in _names(cls)}
         kw["tags"] = tuple(kw["tags"] or ())
         kw["status"] = JobStatus(kw["status"])
         kw["cancel_requested"] = bool(kw["cancel_requested"])

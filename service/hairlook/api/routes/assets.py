@@ -29,7 +29,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import FileResponse, JSONResponse
 from python_multipart.multipart import MultipartParser, parse_options_header
 
-from hairlook.api.deps import Invalid, StrictJSONRoute, get_store, require_writer, state
+from hairlook.api.deps import Invalid, StrictJSONRoute, get_store, require_disk_space, require_writer, state
 from hairlook.api.submission import asset_path, assets_dir
 from hairlook.config import Settings
 from hairlook.contract import Asset, AssetList, answer
@@ -169,13 +169,14 @@ def _keep(tmp: Path, final: Path) -> None:
         os.replace(tmp, final)
 
 
-@router.post("", status_code=201, dependencies=[Depends(require_writer)],
+@router.post("", status_code=201, dependencies=[Depends(require_writer), Depends(require_disk_space)],
              openapi_extra={"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
                  "type": "object", "required": ["file"],
                  "properties": {"file": {"type": "string", "format": "binary",
                                          "description": "a .hair, .usd/.usda/.usdc/.usdz or .obj file"}}}}}}},
              response_model=Asset, response_model_exclude_unset=True,
-             responses={200: {"model": Asset, "description": "the same content was uploaded before: that asset"},
+             responses={507: {"description": "the data directory's disk has less than min_free_bytes free"},
+                        200: {"model": Asset, "description": "the same content was uploaded before: that asset"},
                         400: {"description": "malformed multipart body or no 'file' part"},
                         401: {"description": "no or a bad token"},
                         413: {"description": "the file is over max_upload_bytes"},

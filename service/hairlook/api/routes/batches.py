@@ -28,7 +28,15 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import FileResponse, JSONResponse
 
 from hairlook.api import submission
-from hairlook.api.deps import Invalid, StrictJSONRoute, get_store, read_json, require_writer, state
+from hairlook.api.deps import (
+    Invalid,
+    StrictJSONRoute,
+    get_store,
+    read_json,
+    require_disk_space,
+    require_writer,
+    state,
+)
 from hairlook.batches.sheets import batch_jobs, combination_index, current_animation, current_sheet
 from hairlook.batches.turntable import (
     SPEC_SCHEMA,
@@ -80,9 +88,11 @@ def _axes(raw: Any) -> list[WedgeAxis]:
     return axes
 
 
-@router.post("", status_code=201, dependencies=[Depends(require_writer)], openapi_extra=_BATCH_BODY,
+@router.post("", status_code=201, dependencies=[Depends(require_writer), Depends(require_disk_space)],
+             openapi_extra=_BATCH_BODY,
              response_model=BatchCreated, response_model_exclude_unset=True,
-             responses={400: {"description": "malformed JSON"}, 401: {"description": "no or a bad token"},
+             responses={507: {"description": "the data directory's disk has less than min_free_bytes free"},
+                        400: {"description": "malformed JSON"}, 401: {"description": "no or a bad token"},
                         413: {"description": "body over max_job_bytes"},
                         415: {"description": "not application/json"},
                         422: {"description": "the job, the wedge, the turntable, a combination or a frame is "

@@ -8,8 +8,6 @@ none (404)."""
 
 from __future__ import annotations
 
-import asyncio
-import json
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -19,12 +17,23 @@ from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 
 from hairlook.api import submission
 from hairlook.api.budgets import budget_view
-from hairlook.api.deps import StrictJSONRoute, client_namespace, get_store, read_json, require_writer, state
+from hairlook.api.deps import (
+    StrictJSONRoute,
+    client_namespace,
+    get_store,
+    read_json,
+    read_store,
+    require_disk_space,
+    require_writer,
+    state,
+    stream_client,
+)
+from hairlook.api.events import TooManyStreams
 from hairlook.contract import Job, JobDetail, JobList, answer
 from hairlook.schema.job import TARGET_ERROR_SPP_CAP
-from hairlook.store import FINAL_STATES, JobRecord, JobStatus, NotFound, Store
+from hairlook.store import JobRecord, JobStatus, Store
 from hairlook.worker import data_dirs
-from hairlook.worker.previews import current_for, progress_png, progress_stamp, read_progress
+from hairlook.worker.previews import current_for, progress_png, read_progress
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], route_class=StrictJSONRoute)
 
@@ -38,9 +47,6 @@ OUTPUTS: dict[str, str] = {
     "preview_denoised.png": "image/png",
 }
 _FILE_OF = {"preview.png": "render.png", "preview_denoised.png": "render_denoised.png"}
-SSE_POLL_S = 0.25
-SSE_PREVIEW_POLL_S = 0.05     # how often a running job's stream looks for a new progress preview (one stat)
-SSE_KEEPALIVE_S = 15.0
 
 _HIDDEN = {"document", "result_dir", "idempotency_key", "lease_owner", "dispatched_at"}
 
@@ -69,9 +75,11 @@ _JOB_BODY = {
 }
 
 
-@router.post("", status_code=201, dependencies=[Depends(require_writer)], openapi_extra=_JOB_BODY,
+@router.post("", status_code=201, dependencies=[Depends(require_writer), Depends(require_disk_space)],
+             openapi_extra=_JOB_BODY,
              response_model=Job, response_model_exclude_unset=True,
-             responses={200: {"model": Job, "description": "an Idempotency-Key replay: the job first submitted "
+             responses={507: {"description": "the data directory's disk has less than min_free_bytes free"},
+                        200: {"model": Job, "description": "an Idempotency-Key replay: the job first submitted "
                                                            "with it"},
                         400: {"description": "malformed JSON"}, 401: {"description": "no or a bad token"},
                         409: {"description": "Idempotency-Key reused for a different submission"},
@@ -128,8 +136,8 @@ async def list_jobs(
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
 ) -> dict[str, Any]:
     store = get_store(request)
-    records, next_cursor = await anyio.to_thread.run_sync(
-        lambda: store.list_jobs(status=status, tag=tag, batch_id=batch, limit=limit, cursor=cursor))
+    records, next_cursor = await read_store(store, lambda: store.list_jobs(
+        status=status, tag=tag, batch_id=batch, limit=limit, cursor=cursor, documents=False))
     return {"jobs": [job_view(r) for r in records], "next_cursor": next_cursor}
 
 
@@ -137,8 +145,12 @@ async def list_jobs(
             responses={404: {"description": "no such job"}})
 async def get_job(request: Request, job_id: str) -> dict[str, Any]:
     store = get_store(request)
-    rec = await anyio.to_thread.run_sync(store.get, job_id)
-    return {**job_view(rec, document=True), "budget": await anyio.to_thread.run_sync(budget_view, store, rec)}
+
+    def read() -> dict[str, Any]:
+        rec = store.get(job_id)
+        return {**job_view(rec, document=True), "budget": budget_view(store, rec)}
+
+    return await read_store(store, read)
 
 
 @router.post("/{job_id}/cancel", dependencies=[Depends(require_writer)], response_model=Job,
@@ -185,14 +197,6 @@ def _progress_of(outputs: Path, rec: JobRecord) -> dict[str, Any] | None:
     return state if current_for(state, rec.status.value, rec.attempts, rec.lease_owner) else None
 
 
-def _preview_data(rec: JobRecord, state: dict[str, Any]) -> dict[str, Any]:
-    samples = int(state.get("samples", 0))
-    return {"id": rec.id, "url": f"/v1/jobs/{rec.id}/progress.png?attempt={rec.attempts}&spp={samples}",
-            "spp": samples, "spp_total": int(state.get("spp", 0)), "batch": int(state.get("batch", 0)),
-            "attempt": rec.attempts, "width": int(state.get("width", 0)), "height": int(state.get("height", 0)),
-            "published_at": state.get("published_at")}
-
-
 @router.get("/{job_id}/progress.png", response_class=Response,
             responses={200: {"content": {"image/png": {}},
                              "description": "the beauty so far (sRGB, exposure 0, as render.png); headers "
@@ -226,71 +230,21 @@ async def get_progress_preview(request: Request, job_id: str) -> Response:
                              "X-Hairlook-Spp": str(st.get("spp", 0))})
 
 
-def _sse(event: str, data: dict[str, Any]) -> bytes:
-    return f"event: {event}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n".encode()
-
-
-def _event_data(rec: JobRecord) -> dict[str, Any]:
-    return {"id": rec.id, "status": rec.status.value, "progress": rec.progress, "attempts": rec.attempts,
-            "error": rec.error, "error_kind": rec.error_kind}
-
-
 @router.get("/{job_id}/events", response_class=StreamingResponse,
             responses={200: {"content": {"text/event-stream": {}},
                              "description": "`status` events on every status change, `progress` events while "
                                             "running, `preview` events (url, spp, spp_total, batch, attempt, "
                                             "width, height, published_at) for each progressive preview of the running "
                                             "attempt; the stream ends after the job's final status"},
-                       404: {"description": "no such job"}})
+                       404: {"description": "no such job"},
+                       429: {"description": "too many event streams open (the service's or this client's limit, "
+                                            "max_event_streams / max_event_streams_per_client); Retry-After"}})
 async def job_events(request: Request, job_id: str) -> StreamingResponse:
     store: Store = get_store(request)
-    first = await anyio.to_thread.run_sync(store.get, job_id)   # 404 before the stream starts
-
-    outputs = data_dirs(state(request).settings)["outputs"]
-
-    async def stream():
-        loop = asyncio.get_running_loop()
-        rec = first
-        last_status = last_progress = None
-        last_sent = loop.time()
-        stamp = None                      # the progress preview last looked at
-        looked_again = None               # the stamp the job's record was last read again for
-        sent_preview: tuple[int, int] | None = None   # (attempt, samples) of the last preview event
-        while True:
-            now = loop.time()
-            if rec.status != last_status:
-                yield _sse("status", _event_data(rec))
-                last_status, last_sent = rec.status, now
-            if rec.status is JobStatus.running and rec.progress != last_progress:
-                yield _sse("progress", _event_data(rec))
-                last_progress, last_sent = rec.progress, now
-            if rec.status in FINAL_STATES:
-                return
-            if now - last_sent > SSE_KEEPALIVE_S:
-                yield b": keep-alive\n\n"
-                last_sent = now
-            next_poll = loop.time() + SSE_POLL_S
-            while True:   # until the next look at the job: a new progress preview is sent as soon as it is seen
-                if (s := progress_stamp(outputs, job_id)) != stamp:
-                    st = None if s is None else _progress_of(outputs, rec)
-                    if st is None and s is not None and looked_again != s:
-                        looked_again = s   # the record may be older than the preview (a claim just now)
-                        break
-                    stamp = s
-                    if st is not None and (rec.attempts, int(st.get("samples", 0))) != sent_preview:
-                        sent_preview = (rec.attempts, int(st.get("samples", 0)))
-                        yield _sse("preview", _preview_data(rec, st))
-                        last_sent = loop.time()
-                left = next_poll - loop.time()
-                if left <= 0:
-                    break
-                await asyncio.sleep(min(left, SSE_PREVIEW_POLL_S))
-            if await request.is_disconnected():
-                return
-            try:
-                rec = await anyio.to_thread.run_sync(store.get, job_id)
-            except NotFound:
-                return
-
-    return StreamingResponse(stream(), media_type="text/event-stream",
+    first = await read_store(store, store.get, job_id)   # 404 before the stream starts
+    try:   # 429 over the bounds, before the stream starts
+        stream = state(request).events.open(first, stream_client(request))
+    except TooManyStreams as e:
+        raise HTTPException(429, e.message, headers={"Retry-After": str(e.retry_after_s)}) from None
+    return StreamingResponse(stream, media_type="text/event-stream",
                              headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})

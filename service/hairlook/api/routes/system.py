@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import time
 from typing import Any
 
 import anyio
@@ -9,25 +11,35 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from hairlook.api.deps import StrictJSONRoute, get_store, state
+from hairlook.api.deps import StrictJSONRoute, get_store, read_store, state
 from hairlook.contract import Health, HealthUnavailable, WorkerList, answer
 
 router = APIRouter(route_class=StrictJSONRoute)
 
+HEALTH_TTL_S = 1.0
+
 
 @router.get("/healthz", tags=["system"], response_model=Health, response_model_exclude_unset=True,
             responses={503: {"model": HealthUnavailable, "description": "the job store does not answer"}})
-async def healthz(request: Request) -> JSONResponse:
+async def healthz(request: Request) -> Response:
+    """The service and its store, looked at once per HEALTH_TTL_S at most: probes (and floods of them) share one
+    round trip to the store, so a health check costs a request, not a query."""
     st = state(request)
     if st.store is None:
         return JSONResponse(answer(HealthUnavailable, {"status": "starting"}), status_code=503)
-    try:
-        await anyio.to_thread.run_sync(st.store.counts)
-    except Exception as e:
-        return JSONResponse(answer(HealthUnavailable, {"status": "unavailable", "detail": f"the job store does "
-                                                       f"not answer: {type(e).__name__}"}), status_code=503)
-    workers = len(st.pool.workers) if st.pool is not None else 0
-    return JSONResponse(answer(Health, {"status": "ok", "store": st.store.backend, "workers": workers}))
+    now = time.monotonic()
+    cached = st.extra.get("health")
+    if cached is None or now - cached[0] > HEALTH_TTL_S:
+        try:
+            await read_store(st.store, st.store.ping)
+        except Exception as e:
+            body, code = answer(HealthUnavailable, {"status": "unavailable", "detail": f"the job store does not "
+                                                    f"answer: {type(e).__name__}"}), 503
+        else:
+            workers = len(st.pool.workers) if st.pool is not None else 0
+            body, code = answer(Health, {"status": "ok", "store": st.store.backend, "workers": workers}), 200
+        cached = st.extra["health"] = (now, code, json.dumps(body, separators=(",", ":")).encode())
+    return Response(cached[2], status_code=cached[1], media_type="application/json")
 
 
 @router.get("/metrics", tags=["system"], response_class=Response,

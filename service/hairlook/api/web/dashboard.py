@@ -14,17 +14,16 @@ from __future__ import annotations
 import io
 import math
 import threading
-from functools import lru_cache
 from typing import Annotated, Any
 
 import anyio
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import HTMLResponse, Response
-from jinja2 import Environment, PackageLoader, select_autoescape
 
 from hairlook.api.budgets import MODEL_ERROR_JOBS, cost_models
 from hairlook.api.deps import StrictJSONRoute, get_store
 from hairlook.api.routes.benchmarks import regressions
+from hairlook.api.web.pages import templates
 from hairlook.quality import budget as budgets
 from hairlook.quality import cost_model
 from hairlook.quality.regression import BASELINE_RUNS, MIN_BASELINE_RUNS, RULE, THRESHOLD, Point, judge_series
@@ -45,12 +44,6 @@ MODE_COLOURS = {"table/off": "#7f7f7f", "table/dots": "#1f77b4", "table/lss_emul
                 "table/lss": "#9467bd"}
 
 _plot_lock = threading.Lock()   # matplotlib's global state (rcParams, font cache) is not thread-safe
-
-
-@lru_cache(maxsize=1)
-def _env() -> Environment:
-    return Environment(loader=PackageLoader("hairlook.api.web", "templates"), autoescape=select_autoescape(),
-                       trim_blocks=True, lstrip_blocks=True)
 
 
 # ------------------------------------------------------------------------------------------------ the numbers
@@ -184,7 +177,7 @@ async def dashboard(request: Request, device: Annotated[str | None, Query(max_le
                     device_class: Annotated[str | None, Query(max_length=64)] = None) -> HTMLResponse:
     store = get_store(request)
     data = await anyio.to_thread.run_sync(_page_data, store, device or None, branch or None, device_class or None)
-    html = _env().get_template("dashboard.html").render(
+    html = templates().get_template("dashboard.html").render(
         **data, rule=RULE, threshold=THRESHOLD, baseline_runs=BASELINE_RUNS, min_runs=MIN_BASELINE_RUNS,
         seed=SEED_HEADLINE, fmt=_fmt)
     return HTMLResponse(html)

@@ -43,7 +43,8 @@ _MEDIA = {".js": "text/javascript; charset=utf-8", ".css": "text/css; charset=ut
 
 
 @lru_cache(maxsize=1)
-def _env() -> Environment:
+def templates() -> Environment:
+    """The pages' Jinja environment (templates/, autoescaped; ``static(NAME)`` gives a file's cache-busting URL)."""
     env = Environment(loader=PackageLoader("hairlook.api.web", "templates"), autoescape=select_autoescape(),
                       trim_blocks=True, lstrip_blocks=True)
     env.globals["static"] = static_url
@@ -82,7 +83,7 @@ def _groom_params() -> dict[str, Any]:
 
 def _page(name: str, request: Request, status: int = 200, **context: Any) -> HTMLResponse:
     settings = state(request).settings
-    html = _env().get_template(name).render(
+    html = templates().get_template(name).render(
         auth_required=bool(settings.tokens()), page=name.removesuffix(".html"), job_statuses=job_statuses(),
         **context)
     return HTMLResponse(html, status_code=status, headers={"Cache-Control": "no-cache"})

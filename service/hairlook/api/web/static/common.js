@@ -189,6 +189,8 @@ const HL = (() => {
     const input = document.getElementById("api-token");
     const save = document.getElementById("token-save");
     if (!input) return;
+    // the form never submits (no inline handler: the pages' Content-Security-Policy allows none)
+    document.getElementById("token-form").addEventListener("submit", (e) => e.preventDefault());
     input.value = token();
     const commit = () => { setToken(input.value.trim()); clearAuthBanner(); toast(input.value.trim() ? "Token saved in this browser" : "Token cleared"); };
     save.addEventListener("click", commit);
