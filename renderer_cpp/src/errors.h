@@ -23,7 +23,7 @@ inline const char* error_kind_name(ErrorKind k) {
     case ErrorKind::NoDevice: return "no_device";
     case ErrorKind::DeviceLost: return "device_lost";
     case ErrorKind::OutOfMemory: return "out_of_memory";
-    case ErrorKind::Cancelled: return "cancelled";
+    case ErrorKind::Cancelled: return "canceled";
     case ErrorKind::Internal: break;
   }
   return "internal";

@@ -200,7 +200,7 @@ int cmd_render(const Args& a) {
 // ---- hairpt serve: one long-lived renderer per device (docs/RENDERER.md, "The warm renderer") ------------------
 // Requests are JSON lines on stdin, answered by JSON event lines on stdout, each carrying the request's id:
 //   {"op": "render", "id": ID, "scene": SCENE.json, "out": DIR}  -> progress*, then done | error
-//   {"op": "cancel", "id": ID}     the render ID stops at its next stage or batch boundary: error kind cancelled
+//   {"op": "cancel", "id": ID}     the render ID stops at its next stage or batch boundary: error kind canceled
 //   {"op": "warm_up", "id": ID}    -> warmed_up (every pipeline created and traced once)
 //   {"op": "stats", "id": ID}      -> stats (scene cache, memory, resident set)
 //   {"op": "clear_cache", "id": ID} -> cleared

@@ -64,7 +64,7 @@ def test_cancel(stand_in, tmp_path, monkeypatch):
     threading.Timer(0.5, cancel.set).start()
     with pytest.raises(RenderFailed) as e:
         _run(tmp_path, "hang", monkeypatch, cancel=cancel)
-    assert e.value.kind == "cancelled" and not e.value.transient
+    assert e.value.kind == "canceled" and not e.value.transient
 
 
 def test_error_event_gives_the_kind(stand_in, tmp_path, monkeypatch):

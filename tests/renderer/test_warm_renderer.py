@@ -176,7 +176,7 @@ def test06_cancel_stops_within_a_second(tmp_path, session):
     cancel.set()
     t.join(10)
     assert time.monotonic() - t0 < 1.0
-    assert isinstance(box.get("error"), RenderFailed) and box["error"].kind == "cancelled", box
+    assert isinstance(box.get("error"), RenderFailed) and box["error"].kind == "canceled", box
     assert not (tmp_path / "o1" / "render.exr").exists()
     r = render_job(_job(tmp_path, "next", {}), tmp_path / "o2", previews=False, session=session)
     assert r.exr.is_file()

@@ -3,7 +3,7 @@
 hairpt reports its own failures as one JSON line ``{"event": "error", "kind": ..., "message": ...}`` with a
 distinct exit code (docs/RENDERER.md has the table); ``RenderFailed.kind`` is that kind, or one of the kinds
 this side adds when hairpt could not say: ``signal`` (killed or crashed by a signal), ``timeout`` (the time
-limit ran out), ``cancelled`` (the caller cancelled), ``protocol`` (it exited non-zero without an error line,
+limit ran out), ``canceled`` (the caller canceled; spelled as the job status JobStatus.canceled), ``protocol`` (it exited non-zero without an error line,
 or succeeded without a done line).
 """
 
@@ -15,7 +15,7 @@ import signal as _signal
 # timeout is final: the same job under the same limit runs out of time again (retrying it only holds a worker for
 # max_attempts times the limit).
 RENDERER_KINDS = ("usage", "bad_scene", "no_device", "device_lost", "out_of_memory", "internal")
-LOCAL_KINDS = ("signal", "timeout", "cancelled", "protocol")
+LOCAL_KINDS = ("signal", "timeout", "canceled", "protocol")
 TRANSIENT_KINDS = frozenset({"device_lost", "signal"})
 
 

@@ -192,7 +192,7 @@ def run_hairpt(args: Sequence[str], *, exe: str | None = None, device: int | str
                cancel: threading.Event | None = None, env: dict[str, str] | None = None,
                capture_stdout: bool = False, on_preview: Callable[[Preview], None] | None = None) -> HairptRun:
     """Run ``hairpt ARGS [--device D]`` to the end. Raises RendererNotFound when there is no binary, and
-    RenderFailed (kind: hairpt's own, or signal / timeout / cancelled / protocol) when the run fails.
+    RenderFailed (kind: hairpt's own, or signal / timeout / canceled / protocol) when the run fails.
 
     ``timeout_s`` and ``cancel`` stop the run (SIGTERM to its process group, SIGKILL after TERM_GRACE_S).
     ``capture_stdout``: stdout is one document (``devices --json``), returned whole in ``HairptRun.stdout``.
@@ -211,14 +211,14 @@ def run_hairpt(args: Sequence[str], *, exe: str | None = None, device: int | str
     err_lines: deque[str] = deque(maxlen=STDERR_KEEP)
     pump = threading.Thread(target=lambda: err_lines.extend(proc.stderr), daemon=True)  # type: ignore[arg-type]
     pump.start()
-    stopped: list[str] = []       # why this side stopped the run ('timeout' / 'cancelled'), if it did
+    stopped: list[str] = []       # why this side stopped the run ('timeout' / 'canceled'), if it did
     finished = threading.Event()
 
     def watch() -> None:
         deadline = None if timeout_s is None else t0 + timeout_s
         while not finished.is_set():
             if cancel is not None and cancel.is_set():
-                stopped.append("cancelled")
+                stopped.append("canceled")
             elif deadline is not None and time.monotonic() >= deadline:
                 stopped.append("timeout")
             if stopped:
@@ -266,7 +266,7 @@ def run_hairpt(args: Sequence[str], *, exe: str | None = None, device: int | str
     secs = time.monotonic() - t0
     stderr = "".join(err_lines)
     if stopped:
-        what = (f"time limit of {timeout_s:g} s" if stopped[0] == "timeout" else "cancelled")
+        what = (f"time limit of {timeout_s:g} s" if stopped[0] == "timeout" else "canceled")
         raise RenderFailed(stopped[0], f"renderer stopped after {secs:.1f} s: {what}", exit_code=rc,
                            seconds=secs, stderr=stderr)
     if rc < 0:

@@ -259,7 +259,7 @@ class RendererSession:
     def _fail_from(self, ev: dict[str, Any], what: str) -> None:
         kind = str(ev.get("kind", ""))
         message = str(ev.get("message", ""))
-        if kind not in RENDERER_KINDS and kind != "cancelled":
+        if kind not in RENDERER_KINDS and kind != "canceled":
             kind, message = "protocol", f"{what}: {kind or 'untyped'} error: {message}"
         raise RenderFailed(kind, message, exit_code=None, stderr=self._stderr_since(0))
 
@@ -308,12 +308,12 @@ class RendererSession:
                on_preview: Callable[[Preview], None] | None = None) -> HairptRun:
         """Render the prepared ``scene`` into ``out`` (render.exr, metrics.json), as ``hairpt render`` does.
         ``preview``: a file the renderer writes the frame so far to after its batches (``hairpt render --preview``),
-        each announced to ``on_preview``. Raises RenderFailed (hairpt's kinds, or signal / timeout / cancelled /
+        each announced to ``on_preview``. Raises RenderFailed (hairpt's kinds, or signal / timeout / canceled /
         protocol)."""
         with self._lock:
             t0 = time.monotonic()
             if cancel is not None and cancel.is_set():
-                raise RenderFailed("cancelled", "renderer stopped after 0.0 s: cancelled", seconds=0.0)
+                raise RenderFailed("canceled", "renderer stopped after 0.0 s: canceled", seconds=0.0)
             if not self.alive:
                 self._spawn()
             rid = f"render-{next(self._ids)}"
@@ -345,7 +345,7 @@ class RendererSession:
             now = time.monotonic()
             if stopped is None:
                 if cancel is not None and cancel.is_set():
-                    stopped = "cancelled"
+                    stopped = "canceled"
                 elif deadline is not None and now >= deadline:
                     stopped = "timeout"
                 if stopped is not None:
@@ -381,8 +381,8 @@ class RendererSession:
                     stderr += f"hairpt: warning: {ev['warning']}\n"
                 return HairptRun(done=ev, events=events, stderr=stderr, seconds=time.monotonic() - t0)
             elif kind == "error":
-                if ev.get("kind") == "cancelled" or stopped is not None:
-                    raise self._stopped(stopped or "cancelled", timeout_s, t0, self._stderr_since(err_mark))
+                if ev.get("kind") == "canceled" or stopped is not None:
+                    raise self._stopped(stopped or "canceled", timeout_s, t0, self._stderr_since(err_mark))
                 err_kind = str(ev.get("kind"))
                 if err_kind not in RENDERER_KINDS:
                     err_kind = "protocol"
@@ -392,8 +392,8 @@ class RendererSession:
     @staticmethod
     def _stopped(reason: str | None, timeout_s: float | None, t0: float, stderr: str) -> RenderFailed:
         secs = time.monotonic() - t0
-        what = f"time limit of {timeout_s:g} s" if reason == "timeout" else "cancelled"
-        return RenderFailed(reason or "cancelled", f"renderer stopped after {secs:.1f} s: {what}", seconds=secs,
+        what = f"time limit of {timeout_s:g} s" if reason == "timeout" else "canceled"
+        return RenderFailed(reason or "canceled", f"renderer stopped after {secs:.1f} s: {what}", seconds=secs,
                             stderr=stderr)
 
 
