@@ -4,6 +4,7 @@ validation by the loaders (422, nothing kept), the size limit (413), and a rende
 from __future__ import annotations
 
 import hashlib
+import json
 
 import pytest
 
@@ -101,8 +102,9 @@ def test_render_a_job_using_an_uploaded_groom(svc, kit, hair_bytes):
     assert r.status_code == 201, r.text
     done = svc.wait(r.json()["id"])
     assert done["status"] == "succeeded", done
-    src = done["document"]["scene"]["grooms"][0]["source"]
-    assert src.startswith("file:") and src.endswith(f"/assets/{digest}.hair?max_points=100000")
+    # shown as the client named it: the service's data folder never appears in a job document
+    assert done["document"]["scene"]["grooms"][0]["source"] == f"asset:{digest}?max_points=100000"
+    assert str(svc.data_dir) not in json.dumps(done)
 
     bad = kit.tiny_job()
     bad["scene"]["grooms"][0]["source"] = "asset:" + "ab" * 32

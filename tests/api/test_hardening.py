@@ -184,3 +184,108 @@ def test_new_work_is_refused_while_the_disk_is_nearly_full(tmp_path):
             r = c.post(path, **kw)
             assert r.status_code == 507 and "HAIRLOOK_MIN_FREE_BYTES" in r.json()["detail"], (path, r.text)
         assert c.get("/v1/jobs").status_code == 200 and c.get("/healthz").status_code == 200
+
+
+# ------------------------------------------------------------------------------------------------ internal API
+def test_a_forged_result_is_refused_and_a_real_one_published(tmp_path, redis_server):
+    """On the celery queue, with a worker token of its own: a worker's upload is checked as images before it is
+    published (an HTML page named render.png, a text named render.exr), so nothing forged is ever served."""
+    import numpy as np
+
+    from hairlook.images.io import write_exr, write_png
+
+    worker = {"Authorization": "Bearer worker-token"}
+    settings = Settings(data_dir=tmp_path / "data", queue="celery", api_token="api-token", worker_token="worker-token",
+                        broker_url=redis_server.url_for(redis_server.database()))
+    with TestClient(create_app(settings)) as c:
+        jid = c.post("/v1/jobs", json=JOB, headers={"Authorization": "Bearer api-token"}).json()["id"]
+        assert c.post("/v1/internal/workers/w-1", json={"name": "w"}, headers=worker).status_code == 200
+        claim = c.post(f"/v1/internal/jobs/{jid}/claim", json={"worker_id": "w-1"}, headers=worker)
+        assert claim.status_code == 200, claim.text
+        attempt = claim.json()["job"]["attempts"] if "job" in claim.json() else 1
+
+        def upload(files: dict[str, bytes]):
+            return c.post(f"/v1/internal/jobs/{jid}/result", headers=worker,
+                          data={"worker_id": "w-1", "attempt": str(attempt), "manifest": json.dumps(list(files)),
+                                "timings": "{}", "seconds": "1"},
+                          files=[("files", (n, b, "application/octet-stream")) for n, b in files.items()])
+
+        forged = [{"render.exr": b"not an image", "render.png": b"<html><script>alert(1)</script></html>"},
+                  {"render.png": b"\x89PNG\r\n\x1a\n"},
+                  {"render.exr": b"\x76\x2f\x31\x01" + b"\0" * 64, "metrics.json": b"[1, 2]"}]
+        for files in forged:
+            r = upload(files)
+            assert r.status_code == 422 and "not a render's result" in r.json()["detail"], r.text
+            assert c.get(f"/v1/jobs/{jid}").json()["status"] == "running"
+        exr, png = tmp_path / "render.exr", tmp_path / "render.png"
+        write_exr(exr, np.full((4, 4, 3), 0.5, np.float32), ["R", "G", "B"])
+        write_png(png, np.full((4, 4, 3), 128, np.uint8))
+        r = upload({"render.exr": exr.read_bytes(), "render.png": png.read_bytes(), "metrics.json": b"{}"})
+        assert r.status_code == 200 and r.json()["status"] == "succeeded", r.text
+        got = c.get(f"/v1/jobs/{jid}/outputs/render.png")
+        assert got.status_code == 200 and got.content == png.read_bytes()
+        assert c.get(f"/v1/jobs/{jid}/preview").status_code == 200
+
+
+def test_refusals_name_the_file_not_the_services_data_folder(client, tmp_path):
+    data = str((tmp_path / "data").resolve())
+    for source in ("file:missing.hair", "file:../secret.hair", "file:" + "x" * 10 + ".hair"):
+        r = client.post("/v1/jobs", json=build_job(scene__grooms=[{"source": source}]))
+        assert r.status_code == 422 and data not in r.text and "<data_dir>" in r.text, r.text
+
+
+def test_no_answer_or_output_names_the_services_data_folder(tmp_path):
+    """A job on an uploaded groom, rendered for real: its document, its metrics and its EXR header name the
+    upload (asset:ID, or the file beside the job) but never the service's data folder."""
+    import os
+    import time
+
+    import OpenImageIO as oiio
+
+    from hairlook.assets.grooms import builtin_groom
+    from hairlook.assets.hairfile import write_groom
+
+    hair = tmp_path / "g.hair"
+    write_groom(hair, builtin_groom("straight", strands=20, segments=4))
+    data = tmp_path / "data"
+    settings = Settings(data_dir=data, warm_renderer=False, hairpt=os.environ.get("HAIRLOOK_HAIRPT"))
+    with TestClient(create_app(settings, workers=1)) as c:
+        aid = c.post("/v1/assets", files={"file": ("g.hair", hair.read_bytes(), "application/octet-stream")}).json()["id"]
+        jid = c.post("/v1/jobs", json=build_job(render={"width": 16, "height": 16, "spp": 1},
+                                                 scene__grooms=[{"source": f"asset:{aid}"}])).json()["id"]
+        deadline = time.monotonic() + 90
+        while (rec := c.get(f"/v1/jobs/{jid}").json())["status"] not in ("succeeded", "failed", "canceled"):
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        assert rec["status"] == "succeeded", rec
+        assert rec["document"]["scene"]["grooms"][0]["source"] == f"asset:{aid}"
+        metrics = c.get(f"/v1/jobs/{jid}/outputs/metrics.json").text
+        exr = tmp_path / "render.exr"
+        exr.write_bytes(c.get(f"/v1/jobs/{jid}/outputs/render.exr").content)
+    header = str(oiio.ImageInput.open(str(exr)).spec().getattribute("hairlook:job"))
+    for root in {str(data), str(data.resolve())}:
+        assert root not in metrics and root not in header and root not in json.dumps(rec)
+    assert f"file:{aid}.hair" in header
+
+
+def test_a_cancel_reaches_the_embedded_renderer_at_once(tmp_path):
+    """The worker hears a cancel when it is asked (not at its next heartbeat, lease_s / 3 later) and the renderer
+    stops at its next batch: well under a second for a job of short batches."""
+    import os
+    import time
+
+    settings = Settings(data_dir=tmp_path / "data", lease_s=60, hairpt=os.environ.get("HAIRLOOK_HAIRPT"))
+    with TestClient(create_app(settings, workers=1)) as c:
+        job = build_job(render={"width": 64, "height": 64, "spp": 100000, "spp_per_batch": 4})
+        jid = c.post("/v1/jobs", json=job).json()["id"]
+        deadline = time.monotonic() + 60
+        while (c.get(f"/v1/jobs/{jid}").json().get("progress") or 0) <= 0:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        t0 = time.monotonic()
+        assert c.post(f"/v1/jobs/{jid}/cancel").status_code == 200
+        while c.get(f"/v1/jobs/{jid}").json()["status"] != "canceled":
+            assert time.monotonic() - t0 < 10, "the cancel took over 10 s"
+            time.sleep(0.02)
+        took = time.monotonic() - t0
+    assert took < 1.0, took

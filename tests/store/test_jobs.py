@@ -366,7 +366,7 @@ def test_a_canceled_job_keeps_no_error_of_an_earlier_attempt(store, clock):
 def test_cancel_requested_then_transient_failure_is_canceled(store):
     job = _running(store)
     store.request_cancel(job.id)
-    assert store.fail(job.id, "w1", "killed", "cancelled", transient=True) is CANCEL
+    assert store.fail(job.id, "w1", "killed", "canceled", transient=True) is CANCEL
 
 
 def test_cancel_requested_but_the_render_finished(store):

@@ -63,12 +63,14 @@ def _rewrite_one(value: Any, field: str, store: Store, settings: Settings, error
     if not path.is_file():
         errors.append(f"{field}: {value!r}: the asset's file is missing on the service")
         return value
-    return f"file:{path}{sep}{query}"
+    # relative to the job's folder, which is the assets folder for every service job: the stored document (and
+    # the EXR header the renderer copies it into) never holds the service's data folder
+    return f"file:{path.name}{sep}{query}"
 
 
 def rewrite_asset_sources(document: Any, store: Store, settings: Settings) -> tuple[Any, list[str]]:
     """``document`` with every ``asset:ID[?query]`` groom or mesh source turned into
-    ``file:<data_dir>/assets/ID.ext[?query]`` (a copy; the input is unchanged), and one error line per unknown
+    ``file:ID.ext[?query]`` (relative: a service job's folder is <data_dir>/assets) (a copy; the input is unchanged), and one error line per unknown
     or malformed id, naming the field. A document without asset sources comes back as it is."""
     if not isinstance(document, dict):
         return document, []
@@ -94,8 +96,17 @@ def rewrite_asset_sources(document: Any, store: Store, settings: Settings) -> tu
 def admission_errors(job: Job, settings: Settings) -> list[str]:
     """Why the service does not take a valid job (empty: it does): a file it may not read, a render over the
     service's bounds of samples and memory (hairlook.quality.bounds)."""
-    return file_source_errors(job, settings) + cost_errors(job, max_samples=settings.max_samples,
-                                                           max_bytes=settings.max_render_bytes)
+    errors = file_source_errors(job, settings) + cost_errors(job, max_samples=settings.max_samples,
+                                                             max_bytes=settings.max_render_bytes)
+    return [without_data_dir(e, settings) for e in errors]
+
+
+def without_data_dir(text: str, settings: Settings) -> str:
+    """``text`` with the service's data folder written ``<data_dir>``: a client hears which file, not where the
+    service keeps its files."""
+    for root in sorted({str(Path(settings.data_dir)), str(Path(settings.data_dir).resolve())}, key=len, reverse=True):
+        text = text.replace(root, "<data_dir>")
+    return text
 
 
 def file_source_errors(job: Job, settings: Settings) -> list[str]:

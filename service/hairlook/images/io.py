@@ -27,6 +27,22 @@ def read_exr(path: str | Path):
     return spec, np.asarray(pixels, np.float32).reshape(spec.height, spec.width, spec.nchannels)
 
 
+def read_exr_header(path: str | Path):
+    """The image's ``oiio.ImageSpec`` (size, channels, attributes), read without its pixels; OSError naming the
+    file when it is not an image OpenImageIO reads as OpenEXR."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise OSError(f"{path}: cannot open image: {oiio.geterror()}")
+    try:
+        if inp.format_name() != "openexr":
+            raise OSError(f"{path}: a {inp.format_name()} image, not OpenEXR")
+        return oiio.ImageSpec(inp.spec())
+    finally:
+        inp.close()
+
+
 def read_beauty(exr_path: str | Path) -> np.ndarray:
     """float32[H,W,3] beauty (channels R, G, B; the first three channels if those are not named so)."""
     spec, pixels = read_exr(exr_path)

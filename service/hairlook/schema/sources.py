@@ -17,7 +17,11 @@ when it is generated. This module has no numpy dependency so the job schema can 
 
 from __future__ import annotations
 
+import copy
+import re
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 from hairlook.config import DEFAULT_MAX_POINTS, MAX_POINTS_CAP
 
@@ -177,3 +181,31 @@ def parse_mesh_source(text: str) -> Source:
                              "(size it with 'radius' and 'center')")
         return Source("builtin", name, {}, "builtin")
     raise ValueError("mesh source must be 'builtin:sphere', 'file:PATH.obj' or 'file:PATH.usda?prim=/Root/Head'")
+
+
+# ------------------------------------------------------------------------------------------------ uploads
+_ASSET_FILE = re.compile(r"([0-9a-f]{64})(\.[A-Za-z0-9]{1,8})?")
+
+
+def uploads_named(document: Any, assets_root: Path) -> tuple[Any, list[dict[str, Any]]]:
+    """The stored document with its uploaded assets (``file:ID.ext``, what the service made of ``asset:ID``, or
+    ``file:<assets_root>/ID.ext`` as it made them before) named ``asset:ID`` again, and those assets: what a
+    distributed worker fetches, and what a client is shown (the service's data folder is never)."""
+    if not isinstance(document, dict) or not isinstance(document.get("scene"), dict):
+        return document, []
+    out = copy.deepcopy(document)
+    assets: dict[str, dict[str, Any]] = {}
+    roots = tuple(dict.fromkeys(f"{root}/" for root in (assets_root, Path(assets_root).resolve())))
+    for key in ("grooms", "meshes"):
+        for item in out["scene"].get(key) or []:
+            src = item.get("source") if isinstance(item, dict) else None
+            if not (isinstance(src, str) and src.startswith("file:")):
+                continue
+            path, sep, query = src[len("file:"):].partition("?")
+            name = next((path[len(r):] for r in roots if path.startswith(r)), path)
+            m = _ASSET_FILE.fullmatch(name)
+            if m is None:
+                continue
+            item["source"] = f"{ASSET_PREFIX}{m.group(1)}{sep}{query}"
+            assets[m.group(1)] = {"id": m.group(1), "file": name, "url": f"/v1/assets/{m.group(1)}/content"}
+    return out, list(assets.values())

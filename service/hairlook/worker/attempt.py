@@ -18,6 +18,7 @@ its succeed is removed by the next attempt's publish, so a retried or redelivere
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import shutil
@@ -95,6 +96,46 @@ def strip_non_outputs(work: Path) -> None:
             p.unlink(missing_ok=True)
 
 
+PNG_OUTPUTS = ("render.png", "render_denoised.png")
+
+
+def result_problems(work: Path) -> list[str]:
+    """Why a folder of outputs that came from elsewhere (a distributed worker's upload) is not a render's result
+    (empty: it is): render.exr must be an OpenEXR image with R, G and B channels, each PNG output a PNG image,
+    metrics.json a JSON object. A result is served as what its name says (image/png ...): checked before it is
+    published, so no forged file is."""
+    from hairlook.images.io import read_exr_header
+
+    problems = []
+    exr = work / "render.exr"
+    if not exr.is_file():
+        problems.append("render.exr: missing (every result has its EXR)")
+    else:
+        try:
+            spec = read_exr_header(exr)
+        except OSError:
+            problems.append("render.exr: not an OpenEXR image")
+        else:
+            missing = [c for c in ("R", "G", "B") if c not in spec.channelnames]
+            if missing:
+                problems.append(f"render.exr: no {', '.join(missing)} channel")
+    for name in PNG_OUTPUTS:
+        p = work / name
+        if p.is_file():
+            with open(p, "rb") as f:
+                if f.read(8) != b"\x89PNG\r\n\x1a\n":
+                    problems.append(f"{name}: not a PNG image")
+    metrics = work / "metrics.json"
+    if metrics.is_file():
+        try:
+            ok = isinstance(json.loads(metrics.read_text(encoding="utf-8")), dict)
+        except (ValueError, UnicodeDecodeError, RecursionError):
+            ok = False
+        if not ok:
+            problems.append("metrics.json: not a JSON object")
+    return problems
+
+
 def publish_outputs(store: Store, outputs: Path, job_id: str, attempt: int, worker_id: str, work: Path,
                     timings: dict[str, Any], device: str | None, *,
                     reused_from: str | None = None) -> JobStatus | None:
@@ -109,6 +150,7 @@ def publish_outputs(store: Store, outputs: Path, job_id: str, attempt: int, work
     if final.exists():
         shutil.rmtree(final)
     strip_non_outputs(work)
+    _without_data_dir(work / "metrics.json", outputs.parent)
     os.replace(work, final)
     if store.succeed(job_id, worker_id, str(final), timings=timings, device=device,
                      reuse_key=stored_key(timings), reused_from=reused_from):
@@ -117,6 +159,20 @@ def publish_outputs(store: Store, outputs: Path, job_id: str, attempt: int, work
     log.warning("job %s: lease lost before publishing; discarding %s", job_id, final)
     shutil.rmtree(final, ignore_errors=True)
     return None
+
+
+def _without_data_dir(metrics: Path, data_dir: Path) -> None:
+    """metrics.json with the service's data folder written ``<data_dir>`` (the renderer reports its pipeline
+    cache's path, a job's prepared scene): what a client downloads names no folder of the service."""
+    try:
+        text = metrics.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return
+    scrubbed = text
+    for root in sorted({str(data_dir), str(data_dir.resolve())}, key=len, reverse=True):
+        scrubbed = scrubbed.replace(json.dumps(root)[1:-1], "<data_dir>")
+    if scrubbed != text:
+        metrics.write_text(scrubbed, encoding="utf-8")
 
 
 def _remove_other_attempts(final: Path, keep: tuple[str, ...] = ()) -> None:
@@ -168,6 +224,21 @@ class StorePort:
         return publish_reused(self.store, self.outputs, work, job.id, job.attempts, worker_id, key)
 
 
+_leases: dict[str, Lease] = {}          # job id -> the lease of its attempt running in this process
+_leases_lock = threading.Lock()
+
+
+def beat_now(job_id: str) -> bool:
+    """Make the lease of ``job_id``'s attempt running in this process beat now (a client asked to cancel it: the
+    worker hears it at once, not at its next heartbeat). False: no attempt of it runs here."""
+    with _leases_lock:
+        lease = _leases.get(job_id)
+    if lease is None:
+        return False
+    lease.beat_now()
+    return True
+
+
 class Lease:
     """The heartbeat of one running job: renews the lease until stopped; sets ``cancel`` when the lease is lost
     (``lost``) or a client asked to cancel (``requested``)."""
@@ -179,11 +250,18 @@ class Lease:
         self.requested = threading.Event()
         self.progress: float | None = None
         self._kick = threading.Event()
+        self._now = threading.Event()   # beat without waiting for PROGRESS_HEARTBEAT_S (beat_now)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"lease-{job.id[:8]}", daemon=True)
 
     def start(self) -> None:
+        with _leases_lock:
+            _leases[self.job_id] = self
         self._thread.start()
+
+    def beat_now(self) -> None:
+        self._now.set()
+        self._kick.set()
 
     def on_progress(self, p: Progress) -> None:
         self.progress = p.fraction
@@ -218,12 +296,16 @@ class Lease:
             if kicked:
                 self._kick.clear()
                 wait = PROGRESS_HEARTBEAT_S - (time.monotonic() - last)
-                if wait > 0 and self._stop.wait(wait):
+                if not self._now.is_set() and wait > 0 and self._stop.wait(wait):
                     return
+                self._now.clear()
             self._beat()
             last = time.monotonic()
 
     def stop(self) -> None:
+        with _leases_lock:
+            if _leases.get(self.job_id) is self:
+                del _leases[self.job_id]
         self._stop.set()
         self._kick.set()
         self._thread.join(timeout=5)
@@ -305,7 +387,7 @@ def _publisher(job: JobRecord, port: JobPort, worker_id: str, spp: int,
 def _stopped(job: JobRecord, port: JobPort, worker_id: str, lease: Lease, e: RenderFailed) -> JobStatus | None:
     if lease.lost.is_set():
         return None
-    if e.kind == "cancelled":
+    if e.kind == "canceled":
         if lease.requested.is_set():
             return JobStatus.canceled if port.canceled(job.id, worker_id) else None
         # the worker is stopping: hand the job back (a cancel requested meanwhile makes it canceled)

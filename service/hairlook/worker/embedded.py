@@ -31,7 +31,7 @@ from hairlook.assets.access import AccessPolicy
 from hairlook.config import Settings
 from hairlook.renderer import RendererNotFound, RenderFailed, list_devices
 from hairlook.store import JobRecord, JobStatus, Store
-from hairlook.worker.attempt import OutcomeHooks, StorePort, run_attempt
+from hairlook.worker.attempt import OutcomeHooks, StorePort, beat_now, run_attempt
 from hairlook.worker.batches import BatchSheetHook
 from hairlook.worker.renderers import WorkerRenderer
 
@@ -238,6 +238,10 @@ class WorkerPool(OutcomeHooks):
     def wake(self) -> None:
         """New work is queued: idle workers look now instead of at their next poll."""
         self._work.set()
+
+    def cancel_requested(self, job_id: str) -> None:
+        """A client asked to cancel ``job_id``: the worker rendering it (if one of this pool) hears it now."""
+        beat_now(job_id)
 
     def wait_for_work(self) -> None:
         if self._work.wait(IDLE_POLL_S):

@@ -203,15 +203,18 @@ async def cancel_batch(request: Request, batch_id: str) -> dict[str, Any]:
     """Cancel every job of the batch that has not ended (a queued one at once, a running one at its worker's next
     heartbeat, as POST /v1/jobs/{id}/cancel does); ended jobs stay as they are. Returns the batch afterwards."""
     store = get_store(request)
+    pool = state(request).pool
 
     def cancel() -> dict[str, Any]:
         batch = store.get_batch(batch_id)
         for job in batch_jobs(store, batch_id):
             if job.status not in FINAL_STATES:
                 try:
-                    store.request_cancel(job.id)
+                    rec = store.request_cancel(job.id)
                 except InvalidTransition:   # it ended meanwhile
-                    pass
+                    continue
+                if rec.status is JobStatus.running and hasattr(pool, "cancel_requested"):
+                    pool.cancel_requested(rec.id)   # an embedded worker hears it at once
         jobs = batch_jobs(store, batch_id)
         if jobs and all(j.status in FINAL_STATES for j in jobs) and current_sheet(store, batch_id) is None:
             _make_sheet(request, batch_id)

@@ -11,12 +11,10 @@ need the worker token (HAIRLOOK_WORKER_TOKEN, else an API token) when the servic
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import shutil
 import uuid
-from pathlib import Path
 from typing import Annotated, Any
 
 import anyio
@@ -36,10 +34,10 @@ from hairlook.contract import (
     WorkerRegistered,
 )
 from hairlook.schema.job import JobError, parse_job_json
-from hairlook.schema.sources import ASSET_PREFIX
+from hairlook.schema.sources import uploads_named
 from hairlook.store import JobRecord, JobStatus
 from hairlook.worker import data_dirs
-from hairlook.worker.attempt import publish_outputs
+from hairlook.worker.attempt import publish_outputs, result_problems
 from hairlook.worker.previews import PNG_SIGNATURE, clear_progress, write_progress
 from hairlook.worker.reuse import publish_reused
 
@@ -56,7 +54,6 @@ _WORKER_RE = r"^[A-Za-z0-9@._:-]{1,255}$"
 _CAP_RE = r"^[A-Za-z0-9._-]{1,64}$"
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 MAX_OUTPUT_FILES = 256
-_ASSET_FILE = re.compile(r"([0-9a-f]{64})(\.[A-Za-z0-9]{1,8})?")
 
 
 class _Strict(BaseModel):
@@ -134,28 +131,6 @@ async def worker_heartbeat(request: Request, worker_id: WorkerId, body: WorkerBe
     return {"known": known}
 
 
-def _remote_document(document: Any, assets_root: Path) -> tuple[Any, list[dict[str, Any]]]:
-    """The stored document with uploaded assets (``file:<data_dir>/assets/ID.ext``, what submission made of
-    ``asset:ID``) named ``asset:ID`` again, for a worker that fetches them itself; and those assets."""
-    if not isinstance(document, dict) or not isinstance(document.get("scene"), dict):
-        return document, []
-    out = json.loads(json.dumps(document))
-    assets: dict[str, dict[str, Any]] = {}
-    prefix = f"file:{assets_root}/"
-    for key in ("grooms", "meshes"):
-        for item in out["scene"].get(key) or []:
-            src = item.get("source") if isinstance(item, dict) else None
-            if not (isinstance(src, str) and src.startswith(prefix)):
-                continue
-            name, sep, query = src[len(prefix):].partition("?")
-            m = _ASSET_FILE.fullmatch(name)
-            if m is None:
-                continue
-            item["source"] = f"{ASSET_PREFIX}{m.group(1)}{sep}{query}"
-            assets[m.group(1)] = {"id": m.group(1), "file": name, "url": f"/v1/assets/{m.group(1)}/content"}
-    return out, list(assets.values())
-
-
 @router.post("/jobs/{job_id}/claim", response_model=ClaimAnswer, response_model_exclude_unset=True,
              responses={**_NO_JOB, 409: {"description": "the job cannot be claimed (not queued, or it needs "
                                                         "another capability)"}})
@@ -171,7 +146,7 @@ async def claim_job(request: Request, job_id: JobId, body: Claim) -> dict[str, A
         else:
             why = f"it is {current.status.value}"
         raise HTTPException(409, f"job {job_id} cannot be claimed: {why}")
-    document, assets = _remote_document(rec.document, data_dirs(st.settings)["assets"].resolve())
+    document, assets = uploads_named(rec.document, data_dirs(st.settings)["assets"].resolve())
     return {"job": {"id": rec.id, "document": document, "attempts": rec.attempts,
                     "max_attempts": rec.max_attempts, "time_limit_s": rec.time_limit_s},
             "lease_s": lease_s, "assets": assets}
@@ -290,6 +265,9 @@ async def upload_result(request: Request, job_id: JobId) -> dict[str, Any]:
                         if total > limit:
                             raise HTTPException(413, f"the outputs exceed {limit} bytes (max_upload_bytes)")
                         await anyio.to_thread.run_sync(out.write, chunk)
+            problems = await anyio.to_thread.run_sync(result_problems, staging)
+            if problems:   # served as what their names say: a forged file is refused, not published
+                raise Invalid(f"the upload is not a render's result: {'; '.join(problems)}", problems)
             status = await anyio.to_thread.run_sync(
                 lambda: publish_outputs(store, dirs["outputs"], job_id, attempt, worker_id, staging, timings,
                                         device))

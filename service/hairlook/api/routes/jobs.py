@@ -31,6 +31,7 @@ from hairlook.api.deps import (
 from hairlook.api.events import TooManyStreams
 from hairlook.contract import Job, JobDetail, JobList, answer
 from hairlook.schema.job import TARGET_ERROR_SPP_CAP
+from hairlook.schema.sources import uploads_named
 from hairlook.store import JobRecord, JobStatus, Store
 from hairlook.worker import data_dirs
 from hairlook.worker.previews import current_for, progress_png, read_progress
@@ -146,9 +147,13 @@ async def list_jobs(
 async def get_job(request: Request, job_id: str) -> dict[str, Any]:
     store = get_store(request)
 
+    assets = submission.assets_dir(state(request).settings)
+
     def read() -> dict[str, Any]:
         rec = store.get(job_id)
-        return {**job_view(rec, document=True), "budget": budget_view(store, rec)}
+        view = job_view(rec, document=True)
+        view["document"] = uploads_named(rec.document, assets)[0]   # asset:ID, not the data folder
+        return {**view, "budget": budget_view(store, rec)}
 
     return await read_store(store, read)
 
@@ -159,6 +164,9 @@ async def get_job(request: Request, job_id: str) -> dict[str, Any]:
 async def cancel_job(request: Request, job_id: str) -> dict[str, Any]:
     store = get_store(request)
     rec = await anyio.to_thread.run_sync(store.request_cancel, job_id)
+    pool = state(request).pool
+    if rec.status is JobStatus.running and hasattr(pool, "cancel_requested"):   # an embedded worker: at once
+        pool.cancel_requested(job_id)
     return job_view(rec)
 
 
