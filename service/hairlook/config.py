@@ -145,6 +145,10 @@ class Settings(BaseSettings):
         600.0, gt=0, le=86400,
         description="seconds between two runs of the retention policy (retention_days, max_data_bytes)")
 
+    max_queued_jobs_per_client: int = Field(
+        10_000, ge=1, le=10_000_000,
+        description="queued jobs one client (its bearer token; all clients alike without tokens) may have; a "
+                    "submission or batch that would go over is answered 429")
     max_event_streams: int = Field(
         1000, ge=1, le=100_000, description="job event streams (GET /v1/jobs/{id}/events) open at once; one more is "
                                             "answered 429")

@@ -289,3 +289,30 @@ def test_a_cancel_reaches_the_embedded_renderer_at_once(tmp_path):
             time.sleep(0.02)
         took = time.monotonic() - t0
     assert took < 1.0, took
+
+
+def test_a_client_cannot_queue_more_than_its_quota(tmp_path):
+    settings = Settings(data_dir=tmp_path / "data", max_queued_jobs_per_client=5, api_token="tok-a,tok-b")
+    a, b = {"Authorization": "Bearer tok-a"}, {"Authorization": "Bearer tok-b"}
+    with TestClient(create_app(settings, start_workers=False)) as c:
+        wedge = {"job": JOB, "wedge": [{"path": "render.seed", "values": list(range(6))}]}
+        r = c.post("/v1/batches", json=wedge, headers=a)   # one POST may not make more than the quota
+        assert r.status_code == 429 and "max_queued_jobs_per_client" in r.json()["detail"], r.text
+        assert r.headers["retry-after"]
+        wedge["wedge"][0]["values"] = list(range(4))
+        assert c.post("/v1/batches", json=wedge, headers=a).status_code == 201
+        assert c.post("/v1/jobs", json=JOB, headers=a).status_code == 201
+        r = c.post("/v1/jobs", json=JOB, headers=a)
+        assert r.status_code == 429 and "5 queued job(s)" in r.json()["detail"], r.text
+        # an Idempotency-Key replay adds nothing; another client has its own quota
+        replay = {**a, "Idempotency-Key": "k1"}
+        assert c.post("/v1/jobs", json=JOB, headers=b | {"Idempotency-Key": "k1"}).status_code == 201
+        assert c.post("/v1/jobs", json=JOB, headers=b | {"Idempotency-Key": "k1"}).status_code == 200
+        assert c.post("/v1/jobs", json=JOB, headers=replay).status_code == 429
+        first = c.get("/v1/jobs", params={"limit": 1}).json()["jobs"][0]["id"]
+        assert "client" not in c.get(f"/v1/jobs/{first}").json()
+        # a canceled job frees its place
+        jobs = [j for j in c.get("/v1/jobs").json()["jobs"] if j["status"] == "queued"]
+        for j in jobs:
+            c.post(f"/v1/jobs/{j['id']}/cancel", headers=a)
+        assert c.post("/v1/jobs", json=JOB, headers=a).status_code == 201

@@ -55,7 +55,7 @@ def test_check_constraints_are_in_the_database(store):
 def test_open_twice_is_at_head_and_a_noop(db_url):
     open_store(db_url).close()
     with open_store(db_url) as store:
-        assert current_revision(store.engine) == head_revision() == "0005"
+        assert current_revision(store.engine) == head_revision() == "0006"
         with store.engine.connect() as conn:
             assert conn.execute(text("SELECT count(*) FROM alembic_version")).scalar() == 1
 

@@ -15,6 +15,7 @@ import anyio
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import InterfaceError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from hairlook.api.deps import Invalid, ServiceState
@@ -22,6 +23,7 @@ from hairlook.api.events import EventHub
 from hairlook.api.metrics import ServiceMetrics
 from hairlook.api.routes import assets, batches, benchmarks, internal, jobs, system
 from hairlook.api.security import SecurityHeaders
+from hairlook.api.submission import OverQuota
 from hairlook.api.web import router as web_router
 from hairlook.api.web.dashboard import router as dashboard_router
 from hairlook.api.web.docs import router as docs_router
@@ -90,6 +92,10 @@ def _install_errors(app: FastAPI) -> None:
     async def _argument(request: Request, e: InvalidArgument):   # the store's argument checks: one line
         return _error(422, str(e), errors=[str(e)])
 
+    @app.exception_handler(OverQuota)
+    async def _quota(request: Request, e: OverQuota):
+        return JSONResponse({"detail": e.message}, status_code=429, headers={"Retry-After": "30"})
+
     @app.exception_handler(InvalidCursor)
     async def _cursor(request: Request, e: InvalidCursor):
         return _error(400, str(e))
@@ -97,6 +103,14 @@ def _install_errors(app: FastAPI) -> None:
     @app.exception_handler(StoreError)
     async def _store(request: Request, e: StoreError):
         return _error(409, str(e))
+
+    @app.exception_handler(OperationalError)
+    @app.exception_handler(InterfaceError)
+    async def _store_unavailable(request: Request, e: OperationalError | InterfaceError):
+        # the database does not answer (PostgreSQL stopped or unreachable, a connection lost): 503 as /healthz,
+        # with the error's type only (its message names hosts); the next request after it is back succeeds
+        return JSONResponse({"detail": f"the job store does not answer ({type(e.orig or e).__name__}); try "
+                                       "again later"}, status_code=503, headers={"Retry-After": "5"})
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, e: StarletteHTTPException):

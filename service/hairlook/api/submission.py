@@ -133,6 +133,25 @@ def file_source_errors(job: Job, settings: Settings) -> list[str]:
     return errors
 
 
+class OverQuota(Exception):
+    """A submission that would take its client over max_queued_jobs_per_client (REST: 429)."""
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.message = message
+
+
+def check_quota(store: Store, settings: Settings, client: str | None, adding: int) -> None:
+    """OverQuota when ``client``'s queued jobs and ``adding`` more would pass max_queued_jobs_per_client."""
+    if client is None:
+        return
+    limit = settings.max_queued_jobs_per_client
+    queued = store.queued_of(client)
+    if queued + adding > limit:
+        raise OverQuota(f"this client has {queued} queued job(s); {adding} more would pass its limit of {limit} "
+                        "(max_queued_jobs_per_client): wait for some to run, or cancel some")
+
+
 @dataclass(frozen=True)
 class JobOptions:
     """How a job is queued (the query of POST /v1/jobs): the store's arguments, checked by the store."""
@@ -142,6 +161,7 @@ class JobOptions:
     time_limit_s: float | None = None
     max_attempts: int = 3
     idempotency_key: str | None = None     # namespaced by the client (hairlook.api.deps.client_namespace)
+    client: str | None = None              # who submits (client_namespace): its queue quota, stored with the job
 
 
 @dataclass(frozen=True)
@@ -175,9 +195,12 @@ def submit_job(store: Store, settings: Settings, document: Any, options: JobOpti
     refused = admission_errors(job, settings)
     if refused:   # files a service job may not read (outside the asset roots, missing, devices ...), or too costly
         raise Invalid(f"invalid job: {len(refused)} error(s)", refused)
+    if options.idempotency_key is None or store.find_by_idempotency_key(options.idempotency_key) is None:
+        check_quota(store, settings, options.client, 1)   # a replay adds nothing
     rec, created = store.submit(document, priority=options.priority, tags=options.tags,
                                 requires=options.requires, time_limit_s=options.time_limit_s,
-                                max_attempts=options.max_attempts, idempotency_key=options.idempotency_key)
+                                max_attempts=options.max_attempts, idempotency_key=options.idempotency_key,
+                                client=options.client)
     budget = None
     if choice:
         record_budget(store, rec.id, *choice)
@@ -209,7 +232,7 @@ def _admitted(job: Job, settings: Settings, where: str) -> Job:
 
 
 def submit_wedge(store: Store, settings: Settings, base: Any, axes: list[WedgeAxis],
-                 priority: int = 0) -> tuple[BatchRecord, list[str]]:
+                 priority: int = 0, client: str | None = None) -> tuple[BatchRecord, list[str]]:
     """A wedge batch: every combination validated and file-checked (an axis may replace a source, a whole groom
     list or the environment), then the batch and one job per combination, tagged ``wedge``, ``wedge:NNN`` and its
     label. Blocking."""
@@ -229,17 +252,18 @@ def submit_wedge(store: Store, settings: Settings, base: Any, axes: list[WedgeAx
     except WedgeError as e:
         raise Invalid(f"invalid wedge: {e}", [str(e)]) from None
     spec = {"job": base, "wedge": [{"path": a.path, "values": a.values} for a in axes], "combinations": combos}
+    check_quota(store, settings, client, len(combos))
     batch = store.create_batch("wedge", spec)
     ids = []
     for i, (chosen, data) in enumerate(iter_combinations(base, axes, validate=False, limit=limit)):
-        rec, _ = store.submit(data, priority=priority, batch_id=batch.id,
+        rec, _ = store.submit(data, priority=priority, batch_id=batch.id, client=client,
                               tags=["wedge", index_tag(i), _tag_label(label_of(chosen))])
         ids.append(rec.id)
     return batch, ids
 
 
 def submit_turntable(store: Store, settings: Settings, base: Any, turntable: TurntableSpec,
-                     priority: int = 0) -> tuple[BatchRecord, list[str]]:
+                     priority: int = 0, client: str | None = None) -> tuple[BatchRecord, list[str]]:
     """A turntable batch: every frame validated, then the batch and one job per frame, tagged ``turntable`` and
     ``frame:NNN``. Blocking."""
     base = _base_document(store, settings, base)
@@ -256,9 +280,11 @@ def submit_turntable(store: Store, settings: Settings, base: Any, turntable: Tur
                            count=e.count) from None
         combos.append({"index": k, "angle": angle, "label": frame_label(k, angle), "settings": {"angle_deg": angle}})
     spec = {"job": base, "turntable": turntable.to_json(), "combinations": combos}
+    check_quota(store, settings, client, len(combos))
     batch = store.create_batch("turntable", spec)
     ids = []
     for k, _, data in iter_frames(base, turntable):
-        rec, _ = store.submit(data, priority=priority, batch_id=batch.id, tags=["turntable", frame_tag(k)])
+        rec, _ = store.submit(data, priority=priority, batch_id=batch.id, client=client,
+                              tags=["turntable", frame_tag(k)])
         ids.append(rec.id)
     return batch, ids

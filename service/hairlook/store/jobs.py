@@ -133,7 +133,8 @@ class JobOps:
 
     def submit(self, document: Mapping[str, Any], *, priority: int = 0, tags: Iterable[str] = (),
                requires: str | None = None, time_limit_s: float | None = None, max_attempts: int = 3,
-               batch_id: str | None = None, idempotency_key: str | None = None) -> tuple[JobRecord, bool]:
+               batch_id: str | None = None, idempotency_key: str | None = None,
+               client: str | None = None) -> tuple[JobRecord, bool]:
         """Queue a job. Returns (record, created). With ``idempotency_key``, a repeated submission returns the
         first job and created=False; the same key with a different submission (document or any option)
         raises IdempotencyConflict. The document is stored as given (strict JSON; not validated here)."""
@@ -148,6 +149,7 @@ class JobOps:
             "max_attempts": int_arg("max_attempts", max_attempts, 1, MAX_ATTEMPTS),
             "batch_id": text_arg("batch_id", batch_id, optional=True),
         }
+        client = text_arg("client", client, limit=64, optional=True)
         key = text_arg("idempotency_key", idempotency_key, limit=MAX_KEY_CHARS, optional=True)
         if key is not None:
             first = self.find_by_idempotency_key(key)
@@ -162,6 +164,7 @@ class JobOps:
             "progress": 0.0,
             "created_at": self._now(),
             "cancel_requested": False,
+            "client": client,
         }
         try:
             with self._engine.begin() as conn:
@@ -553,6 +556,13 @@ class JobOps:
             return cast(C.tags, JSONB).contains([tag])
         each = func.json_each(C.tags).table_valued("value")
         return exists(select(1).select_from(each).where(each.c.value == tag))
+
+    def queued_of(self, client: str) -> int:
+        """How many of ``client``'s jobs are queued."""
+        text_arg("client", client, limit=64)
+        with self._engine.connect() as conn:
+            return int(conn.execute(select(func.count()).select_from(JOBS)
+                                    .where(C.client == client, C.status == S.queued)).scalar_one())
 
     def ping(self) -> None:
         """One round trip to the database (raises what the driver raises when it does not answer)."""

@@ -101,6 +101,8 @@ class Job(Base):
     # with it; and, on a job answered from an earlier result instead of rendering, the job that rendered it
     reuse_key: Mapped[str | None] = mapped_column(String(64))
     reused_from: Mapped[str | None] = mapped_column(String(32))
+    # who submitted it (the API's client namespace), for the quota of queued jobs per client
+    client: Mapped[str | None] = mapped_column(String(64))
 
     __table_args__ = (
         CheckConstraint(f"status IN ({STATUS_VALUES_SQL})", name="status"),
@@ -121,6 +123,8 @@ class Job(Base):
         Index(None, "reuse_key", "status"),
         # retention (hairlook.worker.retention): final jobs ORDER BY finished_at, id, optionally finished_at < :t
         Index(None, "finished_at", "id"),
+        # the quota of queued jobs per client: WHERE client = :c AND status = 'queued'
+        Index("ix_jobs_client_status", "client", "status"),
     )
 
 

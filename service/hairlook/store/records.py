@@ -77,6 +77,7 @@ class JobRecord(_Record):
     dispatched_at: datetime | None    # the distributed queue's last send of this queued attempt
     reuse_key: str | None             # hairlook.worker.reuse: what the result was made of (set with it)
     reused_from: str | None           # the job whose result answered this one (nothing was rendered)
+    client: str | None = None         # who submitted it (the API's client namespace)
 
     @classmethod
     def from_row(cls, row: Mapping[str, Any]) -> JobRecord:

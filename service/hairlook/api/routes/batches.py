@@ -31,6 +31,7 @@ from hairlook.api import submission
 from hairlook.api.deps import (
     Invalid,
     StrictJSONRoute,
+    client_namespace,
     get_store,
     read_json,
     require_disk_space,
@@ -91,7 +92,8 @@ def _axes(raw: Any) -> list[WedgeAxis]:
 @router.post("", status_code=201, dependencies=[Depends(require_writer), Depends(require_disk_space)],
              openapi_extra=_BATCH_BODY,
              response_model=BatchCreated, response_model_exclude_unset=True,
-             responses={507: {"description": "the data directory's disk has less than min_free_bytes free"},
+             responses={429: {"description": "the client's queued jobs would pass max_queued_jobs_per_client"},
+                        507: {"description": "the data directory's disk has less than min_free_bytes free"},
                         400: {"description": "malformed JSON"}, 401: {"description": "no or a bad token"},
                         413: {"description": "body over max_job_bytes"},
                         415: {"description": "not application/json"},
@@ -118,17 +120,18 @@ async def create_batch(
     if not isinstance(base, dict):
         raise Invalid("job: a job document (JSON object) is required")
     store = get_store(request)
+    client = client_namespace(request)
     if kinds == ["turntable"]:
         try:
             turntable = parse_spec(body["turntable"], max_frames=settings.max_wedge_combinations)
         except TurntableError as e:
             raise Invalid(f"invalid turntable: {e}", [str(e)]) from None
         batch, job_ids = await anyio.to_thread.run_sync(
-            lambda: submission.submit_turntable(store, settings, base, turntable, priority))
+            lambda: submission.submit_turntable(store, settings, base, turntable, priority, client))
     else:
         axes = _axes(body.get("wedge"))
         batch, job_ids = await anyio.to_thread.run_sync(
-            lambda: submission.submit_wedge(store, settings, base, axes, priority))
+            lambda: submission.submit_wedge(store, settings, base, axes, priority, client))
     if st.pool is not None:
         st.pool.wake()
     return JSONResponse(answer(BatchCreated, {"id": batch.id, "kind": batch.kind, "job_ids": job_ids,

@@ -49,7 +49,7 @@ OUTPUTS: dict[str, str] = {
 }
 _FILE_OF = {"preview.png": "render.png", "preview_denoised.png": "render_denoised.png"}
 
-_HIDDEN = {"document", "result_dir", "idempotency_key", "lease_owner", "dispatched_at"}
+_HIDDEN = {"document", "result_dir", "idempotency_key", "lease_owner", "dispatched_at", "client"}
 
 
 def job_view(rec: JobRecord, *, document: bool = False) -> dict[str, Any]:
@@ -79,7 +79,8 @@ _JOB_BODY = {
 @router.post("", status_code=201, dependencies=[Depends(require_writer), Depends(require_disk_space)],
              openapi_extra=_JOB_BODY,
              response_model=Job, response_model_exclude_unset=True,
-             responses={507: {"description": "the data directory's disk has less than min_free_bytes free"},
+             responses={429: {"description": "the client's queued jobs would pass max_queued_jobs_per_client"},
+                        507: {"description": "the data directory's disk has less than min_free_bytes free"},
                         200: {"model": Job, "description": "an Idempotency-Key replay: the job first submitted "
                                                            "with it"},
                         400: {"description": "malformed JSON"}, 401: {"description": "no or a bad token"},
@@ -112,7 +113,7 @@ async def submit_job(
     options = submission.JobOptions(priority=priority, tags=tuple(tag or ()), requires=requires, time_limit_s=time_limit_s,
                          max_attempts=max_attempts,
                          idempotency_key=None if idempotency_key is None
-                         else f"{client_namespace(request)}:{idempotency_key}")
+                         else f"{client_namespace(request)}:{idempotency_key}", client=client_namespace(request))
     done = await anyio.to_thread.run_sync(lambda: submission.submit_job(
         store, st.settings, document, options, target_error=target_error, time_budget_ms=time_budget_ms,
         device_class=device_class))
