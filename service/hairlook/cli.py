@@ -281,12 +281,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        app = create_app(Settings(), workers=args.workers)
+        settings = Settings()
+        app = create_app(settings, workers=args.workers)
     except ValueError as e:   # a setting refused (pydantic's ValidationError is a ValueError): nothing started
         _err(f"hairlook serve: refused to start: {e}")
         return EXIT_BAD_INPUT
+    # uvicorn bounds what it can: connections and requests in flight (503 beyond), idle keep-alive connections;
+    # it has no timeout for a request's headers or body, so a deployment facing the internet puts a proxy with
+    # those timeouts in front (api/README.md, "Deployment")
     server = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port, log_level="info",
-                                           timeout_graceful_shutdown=5))
+                                           timeout_graceful_shutdown=5, limit_concurrency=settings.max_connections,
+                                           timeout_keep_alive=settings.keep_alive_s))
     try:
         server.run()   # handles SIGINT / SIGTERM itself: lifespan shutdown stops the workers, then re-raises
     except (KeyboardInterrupt, Terminated):

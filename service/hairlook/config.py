@@ -145,6 +145,11 @@ class Settings(BaseSettings):
         600.0, gt=0, le=86400,
         description="seconds between two runs of the retention policy (retention_days, max_data_bytes)")
 
+    max_connections: int = Field(
+        1024, ge=8, le=1_000_000,
+        description="connections and requests in flight that `hairlook serve` takes at once; beyond, it answers 503 "
+                    "(uvicorn's limit_concurrency)")
+    keep_alive_s: float = Field(5.0, gt=0, le=3600, description="how long an idle keep-alive connection stays open")
     max_queued_jobs_per_client: int = Field(
         10_000, ge=1, le=10_000_000,
         description="queued jobs one client (its bearer token; all clients alike without tokens) may have; a "

@@ -316,3 +316,33 @@ def test_a_client_cannot_queue_more_than_its_quota(tmp_path):
         for j in jobs:
             c.post(f"/v1/jobs/{j['id']}/cancel", headers=a)
         assert c.post("/v1/jobs", json=JOB, headers=a).status_code == 201
+
+
+def test_connections_are_bounded_and_the_service_recovers(tmp_path):
+    """Half-sent requests hold their connections (uvicorn has no header timeout: a proxy's job), but the service
+    takes at most max_connections of them: beyond it answers 503 at once, and it serves again when they go."""
+    import socket
+
+    import httpx
+
+    from servicekit import Server
+
+    s = Server(tmp_path / "svc", workers=0, HAIRLOOK_MAX_CONNECTIONS="8")
+    s.start()
+    try:
+        held = []
+        for _ in range(12):
+            k = socket.create_connection(("127.0.0.1", s.port), timeout=5)
+            k.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")   # never finished
+            held.append(k)
+        r = httpx.get(f"http://127.0.0.1:{s.port}/healthz", timeout=10)
+        assert r.status_code == 503, r.text
+        for k in held:
+            k.close()
+        import time
+        deadline = time.monotonic() + 10
+        while httpx.get(f"http://127.0.0.1:{s.port}/healthz", timeout=10).status_code != 200:
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+    finally:
+        s.stop()

@@ -39,9 +39,12 @@ class _Record:
     def from_row(cls, row: Mapping[str, Any]):
         return cls(**{n: row[n] for n in _names(cls)})
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self, omit: frozenset[str] = frozenset()) -> dict[str, Any]:
+        """The record as JSON-ready values (ISO-8601 times, enum values, lists), without the fields ``omit``."""
         out = {}
         for n in _names(type(self)):
+            if n in omit:
+                continue
             v = getattr(self, n)
             out[n] = v if type(v) in _PLAIN else _json_value(v)   # most values are plain: no isinstance chain
         return out

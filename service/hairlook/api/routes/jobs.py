@@ -49,12 +49,12 @@ OUTPUTS: dict[str, str] = {
 }
 _FILE_OF = {"preview.png": "render.png", "preview_denoised.png": "render_denoised.png"}
 
-_HIDDEN = {"document", "result_dir", "idempotency_key", "lease_owner", "dispatched_at", "client"}
+_HIDDEN = frozenset({"document", "result_dir", "idempotency_key", "lease_owner", "dispatched_at", "client"})
 
 
 def job_view(rec: JobRecord, *, document: bool = False) -> dict[str, Any]:
     """The job as the API shows it (no server paths, no idempotency key)."""
-    out = {k: v for k, v in rec.to_json().items() if k not in _HIDDEN}
+    out = rec.to_json(omit=_HIDDEN)
     if rec.status is JobStatus.succeeded and rec.result_dir:
         folder = Path(rec.result_dir)
         out["outputs"] = {n: f"/v1/jobs/{rec.id}/outputs/{n}" for n in OUTPUTS
