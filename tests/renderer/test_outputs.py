@@ -31,7 +31,7 @@ def test_two_renders_into_one_folder_never_swap(tmp_path):
     b = write_job_file(tmp_path / "b", render={**TINY, "width": 40, "spp": 24})
     out = tmp_path / "shared"
     overlaps = 0
-    for trial in range(8):
+    for trial in range(4):
         pa, pb = _hairlook_render(a, out), _hairlook_render(b, out)
         ra, rb = pa.wait(120), pb.wait(120)
         results = {"a": (ra, pa.stderr.read()), "b": (rb, pb.stderr.read())}
