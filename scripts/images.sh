@@ -18,6 +18,8 @@
 # HAIRLOOK_BUILD_CA: a CA bundle handed to pip as the build secret `ca-certificates` (for a TLS-inspecting
 # proxy; default /etc/ssl/certs/ca-certificates.crt when it exists, `none` for none). HAIRLOOK_BUILD_ARGS: more
 # build arguments (e.g. --no-cache). HAIRLOOK_IMAGES_REPORT: also write the lines as JSON to this file.
+# HAIRLOOK_IMAGES_CONTEXT: another build context (a copy of the tree; the Dockerfiles are read from it too),
+# HAIRLOOK_IMAGES_TAG: another tag than the version (tests/docker/test_images.py builds an edited copy so).
 set -Eeuo pipefail
 
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -27,11 +29,13 @@ cd "$ROOT"
 
 version="$(sed -n 's/^version *= *"\(.*\)"/\1/p' pyproject.toml | head -n1)"
 [ -n "$version" ] || { echo "no version in pyproject.toml" >&2; exit 1; }
+version="${HAIRLOOK_IMAGES_TAG:-$version}"
+context="${HAIRLOOK_IMAGES_CONTEXT:-$ROOT}"
 
 names=("$@")
 [ ${#names[@]} -gt 0 ] || names=(api worker worker-nvidia)
 for n in "${names[@]}"; do
-  [ -f "docker/Dockerfile.$n" ] || { echo "no docker/Dockerfile.$n" >&2; exit 2; }
+  [ -f "$context/docker/Dockerfile.$n" ] || { echo "no $context/docker/Dockerfile.$n" >&2; exit 2; }
 done
 
 # ---- the base
@@ -66,7 +70,7 @@ for n in "${names[@]}"; do
   tag="hairlook-$n:$version"
   log="$logdir/$n.log"
   t0=$(date +%s.%N)
-  if ! "$ENGINE" build "${base_args[@]}" "${secret_args[@]}" "${extra[@]}" -f "docker/Dockerfile.$n" -t "$tag" . \
+  if ! "$ENGINE" build "${base_args[@]}" "${secret_args[@]}" "${extra[@]}" -f "$context/docker/Dockerfile.$n" -t "$tag" "$context" \
       >"$log" 2>&1; then
     tail -n 40 "$log" >&2
     echo "$tag: build failed (log: $log)" >&2

@@ -556,6 +556,58 @@ def test_the_gpu_profile_has_one_worker_per_gpu_each_naming_its_device(compose, 
     assert len(set(devices.values())) == len(devices), f"two GPU workers name the same device: {devices}"
 
 
+# ------------------------------------------------------------------------------ without a registry (local base)
+STANDINS = {name: DOCKER / f"Dockerfile.{name}" for name in ("redis", "postgres")}
+
+
+def _merge_override(base, over):
+    if isinstance(base, dict) and isinstance(over, dict):
+        return {**base, **{k: _merge_override(base[k], v) if k in base else v for k, v in over.items()}}
+    return over
+
+
+def test_the_local_base_and_stand_ins_are_pinned_and_the_override_is_valid(compose, compose_schema):
+    """docker/base-image.lock names the base scripts/base_image.sh builds; the Redis and PostgreSQL stand-ins
+    (hadolint clean, non-root, apt packages at this machine's versions, the base argument as the hairlook
+    images'); compose.yaml with docker/compose.local.yaml is valid and replaces exactly the registry images."""
+    lock = read_env_file(DOCKER / "base-image.lock")
+    assert lock["SOURCE"] in ("mirror", "snapshot") and re.fullmatch(r"[0-9a-f]{64}", lock["INRELEASE_SHA256"])
+    assert re.fullmatch(r"localhost/hairlook-base:[\w.-]+@sha256:[0-9a-f]{64}", lock["BASE_IMAGE"]), lock
+    assert lock["BASE_IMAGE"].endswith(lock["MANIFEST_DIGEST"])
+    printed = subprocess.run([str(REPO_ROOT / "scripts" / "base_image.sh"), "--print"], capture_output=True,
+                             text=True, timeout=30)
+    assert printed.returncode == 0 and printed.stdout.strip() == lock["BASE_IMAGE"], printed
+    packages = (DOCKER / "base-image.packages").read_text().splitlines()
+    assert len(packages) >= 50 and all("=" in p for p in packages)
+    config = REPO_ROOT / ".hadolint.yaml"
+    args = [str(HADOLINT), "--no-color", *(["--config", str(config)] if config.is_file() else [])]
+    for name, path in STANDINS.items():
+        proc = subprocess.run([*args, str(path)], capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0, f"hadolint {path.name}:\n{proc.stdout}{proc.stderr}"
+        assert global_args(path) == global_args(DOCKERFILES["api"]), f"Dockerfile.{name}: another base"
+        (stage,) = parse_dockerfile(path)
+        user = stage.last("USER")
+        assert user and user.split(":")[0] not in ("root", "0"), f"Dockerfile.{name}: runs as {user or 'root'}"
+        for spec in apt_packages(stage):
+            pkg, _, version = spec.partition("=")
+            assert version and _installed_version(pkg) == version, f"Dockerfile.{name}: {spec}"
+    local = yaml.safe_load((DOCKER / "compose.local.yaml").read_text())
+    assert set(local["services"]) <= set(compose["services"])
+    merged = _merge_override(compose, local)
+    env = {**read_env_file(ENV_EXAMPLE), "HAIRLOOK_BASE_IMAGE": lock["BASE_IMAGE"]}
+    validator = jsonschema.Draft7Validator(compose_schema)
+    resolved = interpolate(merged, env)
+    errors = [f"{e.json_path}: {e.message}" for e in validator.iter_errors(resolved)]
+    assert not errors, "\n".join(errors)
+    for name, svc in resolved["services"].items():
+        if name in ("redis", "postgres"):
+            assert dockerfile_of(svc) == name and svc["image"].startswith(f"hairlook-{name}:"), svc
+            assert svc.get("command") == compose["services"][name].get("command")     # the service runs as written
+            assert svc["healthcheck"] == compose["services"][name]["healthcheck"]
+        if "build" in svc:
+            assert svc["build"]["args"]["BASE_IMAGE"] == lock["BASE_IMAGE"], name
+
+
 # --------------------------------------------------------------------- the images' commands, outside Docker
 def local_env(stage: Stage, data_dir: Path) -> dict[str, str]:
     """The image's ENV with its paths mapped onto this checkout (PATH: the venv first, like /opt/venv/bin)."""
