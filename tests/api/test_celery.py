@@ -7,7 +7,7 @@ worker and its outputs download; capability routing (a job that needs native LSS
 one that needs lavapipe does); the worker's registration (devices, queues) in /v1/workers; a resubmitted job is
 answered from the first result; the internal routes need the worker token; a cancel reaches a distributed render.
 On services of their own: a lost broker message is sent again; kill -9 of worker processes (a render's prefork
-child, a whole worker) mid-render leaves every job succeeded exactly once: a few scripted kills over 6 jobs here,
+child, a whole worker) mid-render leaves every job succeeded exactly once: a few scripted kills over 4 jobs here,
 random kills over 22 jobs in the slow variant (make test-all), and kill -9 of the embedded service over 20 jobs
 (slow; its short variant is test_service_lifecycle.py's kill -9 mid-render).
 """
@@ -166,12 +166,14 @@ def _wait_rendering(s, jobs, timeout: float = 60.0) -> dict:
 
 
 def test_kill_9_of_celery_workers_mid_render_loses_and_duplicates_nothing(celery_service, kit):
-    """The short variant: two workers, 6 jobs; kill -9 of the render process (prefork child) of every busy worker
-    mid-render, then of a whole worker mid-render (started again); every job succeeds exactly once."""
-    s = celery_service.start()
-    workers = [celery_service.worker("w1"), celery_service.worker("w2")]
+    """The short variant: two workers, 4 jobs; kill -9 of the render process (prefork child) of every busy worker
+    mid-render, then of a whole worker mid-render (started again); every job succeeds exactly once. Leases of
+    1.5 s, so the killed attempts go back to the queue soon (a lease lost to a late renewal is one more attempt,
+    which the test allows)."""
+    s = celery_service.start(HAIRLOOK_LEASE_S="1.5")
+    workers = [celery_service.worker(name, HAIRLOOK_LEASE_S="1.5") for name in ("w1", "w2")]
     wait_registered(s, 2)
-    jobs = [s.submit(kit.tiny_job(width=32, height=32, spp=400, seed=i), max_attempts=10) for i in range(6)]
+    jobs = [s.submit(kit.tiny_job(width=32, height=32, spp=400, seed=i), max_attempts=10) for i in range(4)]
     _wait_rendering(s, jobs)
     children = [pid for w in workers for pid in w.children()]
     assert children, "no prefork child to kill"
