@@ -670,7 +670,7 @@ class ImageCommandServer(Server):
 
 
 class ImageCommandWorker(CeleryWorker):
-    """tests/api/test_celery.py's CeleryWorker started with an image's exact command line."""
+    """servicekit's CeleryWorker started with an image's exact command line."""
 
     def start(self, *argv: str):
         with open(self.log_path, "ab") as log:
