@@ -344,7 +344,7 @@ def test_upload_a_groom_from_the_page_and_render_it(page, shot, svc, tmp_path):
     job = svc.wait(resp.value.json()["id"], timeout=120)
     assert job["status"] == "succeeded", job
     source = svc.client.get(f"/v1/jobs/{job['id']}").json()["document"]["scene"]["grooms"][0]["source"]
-    assert source.startswith("file:") and asset_id in source
+    assert source == f"asset:{asset_id}"   # as the page named it (the service's folder is never shown)
 
 
 def test_time_budget_field_is_sent_as_the_query_parameter(page, shot, svc):
