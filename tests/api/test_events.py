@@ -19,6 +19,15 @@ from hairlook.store import JobStatus, open_store
 from servicekit import Server, tiny_job
 
 
+def _run(main):
+    """``asyncio.run(main())`` in a thread of its own: a session fixture (the browser tests' Playwright) may hold
+    an event loop in this one."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as pool:
+        return pool.submit(asyncio.run, main()).result()
+
+
 def _parse(chunks: list[bytes]) -> list[tuple[str, dict]]:
     out = []
     for block in b"".join(chunks).decode().split("\n\n"):
@@ -65,7 +74,7 @@ def test_one_poller_for_every_stream_and_the_events_of_before(store, tmp_path, m
         return await asyncio.wait_for(asyncio.gather(*tasks), 10)
 
     t0 = time.monotonic()
-    results = asyncio.run(main())
+    results = _run(main)
     elapsed = time.monotonic() - t0
     assert hub.streams == 0
     for got in results[:200]:
@@ -98,7 +107,7 @@ def test_streams_are_bounded_per_client_and_in_all(store, tmp_path):
         hub.open(job, "a")   # room again (never iterated: it holds its place until closed)
         assert hub.streams == 1
 
-    asyncio.run(main())
+    _run(main)
 
 
 def test_hundreds_of_streams_leave_the_service_fast_and_one_too_many_is_429(tmp_path):
@@ -130,7 +139,7 @@ def test_hundreds_of_streams_leave_the_service_fast_and_one_too_many_is_429(tmp_
                     await cm.__aexit__(None, None, None)
                 return lat
 
-        lat = asyncio.run(main())
+        lat = _run(main)
         assert statistics.median(lat) < 0.1, lat
         assert s.client.get(f"/v1/jobs/{job['id']}").json()["status"] == JobStatus.queued.value
     finally:
