@@ -16,7 +16,8 @@ PostgreSQL are the stand-ins of docker/compose.local.yaml; the engine missing fa
   submitted over HTTP renders in the worker container and its outputs download; the worker's first job pays no
   shader compile because the image ships a warm Mesa cache (compared with the same image on an empty cache);
 * faults: the worker container killed mid-render (its job is queued again and succeeds once on the restarted
-  container, by hand after `kill`, by the restart policy after a crash); the API container replaced while jobs
+  container, by hand after `kill`, by the restart policy after a crash) and stopped mid-render (the render
+  finishes first: Celery's warm shutdown within stop_grace_period); the API container replaced while jobs
   are queued (none lost; the data volume keeps the earlier outputs); PostgreSQL stopped for 10 s (the API
   answers 503 with a reason, never 500, and recovers);
 * the NVIDIA image without a GPU: `devices --json` and `worker` refuse cleanly (status 4, one line, no trace).
@@ -527,6 +528,25 @@ def test_a_worker_container_killed_mid_render_has_its_job_requeued_and_done_once
     _assert_one_result(stack, job["id"])
     report["worker_kill"] = {"kill_then_start": killed, "crash_restart_policy_s": round(time.monotonic() - t1, 1),
                              "lease_s": float(LEASE_S)}
+    _save_report()
+
+
+def test_a_worker_container_stopped_mid_render_finishes_its_job_first(stack):
+    """`stop` (SIGTERM, compose's stop_grace_period as the timeout): Celery's warm shutdown lets the render in
+    progress finish and report before the container exits."""
+    t0 = time.monotonic()
+    grace = int(stack.services["worker"]["stop_grace_period"].rstrip("s"))
+    job = stack.submit(tiny_job(width=64, height=64, spp=300, seed=11))
+    stack.wait(job["id"], until=lambda j: j["status"] == "running" and (j.get("progress") or 0) > 0, timeout=120)
+    engine("stop", "-t", str(grace), stack.name("worker"), timeout=grace + 60)
+    stopped_s = time.monotonic() - t0
+    state = stack.status("worker")
+    done = stack.job(job["id"])
+    assert done["status"] == "succeeded" and done["attempts"] == 1, (done, state)
+    assert state["ExitCode"] == 0, state                                 # it left on its own, not SIGKILLed
+    engine("start", stack.name("worker"))
+    stack.wait_healthy("worker")
+    report["worker_stop"] = {"stop_returned_s": round(stopped_s, 1), "grace_s": grace}
     _save_report()
 
 
