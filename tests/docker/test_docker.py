@@ -1,10 +1,13 @@
-"""The container images and the compose stack, checked without a Docker engine (this machine has the client only).
+"""The container images and the compose stack, checked without a container engine (test_images.py builds and runs
+them in one, in `make test-all`).
 
 * the Dockerfiles: hadolint clean; base images pinned by digest and the same in every file; every apt package
   pinned to the version installed here (what the suite runs against); non-root users, exec-form commands,
   HEALTHCHECKs; every COPY source exists and reaches the build context, while .dockerignore keeps build trees,
   virtual environments, outputs, caches, VCS data and secrets out; docker/constraints.txt pins every run-time
-  Python package at the version of this virtual environment;
+  Python package at the version of this virtual environment; the base is the build argument BASE_IMAGE
+  (default: the pinned digest), docker/base-image.lock names the local one, the Redis and PostgreSQL stand-ins
+  are pinned and non-root, compose.yaml + compose.local.yaml is valid;
 * docker/compose.yaml: valid against the Compose Specification schema (docker/compose-spec.json) as written
   and after interpolation with docker/.env.example; every variable it needs is in .env.example; builds and
   images exist and are pinned; every service has a healthcheck; no secret is written inline; the API runs on
