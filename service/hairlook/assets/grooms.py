@@ -138,8 +138,8 @@ def load_groom(source: str, base_dir: str | Path = ".", *, policy: AccessPolicy 
     """Load the groom named by a job source string (``builtin:...``, ``file:PATH.hair`` or ``file:PATH.usd*``).
 
     A file path resolves against ``base_dir`` (the job's folder) through the access policy (``policy``; None:
-    AccessPolicy.from_settings(), unrestricted unless HAIRLOOK_ASSET_ROOTS is set). Counts and sizes are checked
-    against ``budget`` (None: Budget.from_settings()) before anything is allocated. ``field`` (e.g.
+    any path: the entry points pass the policy of their settings). Counts and sizes are checked against ``budget``
+    (None: the defaults of ``Budget()``) before anything is allocated. ``field`` (e.g.
     'scene.grooms.0.source') is named in errors. Every groom is checked (check_groom): >= 1 strand, >= 2 points
     per strand, finite points and radii."""
     budget = budget_or_default(budget)

@@ -198,8 +198,8 @@ def load_mesh(source: str, base_dir: str | Path = ".", radius: float = 1.0, cent
               policy: AccessPolicy | None = None, budget: Budget | None = None, field: str | None = None) -> Mesh:
     """Mesh for a job source: the builtin sphere (radius, center), or an OBJ / USD Mesh file translated by
     ``center``. A file path resolves against ``base_dir`` (the job's folder) through the access policy
-    (``policy``; None: AccessPolicy.from_settings()); sizes and counts are checked against ``budget`` (None:
-    Budget.from_settings()) before anything is allocated; ``field`` (e.g. 'scene.meshes.0.source') is named in
+    (``policy``; None: any path); sizes and counts are checked against ``budget`` (None: the defaults of
+    ``Budget()``) before anything is allocated; ``field`` (e.g. 'scene.meshes.0.source') is named in
     errors."""
     budget = budget_or_default(budget)
     where = f"{field} = {source!r}" if field else source

@@ -2,8 +2,8 @@
 (hairlook.renderer.RendererSession), the prepare cache, the pipeline-cache folder and the limits of a job's inputs.
 
 The embedded pool makes one per worker thread and the Celery worker one per worker process; both pass it to
-every attempt, so no attempt reads configuration of its own (``settings()`` is read by the worker's entry point only) and every job of a worker reuses the same process,
-pipelines and cached geometry. ``Settings.warm_renderer`` false: a ``hairpt render`` process per job, as before.
+every attempt, so no attempt reads configuration of its own (``settings()`` is read by the worker's entry point
+only) and every job of a worker reuses the same process, pipelines and cached geometry. ``Settings.warm_renderer`` false: a ``hairpt render`` process per job, as before.
 """
 
 from __future__ import annotations
