@@ -641,9 +641,6 @@ def test_the_nvidia_image_without_a_gpu_refuses_cleanly(built):
     assert int(counts[0]) >= 2 and int(counts[1]) == 0, proc.stdout
 
 
-@pytest.mark.xfail(strict=True, reason="hairlook.worker.embedded.discover_devices: a renderer that cannot list its "
-                   "devices gives one slot on the default device, so `hairlook worker` without --device starts "
-                   "(consuming hairlook.any) instead of exiting with status 4 as Dockerfile.worker-nvidia says")
 def test_the_nvidia_images_default_command_exits_without_a_gpu(built):
     name = f"hairlook-nvidia-probe-{uuid.uuid4().hex[:8]}"
     engine("run", "-d", "--name", name, "-e", "HAIRLOOK_SERVER=http://127.0.0.1:9", "-e",

@@ -193,7 +193,7 @@ def pick_device(slots: list[DeviceSlot], device: str | None) -> DeviceSlot:
 def run_worker(settings: Settings, *, device: str | None = None, queues: list[str] | None = None,
                loglevel: str = "INFO", hostname: str | None = None) -> int:
     global _config
-    slots = discover_devices()
+    slots = discover_devices(default_when_unlisted=False)
     if not slots:
         log.error("no usable Vulkan device (hairpt devices --json lists none that can trace)")
         return EXIT_NO_DEVICE

@@ -76,15 +76,19 @@ class DeviceSlot:
         return [{"uuid": self.uuid, "name": self.name}] if self.uuid else []
 
 
-def discover_devices(exe: str | None = None) -> list[DeviceSlot]:
-    """The usable (can_trace) devices, by UUID. No renderer: []. A renderer that cannot list its devices:
-    one slot on its default device (its renders will say what is wrong)."""
+def discover_devices(exe: str | None = None, *, default_when_unlisted: bool = True) -> list[DeviceSlot]:
+    """The usable (can_trace) devices, by UUID. No renderer: []. A renderer that cannot list its devices: one
+    slot on its default device (its renders will say what is wrong), or none with ``default_when_unlisted``
+    False (a distributed worker: it would take jobs from the shared queue that it cannot render)."""
     try:
         devices = list_devices(exe=exe).devices
     except RendererNotFound as e:
         log.error("no renderer: %s", e)
         return []
     except RenderFailed as e:
+        if not default_when_unlisted:
+            log.error("cannot list the renderer's devices: %s", e)
+            return []
         log.error("cannot list the renderer's devices (%s); one worker on the default device", e)
         return [DeviceSlot(None, "default")]
     slots = []
