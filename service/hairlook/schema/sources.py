@@ -193,6 +193,10 @@ def uploads_named(document: Any, assets_root: Path) -> tuple[Any, list[dict[str,
     distributed worker fetches, and what a client is shown (the service's data folder is never)."""
     if not isinstance(document, dict) or not isinstance(document.get("scene"), dict):
         return document, []
+    scene = document["scene"]
+    if not any(isinstance(item, dict) and isinstance(item.get("source"), str) and item["source"].startswith("file:")
+               for key in ("grooms", "meshes") if isinstance(scene.get(key), list) for item in scene[key]):
+        return document, []   # no file source, no upload: nothing to copy
     out = copy.deepcopy(document)
     assets: dict[str, dict[str, Any]] = {}
     roots = tuple(dict.fromkeys(f"{root}/" for root in (assets_root, Path(assets_root).resolve())))
