@@ -139,11 +139,6 @@ class Invalid(Exception):
         self.detail = detail
         self.errors = list(errors) if errors is not None else [detail]
 
-    @classmethod
-    def of_job(cls, e: JobError, prefix: str = "", what: str = "job") -> Invalid:
-        """A JobError as a 422: ``prefix`` names where the document sits in the body (e.g. 'job.')."""
-        return cls(f"invalid {what}: {e.count} error(s)", [f"{prefix}{line}" for line in e.errors])
-
 
 # ---------------------------------------------------------------------------------------------------- JSON bodies
 JSON_MEDIA = "application/json"
