@@ -76,6 +76,21 @@ SMALL_JOB: dict = {
 }
 
 
+def wait_for_job(store, job_id: str, until=None, timeout: float = 120.0, poll_s: float = 0.02):
+    """The store's record of ``job_id`` once ``until(record)`` holds (default: it has ended); an assertion naming
+    its status after ``timeout`` seconds."""
+    import time
+
+    until = until or (lambda j: j.status.value in ("succeeded", "failed", "canceled"))
+    deadline = time.monotonic() + timeout
+    while True:
+        j = store.get(job_id)
+        if until(j):
+            return j
+        assert time.monotonic() < deadline, f"job still {j.status}: {j}"
+        time.sleep(poll_s)
+
+
 def _merge(base: dict, overrides: dict) -> dict:
     """Recursive dict merge; a value of None deletes the key; lists and scalars replace."""
     out = copy.deepcopy(base)

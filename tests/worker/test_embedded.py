@@ -11,7 +11,7 @@ import pytest
 from hairlook.config import Settings
 from hairlook.store import JobStatus, open_store
 from hairlook.worker import WorkerPool, discover_devices, service_policy
-from support import build_job
+from support import build_job, wait_for_job
 
 
 def tiny(**render) -> dict:
@@ -56,15 +56,8 @@ def service(tmp_path, monkeypatch):
     store.close()
 
 
-def wait(store, job_id, until=lambda j: j.status in (JobStatus.succeeded, JobStatus.failed, JobStatus.canceled),
-         timeout=60.0):
-    deadline = time.monotonic() + timeout
-    while True:
-        j = store.get(job_id)
-        if until(j):
-            return j
-        assert time.monotonic() < deadline, f"job still {j.status}: {j}"
-        time.sleep(0.05)
+def wait(store, job_id, until=None, timeout=60.0):
+    return wait_for_job(store, job_id, until, timeout)
 
 
 def test_settings_defaults(tmp_path, monkeypatch):

@@ -31,7 +31,7 @@ from hairlook.worker.previews import (
     read_progress,
     write_progress,
 )
-from support import build_job
+from support import build_job, wait_for_job
 
 # 24 two-sample batches of 144 x 112: a second or more on lavapipe, several previews at >= 250 ms
 SLOW = {"width": 144, "height": 112, "spp": 48, "spp_per_batch": 2, "reuse": False}
@@ -105,15 +105,8 @@ def soon(check, timeout: float = 5.0) -> None:
         time.sleep(0.01)
 
 
-def wait(store, job_id, until=lambda j: j.status in (JobStatus.succeeded, JobStatus.failed, JobStatus.canceled),
-         timeout=120.0):
-    deadline = time.monotonic() + timeout
-    while True:
-        j = store.get(job_id)
-        if until(j):
-            return j
-        assert time.monotonic() < deadline, f"job still {j.status}: {j}"
-        time.sleep(0.02)
+def wait(store, job_id, until=None, timeout=120.0):
+    return wait_for_job(store, job_id, until, timeout)
 
 
 @pytest.mark.parametrize("warm", [True, False], ids=["warm", "one_shot"])

@@ -7,7 +7,6 @@ from __future__ import annotations
 import logging
 import os
 import re
-import threading
 import time
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -18,48 +17,20 @@ from hairlook.config import Settings
 from hairlook.store import InvalidArgument, JobStatus, NotFound, content_id, open_store
 from hairlook.worker import retention
 from hairlook.worker.retention import GRACE_S, Janitor, Report, RetentionPolicy, disk_refusal, tree_bytes
-from pgserver import pg_server  # noqa: F401 - the session's PostgreSQL server, a fixture
+from storekit import FakeClock, backend, db_url, pg_server  # noqa: F401 - fixtures
 
 T0 = datetime(2030, 1, 1, tzinfo=UTC)
 DAY = timedelta(days=1)
 DOC = {"scene": {"grooms": [{"source": "builtin:wavy?strands=50"}]}, "render": {"width": 8, "height": 8}}
 
 
-class Clock:
-    """The store's clock: ``now`` as set (each reading 1 µs later, so creation order is strict)."""
-
-    def __init__(self, now: datetime = T0):
-        self.now = now
-        self._lock = threading.Lock()
-
-    def __call__(self) -> datetime:
-        with self._lock:
-            self.now += timedelta(microseconds=1)
-            return self.now
-
-    def set(self, when: datetime) -> None:
-        with self._lock:
-            self.now = when
-
-
-@pytest.fixture(params=("sqlite", "postgresql"))
-def db_url(request, tmp_path):
-    if request.param == "sqlite":
-        yield f"sqlite:///{tmp_path / 'db' / 'jobs.db'}"
-        return
-    server = request.getfixturevalue("pg_server")
-    name = server.create_database()
-    yield server.url(name)
-    server.drop_database(name)
+@pytest.fixture
+def clock() -> FakeClock:
+    return FakeClock(T0, step_s=1e-6)   # each reading 1 µs after the last: creation order is strict
 
 
 @pytest.fixture
-def clock() -> Clock:
-    return Clock()
-
-
-@pytest.fixture
-def store(db_url, clock):
+def store(db_url, clock):  # noqa: F811 - the fixture imported from storekit
     s = open_store(db_url, clock=clock)
     yield s
     s.close()
