@@ -269,8 +269,10 @@ def test_no_answer_or_output_names_the_services_data_folder(tmp_path):
 
 
 def test_a_cancel_reaches_the_embedded_renderer_at_once(tmp_path):
-    """The worker hears a cancel when it is asked (not at its next heartbeat, lease_s / 3 later) and the renderer
-    stops at its next batch: well under a second for a job of short batches."""
+    """A cancel of a running job on the embedded queue takes effect in under a second for a job of short batches,
+    with a lease of 60 s (its periodic heartbeat 20 s apart): the worker hears it at once (the cancel route makes
+    its lease beat now; a progress heartbeat would also carry it within 0.5 s) and the renderer stops at its next
+    batch."""
     import os
     import time
 

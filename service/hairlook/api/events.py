@@ -118,9 +118,11 @@ class EventHub:
         while self._jobs:
             if loop.time() >= next_db:
                 next_db = loop.time() + POLL_S
-                ids = list(self._jobs)[:1000]
+                ids = list(self._jobs)
+                recs: dict[str, JobRecord] | None = {}
                 try:
-                    recs = await anyio.to_thread.run_sync(self.store.get_many, ids)
+                    for at in range(0, len(ids), 1000):   # get_many takes at most 1000 ids a call
+                        recs.update(await anyio.to_thread.run_sync(self.store.get_many, ids[at:at + 1000]))
                 except Exception:   # the store is away for a moment: the streams wait, then go on
                     log.exception("event streams: the store could not be read")
                     recs = None

@@ -23,7 +23,7 @@ from fastapi import Path as PathParam
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.datastructures import UploadFile
 
-from hairlook.api.deps import Invalid, StrictJSONRoute, get_store, require_worker, state
+from hairlook.api.deps import Invalid, StrictJSONRoute, get_store, read_body, require_worker, state
 from hairlook.contract import (
     AttemptOutcome,
     ClaimAnswer,
@@ -302,14 +302,7 @@ async def upload_preview(request: Request, job_id: JobId,
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype != "image/png":
         raise HTTPException(415, f"a preview is sent as image/png, not {ctype or 'no content type'!r}")
-    limit = st.settings.max_upload_bytes
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise HTTPException(413, f"the preview exceeds {limit} bytes (max_upload_bytes)")
-        chunks.append(chunk)
-    png = b"".join(chunks)
+    png = await read_body(request, st.settings.max_upload_bytes, "the preview")
     if not png.startswith(PNG_SIGNATURE):
         raise Invalid("the body is not a PNG")
     job = await anyio.to_thread.run_sync(store.get, job_id)
